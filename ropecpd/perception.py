@@ -1,0 +1,369 @@
+"""From a depth camera to a rope cloud: back-projection, frames, colour segmentation, downsampling.
+
+Pure numpy and scipy. Conventions:
+
+- Camera frame: optical (OpenCV) convention, x right, y down, z forward along the optical axis,
+  metres. A pixel (u, v) is column u, row v; its ray goes through (u - cx) / fx, (v - cy) / fy, 1.
+- Depth images are metric: the distance along the optical axis (z), not along the ray.
+- Extrinsics are 4x4 homogeneous matrices mapping camera-frame points to the world frame.
+- Colours are uint8 RGB, shape (..., 3). Hue is in degrees [0, 360); saturation and value in [0, 1].
+
+A typical pipeline, as the paper used with a red rope::
+
+    points, colours = depth_to_points(depth, fx, fy, cx, cy, rgb=rgb)
+    keep = hsv_mask(colours, hue=(340.0, 20.0), saturation=(0.5, 1.0), value=(0.2, 1.0))
+    world = transform_points(points[keep], camera_to_world)
+    cloud = voxel_downsample_to_count(world, 200)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "depth_buffer_to_metric",
+    "depth_to_points",
+    "transform_points",
+    "rgb_to_hsv",
+    "hsv_mask",
+    "voxel_downsample",
+    "voxel_downsample_to_count",
+    "statistical_outlier_mask",
+    "radius_outlier_mask",
+]
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+def _as_points(points: npt.ArrayLike, name: str = "points", allow_empty: bool = False) -> FloatArray:
+    """Check an (M, 3) finite array and return it as float64."""
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (M, 3), got {arr.shape}")
+    if arr.shape[0] == 0 and not allow_empty:
+        raise ValueError(f"{name} is empty")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _check_positive(value: float, name: str) -> float:
+    v = float(value)
+    if not np.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return v
+
+
+def depth_buffer_to_metric(buffer: npt.ArrayLike, near: float, far: float) -> FloatArray:
+    """Convert an OpenGL-style non-linear depth buffer to metric depth.
+
+    Args:
+        buffer: (H, W) depth buffer values in [0, 1], as OpenGL (and pybullet) return them.
+        near: near clipping plane, metres (> 0).
+        far: far clipping plane, metres (> near).
+
+    Returns:
+        (H, W) float64 depth along the optical axis, metres; pixels at the far plane (buffer 1)
+        come out as ``far``.
+    """
+    buf = np.asarray(buffer, dtype=np.float64)
+    if buf.ndim != 2 or buf.size == 0:
+        raise ValueError(f"buffer must be a non-empty (H, W) array, got {buf.shape}")
+    if not np.all(np.isfinite(buf)):
+        raise ValueError("buffer contains NaN or inf")
+    near = _check_positive(near, "near")
+    far = _check_positive(far, "far")
+    if far <= near:
+        raise ValueError(f"far ({far}) must exceed near ({near})")
+    return far * near / (far - (far - near) * buf)
+
+
+def depth_to_points(
+    depth: npt.ArrayLike,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    *,
+    rgb: npt.ArrayLike | None = None,
+    min_depth: float = 1e-6,
+    max_depth: float = np.inf,
+) -> tuple[FloatArray, npt.NDArray[np.uint8] | None]:
+    """Back-project a metric depth image through a pinhole model.
+
+    Args:
+        depth: (H, W) depth along the optical axis, metres. Pixels that are NaN, inf, or outside
+            ``(min_depth, max_depth)`` are dropped (no return).
+        fx, fy: focal lengths, pixels.
+        cx, cy: principal point, pixels (column, row).
+        rgb: optional (H, W, 3) uint8 colour image registered to the depth image.
+        min_depth, max_depth: valid depth range, metres (exclusive).
+
+    Returns:
+        points: (M, 3) float64 camera-frame points (x right, y down, z forward), metres, in
+            row-major pixel order.
+        colours: (M, 3) uint8 colours of those pixels, or None when ``rgb`` is None.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"depth must be a non-empty (H, W) array, got {d.shape}")
+    fx = _check_positive(fx, "fx")
+    fy = _check_positive(fy, "fy")
+    if not (np.isfinite(cx) and np.isfinite(cy)):
+        raise ValueError("cx and cy must be finite")
+    h, w = d.shape
+    valid = np.isfinite(d) & (d > min_depth) & (d < max_depth)
+    rows, cols = np.nonzero(valid)
+    z = d[rows, cols]
+    x = (cols - cx) * z / fx
+    y = (rows - cy) * z / fy
+    points = np.column_stack([x, y, z])
+    colours = None
+    if rgb is not None:
+        c = np.asarray(rgb)
+        if c.shape[:2] != (h, w) or c.ndim != 3 or c.shape[2] < 3:
+            raise ValueError(f"rgb must have shape ({h}, {w}, 3), got {c.shape}")
+        colours = np.ascontiguousarray(c[rows, cols, :3]).astype(np.uint8, copy=False)
+    return points, colours
+
+
+def transform_points(points: npt.ArrayLike, transform: npt.ArrayLike) -> FloatArray:
+    """Apply a 4x4 homogeneous transform (for example camera-to-world extrinsics).
+
+    Args:
+        points: (M, 3) points, metres, in the source frame. M may be 0.
+        transform: (4, 4) matrix whose last row is (0, 0, 0, 1).
+
+    Returns:
+        (M, 3) float64 points in the target frame, metres.
+    """
+    p = _as_points(points, allow_empty=True)
+    t = np.asarray(transform, dtype=np.float64)
+    if t.shape != (4, 4):
+        raise ValueError(f"transform must have shape (4, 4), got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("transform contains NaN or inf")
+    if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError("transform's last row must be (0, 0, 0, 1)")
+    return p @ t[:3, :3].T + t[:3, 3]
+
+
+def rgb_to_hsv(rgb: npt.ArrayLike) -> FloatArray:
+    """Convert RGB colours to HSV, vectorised over any leading shape.
+
+    Args:
+        rgb: (..., 3) colours; uint8 in [0, 255], or floats in [0, 1].
+
+    Returns:
+        (..., 3) float64: hue in degrees [0, 360), saturation and value in [0, 1]. Grey pixels
+        (max == min) get hue 0 and saturation 0.
+    """
+    c = np.asarray(rgb)
+    if c.ndim < 1 or c.shape[-1] != 3:
+        raise ValueError(f"rgb must have shape (..., 3), got {c.shape}")
+    if np.issubdtype(c.dtype, np.integer):
+        c = c.astype(np.float64) / 255.0
+    else:
+        c = c.astype(np.float64)
+        if not np.all(np.isfinite(c)):
+            raise ValueError("rgb contains NaN or inf")
+    r, g, b = c[..., 0], c[..., 1], c[..., 2]
+    cmax = c.max(axis=-1)
+    cmin = c.min(axis=-1)
+    delta = cmax - cmin
+    safe = np.where(delta > 0, delta, 1.0)
+    hue = np.where(
+        cmax == r,
+        ((g - b) / safe) % 6.0,
+        np.where(cmax == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0),
+    )
+    hue = np.where(delta > 0, hue * 60.0, 0.0) % 360.0
+    sat = np.where(cmax > 0, delta / np.where(cmax > 0, cmax, 1.0), 0.0)
+    return np.stack([hue, sat, cmax], axis=-1)
+
+
+def hsv_mask(
+    rgb: npt.ArrayLike,
+    hue: tuple[float, float],
+    saturation: tuple[float, float] = (0.0, 1.0),
+    value: tuple[float, float] = (0.0, 1.0),
+) -> npt.NDArray[np.bool_]:
+    """Select colours inside an HSV box.
+
+    Args:
+        rgb: (..., 3) colours (uint8, or floats in [0, 1]).
+        hue: (low, high) in degrees. When low > high the range wraps through 0, so
+            (340, 20) selects reds on both sides of 0 degrees.
+        saturation: (low, high), inclusive, in [0, 1].
+        value: (low, high), inclusive, in [0, 1].
+
+    Returns:
+        (...,) boolean mask, True where the colour is inside the box.
+    """
+    hsv = rgb_to_hsv(rgb)
+    h_lo, h_hi = float(hue[0]), float(hue[1])
+    if not (0.0 <= h_lo <= 360.0 and 0.0 <= h_hi <= 360.0):
+        raise ValueError(f"hue bounds must lie in [0, 360] degrees, got {hue}")
+    if h_lo <= h_hi:
+        in_hue = (hsv[..., 0] >= h_lo) & (hsv[..., 0] <= h_hi)
+    else:
+        in_hue = (hsv[..., 0] >= h_lo) | (hsv[..., 0] <= h_hi)
+    in_sat = (hsv[..., 1] >= saturation[0]) & (hsv[..., 1] <= saturation[1])
+    in_val = (hsv[..., 2] >= value[0]) & (hsv[..., 2] <= value[1])
+    return in_hue & in_sat & in_val
+
+
+def voxel_downsample(
+    points: npt.ArrayLike,
+    voxel_size: float,
+    *,
+    colours: npt.ArrayLike | None = None,
+) -> tuple[FloatArray, npt.NDArray[np.uint8] | None]:
+    """Replace the points in each occupied voxel by their centroid.
+
+    Voxels are axis-aligned cubes of edge ``voxel_size`` on a grid anchored at the origin, so the
+    result does not depend on the order of the input points.
+
+    Args:
+        points: (M, 3) points, metres, M >= 1.
+        voxel_size: voxel edge, metres (> 0).
+        colours: optional (M, 3) uint8 colours, averaged per voxel.
+
+    Returns:
+        centroids: (K, 3) float64, one per occupied voxel, sorted by voxel index, metres.
+        colours: (K, 3) uint8 mean colours, or None.
+    """
+    p = _as_points(points)
+    size = _check_positive(voxel_size, "voxel_size")
+    keys = np.floor(p / size).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    k = counts.shape[0]
+    sums = np.zeros((k, 3))
+    np.add.at(sums, inverse, p)
+    centroids = sums / counts[:, None]
+    out_colours = None
+    if colours is not None:
+        c = np.asarray(colours)
+        if c.shape != p.shape:
+            raise ValueError(f"colours must have shape {p.shape}, got {c.shape}")
+        csum = np.zeros((k, 3))
+        np.add.at(csum, inverse, c.astype(np.float64))
+        out_colours = np.clip(np.rint(csum / counts[:, None]), 0, 255).astype(np.uint8)
+    return centroids, out_colours
+
+
+def _count_voxels(p: FloatArray, size: float) -> int:
+    keys = np.floor(p / size).astype(np.int64)
+    return int(np.unique(keys, axis=0).shape[0])
+
+
+def voxel_downsample_to_count(
+    points: npt.ArrayLike,
+    target: int = 200,
+    *,
+    colours: npt.ArrayLike | None = None,
+    max_iter: int = 30,
+    rel_tol: float = 0.05,
+) -> tuple[FloatArray, npt.NDArray[np.uint8] | None, float]:
+    """Voxel-downsample to about ``target`` points, choosing the voxel size by bisection.
+
+    The number of occupied voxels falls (not strictly) as the voxel size grows; the bisection is
+    on the logarithm of the size, between a size that keeps every point and one voxel spanning
+    the whole cloud. It stops when the count is within ``rel_tol`` of the target, or after
+    ``max_iter`` steps, returning the result whose count is nearest the target (ties go to the
+    count not above it).
+
+    Args:
+        points: (M, 3) points, metres, M >= 1.
+        target: desired number of points (>= 1). If M <= target the points are returned as they
+            are (voxel size 0).
+        colours: optional (M, 3) uint8 colours, averaged per voxel.
+        max_iter: maximum bisection steps.
+        rel_tol: accepted relative deviation from the target.
+
+    Returns:
+        centroids: (K, 3) float64, metres.
+        colours: (K, 3) uint8 or None.
+        voxel_size: the voxel edge used, metres (0.0 when no downsampling was needed).
+    """
+    p = _as_points(points)
+    if int(target) < 1:
+        raise ValueError(f"target must be >= 1, got {target}")
+    target = int(target)
+    if p.shape[0] <= target:
+        c = None if colours is None else np.asarray(colours).astype(np.uint8)
+        if c is not None and c.shape != p.shape:
+            raise ValueError(f"colours must have shape {p.shape}, got {c.shape}")
+        return p.copy(), c, 0.0
+    extent = float(np.max(p.max(axis=0) - p.min(axis=0)))
+    if extent == 0.0:
+        centroids, out_colours = voxel_downsample(p, 1.0, colours=colours)
+        return centroids, out_colours, 1.0
+    lo = np.log(extent * 1e-6)  # tiny voxels: count ~ M (> target)
+    hi = np.log(extent * 2.0)  # one or a few voxels: count <= 8
+    best_size, best_err = float(np.exp(hi)), np.inf
+    for _ in range(max_iter):
+        mid = 0.5 * (lo + hi)
+        size = float(np.exp(mid))
+        n = _count_voxels(p, size)
+        err = abs(n - target) + (0.5 if n > target else 0.0)
+        if err < best_err:
+            best_size, best_err = size, err
+        if abs(n - target) <= rel_tol * target:
+            break
+        if n > target:
+            lo = mid
+        else:
+            hi = mid
+    centroids, out_colours = voxel_downsample(p, best_size, colours=colours)
+    return centroids, out_colours, best_size
+
+
+def statistical_outlier_mask(points: npt.ArrayLike, k: int = 16, std_ratio: float = 2.0) -> BoolArray:
+    """Flag points whose mean distance to their k nearest neighbours is unusually large.
+
+    A point is kept when its mean distance to its ``k`` nearest neighbours (itself excluded) is
+    at most ``mean + std_ratio * std`` of that statistic over the whole cloud.
+
+    Args:
+        points: (M, 3) points, metres, M >= 2.
+        k: number of neighbours (>= 1); clipped to M - 1.
+        std_ratio: threshold in standard deviations (>= 0).
+
+    Returns:
+        (M,) boolean mask, True for inliers.
+    """
+    p = _as_points(points)
+    if p.shape[0] < 2:
+        raise ValueError("statistical outlier removal needs at least 2 points")
+    if int(k) < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if not np.isfinite(std_ratio) or std_ratio < 0:
+        raise ValueError(f"std_ratio must be >= 0, got {std_ratio}")
+    kk = min(int(k), p.shape[0] - 1)
+    dist, _ = cKDTree(p).query(p, k=kk + 1)
+    mean_d = dist[:, 1:].mean(axis=1)
+    return mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+
+
+def radius_outlier_mask(points: npt.ArrayLike, radius: float, min_neighbors: int = 4) -> BoolArray:
+    """Flag points with too few neighbours within a radius.
+
+    Args:
+        points: (M, 3) points, metres, M >= 1.
+        radius: neighbourhood radius, metres (> 0).
+        min_neighbors: neighbours (the point itself excluded) needed to be kept (>= 0).
+
+    Returns:
+        (M,) boolean mask, True for inliers.
+    """
+    p = _as_points(points)
+    r = _check_positive(radius, "radius")
+    if int(min_neighbors) < 0:
+        raise ValueError(f"min_neighbors must be >= 0, got {min_neighbors}")
+    counts = cKDTree(p).query_ball_point(p, r, return_length=True)
+    return np.asarray(counts) - 1 >= int(min_neighbors)
