@@ -190,30 +190,59 @@ def hsv_mask(
     hue: tuple[float, float],
     saturation: tuple[float, float] = (0.0, 1.0),
     value: tuple[float, float] = (0.0, 1.0),
-) -> npt.NDArray[np.bool_]:
+) -> BoolArray:
     """Select colours inside an HSV box.
+
+    Saturation and value are tested first on the whole image; the hue only on the pixels that
+    pass, so a small object in a large image costs little.
 
     Args:
         rgb: (..., 3) colours (uint8, or floats in [0, 1]).
-        hue: (low, high) in degrees. When low > high the range wraps through 0, so
-            (340, 20) selects reds on both sides of 0 degrees.
+        hue: (low, high) in degrees within [0, 360]. When low > high the range wraps through 0,
+            so (340, 20) selects reds on both sides of 0 degrees.
         saturation: (low, high), inclusive, in [0, 1].
         value: (low, high), inclusive, in [0, 1].
 
     Returns:
         (...,) boolean mask, True where the colour is inside the box.
     """
-    hsv = rgb_to_hsv(rgb)
+    c = np.asarray(rgb)
+    if c.ndim < 1 or c.shape[-1] != 3:
+        raise ValueError(f"rgb must have shape (..., 3), got {c.shape}")
     h_lo, h_hi = float(hue[0]), float(hue[1])
     if not (0.0 <= h_lo <= 360.0 and 0.0 <= h_hi <= 360.0):
         raise ValueError(f"hue bounds must lie in [0, 360] degrees, got {hue}")
-    if h_lo <= h_hi:
-        in_hue = (hsv[..., 0] >= h_lo) & (hsv[..., 0] <= h_hi)
+    if np.issubdtype(c.dtype, np.integer):
+        scale = 255.0
+        c = c.astype(np.int16, copy=False)
     else:
-        in_hue = (hsv[..., 0] >= h_lo) | (hsv[..., 0] <= h_hi)
-    in_sat = (hsv[..., 1] >= saturation[0]) & (hsv[..., 1] <= saturation[1])
-    in_val = (hsv[..., 2] >= value[0]) & (hsv[..., 2] <= value[1])
-    return in_hue & in_sat & in_val
+        scale = 1.0
+        c = c.astype(np.float64, copy=False)
+        if not np.all(np.isfinite(c)):
+            raise ValueError("rgb contains NaN or inf")
+    r, g, b = c[..., 0], c[..., 1], c[..., 2]
+    cmax = np.maximum(np.maximum(r, g), b)
+    delta = cmax - np.minimum(np.minimum(r, g), b)
+    keep = (cmax >= value[0] * scale) & (cmax <= value[1] * scale)
+    keep &= (delta >= saturation[0] * cmax) & (delta <= saturation[1] * cmax)
+    idx = np.nonzero(keep)
+    if idx[0].size:
+        h = rgb_to_hsv(c[idx] / scale)[..., 0]
+        in_hue = (h >= h_lo) & (h <= h_hi) if h_lo <= h_hi else (h >= h_lo) | (h <= h_hi)
+        keep[idx] = in_hue
+    return keep
+
+
+def _voxel_keys(p: FloatArray, size: float) -> npt.NDArray[np.int64]:
+    """One int64 key per point naming its voxel (grid anchored at the origin)."""
+    cells = np.floor(p / size)
+    lo = cells.min(axis=0)
+    dims = cells.max(axis=0) - lo + 1.0
+    if float(np.prod(dims)) >= 2.0**62:
+        raise ValueError(f"voxel_size {size} is too small for a cloud this large")
+    k = (cells - lo).astype(np.int64)
+    d1, d2 = int(dims[1]), int(dims[2])
+    return (k[:, 0] * d1 + k[:, 1]) * d2 + k[:, 2]
 
 
 def voxel_downsample(
@@ -238,27 +267,22 @@ def voxel_downsample(
     """
     p = _as_points(points)
     size = _check_positive(voxel_size, "voxel_size")
-    keys = np.floor(p / size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    _, inverse, counts = np.unique(_voxel_keys(p, size), return_inverse=True, return_counts=True)
     k = counts.shape[0]
-    sums = np.zeros((k, 3))
-    np.add.at(sums, inverse, p)
-    centroids = sums / counts[:, None]
+    centroids = np.column_stack([np.bincount(inverse, weights=p[:, j], minlength=k) for j in range(3)])
+    centroids /= counts[:, None]
     out_colours = None
     if colours is not None:
         c = np.asarray(colours)
         if c.shape != p.shape:
             raise ValueError(f"colours must have shape {p.shape}, got {c.shape}")
-        csum = np.zeros((k, 3))
-        np.add.at(csum, inverse, c.astype(np.float64))
+        csum = np.column_stack([np.bincount(inverse, weights=c[:, j], minlength=k) for j in range(3)])
         out_colours = np.clip(np.rint(csum / counts[:, None]), 0, 255).astype(np.uint8)
     return centroids, out_colours
 
 
 def _count_voxels(p: FloatArray, size: float) -> int:
-    keys = np.floor(p / size).astype(np.int64)
-    return int(np.unique(keys, axis=0).shape[0])
+    return int(np.unique(_voxel_keys(p, size)).shape[0])
 
 
 def voxel_downsample_to_count(
@@ -266,23 +290,22 @@ def voxel_downsample_to_count(
     target: int = 200,
     *,
     colours: npt.ArrayLike | None = None,
-    max_iter: int = 30,
+    max_iter: int = 40,
     rel_tol: float = 0.05,
 ) -> tuple[FloatArray, npt.NDArray[np.uint8] | None, float]:
     """Voxel-downsample to about ``target`` points, choosing the voxel size by bisection.
 
-    The number of occupied voxels falls (not strictly) as the voxel size grows; the bisection is
-    on the logarithm of the size, between a size that keeps every point and one voxel spanning
-    the whole cloud. It stops when the count is within ``rel_tol`` of the target, or after
-    ``max_iter`` steps, returning the result whose count is nearest the target (ties go to the
-    count not above it).
+    The number of occupied voxels falls (not strictly) as the voxel size grows. The size is
+    first bracketed by doubling or halving from a guess, then bisected on its logarithm. It
+    stops when the count is within ``rel_tol`` of the target, or after ``max_iter`` counts in
+    all, and returns the result whose count is nearest the target (ties: the count not above).
 
     Args:
         points: (M, 3) points, metres, M >= 1.
         target: desired number of points (>= 1). If M <= target the points are returned as they
             are (voxel size 0).
         colours: optional (M, 3) uint8 colours, averaged per voxel.
-        max_iter: maximum bisection steps.
+        max_iter: maximum voxel counts evaluated.
         rel_tol: accepted relative deviation from the target.
 
     Returns:
@@ -303,18 +326,38 @@ def voxel_downsample_to_count(
     if extent == 0.0:
         centroids, out_colours = voxel_downsample(p, 1.0, colours=colours)
         return centroids, out_colours, 1.0
-    lo = np.log(extent * 1e-6)  # tiny voxels: count ~ M (> target)
-    hi = np.log(extent * 2.0)  # one or a few voxels: count <= 8
-    best_size, best_err = float(np.exp(hi)), np.inf
-    for _ in range(max_iter):
-        mid = 0.5 * (lo + hi)
-        size = float(np.exp(mid))
+    best_size, best_err = extent * 2.0, np.inf
+    evaluations = 0
+
+    def count(size: float) -> int:
+        nonlocal best_size, best_err, evaluations
+        evaluations += 1
         n = _count_voxels(p, size)
         err = abs(n - target) + (0.5 if n > target else 0.0)
         if err < best_err:
             best_size, best_err = size, err
-        if abs(n - target) <= rel_tol * target:
-            break
+        return n
+
+    def close_enough() -> bool:
+        return best_err - 0.5 <= rel_tol * target
+
+    # bracket: lo gives more than the target, hi at most the target
+    size = extent / target
+    n = count(size)
+    lo = hi = np.log(size)
+    if n > target:
+        while n > target and evaluations < max_iter and not close_enough():
+            hi += np.log(2.0)
+            n = count(float(np.exp(hi)))
+        lo = hi - np.log(2.0)
+    else:
+        while n <= target and evaluations < max_iter and not close_enough() and lo > np.log(extent * 1e-6):
+            lo -= np.log(2.0)
+            n = count(float(np.exp(lo)))
+        hi = lo + np.log(2.0)
+    while evaluations < max_iter and not close_enough():
+        mid = 0.5 * (lo + hi)
+        n = count(float(np.exp(mid)))
         if n > target:
             lo = mid
         else:

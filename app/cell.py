@@ -1,0 +1,193 @@
+"""The robot cell as the console, the service and end-to-end runs see it.
+
+A cell has two arms (``"left"``, ``"right"``) with parallel grippers, a depth camera that gives a
+world-frame point cloud, and a clock. ``app.sim.SimCell`` implements it with pybullet; a driver
+for real robots can implement the same protocol without touching its users.
+
+Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
+frame is the grasp point between the fingertips, z along the approach direction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+Arm = Literal["left", "right"]
+ARMS: tuple[Arm, Arm] = ("left", "right")
+Gripper = Literal["open", "closed"]
+Status = Literal["reached", "ik_failed", "timed_out"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _pose_arrays(position: npt.ArrayLike, rotation: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    p = np.array(position, dtype=np.float64)
+    r = np.array(rotation, dtype=np.float64)
+    if p.shape != (3,) or r.shape != (3, 3):
+        raise ValueError(f"position must be (3,) and rotation (3, 3), got {p.shape} and {r.shape}")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
+        raise ValueError("pose contains NaN or inf")
+    p.flags.writeable = False
+    r.flags.writeable = False
+    return p, r
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A tool pose: position (3,) metres and rotation (3, 3) matrix, world frame."""
+
+    position: FloatArray
+    rotation: FloatArray
+
+    def __post_init__(self) -> None:
+        p, r = _pose_arrays(self.position, self.rotation)
+        object.__setattr__(self, "position", p)
+        object.__setattr__(self, "rotation", r)
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One waypoint of an arm's trajectory: the tool pose to pass through and the gripper state
+    to have once there (a change of state is a gripper event at this waypoint)."""
+
+    position: FloatArray
+    rotation: FloatArray
+    gripper: Gripper = "open"
+
+    def __post_init__(self) -> None:
+        p, r = _pose_arrays(self.position, self.rotation)
+        object.__setattr__(self, "position", p)
+        object.__setattr__(self, "rotation", r)
+        if self.gripper not in ("open", "closed"):
+            raise ValueError(f"gripper must be 'open' or 'closed', got {self.gripper!r}")
+
+
+@dataclass(frozen=True)
+class GraspEvent:
+    """A gripper event during execution: which arm, at which waypoint, and what it did."""
+
+    arm: Arm
+    waypoint: int
+    gripper: Gripper
+    grasped: bool
+    time: float
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of ``Cell.execute``.
+
+    status: ``reached`` (every arm reached its last waypoint), ``ik_failed`` (some waypoint or
+    interpolated pose has no IK solution; nothing moved), or ``timed_out`` (an arm did not reach
+    its last waypoint in time, for example when blocked).
+    detail: a sentence for the operator. arm / waypoint: where it failed, when it did.
+    events: the gripper events that happened, in order. duration: simulated seconds spent.
+    """
+
+    status: Status
+    detail: str = ""
+    arm: Arm | None = None
+    waypoint: int | None = None
+    events: tuple[GraspEvent, ...] = ()
+    duration: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "reached"
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A camera frame turned into world points.
+
+    points: (M, 3) float64, metres, world frame. colours: (M, 3) uint8 RGB or None.
+    time: the cell's clock when it was taken, seconds.
+    """
+
+    points: FloatArray
+    colours: npt.NDArray[np.uint8] | None = None
+    time: float = 0.0
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Joint positions (radians) and velocities (rad/s) of an arm's 7 joints, and the finger
+    opening (metres, the gap between the fingers)."""
+
+    positions: FloatArray
+    velocities: FloatArray
+    gripper_width: float = 0.0
+    names: tuple[str, ...] = field(default=())
+
+
+Trajectories = Mapping[Arm, Sequence[Waypoint]]
+
+
+@runtime_checkable
+class Cell(Protocol):
+    """Two arms, their grippers, a camera and a clock."""
+
+    @property
+    def arms(self) -> tuple[Arm, ...]:
+        """The arm names, ``("left", "right")``."""
+        ...
+
+    @property
+    def time(self) -> float:
+        """Cell clock, seconds since the last reset."""
+        ...
+
+    def reset(self, seed: int = 0, shape: str = "random") -> None:
+        """Start over: arms at home, grippers open, a new rope of the given shape (a simulated
+        cell understands ``straight``, ``bent``, ``s``, ``random``), placed from ``seed``."""
+        ...
+
+    def step(self, seconds: float) -> None:
+        """Advance the cell by ``seconds`` (arms follow their targets meanwhile)."""
+        ...
+
+    def pose(self, arm: Arm) -> Pose:
+        """The arm's current tool pose."""
+        ...
+
+    def joints(self, arm: Arm) -> JointState:
+        """The arm's current joint state."""
+        ...
+
+    def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
+        """Lead-through: make ``arm`` move smoothly, within its velocity limits, towards the tool
+        pose (position (3,) m, rotation (3, 3)) as time advances. Returns False and keeps the old
+        target when the pose has no IK solution."""
+        ...
+
+    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
+        """Run a waypoint trajectory per arm (arms run at once), interpolating positions linearly
+        and rotations by slerp, with gripper events at their waypoints. Returns when done."""
+        ...
+
+    def close_gripper(self, arm: Arm) -> bool:
+        """Close the gripper; True when it holds something."""
+        ...
+
+    def open_gripper(self, arm: Arm) -> None:
+        """Open the gripper, releasing what it holds."""
+        ...
+
+    def holding(self, arm: Arm) -> bool:
+        """Whether the arm's gripper holds something."""
+        ...
+
+    def cloud(self, target: int | None = 200) -> Cloud:
+        """The camera's rope cloud in the world frame, downsampled to about ``target`` points
+        (None: every segmented point)."""
+        ...
+
+    def ground_truth(self) -> FloatArray | None:
+        """(50, 3) rope node positions from the simulator, metres, ordered end to end; None
+        where the cell has no ground truth (a real cell)."""
+        ...

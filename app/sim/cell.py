@@ -1,0 +1,620 @@
+"""``SimCell``: the robot cell in pybullet (DIRECT mode, no display).
+
+A table, a 1 m rope of 50 red capsules joined by point-to-point constraints, two Franka Pandas
+facing each other across the table, and an RGB-D camera above it. Kinematics and IK come from
+pinocchio (``app.sim.kinematics``); the camera cloud goes through ``ropecpd.perception``.
+
+World frame: origin at the middle of the table top, z up. The left arm stands at +y and looks
+towards -y, the right arm at -y. Everything random comes from the seed given to ``reset``.
+
+Simplifications, stated: the fingers and the hand do not collide with the rope (a grasp is a
+fixed constraint between the hand and the nearest capsule, created when the gripper closes
+within ``grasp_radius`` of a capsule centre); the other arm links do collide with it.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import pybullet as pb
+import pybullet_data
+from scipy.spatial.transform import Rotation, Slerp
+
+from app.cell import ARMS, Arm, Cloud, GraspEvent, Gripper, JointState, Outcome, Pose, Trajectories, Waypoint
+from app.sim.camera import CameraModel, render, rope_cloud
+from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
+from app.sim.shapes import SHAPES, Shape, rope_centreline
+
+FloatArray = npt.NDArray[np.float64]
+
+ARM_JOINTS = list(range(7))
+FINGERS = (9, 10)
+HAND_LINK = 8
+TOOL_LINK = 11  # panda_grasptarget
+NO_ROPE_CONTACT_LINKS = (8, 9, 10, 11)
+ARM_FORCES = [87.0] * 4 + [12.0] * 3
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything fixed about the simulated cell (units: metres, seconds, kilograms, radians).
+
+    time_step: physics step. solver_iterations: constraint solver iterations per step.
+    table_half: table top half extents (x, y). arm_y: the arm bases stand at (0, +-arm_y, 0).
+    workspace: where ropes are placed ((x_min, x_max), (y_min, y_max)).
+    rope_nodes, rope_length, rope_radius, rope_mass: the rope (mass of the whole rope).
+    rope_friction, rope_damping: lateral friction with the table, linear and angular damping.
+    link_force: maximum force of each point-to-point link, newtons.
+    grasp_radius: a closing gripper grasps the nearest capsule if its centre is this close.
+    follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s.
+    move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
+    gripper_time: time a gripper event takes. settle_time: the rope settles this long on reset.
+    reach_tol: position (m) and angle (rad) within which an arm counts as at its last waypoint.
+    camera: the RGB-D camera. coarse_visuals: draw the arms with their collision meshes (faster
+    rendering; the arms occlude as much as their collision shapes do).
+    """
+
+    time_step: float = 1.0 / 120.0
+    solver_iterations: int = 20
+    table_half: tuple[float, float] = (0.6, 0.42)
+    arm_y: float = 0.5
+    workspace: tuple[tuple[float, float], tuple[float, float]] = ((-0.48, 0.48), (-0.27, 0.27))
+    rope_nodes: int = 50
+    rope_length: float = 1.0
+    rope_radius: float = 0.008
+    rope_mass: float = 0.5
+    rope_friction: float = 0.8
+    rope_damping: float = 0.5
+    link_force: float = 200.0
+    grasp_radius: float = 0.03
+    follow_speed: float = 0.5
+    follow_turn: float = 2.0
+    move_speed: float = 0.25
+    move_turn: float = 1.0
+    gripper_time: float = 0.3
+    settle_time: float = 0.5
+    reach_tol: tuple[float, float] = (0.005, np.deg2rad(3.0))
+    camera: CameraModel = field(default_factory=CameraModel)
+    coarse_visuals: bool = True
+
+
+@dataclass
+class _ArmState:
+    body: int
+    kin: PandaKinematics
+    q_cmd: FloatArray
+    set_pos: FloatArray  # the tool setpoint that moves towards the follow target
+    set_rot: Rotation
+    target_pos: FloatArray | None = None
+    target_rot: Rotation | None = None
+    gripper: Gripper = "open"
+    grasp: int | None = None  # constraint id
+    grasped: int | None = None  # capsule index
+
+
+def coarse_panda_urdf() -> str:
+    """Path of a copy of pybullet_data's Panda URDF that draws the convex collision meshes
+    instead of the 100k-triangle visual ones (the tiny renderer's time goes into triangles: a
+    frame takes about a third as long). Written once per process to a temporary directory."""
+    global _COARSE_URDF
+    if _COARSE_URDF is None or not os.path.exists(_COARSE_URDF):
+        meshes = os.path.join(os.path.dirname(PANDA_URDF), "meshes")
+        with open(PANDA_URDF, encoding="utf-8") as f:
+            text = f.read()
+        text = text.replace("package://meshes/visual/", "package://meshes/collision/")
+        text = text.replace("package://meshes/", meshes + os.sep)
+        folder = tempfile.mkdtemp(prefix="ropecpd_panda_")
+        path = os.path.join(folder, "panda_coarse.urdf")
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(text)
+        _COARSE_URDF = path
+    return _COARSE_URDF
+
+
+_COARSE_URDF: str | None = None
+
+
+def _arm_base(y: float) -> FloatArray:
+    """4x4 base placement of the arm standing at (0, y, 0) and facing the table centre."""
+    yaw = -np.pi / 2 if y > 0 else np.pi / 2
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    t[:3, 3] = (0.0, y, 0.0)
+    return t
+
+
+def _smoothstep(u: FloatArray) -> FloatArray:
+    """Quintic time scaling: zero velocity and acceleration at both ends; peak speed 1.875."""
+    return u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+class SimCell:
+    """The simulated cell; implements ``app.cell.Cell``. Construct, then ``reset(seed, shape)``."""
+
+    def __init__(self, config: SimConfig | None = None, seed: int = 0, shape: Shape = "random") -> None:
+        self.config = config or SimConfig()
+        self._client = pb.connect(pb.DIRECT)
+        self._kin = {arm: PandaKinematics(_arm_base(y)) for arm, y in zip(ARMS, self._arm_ys(), strict=True)}
+        self._arms: dict[Arm, _ArmState] = {}
+        self._rope: list[int] = []
+        self._steps = 0
+        self._frames = 0
+        self._seed = seed
+        self.reset(seed, shape)
+
+    # ----------------------------------------------------------------- life cycle
+    def _arm_ys(self) -> tuple[float, float]:
+        return (self.config.arm_y, -self.config.arm_y)
+
+    def close(self) -> None:
+        """Disconnect from the physics server."""
+        if self._client >= 0:
+            pb.disconnect(self._client)
+            self._client = -1
+
+    def __enter__(self) -> SimCell:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    @property
+    def arms(self) -> tuple[Arm, ...]:
+        return ARMS
+
+    @property
+    def time(self) -> float:
+        return self._steps * self.config.time_step
+
+    @property
+    def client(self) -> int:
+        """The pybullet client id (for tests and tools inside app/sim)."""
+        return self._client
+
+    def reset(self, seed: int = 0, shape: str = "random") -> None:
+        """Rebuild the world: arms at home, grippers open, a fresh rope of ``shape`` from ``seed``,
+        settled on the table."""
+        if shape not in SHAPES:
+            raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
+        cfg, c = self.config, self._client
+        self._seed = int(seed)
+        rng = np.random.default_rng(self._seed)
+        self._noise_rng = np.random.default_rng([self._seed, 1])
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step,
+            numSolverIterations=cfg.solver_iterations,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        self._steps = 0
+        self._frames = 0
+        self._build_table()
+        self._build_arms()
+        self._build_rope(
+            rope_centreline(
+                shape, rng, n_nodes=cfg.rope_nodes, length=cfg.rope_length, workspace=cfg.workspace
+            )
+        )
+        self._advance(cfg.settle_time)
+        self._steps = 0
+
+    def _build_table(self) -> None:
+        c, (hx, hy) = self._client, self.config.table_half
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, 0.02], physicsClientId=c)
+        vis = pb.createVisualShape(
+            pb.GEOM_BOX, halfExtents=[hx, hy, 0.02], rgbaColor=[0.55, 0.5, 0.45, 1.0], physicsClientId=c
+        )
+        self._table = pb.createMultiBody(0.0, col, vis, [0.0, 0.0, -0.02], physicsClientId=c)
+        pb.changeDynamics(self._table, -1, lateralFriction=1.0, physicsClientId=c)
+        # a floor far below, so a rope pushed off the table comes to rest somewhere
+        # (with a speck as its visual: pybullet would otherwise draw the infinite plane)
+        floor = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
+        speck = pb.createVisualShape(pb.GEOM_SPHERE, radius=1e-4, rgbaColor=[0, 0, 0, 0], physicsClientId=c)
+        pb.createMultiBody(0.0, floor, speck, [0.0, 0.0, -0.75], physicsClientId=c)
+
+    def _build_arms(self) -> None:
+        c, cfg = self._client, self.config
+        self._arms = {}
+        for arm in ARMS:
+            kin = self._kin[arm]
+            base = kin.base
+            quat = Rotation.from_matrix(base[:3, :3]).as_quat()
+            body = pb.loadURDF(
+                coarse_panda_urdf() if cfg.coarse_visuals else PANDA_URDF,
+                base[:3, 3].tolist(),
+                quat.tolist(),
+                useFixedBase=True,
+                flags=pb.URDF_ENABLE_CACHED_GRAPHICS_SHAPES,
+                physicsClientId=c,
+            )
+            for j, qj in zip(ARM_JOINTS, HOME, strict=True):
+                pb.resetJointState(body, j, qj, physicsClientId=c)
+            for j in FINGERS:
+                pb.resetJointState(body, j, 0.04, physicsClientId=c)
+            pos, rot = kin.fk(HOME)
+            self._arms[arm] = _ArmState(body, kin, HOME.copy(), pos, Rotation.from_matrix(rot))
+            self._command(arm)
+            self._command_fingers(arm)
+
+    def _build_rope(self, xy: FloatArray) -> None:
+        cfg, c = self.config, self._client
+        n, r = cfg.rope_nodes, cfg.rope_radius
+        seg = cfg.rope_length / n
+        col = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=r, height=seg - r, physicsClientId=c)
+        vis = pb.createVisualShape(
+            pb.GEOM_CAPSULE, radius=r, length=seg - r, rgbaColor=[0.8, 0.05, 0.05, 1.0], physicsClientId=c
+        )
+        centres = np.column_stack([xy, np.full(n, r + 5e-4)])
+        tangent = np.gradient(centres, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+        self._rope = []
+        mass = cfg.rope_mass / n
+        for i in range(n):
+            rot, _ = Rotation.align_vectors(tangent[i][None], [[0.0, 0.0, 1.0]])
+            body = pb.createMultiBody(
+                mass, col, vis, centres[i].tolist(), rot.as_quat().tolist(), physicsClientId=c
+            )
+            pb.changeDynamics(
+                body,
+                -1,
+                lateralFriction=cfg.rope_friction,
+                rollingFriction=1e-4,
+                spinningFriction=1e-4,
+                linearDamping=cfg.rope_damping,
+                angularDamping=cfg.rope_damping,
+                physicsClientId=c,
+            )
+            self._rope.append(body)
+        for i in range(n - 1):
+            a, b = self._rope[i], self._rope[i + 1]
+            joint = 0.5 * (centres[i] + centres[i + 1])
+            pa = self._to_local(a, joint)
+            pbb = self._to_local(b, joint)
+            cid = pb.createConstraint(
+                a, -1, b, -1, pb.JOINT_POINT2POINT, [0, 0, 0], pa, pbb, physicsClientId=c
+            )
+            pb.changeConstraint(cid, maxForce=cfg.link_force, physicsClientId=c)
+            pb.setCollisionFilterPair(a, b, -1, -1, 0, physicsClientId=c)
+        for state in self._arms.values():
+            for link in NO_ROPE_CONTACT_LINKS:
+                for body in self._rope:
+                    pb.setCollisionFilterPair(state.body, body, link, -1, 0, physicsClientId=c)
+
+    def _to_local(self, body: int, point: FloatArray) -> list[float]:
+        pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
+        inv = pb.invertTransform(pos, orn)
+        return list(pb.multiplyTransforms(inv[0], inv[1], point.tolist(), [0, 0, 0, 1])[0])
+
+    # ----------------------------------------------------------------- state
+    def _arm(self, arm: Arm) -> _ArmState:
+        try:
+            return self._arms[arm]
+        except KeyError:
+            raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}") from None
+
+    def pose(self, arm: Arm) -> Pose:
+        s = self._arm(arm)
+        state = pb.getLinkState(
+            s.body, TOOL_LINK, computeForwardKinematics=True, physicsClientId=self._client
+        )
+        rot = np.asarray(pb.getMatrixFromQuaternion(state[5]), dtype=np.float64).reshape(3, 3)
+        return Pose(np.asarray(state[4], dtype=np.float64), rot)
+
+    def joints(self, arm: Arm) -> JointState:
+        s = self._arm(arm)
+        states = pb.getJointStates(s.body, ARM_JOINTS + list(FINGERS), physicsClientId=self._client)
+        q = np.array([st[0] for st in states[:7]])
+        dq = np.array([st[1] for st in states[:7]])
+        width = float(states[7][0] + states[8][0])
+        return JointState(q, dq, width, tuple(f"panda_joint{i}" for i in range(1, 8)))
+
+    def holding(self, arm: Arm) -> bool:
+        return self._arm(arm).grasp is not None
+
+    def grasped_node(self, arm: Arm) -> int | None:
+        """Index of the capsule the arm holds, or None."""
+        return self._arm(arm).grasped
+
+    def ground_truth(self) -> FloatArray:
+        """(50, 3) capsule centres, metres, world frame, ordered end to end."""
+        c = self._client
+        return np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in self._rope])
+
+    def kinematics(self, arm: Arm) -> PandaKinematics:
+        """The arm's pinocchio kinematics (world-frame FK and IK of its tool)."""
+        return self._arm(arm).kin
+
+    # ----------------------------------------------------------------- grippers
+    def _command_fingers(self, arm: Arm) -> None:
+        s = self._arms[arm]
+        width = 0.04 if s.gripper == "open" else 0.0
+        pb.setJointMotorControlArray(
+            s.body,
+            list(FINGERS),
+            pb.POSITION_CONTROL,
+            targetPositions=[width, width],
+            forces=[20.0, 20.0],
+            physicsClientId=self._client,
+        )
+
+    def close_gripper(self, arm: Arm) -> bool:
+        """Close the gripper; grasps the nearest capsule whose centre is within ``grasp_radius``
+        of the tool point. Returns whether something is held."""
+        s = self._arm(arm)
+        c = self._client
+        s.gripper = "closed"
+        self._command_fingers(arm)
+        if s.grasp is not None:
+            return True
+        tool = self.pose(arm).position
+        centres = self.ground_truth()
+        dist = np.linalg.norm(centres - tool, axis=1)
+        i = int(np.argmin(dist))
+        if dist[i] > self.config.grasp_radius:
+            return False
+        hand = pb.getLinkState(s.body, HAND_LINK, computeForwardKinematics=True, physicsClientId=c)
+        cap_pos, cap_orn = pb.getBasePositionAndOrientation(self._rope[i], physicsClientId=c)
+        inv = pb.invertTransform(hand[0], hand[1])
+        rel_pos, rel_orn = pb.multiplyTransforms(inv[0], inv[1], cap_pos, cap_orn)
+        cid = pb.createConstraint(
+            s.body,
+            HAND_LINK,
+            self._rope[i],
+            -1,
+            pb.JOINT_FIXED,
+            [0, 0, 0],
+            rel_pos,
+            [0, 0, 0],
+            parentFrameOrientation=rel_orn,
+            physicsClientId=c,
+        )
+        pb.changeConstraint(cid, maxForce=100.0, physicsClientId=c)
+        s.grasp, s.grasped = cid, i
+        return True
+
+    def open_gripper(self, arm: Arm) -> None:
+        s = self._arm(arm)
+        s.gripper = "open"
+        self._command_fingers(arm)
+        if s.grasp is not None:
+            pb.removeConstraint(s.grasp, physicsClientId=self._client)
+            s.grasp, s.grasped = None, None
+
+    # ----------------------------------------------------------------- motion
+    def _command(self, arm: Arm, dq: FloatArray | None = None) -> None:
+        s = self._arms[arm]
+        vel = [0.0] * 7 if dq is None else dq.tolist()
+        pb.setJointMotorControlArray(
+            s.body,
+            ARM_JOINTS,
+            pb.POSITION_CONTROL,
+            targetPositions=s.q_cmd.tolist(),
+            targetVelocities=vel,
+            forces=ARM_FORCES,
+            positionGains=[0.3] * 7,
+            velocityGains=[1.0] * 7,
+            physicsClientId=self._client,
+        )
+
+    def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
+        """Lead-through target. The arm's setpoint moves towards it at up to ``follow_speed`` and
+        ``follow_turn`` while time advances. False (target unchanged) when there is no IK solution."""
+        s = self._arm(arm)
+        target = Pose(np.asarray(position, dtype=np.float64), np.asarray(rotation, dtype=np.float64))
+        sol = s.kin.ik(target.position, target.rotation, q0=s.q_cmd)
+        if not sol.success:
+            return False
+        s.target_pos = target.position.copy()
+        s.target_rot = Rotation.from_matrix(target.rotation)
+        return True
+
+    def _follow_tick(self, arm: Arm, dt: float) -> None:
+        s = self._arms[arm]
+        if s.target_pos is None or s.target_rot is None:
+            return
+        cfg = self.config
+        delta = s.target_pos - s.set_pos
+        dist = float(np.linalg.norm(delta))
+        turn = s.target_rot * s.set_rot.inv()
+        angle = float(turn.magnitude())
+        if dist < 1e-6 and angle < 1e-5:
+            s.target_pos = s.target_rot = None
+            return
+        frac = min(1.0, cfg.follow_speed * dt / max(dist, 1e-12), cfg.follow_turn * dt / max(angle, 1e-12))
+        new_pos = s.set_pos + frac * delta
+        new_rot = Rotation.from_rotvec(frac * turn.as_rotvec()) * s.set_rot
+        sol = s.kin.ik(new_pos, new_rot.as_matrix(), q0=s.q_cmd, restarts=0)
+        if not sol.success:
+            s.target_pos = s.target_rot = None  # stop where we are rather than jump
+            return
+        wanted = sol.q - s.q_cmd
+        step = np.clip(wanted, -s.kin.velocity_limit * dt, s.kin.velocity_limit * dt)
+        s.q_cmd = s.q_cmd + step
+        if np.array_equal(step, wanted):
+            s.set_pos, s.set_rot = new_pos, new_rot
+        else:  # the joints could not keep up: the setpoint is where the joints are
+            p, r = s.kin.fk(s.q_cmd)
+            s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+        self._command(arm, step / dt)
+
+    def _advance(self, seconds: float) -> None:
+        n = max(0, int(round(seconds / self.config.time_step)))
+        for _ in range(n):
+            self._tick()
+
+    def _tick(self) -> None:
+        dt = self.config.time_step
+        for arm in ARMS:
+            self._follow_tick(arm, dt)
+        pb.stepSimulation(physicsClientId=self._client)
+        self._steps += 1
+
+    def step(self, seconds: float) -> None:
+        """Advance by ``seconds`` (rounded to whole physics steps); arms follow their targets."""
+        if not np.isfinite(seconds) or seconds < 0:
+            raise ValueError(f"seconds must be finite and >= 0, got {seconds}")
+        self._advance(seconds)
+
+    # ----------------------------------------------------------------- execution
+    def _plan_arm(
+        self, arm: Arm, waypoints: list[Waypoint]
+    ) -> tuple[list[FloatArray], dict[int, int], int | None, str]:
+        """Joint targets at every physics step, and the step index of each gripper event.
+
+        Returns (samples, events {sample index: waypoint index}, failed waypoint, message); the
+        failed waypoint is None on success, else the first waypoint without an IK solution on
+        the way to it or at it (nothing is commanded then).
+        """
+        cfg = self.config
+        s = self._arms[arm]
+        dt = cfg.time_step
+        q = s.q_cmd.copy()
+        pos, rot = s.set_pos.copy(), s.set_rot
+        gripper = s.gripper
+        samples: list[FloatArray] = []
+        events: dict[int, int] = {}
+        for k, wp in enumerate(waypoints):
+            goal_rot = Rotation.from_matrix(wp.rotation)
+            dist = float(np.linalg.norm(wp.position - pos))
+            angle = float((goal_rot * rot.inv()).magnitude())
+            duration = max(1.875 * dist / cfg.move_speed, 1.875 * angle / cfg.move_turn, 2 * dt)
+            n = int(np.ceil(duration / dt))
+            u = _smoothstep(np.arange(1, n + 1) / n)
+            slerp = Slerp([0.0, 1.0], Rotation.concatenate([rot, goal_rot]))
+            rots = slerp(u).as_matrix()
+            points = pos + u[:, None] * (wp.position - pos)
+            for i in range(n):
+                sol = s.kin.ik(points[i], rots[i], q0=q, restarts=2)
+                if not sol.success or np.abs(sol.q - q).max() > 0.3:
+                    where = "at" if i == n - 1 else "on the way to"
+                    return [], {}, k, f"{arm} arm: no IK solution {where} waypoint {k}"
+                q = sol.q
+                samples.append(q)
+            pos, rot = wp.position.copy(), goal_rot
+            if wp.gripper != gripper:
+                events[len(samples) - 1] = k
+                gripper = wp.gripper
+                samples.extend([q] * int(np.ceil(cfg.gripper_time / dt)))
+        return samples, events, None, ""
+
+    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
+        """Run a waypoint list per arm, both arms at once, and wait until done.
+
+        Positions are interpolated linearly and rotations by slerp between neighbouring
+        waypoints (starting from the current setpoint), with a quintic time scaling whose peak
+        speeds are ``move_speed`` and ``move_turn``; every physics step's pose is solved by IK
+        beforehand, so an unreachable pose fails with ``ik_failed`` before anything moves. A
+        waypoint whose gripper state differs from the current one closes or opens the gripper
+        there. ``timed_out`` when an arm is not within ``reach_tol`` of its last waypoint by
+        ``timeout`` simulated seconds (blocked, or a trajectory longer than the timeout).
+        """
+        cfg = self.config
+        plans: dict[Arm, tuple[list[FloatArray], dict[int, int]]] = {}
+        for arm, wps in trajectories.items():
+            self._arm(arm)
+            wps = list(wps)
+            for i, w in enumerate(wps):
+                if not isinstance(w, Waypoint):
+                    raise TypeError(f"{arm} waypoint {i} is a {type(w).__name__}, expected Waypoint")
+            if not wps:
+                continue
+            samples, events, bad, error = self._plan_arm(arm, wps)
+            if bad is not None:
+                return Outcome("ik_failed", error, arm, bad)
+            plans[arm] = (samples, events)
+        for arm in plans:
+            self._arms[arm].target_pos = self._arms[arm].target_rot = None
+        start = self.time
+        log: list[GraspEvent] = []
+        length = max((len(p[0]) for p in plans.values()), default=0)
+        limit = int(round(timeout / cfg.time_step))
+        dt = cfg.time_step
+        for i in range(min(length, limit)):
+            for arm, (samples, events) in plans.items():
+                if i >= len(samples):
+                    continue
+                s = self._arms[arm]
+                prev = s.q_cmd
+                s.q_cmd = samples[i]
+                self._command(arm, (s.q_cmd - prev) / dt)
+                if i in events:
+                    k = events[i]
+                    wp = trajectories[arm][k]
+                    if wp.gripper == "closed":
+                        grasped = self.close_gripper(arm)
+                    else:
+                        self.open_gripper(arm)
+                        grasped = False
+                    log.append(GraspEvent(arm, k, wp.gripper, grasped, self.time))
+            pb.stepSimulation(physicsClientId=self._client)
+            self._steps += 1
+        for arm in plans:
+            s = self._arms[arm]
+            last = trajectories[arm][len(trajectories[arm]) - 1]
+            s.set_pos = last.position.copy()
+            s.set_rot = Rotation.from_matrix(last.rotation)
+            self._command(arm)
+        if length > limit:
+            return Outcome(
+                "timed_out",
+                f"the trajectories take {length * dt:.1f} s, over the {timeout:.1f} s timeout",
+                None,
+                None,
+                tuple(log),
+                self.time - start,
+            )
+        # let the arms settle onto their last waypoint
+        pending = set(plans)
+        while pending and self.time - start < timeout:
+            for arm in list(pending):
+                last = trajectories[arm][len(trajectories[arm]) - 1]
+                if self._at(arm, last):
+                    pending.discard(arm)
+            if pending:
+                self._tick()
+        if pending:
+            arm = sorted(pending)[0]
+            err = np.linalg.norm(self.pose(arm).position - trajectories[arm][-1].position)
+            return Outcome(
+                "timed_out",
+                f"{arm} arm is {err * 100:.1f} cm from its last waypoint after {timeout:.1f} s",
+                arm,
+                len(trajectories[arm]) - 1,
+                tuple(log),
+                self.time - start,
+            )
+        return Outcome(
+            "reached", "every arm reached its last waypoint", None, None, tuple(log), self.time - start
+        )
+
+    def _at(self, arm: Arm, wp: Waypoint) -> bool:
+        pose = self.pose(arm)
+        dp = float(np.linalg.norm(pose.position - wp.position))
+        da = float(Rotation.from_matrix(pose.rotation.T @ wp.rotation).magnitude())
+        return dp <= self.config.reach_tol[0] and da <= self.config.reach_tol[1]
+
+    # ----------------------------------------------------------------- camera
+    def cloud(self, target: int | None = 200) -> Cloud:
+        """Render the camera, segment the red rope, add depth noise, and return world points
+        downsampled by a voxel grid to about ``target`` points (None: all rope pixels)."""
+        rgb, depth = render(self.config.camera, self._client)
+        self._frames += 1
+        points, colours = rope_cloud(self.config.camera, rgb, depth, self._noise_rng, target=target)
+        return Cloud(points, colours, self.time)
+
+    def camera_image(self) -> tuple[npt.NDArray[np.uint8], FloatArray]:
+        """(H, W, 3) uint8 RGB and (H, W) noise-free metric depth, metres."""
+        return render(self.config.camera, self._client)
