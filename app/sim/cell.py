@@ -44,11 +44,17 @@ class SimConfig:
     """Everything fixed about the simulated cell (units: metres, seconds, kilograms, radians).
 
     time_step: physics step. solver_iterations: constraint solver iterations per step.
+    solver_erp: share of a constraint's position error corrected per step (pybullet's default
+    0.2 lets table friction hold the rope's links apart by centimetres when it is dragged).
     table_half: table top half extents (x, y). arm_y: the arm bases stand at (0, +-arm_y, 0).
     workspace: where ropes are placed ((x_min, x_max), (y_min, y_max)).
     rope_nodes, rope_length, rope_radius, rope_mass: the rope (mass of the whole rope).
     rope_friction, rope_damping: lateral friction with the table, linear and angular damping.
+    rope_inertia: rotational inertia of each capsule, kg m^2 (about 20 times a solid capsule's:
+    heavier rotation keeps the constraint chain and the kink torques stable at this time step).
     link_force: maximum force of each point-to-point link, newtons.
+    kink_angle, kink_stiffness: neighbouring capsules bent by more than kink_angle (rad) feel a
+    torque kink_stiffness (N m / rad) per radian beyond it (0 turns this off).
     grasp_radius: a closing gripper grasps the nearest capsule if its centre is this close.
     follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s.
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
@@ -59,7 +65,8 @@ class SimConfig:
     """
 
     time_step: float = 1.0 / 120.0
-    solver_iterations: int = 20
+    solver_iterations: int = 15
+    solver_erp: float = 0.9
     table_half: tuple[float, float] = (0.6, 0.42)
     arm_y: float = 0.5
     workspace: tuple[tuple[float, float], tuple[float, float]] = ((-0.48, 0.48), (-0.27, 0.27))
@@ -70,6 +77,9 @@ class SimConfig:
     rope_friction: float = 0.8
     rope_damping: float = 0.5
     link_force: float = 200.0
+    rope_inertia: float = 2e-5
+    kink_angle: float = np.deg2rad(25.0)
+    kink_stiffness: float = 0.01
     grasp_radius: float = 0.03
     follow_speed: float = 0.5
     follow_turn: float = 2.0
@@ -196,6 +206,7 @@ class SimCell:
             fixedTimeStep=cfg.time_step,
             numSolverIterations=cfg.solver_iterations,
             deterministicOverlappingPairs=1,
+            erp=cfg.solver_erp,
             physicsClientId=c,
         )
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
@@ -261,6 +272,7 @@ class SimCell:
         tangent = np.gradient(centres, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
         self._rope = []
+        self._pivots: list[tuple[list[float], list[float]]] = []
         mass = cfg.rope_mass / n
         for i in range(n):
             rot, _ = Rotation.align_vectors(tangent[i][None], [[0.0, 0.0, 1.0]])
@@ -275,6 +287,7 @@ class SimCell:
                 spinningFriction=1e-4,
                 linearDamping=cfg.rope_damping,
                 angularDamping=cfg.rope_damping,
+                localInertiaDiagonal=[cfg.rope_inertia] * 3,
                 physicsClientId=c,
             )
             self._rope.append(body)
@@ -283,6 +296,7 @@ class SimCell:
             joint = 0.5 * (centres[i] + centres[i + 1])
             pa = self._to_local(a, joint)
             pbb = self._to_local(b, joint)
+            self._pivots.append((pa, pbb))
             cid = pb.createConstraint(
                 a, -1, b, -1, pb.JOINT_POINT2POINT, [0, 0, 0], pa, pbb, physicsClientId=c
             )
@@ -332,6 +346,18 @@ class SimCell:
         """(50, 3) capsule centres, metres, world frame, ordered end to end."""
         c = self._client
         return np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in self._rope])
+
+    def link_gaps(self) -> FloatArray:
+        """(49,) distance between the two sides of each point-to-point link, metres: how far the
+        constraints give. Their sum over the rope length is the rope's stretch."""
+        c = self._client
+        poses = [pb.getBasePositionAndOrientation(b, physicsClientId=c) for b in self._rope]
+        gaps = np.empty(len(self._pivots))
+        for i, (pa, pbb) in enumerate(self._pivots):
+            wa = pb.multiplyTransforms(poses[i][0], poses[i][1], pa, [0, 0, 0, 1])[0]
+            wb = pb.multiplyTransforms(poses[i + 1][0], poses[i + 1][1], pbb, [0, 0, 0, 1])[0]
+            gaps[i] = np.linalg.norm(np.subtract(wa, wb))
+        return gaps
 
     def kinematics(self, arm: Arm) -> PandaKinematics:
         """The arm's pinocchio kinematics (world-frame FK and IK of its tool)."""
@@ -459,8 +485,41 @@ class SimCell:
         dt = self.config.time_step
         for arm in ARMS:
             self._follow_tick(arm, dt)
+        self._physics_step()
+
+    def _physics_step(self) -> None:
+        self._bend_rope()
         pb.stepSimulation(physicsClientId=self._client)
         self._steps += 1
+
+    def _bend_rope(self) -> None:
+        """Resist sharp kinks: a torque k (theta - theta0) between neighbouring capsules whose axes
+        meet at more than theta0. Gentle curves (what a rope keeps lying on a table) feel nothing,
+        so the rope neither straightens by itself nor folds into hairpins a real rope of this
+        thickness cannot make."""
+        cfg, c = self.config, self._client
+        if cfg.kink_stiffness <= 0.0:
+            return
+        get = pb.getBasePositionAndOrientation
+        quats = np.array([get(b, physicsClientId=c)[1] for b in self._rope])
+        x, y, z, w = quats.T
+        ax, ay, az = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+        cx = ay[:-1] * az[1:] - az[:-1] * ay[1:]
+        cy = az[:-1] * ax[1:] - ax[:-1] * az[1:]
+        cz = ax[:-1] * ay[1:] - ay[:-1] * ax[1:]
+        sin = np.sqrt(cx * cx + cy * cy + cz * cz)
+        angle = np.arctan2(sin, ax[:-1] * ax[1:] + ay[:-1] * ay[1:] + az[:-1] * az[1:])
+        excess = angle - cfg.kink_angle
+        bent = np.nonzero(excess > 0.0)[0]
+        if bent.size == 0:
+            return
+        torque = np.zeros((len(self._rope), 3))
+        cross = np.column_stack([cx[bent], cy[bent], cz[bent]])
+        t = cross * (cfg.kink_stiffness * excess[bent] / np.maximum(sin[bent], 1e-9))[:, None]
+        np.add.at(torque, bent, t)
+        np.add.at(torque, bent + 1, -t)
+        for i in np.unique(np.concatenate([bent, bent + 1])):
+            pb.applyExternalTorque(self._rope[i], -1, torque[i].tolist(), pb.WORLD_FRAME, physicsClientId=c)
 
     def step(self, seconds: float) -> None:
         """Advance by ``seconds`` (rounded to whole physics steps); arms follow their targets."""
@@ -559,8 +618,7 @@ class SimCell:
                         self.open_gripper(arm)
                         grasped = False
                     log.append(GraspEvent(arm, k, wp.gripper, grasped, self.time))
-            pb.stepSimulation(physicsClientId=self._client)
-            self._steps += 1
+            self._physics_step()
         for arm in plans:
             s = self._arms[arm]
             last = trajectories[arm][len(trajectories[arm]) - 1]
