@@ -25,7 +25,8 @@ def as_points(name: str, value: object, *, dims: tuple[int, ...] = (2, 3), min_p
     if bad.any():
         row = int(np.nonzero(bad.any(axis=1))[0][0])
         kind = "NaN" if np.isnan(arr).any() else "inf"
-        raise ValueError(f"{name} contains {kind} values ({int(bad.any(axis=1).sum())} rows, first at row {row})")
+        rows = int(bad.any(axis=1).sum())
+        raise ValueError(f"{name} contains {kind} values ({rows} rows, first at row {row})")
     return np.ascontiguousarray(arr)
 
 

@@ -13,11 +13,18 @@ weight mu (eqs. 2-4). EM maximises Q~ of eq. (9):
 
 Fast paths (``method="auto"`` picks them only where their stated error holds):
 
-* **Low-rank kernel.** G is replaced by its top-K eigenpairs Q Lambda Q^T, K the smallest rank with
-  lambda_{K+1} <= ``KERNEL_TOL`` * lambda_1 (spectral error of the kernel at most 1e-10 of its
-  norm), and the M-step is solved with the Woodbury identity in O(N K^2). W is kept in span(Q), so
-  the exact kernel evaluated anywhere (``transform``) reproduces the points the iteration used.
-  If no such K <= ``MAX_RANK`` exists, the exact dense solve is used.
+* **Low-rank kernel.** G is replaced by Q Lambda Q^T from a randomised eigensolver, with the
+  error ||G - Q Lambda Q^T||_F computed and required to be <= ``KERNEL_TOL`` (1e-10) times
+  lambda_1; the M-step is then solved with the Woodbury identity in O(N K^2). W is kept in
+  span(Q), so the exact kernel evaluated anywhere (``transform``) reproduces the points the
+  iteration used. If no rank <= ``MAX_RANK`` reaches the bound, the exact dense solve is used.
+* **Grid E-step** (large targets, early iterations). While sigma is large, target points are
+  pooled into cubic cells of side h <= sigma / 20 and each cell enters the E-step once, at its
+  centroid, weighted by its count. The first-order error cancels at the centroid; the second-order
+  relative error of every Gaussian sum is about (h / sigma)^2 D (1 + d^2 / sigma^2) / 24, below
+  1e-3 for the nodes within 3 sigma of a cell. It is used only while the cells are at most a
+  quarter of the points and never on the last iterations: convergence is only declared after an
+  exact or bound-checked E-step, and the returned statistics come from one.
 * **Truncated E-step.** Once sigma is small, each target point only sees its k nearest nodes
   (``scipy.spatial.cKDTree``). The dropped kernel terms are each at most exp(-r_k^2 / 2 sigma2),
   r_k the distance to the k-th neighbour, so the error of every posterior, relative to its
@@ -38,6 +45,7 @@ from typing import Literal
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
+import scipy.sparse
 from scipy.spatial import cKDTree
 
 from .checks import as_points, positive, positive_int, unit_interval
@@ -46,12 +54,15 @@ Method = Literal["auto", "dense", "fast"]
 Prealign = Literal["rigid", "similarity"] | None
 
 KERNEL_TOL = 1e-10
-"""Low-rank kernel: dropped eigenvalues are at most this fraction of the largest."""
+"""Low-rank kernel: ||G - G_K||_F is at most this fraction of the largest eigenvalue."""
 MAX_RANK = 400
 """Largest rank the low-rank kernel may use before the dense solve is preferred."""
 ESTEP_TOL = 1e-8
 """Truncated E-step: bound on each posterior's error relative to its column normaliser."""
+GRID_RATIO = 10.0
+"""Grid E-step: cell side at most sigma / GRID_RATIO."""
 _BLOCK = 1 << 22  # elements of one dense E-step block (32 MB of float64)
+_GRID_MIN_M = 2000
 _AUTO_LOWRANK_N = 300
 _AUTO_TRUNCATE_NM = 1_000_000
 
@@ -82,14 +93,24 @@ def _log_c(sigma2: float, mu: float, N: int, M: int, D: int) -> float:
     return 0.5 * D * math.log(2.0 * math.pi * sigma2) + math.log(mu / (1.0 - mu)) + math.log(N / M)
 
 
-def estep_dense(Xbar: np.ndarray, Y: np.ndarray, sigma2: float, mu: float, y2: np.ndarray | None = None) -> Posterior:
+def estep_dense(
+    Xbar: np.ndarray,
+    Y: np.ndarray,
+    sigma2: float,
+    mu: float,
+    y2: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+    n_target: int | None = None,
+) -> Posterior:
     """Exact E-step, processed in blocks of target points; log-domain normalisation.
 
     -|y - x|^2 / (2 sigma2) is formed by one matrix product of augmented sets
     [x / sigma2, -|x|^2 / (2 sigma2), 1] . [y, 1, -|y|^2 / (2 sigma2)].
+    ``weights`` (M,) counts each target point that many times and ``n_target`` is then the M of
+    the mixture (used by the grid E-step, where Y holds cell centroids); ``Pt1`` is per point.
     """
     N, D = Xbar.shape
-    M = Y.shape[0]
+    M = Y.shape[0] if n_target is None else n_target
     logc = _log_c(sigma2, mu, N, M, D)
     if y2 is None:
         y2 = np.einsum("md,md->m", Y, Y)
@@ -101,11 +122,11 @@ def estep_dense(Xbar: np.ndarray, Y: np.ndarray, sigma2: float, mu: float, y2: n
     Xa[:, D] *= -inv
     Xa[:, D + 1] = 1.0
     P1 = np.zeros(N)
-    Pt1 = np.empty(M)
+    Pt1 = np.empty(Y.shape[0])
     PY = np.zeros((N, D))
     log_norm = 0.0
     step = max(1, _BLOCK // max(N, 1))
-    for lo in range(0, M, step):
+    for lo in range(0, Y.shape[0], step):
         Yc = Y[lo : lo + step]
         Ya = np.empty((D + 2, len(Yc)))
         Ya[:D] = Yc.T
@@ -121,78 +142,213 @@ def estep_dense(Xbar: np.ndarray, Y: np.ndarray, sigma2: float, mu: float, y2: n
         s = A.sum(axis=0)  # >= 1: the largest term is exp(0)
         lognorm = np.logaddexp(amax + np.log(s), logc)
         f = np.exp(amax - lognorm)
+        Pt1[lo : lo + step] = s * f
+        if weights is not None:
+            wc = weights[lo : lo + step]
+            f *= wc
+            lognorm *= wc
         A *= f
         P1 += A.sum(axis=1)
-        Pt1[lo : lo + step] = s * f
         PY += A @ Yc
         log_norm += float(lognorm.sum())
     return Posterior(P1, Pt1, PY, log_norm, 0.0, 0)
 
 
 def estep_truncated(
-    Xbar: np.ndarray, Y: np.ndarray, sigma2: float, mu: float, k: int, tree: cKDTree | None = None
-) -> Posterior:
-    """E-step over the k nearest nodes of each target point, with its error bound (see module doc)."""
+    Xbar: np.ndarray,
+    Y: np.ndarray,
+    sigma2: float,
+    mu: float,
+    idx: np.ndarray,
+    excluded: np.ndarray,
+    tol: float = ESTEP_TOL,
+    y2: np.ndarray | None = None,
+) -> Posterior | None:
+    """E-step over candidate nodes ``idx`` (M, k) of each target point, with its error bound.
+
+    ``excluded`` (M,) is a lower bound on the distance from each point to every node not in its
+    row of ``idx``. The N - k dropped terms are then each <= exp(-excluded^2 / 2 sigma2), which
+    bounds the relative error of that point's posteriors (module doc). Points whose bound exceeds
+    ``tol`` get their exact column from :func:`estep_dense`; if more than a tenth of the points
+    need it, returns None so that the caller refreshes the candidates or runs the exact E-step.
+    """
     N, D = Xbar.shape
-    M = Y.shape[0]
-    k = min(k, N)
+    M, k = idx.shape
     logc = _log_c(sigma2, mu, N, M, D)
-    tree = cKDTree(Xbar) if tree is None else tree
-    dist, idx = tree.query(Y, k=k, workers=-1)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    a = dist * dist
+    a = np.zeros((M, k))
+    for d in range(D):
+        t = Xbar[:, d][idx]
+        t -= Y[:, d, None]
+        t *= t
+        a += t
     a *= -1.0 / (2.0 * sigma2)
-    amax = a[:, 0].copy()
+    amax = a.max(axis=1)
     a -= amax[:, None]
     np.maximum(a, -600.0, out=a)
     np.exp(a, out=a)
     lognorm = np.logaddexp(amax + np.log(a.sum(axis=1)), logc)
-    a *= np.exp(amax - lognorm)[:, None]
     if k < N:
-        # every dropped term is <= exp(-r_k^2 / 2 sigma2); there are N - k of them per point
-        bound = math.log(N - k) - dist[:, -1] ** 2 / (2.0 * sigma2) - lognorm
-        max_error = float(np.exp(bound.max()))
+        bound = math.log(N - k) - excluded**2 / (2.0 * sigma2) - lognorm
+        bad = bound > math.log(tol)
+        n_bad = int(bad.sum())
+        max_error = float(np.exp(bound[~bad].max())) if n_bad < M else 0.0
     else:
-        max_error = 0.0
-    flat = idx.ravel()
-    w = a.ravel()
-    P1 = np.bincount(flat, weights=w, minlength=N)
-    PY = np.empty((N, D))
-    for d in range(D):
-        PY[:, d] = np.bincount(flat, weights=(a * Y[:, d, None]).ravel(), minlength=N)
-    return Posterior(P1, a.sum(axis=1), PY, float(lognorm.sum()), max_error, k)
+        bad, n_bad, max_error = None, 0, 0.0
+    if n_bad > M // 10:
+        return None
+    f = np.exp(amax - lognorm)
+    if n_bad:
+        f[bad] = 0.0
+    a *= f[:, None]
+    P = scipy.sparse.csr_matrix((a.ravel(), idx.ravel(), np.arange(0, M * k + 1, k)), shape=(M, N))
+    stats = P.T @ np.column_stack([Y, np.ones(M)])  # (N, D + 1): P Y and P1
+    PY, P1 = np.ascontiguousarray(stats[:, :D]), stats[:, D].copy()
+    Pt1 = a.sum(axis=1)
+    log_norm = float(lognorm.sum())
+    if n_bad:
+        log_norm -= float(lognorm[bad].sum())
+        exact = estep_dense(Xbar, Y[bad], sigma2, mu, None if y2 is None else y2[bad], n_target=M)
+        P1 += exact.P1
+        PY += exact.PY
+        Pt1[bad] = exact.Pt1
+        log_norm += exact.log_norm
+    return Posterior(P1, Pt1, PY, log_norm, max_error, k)
+
+
+class _Candidates:
+    """k nearest nodes of every target point, found at reference node positions and reused.
+
+    While the nodes have moved by at most delta since the query, every node outside a point's
+    list is at least (r_k - delta) away, r_k that point's k-th distance at query time.
+    """
+
+    def __init__(self, Xbar: np.ndarray, Y: np.ndarray, k: int):
+        tree = cKDTree(Xbar)
+        dist, idx = tree.query(Y, k=k, workers=-1 if len(Y) >= 20000 else 1)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        self.ref = Xbar.copy()
+        self.idx = np.ascontiguousarray(idx)
+        self.rk = dist[:, -1].copy()
+
+    @property
+    def k(self) -> int:
+        return self.idx.shape[1]
+
+    def excluded(self, Xbar: np.ndarray) -> np.ndarray:
+        delta = float(np.sqrt(np.einsum("nd,nd->n", Xbar - self.ref, Xbar - self.ref).max()))
+        return np.maximum(self.rk - delta, 0.0)
+
+
+class _Grid:
+    """Target points pooled into cubic cells of side h: counts, centroids, sums of |y|^2."""
+
+    def __init__(self, Y: np.ndarray, h: float):
+        keys = np.floor(Y / h).astype(np.int64)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+        self.h = h
+        self.inverse = inverse
+        self.counts = counts.astype(np.float64)
+        D = Y.shape[1]
+        sums = np.empty((len(counts), D))
+        for d in range(D):
+            sums[:, d] = np.bincount(inverse, weights=Y[:, d], minlength=len(counts))
+        self.centroids = sums / self.counts[:, None]
+
+    def __len__(self) -> int:
+        return len(self.counts)
 
 
 class _EStep:
-    """Chooses the E-step per iteration: truncated where its bound holds, otherwise exact."""
+    """Chooses the E-step per iteration (see the module docstring), and remembers which ran.
+
+    * grid: only while the cell side h <= sigma / ``GRID_RATIO`` and the cells are at most a
+      quarter of the points; never the last E-step of a run (convergence is not declared on it).
+    * truncated: only where its computed bound is <= ``ESTEP_TOL``.
+    * exact dense otherwise.
+    """
 
     def __init__(self, Y: np.ndarray, N: int, method: Method):
         self.Y = Y
         self.y2 = np.einsum("md,md->m", Y, Y)
         M = Y.shape[0]
         self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
-        self.k = min(N, 16)
-        self.kmax = max(1, N // 4)
+        self.kmax = max(1, N // 6)  # past this the exact blocked E-step is cheaper
+        self.cand: _Candidates | None = None
+        step = max(1, M // 256)
+        self.sample = Y[::step]
         self.retry_below = math.inf  # after a failed attempt, wait until sigma2 has halved
+        self.grid_off_below = 0.0 if self.enabled and M >= _GRID_MIN_M else math.inf
+        self.grid: _Grid | None = None
         self.used_truncated = 0
+        self.used_grid = 0
+        self.last_was_grid = False
         self.max_error = 0.0
 
-    def __call__(self, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior:
+    def _grid_step(self, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior | None:
+        if sigma2 <= self.grid_off_below:
+            return None
+        h = math.sqrt(sigma2) / GRID_RATIO
+        if self.grid is None or self.grid.h > h or self.grid.h < h / 2:
+            self.grid = _Grid(self.Y, h)
+        if 4 * len(self.grid) > self.Y.shape[0]:
+            self.grid_off_below = sigma2  # finer cells only get more numerous
+            return None
+        g = self.grid
+        post = estep_dense(Xbar, g.centroids, sigma2, mu, weights=g.counts, n_target=self.Y.shape[0])
+        Pt1 = post.Pt1[g.inverse]
+        self.used_grid += 1
+        return Posterior(post.P1, Pt1, post.PY, post.log_norm, post.max_error, -1)
+
+    def __call__(self, Xbar: np.ndarray, sigma2: float, mu: float, final: bool = False) -> Posterior:
+        self.last_was_grid = False
+        if self.enabled and not final:
+            post = self._grid_step(Xbar, sigma2, mu)
+            if post is not None:
+                self.last_was_grid = True
+                return post
         if self.enabled and sigma2 < self.retry_below:
-            tree = cKDTree(Xbar)
-            k = self.k
-            while k <= self.kmax:
-                post = estep_truncated(Xbar, self.Y, sigma2, mu, k, tree)
-                if post.max_error <= ESTEP_TOL:
-                    # keep k; try half as many next time when the bound had a wide margin
-                    self.k = max(16, k // 2) if post.max_error < ESTEP_TOL * 1e-6 else k
-                    self.used_truncated += 1
-                    self.max_error = max(self.max_error, post.max_error)
-                    return post
-                k *= 2
+            post = self._truncated(Xbar, sigma2, mu)
+            if post is not None:
+                self.used_truncated += 1
+                self.max_error = max(self.max_error, post.max_error)
+                return post
             self.retry_below = sigma2 / 2.0
         return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+
+    def _truncated(self, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior | None:
+        for fresh in (False, True):
+            if fresh or self.cand is None:
+                k = self._neighbours(cKDTree(Xbar), sigma2)
+                if k > self.kmax:
+                    return None
+                self.cand = _Candidates(Xbar, self.Y, k)
+            c = self.cand
+            post = estep_truncated(Xbar, self.Y, sigma2, mu, c.idx, c.excluded(Xbar), ESTEP_TOL, self.y2)
+            if post is not None:
+                return post
+        return None
+
+    def _neighbours(self, tree: cKDTree, sigma2: float) -> int:
+        """k so that a sample of target points has all nodes within the bound's radius.
+
+        Radius r with N exp(-r^2 / 2 sigma2) = ESTEP_TOL * 1e-3, widened by half for the nodes'
+        motion over the next iterations: points whose normaliser is at least 1e-3 are then within
+        the bound with their candidates reused.
+        """
+        N = tree.n
+        r = 1.5 * math.sqrt(2.0 * sigma2 * (math.log(N / ESTEP_TOL) + math.log(1e3)))
+        counts = tree.query_ball_point(self.sample, r, return_length=True)
+        return min(N, int(1.1 * counts.max()) + 4)
+
+    def describe(self) -> list[str]:
+        out = []
+        if self.used_grid:
+            out.append(f"grid({self.used_grid} E-steps)")
+        if self.used_truncated:
+            out.append(f"truncated({self.used_truncated} E-steps)")
+        return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -207,6 +363,37 @@ def gaussian_kernel(A: np.ndarray, B: np.ndarray, beta: float) -> np.ndarray:
     return np.exp(d2, out=d2)
 
 
+def low_rank_kernel(
+    G: np.ndarray, tol: float = KERNEL_TOL, max_rank: int = MAX_RANK, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Top eigenpairs (Q (N, K), lambda (K,)) of the symmetric PSD G with a verified error.
+
+    Randomised range finder with two power iterations and Rayleigh-Ritz (Halko, Martinsson &
+    Tropp 2011), the sketch doubled until ||G - Q diag(lambda) Q^T||_F <= tol * lambda_1; that
+    Frobenius norm is computed exactly, so the bound is checked, not assumed. None when no rank
+    up to ``max_rank`` reaches it (the caller then keeps the dense kernel).
+    """
+    N = G.shape[0]
+    rng = np.random.default_rng(seed)
+    ell = min(N, 32)
+    while True:
+        Yr = G @ rng.standard_normal((N, ell))
+        for _ in range(2):
+            Yr = G @ np.linalg.qr(Yr)[0]
+        Q = np.linalg.qr(Yr)[0]
+        evals, U = np.linalg.eigh(Q.T @ G @ Q)
+        evals, U = evals[::-1], U[:, ::-1]
+        keep = evals > tol * evals[0]
+        Qk = Q @ U[:, keep]
+        E = G - (Qk * evals[keep]) @ Qk.T
+        err = float(np.sqrt(np.einsum("ij,ij->", E, E)))
+        if err <= tol * evals[0]:
+            return np.ascontiguousarray(Qk), evals[keep].copy(), err
+        if ell >= min(N, max_rank):
+            return None
+        ell = min(2 * ell, N, max_rank)
+
+
 class _Kernel:
     """G = g(x_i - x_j) and the M-step solve, exact or low-rank."""
 
@@ -215,14 +402,11 @@ class _Kernel:
         self.G = gaussian_kernel(X, X, beta)
         self.Q: np.ndarray | None = None
         self.evals: np.ndarray | None = None
+        self.error = 0.0  # verified ||G - Q Lambda Q^T||_F (an upper bound of the spectral error)
         if method == "fast" or (method == "auto" and N >= _AUTO_LOWRANK_N):
-            kmax = min(N, MAX_RANK)
-            evals, Q = scipy.linalg.eigh(self.G, subset_by_index=[N - kmax, N - 1], driver="evr")
-            evals, Q = evals[::-1], Q[:, ::-1]
-            keep = evals > KERNEL_TOL * evals[0]
-            if kmax == N or not keep.all():  # the spectrum's tail was reached within MAX_RANK
-                rank = int(keep.sum())
-                self.Q, self.evals = np.ascontiguousarray(Q[:, :rank]), evals[:rank]
+            found = low_rank_kernel(self.G)
+            if found is not None:
+                self.Q, self.evals, self.error = found
 
     @property
     def rank(self) -> int:
@@ -432,7 +616,9 @@ def _sigma2_floor(Y: np.ndarray) -> float:
     return 1e-12 * max(r * r, 1e-12)
 
 
-def _converged(L: float, L_old: float | None, sig2: float, sig2_old: float | None, tol: float, r2: float) -> bool:
+def _converged(
+    L: float, L_old: float | None, sig2: float, sig2_old: float | None, tol: float, r2: float
+) -> bool:
     """Stop when |(L - L_old) / L| <= tol (Myronenko's rule) or |sigma2 - sigma2_old| <= tol * r2.
 
     r2 is the target's mean squared radius, so the second test is the sigma^2 rule of pycpd and
@@ -469,8 +655,8 @@ def _rigid_em(X, Y, sig2, mu, max_iter, tol, scale, estep, floor):
     y2 = estep.y2
     R, s, t = np.eye(D), 1.0, np.zeros(D)
     TX = X.copy()
-    r2 = _rms_frame(Y)[1] ** 2
-    L_old = sig2_old = None
+    r2 = max(_rms_frame(Y)[1] ** 2, 1e-300)
+    L_old = None
     converged = False
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007
@@ -485,19 +671,23 @@ def _rigid_em(X, Y, sig2, mu, max_iter, tol, scale, estep, floor):
         U, S, Vt = np.linalg.svd(A)
         C = np.ones(D)
         C[-1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-        R = (U * C) @ Vt
+        R_new = (U * C) @ Vt
         trAR = float(np.sum(S * C))
         xPx = float(post.P1 @ np.einsum("nd,nd->n", X, X)) - Np * float(mu_x @ mu_x)
         yPy = float(post.Pt1 @ y2) - Np * float(mu_y @ mu_y)
-        s = trAR / xPx if (scale and xPx > 0) else 1.0
-        t = mu_y - s * R @ mu_x
-        sig2 = max((yPy - 2.0 * s * trAR + s * s * xPx) / (Np * D), floor)
+        s_new = trAR / xPx if (scale and xPx > 0) else 1.0
+        t_new = mu_y - s_new * R_new @ mu_x
+        sig2 = max((yPy - 2.0 * s_new * trAR + s_new * s_new * xPx) / (Np * D), floor)
+        # pose change: rotation angle, translation (relative to the set radius), scale
+        dang = math.acos(min(1.0, max(-1.0, (float(np.trace(R_new @ R.T)) - (D - 2)) / 2.0)))
+        dpose = max(dang, float(np.linalg.norm(t_new - t)) / math.sqrt(r2), abs(s_new - s))
+        R, s, t = R_new, s_new, t_new
         TX = s * X @ R.T + t
-        if _converged(L, L_old, sig2, sig2_old, tol, r2):
+        if L_old is not None and tol > 0 and (abs(L - L_old) <= tol * max(abs(L), 1e-300) or dpose <= tol):
             converged = True
             break
-        L_old, sig2_old = L, sig2
-    post = estep(TX, sig2, mu)
+        L_old = L
+    post = estep(TX, sig2, mu, final=True)
     q = _log_likelihood(post, sig2, mu, N, M, D, _weighted_sq(post, y2, TX))
     return R, s, t, TX, sig2, it, converged, q
 
@@ -522,9 +712,10 @@ def register_rigid(
     X, Y, mu, max_iter, tol, sigma2 = _check_common(source, target, mu, max_iter, tol, sigma2)
     off = Y.mean(axis=0)
     Xw, Yw = X - off, Y - off
-    sig2 = initial_sigma2(Xw, Yw) if sigma2 is None else sigma2
+    floor = _sigma2_floor(Yw)
+    sig2 = max(initial_sigma2(Xw, Yw) if sigma2 is None else sigma2, floor)
     estep = _EStep(Yw, X.shape[0], method)
-    R, s, t, TX, sig2, it, conv, q = _rigid_em(Xw, Yw, sig2, mu, max_iter, tol, scale, estep, _sigma2_floor(Yw))
+    R, s, t, TX, sig2, it, conv, q = _rigid_em(Xw, Yw, sig2, mu, max_iter, tol, scale, estep, floor)
     t_world = t + off - s * R @ off
     return RigidRegistration(R, t_world, s, TX + off, sig2, it, conv, q)
 
@@ -581,6 +772,7 @@ def register(
     Yw = (Y - frame.dst_offset) / frame.dst_scale
     sig2 = initial_sigma2(Xw, Yw) if sigma2 is None else sigma2 / frame.dst_scale**2
     floor = _sigma2_floor(Yw)
+    sig2 = max(sig2, floor)
     estep = _EStep(Yw, N, method)
 
     pre = None
@@ -621,17 +813,15 @@ def register(
         W = kernel.solve(post.P1, post.PY - post.P1[:, None] * Xw, lam * sig2)
         Xbar = Xw + kernel.apply(W)
         sig2 = max(_weighted_sq(post, y2, Xbar) / (Np * D), floor)
-        if _converged(L, L_old, sig2, sig2_old, tol, r2):
+        if not estep.last_was_grid and _converged(L, L_old, sig2, sig2_old, tol, r2):
             converged = True
             break
         L_old, sig2_old = L, sig2
 
-    post = estep(Xbar, sig2, mu)
+    post = estep(Xbar, sig2, mu, final=True)
     q = _log_likelihood(post, sig2, mu, N, M, D, _weighted_sq(post, y2, Xbar))
     objective = q - 0.5 * lam * kernel.smoothness(W)
-    parts = ["dense" if kernel.Q is None else f"lowrank(K={kernel.rank})"]
-    if estep.used_truncated:
-        parts.append(f"truncated({estep.used_truncated} E-steps)")
+    parts = ["dense" if kernel.Q is None else f"lowrank(K={kernel.rank})", *estep.describe()]
     return Registration(
         points=Xbar * frame.dst_scale + frame.dst_offset,
         W=W,
