@@ -60,6 +60,8 @@ class SimConfig:
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
     gripper_time: time a gripper event takes. settle_time: the rope settles this long on reset.
     reach_tol: position (m) and angle (rad) within which an arm counts as at its last waypoint.
+    position_gain, integral_gain: the joint position motors' gain (pybullet's) and the integral
+    term's gain per step.
     camera: the RGB-D camera. coarse_visuals: draw the arms with their collision meshes (faster
     rendering; the arms occlude as much as their collision shapes do).
     """
@@ -88,6 +90,8 @@ class SimConfig:
     gripper_time: float = 0.3
     settle_time: float = 0.5
     reach_tol: tuple[float, float] = (0.005, np.deg2rad(3.0))
+    position_gain: float = 0.6
+    integral_gain: float = 0.03
     camera: CameraModel = field(default_factory=CameraModel)
     coarse_visuals: bool = True
 
@@ -102,6 +106,8 @@ class _ArmState:
     target_pos: FloatArray | None = None
     target_rot: Rotation | None = None
     gripper: Gripper = "open"
+    dq_cmd: FloatArray = field(default_factory=lambda: np.zeros(7))
+    bias: FloatArray = field(default_factory=lambda: np.zeros(7))  # integral action, rad
     grasp: int | None = None  # constraint id
     grasped: int | None = None  # capsule index
 
@@ -421,16 +427,25 @@ class SimCell:
 
     # ----------------------------------------------------------------- motion
     def _command(self, arm: Arm, dq: FloatArray | None = None) -> None:
+        """Set the arm's joint setpoint velocity (the setpoint itself is ``q_cmd``)."""
         s = self._arms[arm]
-        vel = [0.0] * 7 if dq is None else dq.tolist()
+        s.dq_cmd = np.zeros(7) if dq is None else dq
+
+    def _drive(self, arm: Arm) -> None:
+        """Send the joint setpoint to the motors, with an integral term that removes the
+        position motors' steady sag under gravity (about 1 cm at the tool without it)."""
+        s, cfg = self._arms[arm], self.config
+        states = pb.getJointStates(s.body, ARM_JOINTS, physicsClientId=self._client)
+        q = np.array([st[0] for st in states])
+        s.bias = np.clip(s.bias + cfg.integral_gain * (s.q_cmd - q), -0.1, 0.1)
         pb.setJointMotorControlArray(
             s.body,
             ARM_JOINTS,
             pb.POSITION_CONTROL,
-            targetPositions=s.q_cmd.tolist(),
-            targetVelocities=vel,
+            targetPositions=(s.q_cmd + s.bias).tolist(),
+            targetVelocities=s.dq_cmd.tolist(),
             forces=ARM_FORCES,
-            positionGains=[0.3] * 7,
+            positionGains=[cfg.position_gain] * 7,
             velocityGains=[1.0] * 7,
             physicsClientId=self._client,
         )
@@ -488,6 +503,8 @@ class SimCell:
         self._physics_step()
 
     def _physics_step(self) -> None:
+        for arm in ARMS:
+            self._drive(arm)
         self._bend_rope()
         pb.stepSimulation(physicsClientId=self._client)
         self._steps += 1

@@ -81,6 +81,8 @@ def rope_centreline(
         curve = np.column_stack([np.cumsum(dx) - dx[0], np.cumsum(dy) - dy[0]])
         # resample at the node arclengths
         nodes = np.column_stack([np.interp(s, fine, curve[:, 0]), np.interp(s, fine, curve[:, 1])])
+        if shape == "random" and np.linalg.norm(nodes[-1] - nodes[0]) > 0.9 * length:
+            continue  # nearly straight: not what "random curve" is for
         nodes -= nodes.mean(axis=0)
         theta = rng.uniform(-np.pi, np.pi)
         c, sn = np.cos(theta), np.sin(theta)
