@@ -30,8 +30,15 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class FieldError(BaseModel):
+    loc: list[str]
+    msg: str
+    type: str
+
+
 class ErrorOut(BaseModel):
-    detail: str | list = Field(description="what was wrong with the request")
+    detail: str = Field(description="what was wrong with the request")
+    errors: list[FieldError] | None = Field(None, description="for malformed requests: each field at fault")
 
 
 class Health(BaseModel):

@@ -1,0 +1,580 @@
+"""The task library: taught steps, failures and recoveries per task, one MCAP file per task.
+
+A task lives in ``recordings/<task>.mcap`` (see ``recordings/README.md`` for its topics). The
+library loads every such file at start and rewrites a task's file atomically (temporary file,
+fsync, rename) on every change, before the change is acknowledged. Planning is
+``ropecpd.Planner``'s; warping is ``ropecpd.warp_poses`` and ``ropecpd.warped_grid``; this module
+only keeps the records and their files.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+import ropecpd
+
+from . import messages
+from .convert import ARMS, quaternions
+from .models import ArmWaypointsOut, WaypointOut
+from .recordings import (
+    GRID_COLOR,
+    BadRecording,
+    McapFile,
+    RecordedMessage,
+    RecordingReader,
+    inspect_recording,
+    write_atomic,
+)
+from .security import check_name
+
+log = logging.getLogger(__name__)
+
+Kind = Literal["step", "recovery"]
+PerArm = dict[
+    str, tuple[np.ndarray, np.ndarray, list[str]]
+]  # (K, 3) positions, (K, 3, 3) rotations, grippers
+MAX_FAILURES = 1000
+
+
+class LibraryError(Exception):
+    """A request the library refuses: ``status`` is the HTTP status that fits."""
+
+    def __init__(self, status: int, detail: str):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+@dataclass
+class Step:
+    """A taught step or a recovery (a scenario of the planner)."""
+
+    name: str
+    index: int
+    kind: Kind
+    state: np.ndarray  # (N, 3) metres, X_s
+    waypoints: PerArm
+    time: float
+    failure: str | None = None  # for a recovery
+
+    def record(self, task: str) -> messages.TaughtStepRecord:
+        fields: dict[str, Any] = dict(
+            task=task,
+            name=self.name,
+            index=self.index,
+            state=self.state.tolist(),
+            waypoints=_waypoints_out(self.waypoints),
+            time=self.time,
+        )
+        if self.kind == "recovery":
+            return messages.RecoveryRecord(failure=self.failure, **fields)
+        return messages.TaughtStepRecord(**fields)
+
+
+@dataclass
+class Failure:
+    id: str
+    time: float
+    state: np.ndarray  # (N, 3)
+    cloud: np.ndarray | None  # (M, 3)
+    similarities: dict[str, float]
+    best_step: str
+    best_similarity: float
+    recovery: str | None = None
+
+    def record(self, task: str) -> messages.FailureRecord:
+        return messages.FailureRecord(
+            id=self.id,
+            task=task,
+            time=self.time,
+            state=self.state.tolist(),
+            cloud=None if self.cloud is None else self.cloud.tolist(),
+            similarities=self.similarities,
+            best_step=self.best_step,
+            best_similarity=self.best_similarity,
+        )
+
+
+@dataclass
+class Plan:
+    """A planner decision with the chosen scenario's waypoints warped onto the current state."""
+
+    task: str
+    step: str
+    kind: Kind
+    similarities: dict[str, float]
+    similarity: float
+    threshold: float
+    needs_recovery: bool
+    waypoints: PerArm
+    grid: list[np.ndarray] | None
+    failure: str | None
+    seconds: float
+
+    def record(self) -> messages.DecisionRecord:
+        return messages.DecisionRecord(
+            task=self.task,
+            step=self.step,
+            kind=self.kind,
+            similarities=self.similarities,
+            similarity=self.similarity,
+            threshold=self.threshold,
+            needs_recovery=self.needs_recovery,
+            failure=self.failure,
+            time=time.time(),
+        )
+
+
+@dataclass
+class Task:
+    name: str
+    path: Path
+    threshold: float
+    steps: list[Step] = field(default_factory=list)
+    recoveries: list[Step] = field(default_factory=list)
+    failures: dict[str, Failure] = field(default_factory=dict)
+    goal: np.ndarray | None = None
+    lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    _planner: Any = field(default=None, repr=False)
+
+    def scenarios(self) -> list[Step]:
+        return self.steps + self.recoveries
+
+    def find(self, name: str) -> Step | None:
+        return next((s for s in self.scenarios() if s.name == name), None)
+
+
+def _waypoints_out(per_arm: PerArm) -> ArmWaypointsOut:
+    def one(P: np.ndarray, R: np.ndarray, grippers: list[str]) -> list[WaypointOut]:
+        Q = quaternions(R)
+        return [
+            WaypointOut(position=p.tolist(), rotation=r.tolist(), quaternion=q.tolist(), gripper=g)
+            for p, r, q, g in zip(P, R, Q, grippers, strict=True)
+        ]
+
+    return ArmWaypointsOut(**{arm: one(*per_arm[arm]) for arm in ARMS if arm in per_arm})
+
+
+def _per_arm(wps: ArmWaypointsOut) -> PerArm:
+    out: PerArm = {}
+    for arm in ARMS:
+        items = getattr(wps, arm)
+        P = np.array([w.position for w in items], dtype=np.float64).reshape(-1, 3)
+        R = np.array([w.rotation for w in items], dtype=np.float64).reshape(-1, 3, 3)
+        out[arm] = (P, R, [w.gripper for w in items])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The planner's view of a task (ropecpd.Scenario / Planner)
+
+
+def _scenario(step: Step) -> Any:
+    """The ``ropecpd.Scenario`` of a step, with its waypoints as ``ropecpd.Trajectory`` per arm."""
+    trajectories = {}
+    for arm, (P, R, grippers) in step.waypoints.items():
+        if len(P):
+            trajectories[arm] = _trajectory(P, R, grippers)
+    return ropecpd.Scenario(name=step.name, state=step.state, trajectories=trajectories)
+
+
+def _trajectory(P: np.ndarray, R: np.ndarray, grippers: list[str]) -> Any:
+    wps = [
+        ropecpd.Waypoint(position=p, rotation=r, gripper=g) for p, r, g in zip(P, R, grippers, strict=True)
+    ]
+    return ropecpd.Trajectory(wps)
+
+
+def _planner(task: Task) -> Any:
+    if task._planner is None:
+        task._planner = ropecpd.Planner([_scenario(s) for s in task.scenarios()], threshold=task.threshold)
+    return task._planner
+
+
+# --------------------------------------------------------------------------------------------
+# Files
+
+
+def _write_task(task: Task) -> None:
+    """Write the task's file atomically: JSON app messages (what the library loads) plus the
+    Foxglove views of the same data (rope states, waypoints, failure clouds)."""
+
+    def fill(f: McapFile) -> None:
+        f.metadata(messages.METADATA, {"kind": "task", "task": task.name, "format": messages.FORMAT})
+        t0 = time.time_ns()
+        header = messages.TaskRecord(
+            name=task.name,
+            threshold=task.threshold,
+            steps=[s.name for s in task.steps],
+            goal=None if task.goal is None else task.goal.tolist(),
+        )
+        messages.log(f, "/task", header, t0)
+        if task.goal is not None:
+            f.rope("/task/goal", task.goal, t0, entity="goal", color=(0.1, 0.8, 0.2, 1.0))
+        for k, step in enumerate(task.scenarios()):
+            t = t0 + (k + 1) * 1_000_000
+            base = "/task/steps" if step.kind == "step" else "/task/recoveries"
+            messages.log(f, base, step.record(task.name), t)
+            f.rope(f"{base}/rope", step.state, t, entity=step.name)
+            for arm, (P, R, _) in step.waypoints.items():
+                if len(P):
+                    f.poses(f"{base}/{arm}", P, quaternions(R), t)
+        for k, failure in enumerate(task.failures.values()):
+            t = t0 + (k + 1) * 1_000_000
+            messages.log(f, "/task/failures", failure.record(task.name), t)
+            f.rope("/task/failures/rope", failure.state, t, entity=failure.id, color=GRID_COLOR)
+            if failure.cloud is not None:
+                f.cloud("/task/failures/cloud", failure.cloud, t)
+
+    write_atomic(task.path, fill)
+
+
+def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages.AppMessage]]) -> Task:
+    header = next((r for _, r in records if isinstance(r, messages.TaskRecord)), None)
+    if header is None:
+        raise BadRecording("no ropecpd.Task message on /task: not a task library file")
+    task = Task(
+        name=header.name,
+        path=path,
+        threshold=header.threshold,
+        goal=None if header.goal is None else np.asarray(header.goal, dtype=np.float64),
+    )
+    steps: dict[str, Step] = {}
+    for _, rec in records:
+        if isinstance(rec, messages.TaughtStepRecord):
+            kind: Kind = "recovery" if isinstance(rec, messages.RecoveryRecord) else "step"
+            if rec.name in steps:
+                raise BadRecording(f"step {rec.name!r} appears twice")
+            step = Step(
+                name=rec.name,
+                index=rec.index,
+                kind=kind,
+                state=np.asarray(rec.state, dtype=np.float64).reshape(-1, 3),
+                waypoints=_per_arm(rec.waypoints),
+                time=rec.time,
+                failure=getattr(rec, "failure", None),
+            )
+            steps[rec.name] = step
+            (task.recoveries if kind == "recovery" else task.steps).append(step)
+        elif isinstance(rec, messages.FailureRecord):
+            task.failures[rec.id] = Failure(
+                id=rec.id,
+                time=rec.time,
+                state=np.asarray(rec.state, dtype=np.float64).reshape(-1, 3),
+                cloud=None if rec.cloud is None else np.asarray(rec.cloud, dtype=np.float64).reshape(-1, 3),
+                similarities=rec.similarities,
+                best_step=rec.best_step,
+                best_similarity=rec.best_similarity,
+            )
+    missing = [n for n in header.steps if n not in steps]
+    if missing:
+        raise BadRecording(f"the task lists steps with no record: {missing}")
+    task.steps.sort(key=lambda s: s.index)
+    for r in task.recoveries:
+        if r.failure in task.failures:
+            task.failures[r.failure].recovery = r.name
+    n_nodes = {len(s.state) for s in task.scenarios()}
+    if len(n_nodes) > 1:
+        raise BadRecording(f"the task's steps have different node counts: {sorted(n_nodes)}")
+    return task
+
+
+def read_task(source: Path | bytes, path: Path | None = None) -> Task:
+    """Load a task library file strictly; ``BadRecording`` says what is wrong with it."""
+    records: list[tuple[RecordedMessage, messages.AppMessage]] = []
+
+    def check(msg: RecordedMessage, decoded: Any) -> None:
+        if msg.message_encoding == "json" and msg.schema_name.startswith("ropecpd."):
+            try:
+                rec = messages.parse(msg.schema_name, decoded)
+            except ValueError as exc:
+                raise BadRecording(
+                    f"{msg.schema_name} on {msg.topic!r} does not match its schema: {exc}"
+                ) from None
+            if rec is not None:
+                records.append((msg, rec))
+
+    info = inspect_recording(source, check=check)
+    meta = info.metadata.get(messages.METADATA, {})
+    if meta.get("kind") != "task":
+        raise BadRecording("the file's 'ropecpd' metadata does not say kind=task")
+    return _task_from_records(path or Path(str(meta.get("task", "task")) + ".mcap"), records)
+
+
+def file_kind(path: Path) -> str | None:
+    """The ``kind`` our files carry in their 'ropecpd' metadata, read tolerantly; None if absent."""
+    reader = RecordingReader(path)
+    try:
+        for _ in reader.messages(topics=()):
+            pass
+    except BadRecording:
+        return None
+    return reader.metadata.get(messages.METADATA, {}).get("kind")
+
+
+# --------------------------------------------------------------------------------------------
+# The library
+
+
+class Library:
+    """Tasks by name, loaded from ``root/*.mcap`` at start and saved there on every change."""
+
+    def __init__(self, root: Path, *, threshold: float = 0.8, max_points: int = 100_000):
+        self.root = Path(root)
+        self.threshold = threshold
+        self.max_points = max_points
+        self.tasks: dict[str, Task] = {}
+        self.errors: list[str] = []
+        self._lock = threading.Lock()
+
+    def load(self) -> Library:
+        """Load every task file under ``root``; a file that does not load is listed in ``errors``."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        for path in sorted(self.root.glob("*.mcap")):
+            if file_kind(path) != "task":
+                continue
+            try:
+                task = read_task(path, path)
+                check_name(task.name, "task name")
+            except (BadRecording, ValueError) as exc:
+                self.errors.append(f"{path.name}: {exc}")
+                log.warning("task file %s not loaded: %s", path, exc)
+                continue
+            if path.stem != task.name:
+                self.errors.append(
+                    f"{path.name}: holds task {task.name!r}; the file must be named {task.name}.mcap"
+                )
+                continue
+            self.tasks[task.name] = task
+        return self
+
+    # ---- lookup
+
+    def task(self, name: str) -> Task:
+        task = self.tasks.get(name)
+        if task is None:
+            raise LibraryError(404, f"no task {name!r}")
+        return task
+
+    def _task_or_new(self, name: str) -> Task:
+        check_name(name, "task name")
+        with self._lock:
+            task = self.tasks.get(name)
+            if task is None:
+                task = Task(name=name, path=self.root / f"{name}.mcap", threshold=self.threshold)
+                self.tasks[name] = task
+            return task
+
+    @staticmethod
+    def _check_nodes(task: Task, state: np.ndarray, what: str) -> None:
+        existing = task.scenarios()
+        if existing and len(existing[0].state) != len(state):
+            raise LibraryError(
+                422, f"{what} has {len(state)} nodes but the task's steps have {len(existing[0].state)}"
+            )
+
+    def _save(self, task: Task, undo: Callable[[], None]) -> None:
+        try:
+            _write_task(task)
+        except BaseException:
+            undo()
+            raise
+
+    # ---- changes (each saved before it returns)
+
+    def teach_step(
+        self, task_name: str, name: str, state: np.ndarray, waypoints: PerArm, index: int | None
+    ) -> Step:
+        """Add a taught step (index: its place, default last); saved before returning."""
+        task = self._task_or_new(task_name)
+        with task.lock:
+            if task.find(name) is not None:
+                raise LibraryError(409, f"task {task_name!r} has a step or recovery named {name!r} already")
+            self._check_nodes(task, state, "state")
+            step = Step(name, 0, "step", state, waypoints, time.time())
+            before = list(task.steps)
+            pos = len(task.steps) if index is None else min(index, len(task.steps))
+            task.steps.insert(pos, step)
+            for k, s in enumerate(task.steps):
+                s.index = k
+            old_planner, task._planner = task._planner, None
+
+            def undo() -> None:
+                task.steps[:] = before
+                for k, s in enumerate(task.steps):
+                    s.index = k
+                task._planner = old_planner
+
+            self._save(task, undo)
+            return step
+
+    def set_goal(self, task_name: str, goal: np.ndarray) -> Task:
+        task = self.task(task_name)
+        with task.lock:
+            self._check_nodes(task, goal, "goal")
+            old, task.goal = task.goal, goal
+
+            def undo() -> None:
+                task.goal = old
+
+            self._save(task, undo)
+            return task
+
+    def plan(
+        self,
+        task_name: str,
+        state: np.ndarray,
+        *,
+        cloud: np.ndarray | None = None,
+        grid: tuple[np.ndarray, np.ndarray, float] | None = None,
+        record_failure: bool = True,
+    ) -> Plan:
+        """Choose a scenario for ``state`` (N, 3), warp its waypoints (and the grid's lines, for
+        ``grid`` = (lower, upper, spacing)); a decision below the threshold is kept as a failure."""
+        task = self.task(task_name)
+        with task.lock:
+            if not task.scenarios():
+                raise LibraryError(409, f"task {task_name!r} has no steps yet: teach one first")
+            self._check_nodes(task, state, "state")
+            if grid is not None:
+                check_grid(*grid)
+            t0 = time.perf_counter()
+            decision = _planner(task).plan(state)
+            chosen = task.find(decision.step)
+            if chosen is None:  # the planner only knows our scenarios
+                raise RuntimeError(f"the planner chose an unknown scenario {decision.step!r}")
+            warped: PerArm = {}
+            for arm, (P, R, grippers) in chosen.waypoints.items():
+                if len(P):
+                    P2, R2 = ropecpd.warp_poses(decision.registration, P, R)
+                    warped[arm] = (np.asarray(P2, float), np.asarray(R2, float), grippers)
+                else:
+                    warped[arm] = (P, R, grippers)
+            lines = None
+            if grid is not None:
+                lower, upper, spacing = grid
+                lines = _grid_lines(decision.registration, lower, upper, spacing)
+            similarities = {str(k): float(v) for k, v in decision.similarities.items()}
+            best = similarities.get(chosen.name, max(similarities.values()))
+            failure_id = None
+            if decision.needs_recovery and record_failure:
+                failure_id = self._add_failure(task, state, cloud, similarities, chosen.name, best)
+            return Plan(
+                task=task.name,
+                step=chosen.name,
+                kind=chosen.kind,
+                similarities=similarities,
+                similarity=best,
+                threshold=task.threshold,
+                needs_recovery=bool(decision.needs_recovery),
+                waypoints=warped,
+                grid=lines,
+                failure=failure_id,
+                seconds=time.perf_counter() - t0,
+            )
+
+    def _add_failure(
+        self,
+        task: Task,
+        state: np.ndarray,
+        cloud: np.ndarray | None,
+        similarities: dict[str, float],
+        best_step: str,
+        best: float,
+    ) -> str:
+        fid = f"f{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+        failure = Failure(fid, time.time(), state, cloud, similarities, best_step, best)
+        dropped: list[tuple[str, Failure]] = []
+        task.failures[fid] = failure
+        while len(task.failures) > MAX_FAILURES:  # drop the oldest failures that have no recovery
+            old = next((k for k, f in task.failures.items() if f.recovery is None and k != fid), None)
+            if old is None:
+                break
+            dropped.append((old, task.failures.pop(old)))
+
+        def undo() -> None:
+            task.failures.pop(fid, None)
+            for k, f in dropped:
+                task.failures[k] = f
+
+        self._save(task, undo)
+        return fid
+
+    def failures(self, task_name: str) -> list[Failure]:
+        task = self.task(task_name)
+        with task.lock:
+            return list(task.failures.values())
+
+    def failure(self, task_name: str, failure_id: str) -> Failure:
+        task = self.task(task_name)
+        failure = task.failures.get(failure_id)
+        if failure is None:
+            raise LibraryError(404, f"task {task_name!r} has no failure {failure_id!r}")
+        return failure
+
+    def teach_recovery(
+        self,
+        task_name: str,
+        failure_id: str,
+        waypoints: PerArm,
+        *,
+        name: str | None = None,
+        state: np.ndarray | None = None,
+    ) -> Step:
+        """Add a recovery for a failure: it joins the planner at once and is saved before returning."""
+        task = self.task(task_name)
+        with task.lock:
+            failure = self.failure(task_name, failure_id)
+            if failure.recovery is not None:
+                raise LibraryError(
+                    409, f"failure {failure_id!r} has a recovery already: {failure.recovery!r}"
+                )
+            name = name or f"recovery-{failure_id}"
+            check_name(name, "recovery name")
+            if task.find(name) is not None:
+                raise LibraryError(409, f"task {task_name!r} has a step or recovery named {name!r} already")
+            state = failure.state if state is None else state
+            self._check_nodes(task, state, "state")
+            step = Step(name, len(task.recoveries), "recovery", state, waypoints, time.time(), failure_id)
+            planner = _planner(task)
+            task.recoveries.append(step)
+            failure.recovery = name
+
+            def undo() -> None:
+                task.recoveries.remove(step)
+                failure.recovery = None
+                task._planner = None  # rebuilt without it on the next plan
+
+            self._save(task, undo)
+            planner.add(_scenario(step))  # joins planning at once
+            return step
+
+
+MAX_GRID_POINTS = 50_000
+
+
+def check_grid(lower: np.ndarray, upper: np.ndarray, spacing: float) -> None:
+    """Refuse a grid box that is empty or would have more than ``MAX_GRID_POINTS`` nodes."""
+    if not (np.asarray(upper) >= np.asarray(lower)).all():
+        raise LibraryError(422, f"grid.upper {list(upper)} must be >= grid.lower {list(lower)} on every axis")
+    counts = np.floor((np.asarray(upper) - np.asarray(lower)) / spacing) + 1
+    if float(np.prod(counts)) > MAX_GRID_POINTS:
+        raise LibraryError(
+            422,
+            f"a grid of spacing {spacing} over that box has {int(np.prod(counts))} nodes, "
+            f"above the limit of {MAX_GRID_POINTS}",
+        )
+
+
+def _grid_lines(registration: Any, lower: np.ndarray, upper: np.ndarray, spacing: float) -> list[np.ndarray]:
+    lines = ropecpd.warped_grid(registration, (lower, upper), spacing)
+    return [np.asarray(line, dtype=np.float64).reshape(-1, 3) for line in lines]

@@ -1,0 +1,1 @@
+"""HTTP and WebSocket routes, one module per resource; each only parses, calls and shapes."""

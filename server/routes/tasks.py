@@ -1,0 +1,207 @@
+"""The task library: list tasks, teach steps, plan from a state, failures and recoveries."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Path
+from starlette.concurrency import run_in_threadpool
+
+from .. import messages
+from ..convert import ApiError, points, quaternions, waypoint_arrays, waypoints_out
+from ..library import Failure, Step, Task
+from ..models import (
+    ErrorOut,
+    FailureOut,
+    GoalIn,
+    PlanIn,
+    PlanOut,
+    RecoveryIn,
+    StepIn,
+    StepOut,
+    StepSummary,
+    TaskOut,
+)
+from ..security import NAME_PATTERN
+from ..service import Service, get_service
+
+router = APIRouter(prefix="/tasks", tags=["tasks"])
+ServiceDep = Annotated[Service, Depends(get_service)]
+TaskName = Annotated[str, Path(description="task name", pattern=NAME_PATTERN)]
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorOut, "description": "no such task, step or failure"},
+    409: {"model": ErrorOut, "description": "conflicts with the library (name taken, no steps yet...)"},
+    413: {"model": ErrorOut, "description": "too many points or waypoints"},
+    422: {"model": ErrorOut, "description": "malformed input (the detail names the problem)"},
+}
+
+
+def _summary(step: Step) -> StepSummary:
+    return StepSummary(
+        name=step.name,
+        index=step.index,
+        kind=step.kind,
+        failure=step.failure,
+        n_nodes=len(step.state),
+        waypoints={arm: len(P) for arm, (P, _, _) in step.waypoints.items()},
+    )
+
+
+def _task_out(service: Service, task: Task) -> TaskOut:
+    with task.lock:
+        return TaskOut(
+            name=task.name,
+            threshold=task.threshold,
+            steps=[_summary(s) for s in task.steps],
+            recoveries=[_summary(s) for s in task.recoveries],
+            failures=len(task.failures),
+            open_failures=sum(f.recovery is None for f in task.failures.values()),
+            goal=None if task.goal is None else task.goal.tolist(),
+            recording=task.path.relative_to(service.root).as_posix(),
+        )
+
+
+def _step_out(step: Step) -> StepOut:
+    return StepOut(
+        name=step.name,
+        index=step.index,
+        kind=step.kind,
+        failure=step.failure,
+        state=step.state.tolist(),
+        waypoints=waypoints_out(step.waypoints),
+        time=step.time,
+    )
+
+
+def _failure_out(task: str, f: Failure) -> FailureOut:
+    return FailureOut(
+        id=f.id,
+        task=task,
+        time=f.time,
+        state=f.state.tolist(),
+        cloud=None if f.cloud is None else f.cloud.tolist(),
+        similarities=f.similarities,
+        best_step=f.best_step,
+        best_similarity=f.best_similarity,
+        recovery=f.recovery,
+    )
+
+
+def _state(service: Service, name: str, value: Any) -> np.ndarray:
+    return points(name, value, max_points=service.settings.max_nodes, min_points=3)
+
+
+def _session_event(service: Service, session: str | None, topic: str, record: messages.AppMessage) -> None:
+    if session is None:
+        return
+    try:
+        service.sessions.get(session).event(topic, record)
+    except (KeyError, RuntimeError) as exc:
+        raise ApiError(404, str(exc.args[0])) from None
+
+
+@router.get("", response_model=list[TaskOut])
+def list_tasks(service: ServiceDep) -> list[TaskOut]:
+    """Every task of the library, its steps, recoveries and failure counts."""
+    return [_task_out(service, t) for t in list(service.library.tasks.values())]
+
+
+@router.get("/{task}", response_model=TaskOut, responses=ERRORS)
+def get_task(task: TaskName, service: ServiceDep) -> TaskOut:
+    return _task_out(service, service.library.task(task))
+
+
+@router.post("/{task}/steps", status_code=201, response_model=StepOut, responses=ERRORS)
+def teach_step(task: TaskName, body: StepIn, service: ServiceDep) -> StepOut:
+    """Teach a step: the rope state when teaching started and each arm's waypoints (a gripper
+    change at a waypoint is a gripper event). Creates the task if new; saved before answering."""
+    state = _state(service, "state", body.state)
+    wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
+    return _step_out(service.library.teach_step(task, body.name, state, wps, body.index))
+
+
+@router.get("/{task}/steps/{step}", response_model=StepOut, responses=ERRORS)
+def get_step(task: TaskName, step: Annotated[str, Path(max_length=100)], service: ServiceDep) -> StepOut:
+    """A taught step or a recovery, whole."""
+    found = service.library.task(task).find(step)
+    if found is None:
+        raise ApiError(404, f"task {task!r} has no step or recovery {step!r}")
+    return _step_out(found)
+
+
+@router.put("/{task}/goal", response_model=TaskOut, responses=ERRORS)
+def set_goal(task: TaskName, body: GoalIn, service: ServiceDep) -> TaskOut:
+    """Set the rope shape the task should end in; saved before answering."""
+    goal = _state(service, "state", body.state)
+    return _task_out(service, service.library.set_goal(task, goal))
+
+
+@router.post("/{task}/plan", response_model=PlanOut, responses=ERRORS)
+async def plan(task: TaskName, body: PlanIn, service: ServiceDep) -> PlanOut:
+    """Plan from the current rope state: the most similar scenario, every similarity,
+    ``needs_recovery`` below the threshold (a failure is then recorded), the chosen scenario's
+    waypoints warped onto the state and, when asked, the warped grid."""
+    state = _state(service, "state", body.state)
+    cloud = (
+        None if body.cloud is None else points("cloud", body.cloud, max_points=service.settings.max_points)
+    )
+    grid = None
+    if body.grid is not None:
+        grid = (np.asarray(body.grid.lower), np.asarray(body.grid.upper), body.grid.spacing)
+    if body.session is not None:
+        try:
+            service.sessions.get(body.session)
+        except KeyError as exc:
+            raise ApiError(404, str(exc.args[0])) from None
+    result = await run_in_threadpool(
+        service.library.plan, task, state, cloud=cloud, grid=grid, record_failure=body.record_failure
+    )
+    if body.session is not None:
+        per_arm = {arm: (P, R) for arm, (P, R, _) in result.waypoints.items()}
+        waypoints = {arm: (P, quaternions(R)) for arm, (P, R) in per_arm.items()}
+        try:
+            service.sessions.get(body.session).decision(result.record(), waypoints, result.grid)
+            if result.failure is not None:
+                failure = service.library.failure(task, result.failure)
+                service.sessions.get(body.session).event("/events/failure", failure.record(task))
+        except (KeyError, RuntimeError):
+            pass  # the session was stopped meanwhile; the plan stands
+    return PlanOut(
+        task=result.task,
+        step=result.step,
+        kind=result.kind,
+        similarities=result.similarities,
+        similarity=result.similarity,
+        threshold=result.threshold,
+        needs_recovery=result.needs_recovery,
+        waypoints=waypoints_out(result.waypoints),
+        grid=None if result.grid is None else [line.tolist() for line in result.grid],
+        failure=result.failure,
+        timing_ms=result.seconds * 1e3,
+    )
+
+
+@router.get("/{task}/failures", response_model=list[FailureOut], responses=ERRORS)
+def list_failures(task: TaskName, service: ServiceDep) -> list[FailureOut]:
+    """States the planner could not match, oldest first, with the recovery taught for each."""
+    return [_failure_out(task, f) for f in service.library.failures(task)]
+
+
+@router.get("/{task}/failures/{failure}", response_model=FailureOut, responses=ERRORS)
+def get_failure(
+    task: TaskName, failure: Annotated[str, Path(max_length=100)], service: ServiceDep
+) -> FailureOut:
+    return _failure_out(task, service.library.failure(task, failure))
+
+
+@router.post("/{task}/failures/{failure}/recovery", status_code=201, response_model=StepOut, responses=ERRORS)
+def teach_recovery(
+    task: TaskName, failure: Annotated[str, Path(max_length=100)], body: RecoveryIn, service: ServiceDep
+) -> StepOut:
+    """Teach a recovery for a failure (by default from the failure's state): it joins planning
+    at once and is saved before answering."""
+    state = None if body.state is None else _state(service, "state", body.state)
+    wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
+    step = service.library.teach_recovery(task, failure, wps, name=body.name, state=state)
+    return _step_out(step)

@@ -1,0 +1,219 @@
+"""Trackers: create, send frames (JSON, raw float32, WebSocket stream), read, delete."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Annotated, Any
+
+import anyio
+import numpy as np
+from fastapi import APIRouter, Depends, Header, Path, Request, Response, WebSocket, WebSocketDisconnect
+from starlette.concurrency import run_in_threadpool
+
+from ..convert import ApiError, points, raw_points
+from ..models import ErrorOut, Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut, TrackerParams
+from ..service import Service, get_service, ws_service
+from ..trackers import LiveTracker, NotStarted, TrackerLimit, UnknownTracker
+
+router = APIRouter(prefix="/trackers", tags=["trackers"])
+ServiceDep = Annotated[Service, Depends(get_service)]
+TrackerId = Annotated[str, Path(description="tracker id", max_length=64)]
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorOut, "description": "no such tracker"},
+    413: {"model": ErrorOut, "description": "too many points or too large a body"},
+    422: {"model": ErrorOut, "description": "malformed input (the detail names the problem)"},
+}
+RAW_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        "description": "points as little-endian float32 x, y, z, 12 bytes per point, metres",
+    }
+}
+
+
+def _live(service: Service, id: str) -> LiveTracker:
+    try:
+        return service.trackers.get(id)
+    except UnknownTracker as exc:
+        raise ApiError(404, str(exc)) from None
+
+
+def _out(live: LiveTracker) -> TrackerOut:
+    nodes, fit, frames = live.snapshot()
+    return TrackerOut(
+        id=live.id,
+        n_nodes=live.n_nodes,
+        frames=frames,
+        nodes=None if nodes is None else nodes.tolist(),
+        fit=Fit(**fit) if fit else None,
+        params=TrackerParams(**{k: (list(v) if k == "camera" else v) for k, v in live.params.items()}),
+        session=live.session,
+    )
+
+
+def track(service: Service, live: LiveTracker, cloud: np.ndarray, t_start: float) -> dict[str, Any]:
+    """Run one frame and record it in the tracker's session; the answer as plain JSON values."""
+    try:
+        up = live.update(cloud)
+    except NotStarted as exc:
+        raise ApiError(409, str(exc)) from None
+    except ValueError as exc:
+        raise ApiError(422, f"the frame was refused by the tracker: {exc}") from None
+    timing = {"update_ms": up.update_ms, "total_ms": (time.perf_counter() - t_start) * 1e3}
+    if live.session is not None:
+        try:
+            service.sessions.get(live.session).frame(live.id, up.frame, cloud, up.nodes, up.fit, timing)
+        except (KeyError, RuntimeError):
+            live.session = None  # the session was stopped: tracking goes on unrecorded
+    return {
+        "tracker": live.id,
+        "frame": up.frame,
+        "nodes": up.nodes.tolist(),
+        "fit": up.fit,
+        "timing": timing,
+    }
+
+
+@router.post("", status_code=201, response_model=TrackerOut, responses=ERRORS)
+def create_tracker(body: TrackerCreate, service: ServiceDep) -> TrackerOut:
+    """Create a tracker. With ``nodes`` it starts from them, with ``cloud`` it finds the rope in
+    it; with neither, the first frame finds the rope."""
+    limit = service.settings.max_points
+    nodes = None if body.nodes is None else points("nodes", body.nodes, max_points=limit, rows=body.n_nodes)
+    cloud = None if body.cloud is None else points("cloud", body.cloud, max_points=limit)
+    if body.session is not None:
+        try:
+            service.sessions.get(body.session)
+        except KeyError as exc:
+            raise ApiError(404, str(exc.args[0])) from None
+    params = body.params.model_dump(exclude_none=True)
+    if "camera" in params:
+        params["camera"] = tuple(params["camera"])
+    try:
+        live = service.trackers.create(body.n_nodes, params, body.session)
+    except TrackerLimit as exc:
+        raise ApiError(429, str(exc)) from None
+    except (ValueError, TypeError) as exc:
+        raise ApiError(422, f"tracker parameters refused: {exc}") from None
+    try:
+        if nodes is not None:
+            live.reset(nodes)
+        elif cloud is not None:
+            live.initialize(cloud)
+    except ValueError as exc:
+        service.trackers.delete(live.id)
+        raise ApiError(422, f"could not start the tracker: {exc}") from None
+    return _out(live)
+
+
+@router.get("", response_model=list[TrackerOut])
+def list_trackers(service: ServiceDep) -> list[TrackerOut]:
+    return [_out(t) for t in service.trackers.all()]
+
+
+@router.get("/{id}", response_model=TrackerOut, responses=ERRORS)
+def get_tracker(id: TrackerId, service: ServiceDep) -> TrackerOut:
+    """The tracker's current nodes and the fit quality of its last frame."""
+    return _out(_live(service, id))
+
+
+@router.delete("/{id}", status_code=204, responses=ERRORS)
+def delete_tracker(id: TrackerId, service: ServiceDep) -> Response:
+    try:
+        service.trackers.delete(id)
+    except UnknownTracker as exc:
+        raise ApiError(404, str(exc)) from None
+    return Response(status_code=204)
+
+
+@router.post("/{id}/frames", response_model=FrameOut, responses=ERRORS)
+def post_frame(id: TrackerId, body: FrameIn, service: ServiceDep) -> dict[str, Any]:
+    """Track one cloud sent as JSON; answers the new nodes, fit quality and timing."""
+    t0 = time.perf_counter()
+    live = _live(service, id)
+    cloud = points("points", body.points, max_points=service.settings.max_points)
+    return track(service, live, cloud, t0)
+
+
+async def _raw(id: str, count: int | None, request: Request, service: Service) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    live = _live(service, id)
+    body = await request.body()
+    cloud = raw_points(body, count, max_points=service.settings.max_points)
+    return await run_in_threadpool(track, service, live, cloud, t0)
+
+
+@router.post("/{id}/frames/raw", response_model=FrameOut, responses=ERRORS, openapi_extra=RAW_BODY)
+async def post_raw_frame(
+    id: TrackerId,
+    request: Request,
+    service: ServiceDep,
+    x_points: Annotated[int | None, Header(ge=0, description="number of points in the body")] = None,
+) -> dict[str, Any]:
+    """Track one cloud sent as raw little-endian float32 (12 bytes per point); the point count
+    is the ``X-Points`` header, or the body length / 12 without it."""
+    return await _raw(id, x_points, request, service)
+
+
+@router.post("/{id}/frames/raw/{count}", response_model=FrameOut, responses=ERRORS, openapi_extra=RAW_BODY)
+async def post_raw_frame_counted(
+    id: TrackerId,
+    count: Annotated[int, Path(ge=0, description="number of points in the body")],
+    request: Request,
+    service: ServiceDep,
+) -> dict[str, Any]:
+    """As ``/frames/raw``, with the point count in the path."""
+    return await _raw(id, count, request, service)
+
+
+def _stream_frame(service: Service, message: dict[str, Any]) -> np.ndarray:
+    limit = service.settings.max_points
+    if message.get("bytes") is not None:
+        return raw_points(message["bytes"], None, max_points=limit)
+    text = message.get("text")
+    if text is None:
+        raise ApiError(422, "empty message")
+    if len(text) > service.settings.max_body_bytes:
+        raise ApiError(413, f"message of {len(text)} characters exceeds the limit")
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise ApiError(422, f"a text frame must be JSON {{'points': [[x, y, z], ...]}}: {exc}") from None
+    if not isinstance(data, dict) or "points" not in data:
+        raise ApiError(422, "a text frame must be a JSON object with 'points'")
+    try:
+        arr = np.asarray(data["points"], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ApiError(422, f"points must be a list of [x, y, z] numbers: {exc}") from None
+    return points("points", arr, max_points=limit)
+
+
+@router.websocket("/{id}/stream")
+async def stream(websocket: WebSocket, id: str) -> None:
+    """A stream of frames: send each cloud as a binary message (little-endian float32, 12 bytes
+    per point) or as JSON text ``{"points": [[x, y, z], ...]}``; each is answered with a JSON
+    FrameOut, or ``{"error": ..., "frame": null}`` when refused (the stream goes on). Closes with
+    4404 for an unknown tracker."""
+    service = ws_service(websocket)
+    await websocket.accept()
+    try:
+        live = service.trackers.get(id)
+    except UnknownTracker as exc:
+        await websocket.close(code=4404, reason=str(exc))
+        return
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            t0 = time.perf_counter()
+            try:
+                cloud = _stream_frame(service, message)
+                answer = await anyio.to_thread.run_sync(track, service, live, cloud, t0)
+            except ApiError as exc:
+                answer = {"error": exc.detail, "frame": None}
+            await websocket.send_text(json.dumps(answer))
+    except WebSocketDisconnect:
+        return
