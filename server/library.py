@@ -179,19 +179,21 @@ def _per_arm(wps: ArmWaypointsOut) -> PerArm:
 
 
 def _scenario(step: Step) -> Any:
-    """The ``ropecpd.Scenario`` of a step, with its waypoints as ``ropecpd.Trajectory`` per arm."""
+    """The ``ropecpd.Scenario`` of a step, with its waypoints as a ``ropecpd.Trajectory`` per arm."""
     trajectories = {}
     for arm, (P, R, grippers) in step.waypoints.items():
         if len(P):
-            trajectories[arm] = _trajectory(P, R, grippers)
-    return ropecpd.Scenario(name=step.name, state=step.state, trajectories=trajectories)
-
-
-def _trajectory(P: np.ndarray, R: np.ndarray, grippers: list[str]) -> Any:
-    wps = [
-        ropecpd.Waypoint(position=p, rotation=r, gripper=g) for p, r, g in zip(P, R, grippers, strict=True)
-    ]
-    return ropecpd.Trajectory(wps)
+            wps = [ropecpd.Waypoint(arm, p, r, g) for p, r, g in zip(P, R, grippers, strict=True)]
+            trajectories[arm] = ropecpd.Trajectory(wps)
+    metadata = {} if step.failure is None else {"failure": step.failure}
+    return ropecpd.Scenario(
+        name=step.name,
+        state=step.state,
+        trajectories=trajectories,
+        kind=step.kind,
+        index=step.index,
+        metadata=metadata,
+    )
 
 
 def _planner(task: Task) -> Any:

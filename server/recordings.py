@@ -391,6 +391,9 @@ class RecordingReader:
         try:
             head = stream.read(len(MAGIC))
             if head != MAGIC:
+                if MAGIC.startswith(head):
+                    self._fail("the file ends inside its magic bytes (cut off)")
+                    return
                 raise BadRecording("not an MCAP file (bad magic bytes at the start)")
             stream.seek(0)
             try:

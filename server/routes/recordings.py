@@ -147,7 +147,7 @@ def download(name: RecordingName, service: ServiceDep) -> FileResponse:
 
 
 def _validate_and_store(service: Service, data: bytes, target: FsPath, overwrite: bool) -> UploadOut:
-    limits = Limits(max_record_bytes=len(data) + 16, max_chunk_bytes=max(8 * len(data), 1 << 20))
+    limits = Limits(max_chunk_bytes=min(max(16 * len(data), 1 << 24), Limits.max_chunk_bytes))
     try:
         info = inspect_recording(data, limits=limits)
         kind = info.metadata.get("ropecpd", {}).get("kind")
