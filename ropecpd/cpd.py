@@ -61,7 +61,7 @@ ESTEP_TOL = 1e-8
 """Truncated E-step: bound on each posterior's error relative to its column normaliser."""
 GRID_RATIO = 10.0
 """Grid E-step: cell side at most sigma / GRID_RATIO."""
-_BLOCK = 1 << 22  # elements of one dense E-step block (32 MB of float64)
+_BLOCK = 1 << 18  # elements of one dense E-step block (2 MB of float64: stays in cache)
 _GRID_MIN_M = 2000
 _AUTO_LOWRANK_N = 300
 _AUTO_TRUNCATE_NM = 1_000_000
@@ -101,6 +101,7 @@ def estep_dense(
     y2: np.ndarray | None = None,
     weights: np.ndarray | None = None,
     n_target: int | None = None,
+    dtype: type = np.float64,
 ) -> Posterior:
     """Exact E-step, processed in blocks of target points; log-domain normalisation.
 
@@ -108,6 +109,8 @@ def estep_dense(
     [x / sigma2, -|x|^2 / (2 sigma2), 1] . [y, 1, -|y|^2 / (2 sigma2)].
     ``weights`` (M,) counts each target point that many times and ``n_target`` is then the M of
     the mixture (used by the grid E-step, where Y holds cell centroids); ``Pt1`` is per point.
+    ``dtype=np.float32`` halves the cost of the block arithmetic at a relative error of about
+    1e-7 |exponent| on each kernel value (used only for iterations that are not the last ones).
     """
     N, D = Xbar.shape
     M = Y.shape[0] if n_target is None else n_target
@@ -115,7 +118,7 @@ def estep_dense(
     if y2 is None:
         y2 = np.einsum("md,md->m", Y, Y)
     inv = 1.0 / (2.0 * sigma2)
-    Xa = np.empty((N, D + 2))
+    Xa = np.empty((N, D + 2), dtype=dtype)
     Xa[:, :D] = Xbar
     Xa[:, :D] *= 2.0 * inv
     Xa[:, D] = np.einsum("nd,nd->n", Xbar, Xbar)
@@ -128,10 +131,10 @@ def estep_dense(
     step = max(1, _BLOCK // max(N, 1))
     for lo in range(0, Y.shape[0], step):
         Yc = Y[lo : lo + step]
-        Ya = np.empty((D + 2, len(Yc)))
+        Ya = np.empty((D + 2, len(Yc)), dtype=dtype)
         Ya[:D] = Yc.T
         Ya[D] = 1.0
-        np.multiply(y2[lo : lo + step], -inv, out=Ya[D + 1])
+        Ya[D + 1] = y2[lo : lo + step] * -inv
         A = Xa @ Ya  # (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
         amax = A.max(axis=0)
         A -= amax
@@ -140,16 +143,16 @@ def estep_dense(
         np.maximum(A, -600.0, out=A)
         np.exp(A, out=A)
         s = A.sum(axis=0)  # >= 1: the largest term is exp(0)
-        lognorm = np.logaddexp(amax + np.log(s), logc)
+        lognorm = np.logaddexp(amax.astype(np.float64) + np.log(s, dtype=np.float64), logc)
         f = np.exp(amax - lognorm)
         Pt1[lo : lo + step] = s * f
         if weights is not None:
             wc = weights[lo : lo + step]
             f *= wc
             lognorm *= wc
-        A *= f
-        P1 += A.sum(axis=1)
-        PY += A @ Yc
+        A *= f.astype(dtype)
+        P1 += A.sum(axis=1, dtype=np.float64)
+        PY += A @ Yc.astype(dtype)
         log_norm += float(lognorm.sum())
     return Posterior(P1, Pt1, PY, log_norm, 0.0, 0)
 
@@ -163,8 +166,12 @@ def estep_truncated(
     excluded: np.ndarray,
     tol: float = ESTEP_TOL,
     y2: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+    n_target: int | None = None,
 ) -> Posterior | None:
     """E-step over candidate nodes ``idx`` (M, k) of each target point, with its error bound.
+
+    ``weights`` and ``n_target`` as in :func:`estep_dense`.
 
     ``excluded`` (M,) is a lower bound on the distance from each point to every node not in its
     row of ``idx``. The N - k dropped terms are then each <= exp(-excluded^2 / 2 sigma2), which
@@ -174,7 +181,7 @@ def estep_truncated(
     """
     N, D = Xbar.shape
     M, k = idx.shape
-    logc = _log_c(sigma2, mu, N, M, D)
+    logc = _log_c(sigma2, mu, N, M if n_target is None else n_target, D)
     a = np.zeros((M, k))
     for d in range(D):
         t = Xbar[:, d][idx]
@@ -200,14 +207,25 @@ def estep_truncated(
     if n_bad:
         f[bad] = 0.0
     a *= f[:, None]
+    Pt1 = a.sum(axis=1)
+    if weights is not None:
+        a *= weights[:, None]
+        lognorm = lognorm * weights
     P = scipy.sparse.csr_matrix((a.ravel(), idx.ravel(), np.arange(0, M * k + 1, k)), shape=(M, N))
     stats = P.T @ np.column_stack([Y, np.ones(M)])  # (N, D + 1): P Y and P1
     PY, P1 = np.ascontiguousarray(stats[:, :D]), stats[:, D].copy()
-    Pt1 = a.sum(axis=1)
     log_norm = float(lognorm.sum())
     if n_bad:
         log_norm -= float(lognorm[bad].sum())
-        exact = estep_dense(Xbar, Y[bad], sigma2, mu, None if y2 is None else y2[bad], n_target=M)
+        exact = estep_dense(
+            Xbar,
+            Y[bad],
+            sigma2,
+            mu,
+            None if y2 is None else y2[bad],
+            weights=None if weights is None else weights[bad],
+            n_target=M if n_target is None else n_target,
+        )
         P1 += exact.P1
         PY += exact.PY
         Pt1[bad] = exact.Pt1
@@ -244,8 +262,9 @@ class _Grid:
     """Target points pooled into cubic cells of side h: counts, centroids, sums of |y|^2."""
 
     def __init__(self, Y: np.ndarray, h: float):
-        keys = np.floor(Y / h).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        cells = np.floor((Y - Y.min(axis=0)) / h).astype(np.int64)
+        keys = np.ravel_multi_index(cells.T, tuple(int(c) + 1 for c in cells.max(axis=0)))
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
         self.h = h
         self.inverse = inverse
@@ -263,69 +282,106 @@ class _Grid:
 class _EStep:
     """Chooses the E-step per iteration (see the module docstring), and remembers which ran.
 
-    * grid: only while the cell side h <= sigma / ``GRID_RATIO`` and the cells are at most a
-      quarter of the points; never the last E-step of a run (convergence is not declared on it).
-    * truncated: only where its computed bound is <= ``ESTEP_TOL``.
-    * exact dense otherwise.
+    The candidates are the exact blocked E-step and the bound-checked truncated one, each on the
+    target points or (while the cell side h <= sigma / ``GRID_RATIO``, and never for the last
+    E-step of a run) on grid cells; the cheapest by a flop-count model is run.
     """
+
+    # relative cost per (target, node) entry, measured on numpy 2.4: dense 1, truncated 3.5
+    _TRUNC_COST = 3.5
+    _QUERY_COST = 7.0
 
     def __init__(self, Y: np.ndarray, N: int, method: Method):
         self.Y = Y
         self.y2 = np.einsum("md,md->m", Y, Y)
         M = Y.shape[0]
+        self.N = N
         self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
-        self.kmax = max(1, N // 6)  # past this the exact blocked E-step is cheaper
-        self.cand: _Candidates | None = None
+        self.grid_ok = self.enabled and M >= _GRID_MIN_M
+        self.cand: dict[str, _Candidates | None] = {"points": None, "grid": None}
         step = max(1, M // 256)
         self.sample = Y[::step]
-        self.retry_below = math.inf  # after a failed attempt, wait until sigma2 has halved
-        self.grid_off_below = 0.0 if self.enabled and M >= _GRID_MIN_M else math.inf
         self.grid: _Grid | None = None
-        self.used_truncated = 0
-        self.used_grid = 0
+        self.used = {"dense": 0, "dense32": 0, "truncated": 0, "grid": 0, "grid+truncated": 0}
+        self.settled = not self.enabled  # approximate E-steps only while sigma2 still falls fast
         self.last_was_grid = False
         self.max_error = 0.0
 
-    def _grid_step(self, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior | None:
-        if sigma2 <= self.grid_off_below:
-            return None
+    def _grid_for(self, sigma2: float) -> _Grid:
         h = math.sqrt(sigma2) / GRID_RATIO
         if self.grid is None or self.grid.h > h or self.grid.h < h / 2:
-            self.grid = _Grid(self.Y, h)
-        if 4 * len(self.grid) > self.Y.shape[0]:
-            self.grid_off_below = sigma2  # finer cells only get more numerous
-            return None
-        g = self.grid
-        post = estep_dense(Xbar, g.centroids, sigma2, mu, weights=g.counts, n_target=self.Y.shape[0])
-        Pt1 = post.Pt1[g.inverse]
-        self.used_grid += 1
-        return Posterior(post.P1, Pt1, post.PY, post.log_norm, post.max_error, -1)
+            # cells a little finer than needed, so that they stay valid while sigma shrinks
+            self.grid = _Grid(self.Y, h / math.sqrt(2.0))
+            self.cand["grid"] = None
+        return self.grid
 
     def __call__(self, Xbar: np.ndarray, sigma2: float, mu: float, final: bool = False) -> Posterior:
         self.last_was_grid = False
-        if self.enabled and not final:
-            post = self._grid_step(Xbar, sigma2, mu)
+        if not self.enabled:
+            self.used["dense"] += 1
+            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+        M, N = self.Y.shape[0], self.N
+        k = self._neighbours(cKDTree(Xbar), sigma2)
+        options = [(float(N * M), "dense")]
+        approx = not (final or self.settled)
+        if approx:
+            options.append((0.5 * N * M, "dense32"))
+        if k < N:
+            options.append((self._trunc_cost("points", M, k), "truncated"))
+        if self.grid_ok and approx:
+            C = len(self._grid_for(sigma2))
+            if 2 * C <= M:  # pooling must at least halve the targets to be worth its error
+                options.append((float(N * C), "grid"))
+                if k < N:
+                    options.append((self._trunc_cost("grid", C, k), "grid+truncated"))
+        for _, kind in sorted(options):
+            post = self._run(kind, Xbar, sigma2, mu, k)
             if post is not None:
-                self.last_was_grid = True
-                return post
-        if self.enabled and sigma2 < self.retry_below:
-            post = self._truncated(Xbar, sigma2, mu)
-            if post is not None:
-                self.used_truncated += 1
+                self.used[kind] += 1
+                self.last_was_grid = kind.startswith("grid") or kind == "dense32"
                 self.max_error = max(self.max_error, post.max_error)
                 return post
-            self.retry_below = sigma2 / 2.0
-        return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+        raise AssertionError("the exact E-step always succeeds")  # pragma: no cover
 
-    def _truncated(self, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior | None:
+    def settle(self, sig2_old: float, sig2_new: float) -> None:
+        """Turn the approximate E-steps off for good once sigma2 falls by less than 10 %."""
+        if sig2_new > 0.9 * sig2_old:
+            self.settled = True
+
+    def _trunc_cost(self, which: str, C: int, k: int) -> float:
+        cand = self.cand[which]
+        fresh = cand is None or cand.k < k or cand.k > 1.6 * k
+        return self._TRUNC_COST * C * k + (self._QUERY_COST * C * k if fresh else 0.0)
+
+    def _run(self, kind: str, Xbar: np.ndarray, sigma2: float, mu: float, k: int) -> Posterior | None:
+        M = self.Y.shape[0]
+        if kind == "dense":
+            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+        if kind == "dense32":
+            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2, dtype=np.float32)
+        if kind == "truncated":
+            return self._truncated("points", self.Y, None, Xbar, sigma2, mu, k)
+        g = self.grid
+        assert g is not None
+        if kind == "grid":
+            post = estep_dense(Xbar, g.centroids, sigma2, mu, weights=g.counts, n_target=M)
+        else:
+            post = self._truncated("grid", g.centroids, g.counts, Xbar, sigma2, mu, k)
+            if post is None:
+                return None
+        Pt1 = post.Pt1[g.inverse]
+        return Posterior(post.P1, Pt1, post.PY, post.log_norm, post.max_error, post.truncated_k)
+
+    def _truncated(self, which, T, weights, Xbar, sigma2, mu, k) -> Posterior | None:
+        n_target = self.Y.shape[0]
+        y2 = self.y2 if which == "points" else None
         for fresh in (False, True):
-            if fresh or self.cand is None:
-                k = self._neighbours(cKDTree(Xbar), sigma2)
-                if k > self.kmax:
-                    return None
-                self.cand = _Candidates(Xbar, self.Y, k)
-            c = self.cand
-            post = estep_truncated(Xbar, self.Y, sigma2, mu, c.idx, c.excluded(Xbar), ESTEP_TOL, self.y2)
+            cand = self.cand[which]
+            if fresh or cand is None or cand.k < k or cand.k > 1.6 * k:
+                cand = self.cand[which] = _Candidates(Xbar, T, k)
+            post = estep_truncated(
+                Xbar, T, sigma2, mu, cand.idx, cand.excluded(Xbar), ESTEP_TOL, y2, weights, n_target
+            )
             if post is not None:
                 return post
         return None
@@ -333,22 +389,19 @@ class _EStep:
     def _neighbours(self, tree: cKDTree, sigma2: float) -> int:
         """k so that a sample of target points has all nodes within the bound's radius.
 
-        Radius r with N exp(-r^2 / 2 sigma2) = ESTEP_TOL * 1e-3, widened by half for the nodes'
+        Radius r with N exp(-r^2 / 2 sigma2) = ESTEP_TOL * 1e-3, widened by 15 % for the nodes'
         motion over the next iterations: points whose normaliser is at least 1e-3 are then within
-        the bound with their candidates reused.
+        the bound with their candidates reused; the others get exact columns.
         """
         N = tree.n
-        r = 1.5 * math.sqrt(2.0 * sigma2 * (math.log(N / ESTEP_TOL) + math.log(1e3)))
+        r = 1.15 * math.sqrt(2.0 * sigma2 * (math.log(N / ESTEP_TOL) + math.log(1e3)))
         counts = tree.query_ball_point(self.sample, r, return_length=True)
         return min(N, int(1.1 * counts.max()) + 4)
 
     def describe(self) -> list[str]:
-        out = []
-        if self.used_grid:
-            out.append(f"grid({self.used_grid} E-steps)")
-        if self.used_truncated:
-            out.append(f"truncated({self.used_truncated} E-steps)")
-        return out
+        if not self.enabled:
+            return []
+        return [f"{kind}({n} E-steps)" for kind, n in self.used.items() if n]
 
 
 # --------------------------------------------------------------------------------------------
@@ -677,7 +730,8 @@ def _rigid_em(X, Y, sig2, mu, max_iter, tol, scale, estep, floor):
         yPy = float(post.Pt1 @ y2) - Np * float(mu_y @ mu_y)
         s_new = trAR / xPx if (scale and xPx > 0) else 1.0
         t_new = mu_y - s_new * R_new @ mu_x
-        sig2 = max((yPy - 2.0 * s_new * trAR + s_new * s_new * xPx) / (Np * D), floor)
+        sig2_prev, sig2 = sig2, max((yPy - 2.0 * s_new * trAR + s_new * s_new * xPx) / (Np * D), floor)
+        estep.settle(sig2_prev, sig2)
         # pose change: rotation angle, translation (relative to the set radius), scale
         dang = math.acos(min(1.0, max(-1.0, (float(np.trace(R_new @ R.T)) - (D - 2)) / 2.0)))
         dpose = max(dang, float(np.linalg.norm(t_new - t)) / math.sqrt(r2), abs(s_new - s))
@@ -812,7 +866,8 @@ def register(
             break
         W = kernel.solve(post.P1, post.PY - post.P1[:, None] * Xw, lam * sig2)
         Xbar = Xw + kernel.apply(W)
-        sig2 = max(_weighted_sq(post, y2, Xbar) / (Np * D), floor)
+        sig2_prev, sig2 = sig2, max(_weighted_sq(post, y2, Xbar) / (Np * D), floor)
+        estep.settle(sig2_prev, sig2)
         if not estep.last_was_grid and _converged(L, L_old, sig2, sig2_old, tol, r2):
             converged = True
             break
