@@ -1,0 +1,89 @@
+"""ropecpd.Planner: eq. (12), failure detection, recoveries joining the pool."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from test_similarity import HOOK, LOOP, STRAIGHT, chain, smooth_turn
+
+from ropecpd import Planner, Scenario, Trajectory, Waypoint
+
+ZIGZAG = chain(lambda s: np.radians(140) * np.sin(2 * np.pi * 2.5 * s))
+CROSSING = chain(smooth_turn(np.radians(250), 0.1, 0.9))
+
+
+def steps():
+    grasp = Trajectory(
+        [Waypoint("left", [0.0, 0.0, 0.1], np.eye(3)), Waypoint("left", [0.0, 0.0, 0.0], np.eye(3), "closed")]
+    )
+    return [
+        Scenario("straight", STRAIGHT, {"left": grasp}, index=0),
+        Scenario("bend", HOOK, index=1),
+        Scenario("loop", LOOP, index=2),
+        Scenario("crossing", CROSSING, index=3),
+    ]
+
+
+def moved(X, yaw, shift, noise=0.003, seed=0):
+    rng = np.random.default_rng(seed)
+    return Rotation.from_euler("z", yaw, degrees=True).apply(X) + shift + rng.normal(0, noise, X.shape)
+
+
+TAUGHT = [("straight", STRAIGHT), ("bend", HOOK), ("loop", LOOP), ("crossing", CROSSING)]
+
+
+@pytest.mark.parametrize("name,X", TAUGHT)
+def test_plan_picks_the_taught_step(name, X):
+    d = Planner(steps()).plan(moved(X, 17, [0.04, -0.03, 0.0]))
+    assert d.step == name and d.scenario.name == name
+    assert not d.needs_recovery
+    assert set(d.similarities) == {"straight", "bend", "loop", "crossing"}
+    assert d.eta == max(d.similarities.values()) > 0.9
+    assert sorted(d.similarities.values())[-2] < 0.8
+    assert np.abs(d.registration.points - d.registration.transform(X)).max() < 1e-9
+
+
+def test_unfamiliar_state_needs_recovery_and_the_recovery_then_plans():
+    planner = Planner(steps())
+    failure = moved(ZIGZAG, -30, [0.1, 0.0, 0.0])
+    d = planner.plan(failure)
+    assert d.needs_recovery and d.eta < 0.8
+    planner.add(Scenario("zigzag recovery", ZIGZAG, kind="recovery", metadata={"failure": "zigzag"}))
+    assert len(planner) == 5
+    again = planner.plan(moved(ZIGZAG, -25, [0.08, 0.02, 0.0], seed=1))
+    assert again.step == "zigzag recovery" and not again.needs_recovery
+    assert again.scenario.kind == "recovery"
+
+
+def test_decision_trajectories_are_warped_onto_the_current_state():
+    G = Rotation.from_euler("z", 10, degrees=True)
+    d = Planner(steps()).plan(G.apply(STRAIGHT))
+    left = d.trajectories()["left"]
+    np.testing.assert_allclose(left.positions, G.apply(d.scenario.trajectories["left"].positions), atol=1e-6)
+    assert left.grippers == ("open", "closed")
+
+
+def test_threshold_decides_needs_recovery():
+    Y = moved(HOOK, 5, [0.0, 0.0, 0.0])
+    assert not Planner(steps(), threshold=0.8).plan(Y).needs_recovery
+    assert Planner(steps(), threshold=1.0).plan(Y).needs_recovery
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="at least one scenario"):
+        Planner([])
+    with pytest.raises(ValueError, match="duplicate"):
+        Planner([Scenario("a", STRAIGHT), Scenario("a", HOOK)])
+    with pytest.raises(ValueError, match="nodes"):
+        Planner([Scenario("a", STRAIGHT), Scenario("b", HOOK[:40])])
+    planner = Planner(steps())
+    with pytest.raises(ValueError, match="nodes"):
+        planner.plan(STRAIGHT[:30])
+    with pytest.raises(ValueError, match="nodes"):
+        planner.add(Scenario("short", STRAIGHT[:30]))
+    bad = STRAIGHT.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        planner.plan(bad)
+    with pytest.raises(ValueError, match="threshold"):
+        Planner(steps(), threshold=1.5)
+    assert len(planner) == 4  # failed add left the pool unchanged
