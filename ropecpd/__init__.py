@@ -13,6 +13,17 @@ from .cpd import (
     register,
     register_rigid,
 )
+from .planner import Decision, Planner
+from .similarity import (
+    TableAlignment,
+    TableRegistration,
+    TemplateSet,
+    align_on_table,
+    register_on_table,
+    similarity,
+)
+from .task import Scenario, Trajectory, TrajectorySamples, Waypoint
+from .warp import orth, warp_poses, warp_trajectory, warped_grid
 
 __all__ = [
     "ESTEP_TOL",
@@ -26,5 +37,21 @@ __all__ = [
     "initial_sigma2",
     "register",
     "register_rigid",
+    "Decision",
+    "Planner",
+    "TableAlignment",
+    "TableRegistration",
+    "TemplateSet",
+    "align_on_table",
+    "register_on_table",
+    "similarity",
+    "Scenario",
+    "Trajectory",
+    "TrajectorySamples",
+    "Waypoint",
+    "orth",
+    "warp_poses",
+    "warp_trajectory",
+    "warped_grid",
 ]
 __version__ = "0.1.0"
