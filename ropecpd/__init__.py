@@ -4,8 +4,8 @@ from .cpd import (
     ESTEP_TOL,
     KERNEL_TOL,
     Posterior,
-    RigidRegistration,
     Registration,
+    RigidRegistration,
     estep_dense,
     estep_truncated,
     gaussian_kernel,
@@ -13,6 +13,7 @@ from .cpd import (
     register,
     register_rigid,
 )
+from .initialize import ChainFit, find_chain
 from .planner import Decision, Planner
 from .similarity import (
     TableAlignment,
@@ -23,6 +24,7 @@ from .similarity import (
     similarity,
 )
 from .task import Scenario, Trajectory, TrajectorySamples, Waypoint
+from .tracker import FitQuality, Tracker, TrackerConfig
 from .warp import orth, warp_poses, warp_trajectory, warped_grid
 
 __all__ = [
@@ -37,6 +39,11 @@ __all__ = [
     "initial_sigma2",
     "register",
     "register_rigid",
+    "ChainFit",
+    "find_chain",
+    "FitQuality",
+    "Tracker",
+    "TrackerConfig",
     "Decision",
     "Planner",
     "TableAlignment",

@@ -1,0 +1,369 @@
+"""Tracking accuracy and speed on real rope motion, ropecpd.Tracker beside the paper's estimator.
+
+DEFORM (../shared/data/deform): motion-capture markers on three real ropes. Each frame is turned
+into a cloud the way a depth camera above the rope would see it: a tube of ``--radius`` around a
+cubic spline through the markers, only its half facing the camera (samples uniform across the
+projected width), ~3 mm noise along the viewing ray, 1 cm voxels, 5 % uniform outliers, and
+optionally a 12 cm sphere between camera and rope sliding along the rope's middle third. Markers
+are scored against the tracked chain at their arclength fraction in the first frame.
+
+realsense_rope (../shared/data/realsense_rope): twelve real D435 clouds; initialize on the first,
+track all, report the median node-to-cloud distance and the distance to the author's reference
+nodes (their tracker's output, not ground truth).
+
+Peer, in the same run: the paper's estimator (Section IV-A) on pycpd, each set normalised to zero
+mean and unit variance, beta=2, alpha (lambda)=3, w (mu)=0.1, pycpd's default stopping.
+
+    .venv/bin/python bench/track_real.py            # eval clips of the three ropes
+    .venv/bin/python bench/track_real.py --quick    # 3 clips per rope
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import ropecpd  # noqa: E402
+import ropecpd.perception  # noqa: E402
+from ropecpd.initialize import resample_chain  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+N_NODES = 50
+
+
+# --------------------------------------------------------------------------------------------
+# Cloud synthesis
+
+
+def marker_spline(markers: np.ndarray) -> tuple[CubicSpline, np.ndarray]:
+    """Cubic spline through markers (K, 3) on chord length; returns it and the markers' parameters."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(markers, axis=0), axis=1))])
+    return CubicSpline(s, markers, bc_type="natural"), s
+
+
+def centreline(markers: np.ndarray, step: float = 0.002) -> np.ndarray:
+    cs, s = marker_spline(markers)
+    return cs(np.linspace(0.0, s[-1], max(int(s[-1] / step), 10)))
+
+
+def marker_fractions(markers: np.ndarray) -> np.ndarray:
+    """Arclength fraction of each marker along the spline through them (first frame)."""
+    C = centreline(markers, 0.0005)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    _, idx = ropecpd_kdtree(C).query(markers)
+    return arc[idx] / arc[-1]
+
+
+def ropecpd_kdtree(P: np.ndarray):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(P)
+
+
+@dataclass(frozen=True)
+class Scene:
+    camera: np.ndarray  # (3,)
+    radius: float = 0.008
+    noise: float = 0.003
+    voxel: float = 0.01
+    outliers: float = 0.05
+    sphere_radius: float = 0.06
+
+
+def synth_cloud(
+    markers: np.ndarray, scene: Scene, rng: np.random.Generator, occluder: float | None
+) -> np.ndarray:
+    """Cloud (M, 3) of the half of a tube around the marker spline that faces the camera.
+
+    occluder: arclength fraction of the rope under the sphere's centre, or None.
+    """
+    C = centreline(markers)
+    T = np.gradient(C, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    V = scene.camera - C
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    B = np.cross(T, V)
+    per = 10
+    u = rng.uniform(-1.0, 1.0, size=(len(C), per))
+    P = C[:, None] + scene.radius * (u[..., None] * B[:, None] + np.sqrt(1 - u * u)[..., None] * V[:, None])
+    P = P.reshape(-1, 3)
+    ray = P - scene.camera
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    P = P + rng.normal(0.0, scene.noise, size=(len(P), 1)) * ray
+    if occluder is not None:
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+        k = int(np.searchsorted(arc, occluder * arc[-1]))
+        k = min(k, len(C) - 1)
+        centre = C[k] + (scene.sphere_radius + scene.radius + 0.02) * _unit(scene.camera - C[k])
+        # ray camera -> point hits the sphere before the point?
+        oc = scene.camera - centre
+        d = P - scene.camera
+        dn = np.linalg.norm(d, axis=1)
+        dh = d / dn[:, None]
+        b = dh @ oc
+        disc = b * b - (oc @ oc - scene.sphere_radius**2)
+        t_hit = -b - np.sqrt(np.maximum(disc, 0.0))
+        hidden = (disc > 0) & (t_hit > 0) & (t_hit < dn)
+        P = P[~hidden]
+    if len(P):
+        P = ropecpd.perception.voxel_downsample(P, scene.voxel)[0]
+    n_out = int(round(scene.outliers * len(P) / (1 - scene.outliers)))
+    lo = C.min(axis=0) - 0.1
+    hi = C.max(axis=0) + 0.1
+    return np.concatenate([P, rng.uniform(lo, hi, size=(n_out, 3))], axis=0)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring
+
+
+def points_at_fractions(nodes: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(nodes, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = frac * s[-1]
+    return np.stack([np.interp(q, s, nodes[:, d]) for d in range(3)], axis=1)
+
+
+def marker_errors(nodes: np.ndarray, markers: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(points_at_fractions(nodes, frac) - markers, axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Estimators
+
+
+class PaperEstimator:
+    """Section IV-A on pycpd: register X_{t-1} to Y_t with both sets normalised, then denormalise."""
+
+    def __init__(self, nodes: np.ndarray):
+        self.nodes = nodes.copy()
+
+    def update(self, cloud: np.ndarray) -> np.ndarray:
+        from pycpd import DeformableRegistration
+
+        mx, my = self.nodes.mean(axis=0), cloud.mean(axis=0)
+        sx = math.sqrt(np.mean(np.sum((self.nodes - mx) ** 2, axis=1)))
+        sy = math.sqrt(np.mean(np.sum((cloud - my) ** 2, axis=1)))
+        reg = DeformableRegistration(
+            X=(cloud - my) / sy, Y=(self.nodes - mx) / sx, alpha=3.0, beta=2.0, w=0.1
+        )
+        TY, _ = reg.register()
+        out = TY * sy + my
+        if np.isfinite(out).all():
+            self.nodes = out
+        return self.nodes.copy()
+
+
+def make_tracker(camera: np.ndarray, radius: float) -> ropecpd.Tracker:
+    return ropecpd.Tracker(N_NODES, radius=radius, camera=tuple(float(c) for c in camera))
+
+
+def run_clip(est, clouds: list[np.ndarray]) -> tuple[list[np.ndarray], list[float], int]:
+    out, times, flagged = [], [], 0
+    for Y in clouds:
+        t0 = time.perf_counter()
+        nodes = est.update(Y)
+        times.append(time.perf_counter() - t0)
+        q = getattr(est, "quality", None)
+        flagged += int(q is not None and not q.ok)
+        out.append(nodes)
+    return out, times, flagged
+
+
+# --------------------------------------------------------------------------------------------
+# DEFORM
+
+
+@dataclass
+class Row:
+    errors: list[np.ndarray]  # per frame (K,) marker errors, metres
+    times: list[float]
+    flagged: int = 0
+
+    def summary(self) -> tuple[float, float, int, float, int]:
+        E = np.concatenate([e[None] for e in self.errors])
+        return (float(E.mean()), float(np.percentile(E, 95)), int((E.max(axis=1) > 0.05).sum()),
+                float(np.median(self.times)), len(E))
+
+
+def deform(args: argparse.Namespace) -> dict:
+    results: dict = {}
+    rng = np.random.default_rng(args.seed)
+    trace = None
+    for rope in args.ropes:
+        data = np.load(DATA / "deform" / f"{rope}.npz")
+        clips = data[args.split].astype(np.float64)
+        rate = float(data["rate_hz"])
+        if args.clips:
+            clips = clips[: args.clips]
+        for hz in args.rates:
+            idx = np.round(np.arange(0, clips.shape[1], rate / hz)).astype(int)
+            idx = idx[idx < clips.shape[1]]
+            for occl in (False, True):
+                rows = {k: Row([], []) for k in ("ours", "ours_init", "pycpd")}
+                for ci, clip in enumerate(clips):
+                    frames = clip[idx]
+                    top = frames.reshape(-1, 3)
+                    camera = np.array([top[:, 0].mean(), top[:, 1].mean(), top[:, 2].max() + 1.0])
+                    scene = Scene(camera=camera, radius=args.radius)
+                    frac = marker_fractions(frames[0])
+                    fr_occ = np.linspace(1 / 3, 2 / 3, len(frames)) if occl else [None] * len(frames)
+                    clouds = [synth_cloud(m, scene, rng, o) for m, o in zip(frames, fr_occ, strict=True)]
+                    start = resample_chain(centreline(frames[0], 0.0005), N_NODES)
+                    ests = {}
+                    tr = make_tracker(camera, args.radius)
+                    tr.reset(start)
+                    ests["ours"] = tr
+                    tr2 = make_tracker(camera, args.radius)
+                    try:
+                        init = tr2.initialize(clouds[0])
+                        if np.linalg.norm(init[0] - frames[0][0]) > np.linalg.norm(init[-1] - frames[0][0]):
+                            tr2.reset(init[::-1].copy(), tr2.rest_length)
+                        ests["ours_init"] = tr2
+                    except ValueError as exc:
+                        print(f"  initialize failed on {rope} clip {ci}: {exc}")
+                    if not args.no_peer:
+                        ests["pycpd"] = PaperEstimator(start)
+                    for name, est in ests.items():
+                        nodes, times, flagged = run_clip(est, clouds)
+                        errs = [marker_errors(n, m, frac) for n, m in zip(nodes, frames, strict=True)]
+                        rows[name].errors += errs
+                        rows[name].times += times
+                        rows[name].flagged += flagged
+                        if trace is None and ci == 0 and hz == args.rates[0] and occl and name == "pycpd":
+                            pass
+                        if ci == 0 and occl and hz == args.rates[-1] and rope == args.ropes[0]:
+                            trace = trace or {}
+                            trace[name] = np.array([e.mean() for e in errs])
+                            trace["t"] = idx / rate
+                results[(rope, hz, occl)] = rows
+                print_row(rope, hz, occl, rows)
+    results["trace"] = trace
+    return results
+
+
+HEADER = (f"{'rope':5} {'Hz':>3} {'occl':>4} | {'estimator':10} {'frames':>6} {'mean cm':>8} {'p95 cm':>7} "
+          f"{'>5cm':>5} {'flag':>5} {'ms/frame':>9} {'speed-up':>8}")
+
+
+def print_row(rope: str, hz: int, occl: bool, rows: dict) -> None:
+    peer_t = np.median(rows["pycpd"].times) if rows["pycpd"].times else math.nan
+    for name, row in rows.items():
+        if not row.errors:
+            continue
+        mean, p95, over, t, n = row.summary()
+        sp = peer_t / t if name != "pycpd" else 1.0
+        occ = "yes" if occl else "no"
+        print(f"{rope:5} {hz:3d} {occ:>4} | {name:10} {n:6d} {mean * 100:8.2f} {p95 * 100:7.2f} "
+              f"{over:5d} {row.flagged:5d} {t * 1e3:9.3f} {sp:7.1f}x", flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# realsense_rope
+
+
+def realsense() -> None:
+    from scipy.spatial import cKDTree
+
+    folder = DATA / "realsense_rope"
+    files = sorted(folder.glob("frame_*.npz"))
+    if not files:
+        print("realsense_rope: no data")
+        return
+    frames = [np.load(f) for f in files]
+    ref0 = frames[0]["reference_nodes"].astype(float)
+    n = len(ref0)
+    tr = ropecpd.Tracker(n, radius=0.005, camera=(0.0, 0.0, 0.0))  # camera frame: camera at the origin
+    t0 = time.perf_counter()
+    init = tr.initialize(frames[0]["points"])
+    t_init = time.perf_counter() - t0
+    if np.linalg.norm(init[0] - ref0[0]) > np.linalg.norm(init[-1] - ref0[0]):
+        tr.reset(init[::-1].copy(), tr.rest_length)
+    print(f"\nrealsense_rope: initialize on frame 0 ({len(frames[0]['points'])} points): "
+          f"{t_init * 1e3:.1f} ms, rope length {tr.rest_length:.3f} m, {n} nodes")
+    print(f"{'frame':>5} {'points':>6} {'ms':>7} {'node-cloud mm (median)':>23} "
+          f"{'to reference mm (mean)':>23} {'ok':>3}")
+    dists, refd = [], []
+    for i, f in enumerate(frames):
+        P = f["points"].astype(float)
+        t0 = time.perf_counter()
+        nodes = tr.update(P)
+        dt = time.perf_counter() - t0
+        d = float(np.median(cKDTree(P).query(nodes)[0]))
+        dists.append(d)
+        r = ""
+        if "reference_nodes" in f.files:
+            R = f["reference_nodes"].astype(float)
+            # reference chains differ in count (34 in frame 005): compare at equal arclength fractions
+            Rr = resample_chain(R, n)
+            e = float(np.mean(np.linalg.norm(nodes - Rr, axis=1)))
+            refd.append(e)
+            r = f"{e * 1e3:.1f}"
+        q = tr.quality
+        print(f"{i:5d} {len(P):6d} {dt * 1e3:7.1f} {d * 1e3:23.1f} {r:>23} {'yes' if q.ok else 'no':>3}")
+    print(f"median node-to-cloud distance {np.median(dists) * 1e3:.1f} mm; mean distance to reference "
+          f"{np.mean(refd) * 1e3:.1f} mm over {len(refd)} frames")
+
+
+def plot(trace: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 2.6), dpi=100)
+    for name, label in (("ours", "ropecpd.Tracker"), ("pycpd", "paper estimator (pycpd)")):
+        if name in trace:
+            ax.plot(trace["t"], trace[name] * 100, label=label)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("mean marker error (cm)")
+    ax.set_title("DEFORM eval clip, 12 cm sphere sliding along the middle third")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    print(f"\nplot: {path}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="3 clips per rope")
+    ap.add_argument("--clips", type=int, default=0, help="clips per rope (0: all)")
+    ap.add_argument("--split", default="eval", choices=("eval", "train"))
+    ap.add_argument("--ropes", nargs="+", default=["DLO1", "DLO2", "DLO3"])
+    ap.add_argument("--rates", nargs="+", type=int, default=[30, 10])
+    ap.add_argument("--radius", type=float, default=0.008)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument("--no-realsense", action="store_true")
+    default_plot = Path(__file__).resolve().parents[1] / "docs" / "tracking_error.png"
+    ap.add_argument("--plot", default=str(default_plot))
+    args = ap.parse_args()
+    if args.quick and not args.clips:
+        args.clips = 3
+    if not (DATA / "deform").is_dir():
+        sys.exit(f"no data at {DATA}: this benchmark reads ../shared/data")
+    print(HEADER)
+    res = deform(args)
+    if res.get("trace") and args.plot:
+        plot(res["trace"], Path(args.plot))
+    if not args.no_realsense:
+        realsense()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,232 @@
+"""Find a rope in one cloud: an ordered chain of evenly spaced nodes from one end to the other.
+
+Steps (all O(M log M) in the number of points after downsampling):
+
+1. Drop non-finite rows; voxel-downsample raw clouds to about ``target_points`` centroids.
+2. Euclidean minimum spanning tree (EMST), taken from the Delaunay graph (the EMST is a subgraph
+   of it, so gaps from occlusion are bridged by their shortest link).
+3. Noise: cut tree edges longer than ``gap_factor`` times the median edge; components with fewer
+   than ``min_component`` of the points are dropped as outliers, the rest are joined again by the
+   EMST of what is kept.
+4. The tree's diameter (two Dijkstra passes) runs from one rope end to the other; branches that the
+   rope's thickness grows off it are ignored.
+5. Every kept point takes the arclength of its nearest diameter vertex as its parameter t; a
+   penalised B-spline c(t) (P-spline: least squares plus a second-difference penalty, so occlusion
+   gaps stay well posed) gives the centreline, resampled at equal arclength.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from scipy.interpolate import BSpline
+from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from .checks import positive, positive_int
+
+__all__ = ["ChainFit", "find_chain", "resample_chain"]
+
+
+@dataclass(frozen=True)
+class ChainFit:
+    """A chain found in a cloud.
+
+    nodes: (n_nodes, 3) metres, ordered end to end, equally spaced along the fitted centreline.
+    length: centreline length, metres. spacing: length / (n_nodes - 1), metres.
+    used: (downsampled) points kept as rope; dropped: (downsampled) points taken as noise.
+    residual: median distance of the kept points to the chain polyline, metres.
+    """
+
+    nodes: np.ndarray
+    length: float
+    spacing: float
+    used: int
+    dropped: int
+    residual: float
+
+
+def _finite_cloud(cloud: object) -> np.ndarray:
+    try:
+        Y = np.asarray(cloud, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
+    if Y.ndim != 2 or Y.shape[1] != 3:
+        raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
+    return Y[np.isfinite(Y).all(axis=1)]
+
+
+def _voxel_centroids(Y: np.ndarray, size: float, return_counts: bool = False):
+    """Centroid of the points in each occupied cube of edge ``size`` (one 1-D unique on packed keys)."""
+    k = np.floor((Y - Y.min(axis=0)) / size).astype(np.int64)
+    span = k.max(axis=0) + 1
+    key = (k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3))
+    for d in range(3):
+        out[:, d] = np.bincount(inv, weights=Y[:, d]) / counts
+    return (out, counts) if return_counts else out
+
+
+def _downsample(Y: np.ndarray, target: int) -> np.ndarray:
+    """Voxel centroids, about ``target`` of them on the rope; a rope is 1-D, so the count scales as
+    1 / size. In dense clouds (voxels holding 3 or more points on median) voxels with a single
+    point are isolated noise and dropped; they are not counted when sizing either.
+    """
+    if len(Y) <= target:
+        return Y
+    extent = float(np.linalg.norm(Y.max(axis=0) - Y.min(axis=0)))
+    size = extent / target
+    V, counts = Y, np.ones(len(Y), int)
+    for _ in range(5):
+        V, counts = _voxel_centroids(Y, size, return_counts=True)
+        dense = np.median(counts) >= 3
+        n = int((counts >= 2).sum()) if dense else len(V)
+        if 0.6 * target <= n <= 1.5 * target:
+            break
+        size *= max(0.25, min(4.0, n / target))
+    if np.median(counts) >= 3:
+        V = V[counts >= 2]
+    return V
+
+
+def _emst(P: np.ndarray) -> scipy.sparse.csr_matrix:
+    """Euclidean minimum spanning tree of P (K, 3) from its Delaunay edges, symmetric CSR."""
+    K = len(P)
+    if K <= 3:
+        i, j = np.triu_indices(K, 1)
+    else:
+        try:
+            tri = Delaunay(P, qhull_options="QJ Qbb")
+            s = tri.simplices
+        except QhullError:  # fully degenerate (all points on a line): chain them in order
+            order = np.argsort(P @ (P[-1] - P[0]))
+            s = np.stack([order[:-1], order[1:]], axis=1)
+        pairs = [s[:, [a, b]] for a in range(s.shape[1]) for b in range(a + 1, s.shape[1])]
+        e = np.concatenate(pairs, axis=0).astype(np.int64)
+        key = np.unique(np.minimum(e[:, 0], e[:, 1]) * K + np.maximum(e[:, 0], e[:, 1]))
+        i, j = key // K, key % K
+    w = np.linalg.norm(P[i] - P[j], axis=1) + 1e-12  # zero weights would read as missing edges
+    G = scipy.sparse.coo_matrix((w, (i, j)), shape=(K, K)).tocsr()
+    T = minimum_spanning_tree(G)
+    return (T + T.T).tocsr()
+
+
+def _diameter(T: scipy.sparse.csr_matrix) -> np.ndarray:
+    """Vertices of the longest path of a tree, in order (two Dijkstra passes)."""
+    d0 = dijkstra(T, indices=0)
+    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1.0)))
+    da, pred = dijkstra(T, indices=a, return_predecessors=True)
+    b = int(np.argmax(np.where(np.isfinite(da), da, -1.0)))
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    return np.asarray(path[::-1])
+
+
+def resample_chain(curve: np.ndarray, n_nodes: int) -> np.ndarray:
+    """(n_nodes, D) points at equal arclength along the polyline ``curve`` (K, D), ends kept."""
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(curve[:1], n_nodes, axis=0)
+    q = np.linspace(0.0, s[-1], n_nodes)
+    return np.stack([np.interp(q, s, curve[:, d]) for d in range(curve.shape[1])], axis=1)
+
+
+def _pspline(t: np.ndarray, Y: np.ndarray, t_max: float, n_knots: int, smooth: float) -> BSpline:
+    """Cubic B-spline c(t) minimising sum |y - c(t)|^2 + smooth * |second differences of coefs|^2."""
+    k = 3
+    inner = np.linspace(0.0, t_max, n_knots)
+    knots = np.concatenate([[0.0] * k, inner, [t_max] * k])
+    B = BSpline.design_matrix(np.clip(t, 0.0, t_max), knots, k).tocsr()
+    nc = B.shape[1]
+    Dm = np.diff(np.eye(nc), n=2, axis=0)
+    A = (B.T @ B).toarray() + smooth * (Dm.T @ Dm) + 1e-9 * np.eye(nc)
+    C = np.linalg.solve(A, np.asarray(B.T @ Y))
+    return BSpline(knots, C, k)
+
+
+def find_chain(
+    cloud: np.ndarray,
+    n_nodes: int = 50,
+    *,
+    target_points: int = 600,
+    gap_factor: float = 4.0,
+    min_component: float = 0.05,
+    knot_spacing: float | None = None,
+) -> ChainFit:
+    """Fit an ordered chain of ``n_nodes`` evenly spaced nodes to a rope seen in ``cloud`` (M, 3) metres.
+
+    target_points: raw clouds are voxel-downsampled to about this many centroids.
+    gap_factor: tree edges longer than this times the median edge separate noise from rope.
+    min_component: components holding less than this share of the points are noise.
+    knot_spacing: spline knot spacing along the rope, metres; default the larger of 4 median tree
+        edges and 3 rope thicknesses (twice the median distance of the points to the diameter).
+
+    Which end comes first is arbitrary (the diameter's). Raises ValueError when fewer than
+    ``max(8, n_nodes // 5)`` finite points remain or no rope-like component is found.
+    """
+    n_nodes = positive_int("n_nodes", n_nodes)
+    if n_nodes < 2:
+        raise ValueError(f"n_nodes must be at least 2, got {n_nodes}")
+    gap_factor = positive("gap_factor", gap_factor)
+    Y = _finite_cloud(cloud)
+    need = max(8, n_nodes // 5)
+    if len(Y) < need:
+        raise ValueError(f"cloud has {len(Y)} finite points; finding a rope needs at least {need}")
+    P = _downsample(Y, positive_int("target_points", target_points))
+    n_in = len(P)
+
+    # noise: cut long tree edges, keep the large components, span them again
+    T = _emst(P)
+    Tu = scipy.sparse.triu(T).tocoo()
+    med = float(np.median(Tu.data)) if Tu.nnz else 0.0
+    short = Tu.data <= gap_factor * max(med, 1e-9)
+    C = scipy.sparse.coo_matrix((Tu.data[short], (Tu.row[short], Tu.col[short])), shape=T.shape)
+    _, lab = connected_components(C, directed=False)
+    sizes = np.bincount(lab)
+    keep = sizes[lab] >= max(3.0, min_component * n_in)
+    if keep.sum() < max(4, need // 2):
+        raise ValueError("no rope-like component found in the cloud (only scattered points)")
+    if not keep.all():
+        P = P[keep]
+        T = _emst(P)
+
+    path = _diameter(T)
+    V = P[path]
+    sv = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(V, axis=0), axis=1))])
+    t_max = float(sv[-1])
+    if t_max <= 0.0:
+        raise ValueError("the cloud's rope component has no extent")
+    dpath, near = cKDTree(V).query(P)
+    t = sv[near]
+    step = med if med > 0 else t_max / max(len(P), 1)
+    # knots a few rope thicknesses apart, so the spline follows the rope, not the path's zigzag
+    thick = 2.0 * float(np.median(dpath))
+    ks = max(4.0 * step, 3.0 * thick) if knot_spacing is None else positive("knot_spacing", knot_spacing)
+    n_knots = int(min(max(4, math.ceil(t_max / ks) + 1), max(4, len(P) // 3)))
+    spline = _pspline(t, P, t_max, n_knots, smooth=1e-3 * len(P) / n_knots)
+    curve = spline(np.linspace(0.0, t_max, max(20 * n_nodes, 200)))
+    nodes = resample_chain(curve, n_nodes)
+    length = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).sum())
+    resid = _polyline_distance(P, nodes)
+    spacing = length / (n_nodes - 1)
+    return ChainFit(nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)))
+
+
+def _polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(K,) distance of each point of P (K, D) to the polyline through X (N, D)."""
+    A, B = X[:-1], X[1:]
+    AB = B - A
+    L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-18)
+    best = np.full(len(P), np.inf)
+    for lo in range(0, len(P), 4096):
+        Q = P[lo : lo + 4096]
+        u = np.clip(((Q[:, None, :] - A[None]) * AB[None]).sum(-1) / L2, 0.0, 1.0)
+        C = A[None] + u[..., None] * AB[None]
+        best[lo : lo + 4096] = np.sqrt(((Q[:, None, :] - C) ** 2).sum(-1).min(axis=1))
+    return best

@@ -1,0 +1,506 @@
+"""Rope tracking: the paper's state estimator (Section IV-A, Fig. 3) with the fixes tracking needs.
+
+Each frame registers the previous estimate X_{t-1} (N, 3) to the new cloud Y_t (M, 3) by nonrigid
+CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
+
+* **Frame-sized sigma^2.** EM starts from sigma0^2 = ``sigma2_scale`` * mean_m d_m^2 / D, d_m the
+  distance of each cloud point to its nearest predicted node (the share ``mu`` farthest points
+  left out), instead of the all-pairs default, which is of the order of the rope's size and pulls
+  the end nodes inward (about 2.4 cm on a 1 m rope).
+* **Local structure (LLE, as in CDCPD).** Each node is written as a weighted combination of its
+  chain neighbours in X_{t-1} (weights L, rows summing to 1); the M-step adds
+  (gamma / 2) |(I - L) X_bar|^2 to -Q~ of eq. (9), so nodes that see no points (occlusion) keep
+  the local shape of the previous frame:
+  (diag(P1) G + lam sigma2 I + gamma sigma2 M G) W = P Y - diag(P1) X - gamma sigma2 M X,
+  M = (I - L)^T (I - L).
+* **Inextensibility.** After EM the chain is projected onto |x_{i+1} - x_i| = l_i (the rest
+  spacing), by Gauss-Newton on the constraints with weights 1 / (P1_n + p0): nodes that saw points
+  move least, occluded ones take up the correction.
+* **Seen half of the surface.** A camera sees only the half of the rope facing it; the visible
+  points' centroid lies ``view_offset`` * ``radius`` towards the camera from the centreline (pi / 4
+  for a depth camera, whose samples are uniform across the rope's projected width). With
+  ``camera`` and ``radius`` given, the mixture is centred on nodes shifted towards the camera by
+  that much (perpendicular to the rope), and the estimate is the unshifted centreline.
+* **Fit quality and loss of track.** Each frame reports sigma^2, the share of points explained
+  (Np / M), the share of nodes that saw points, and a flag with its reason when the fit is poor;
+  after ``lost_after`` poor frames in a row the tracker is lost and, with ``reinitialize``, finds
+  the rope again from the cloud (:func:`ropecpd.initialize.find_chain`).
+
+Working coordinates are centred on the previous estimate and scaled by the rope's rest length, so
+``beta`` is a fraction of the rope length (a 1 m rope: metres) and lam, gamma are unit-free.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.linalg
+import scipy.linalg.lapack
+from scipy.spatial import cKDTree
+
+from .cpd import gaussian_kernel
+from .initialize import ChainFit, _voxel_centroids, find_chain
+
+__all__ = ["FitQuality", "Tracker", "TrackerConfig", "project_inextensible", "lle_weights"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """What never changes while tracking one rope. Lengths in metres unless said otherwise.
+
+    n_nodes: nodes of the chain. beta: kernel width of eq. (8), as a fraction of the rope length.
+    lam: smoothness weight lambda of eqs. (7), (9). mu: uniform (outlier) weight of eq. (3).
+    gamma: weight of the local-structure (LLE) term; 0 is plain CPD. lle_k: chain neighbours on
+        each side used by LLE.
+    max_iter, tol: EM iterations per frame; stop once no node moved by more than tol rope lengths
+        in an iteration.
+    sigma2_scale: sigma0^2 = sigma2_scale * (trimmed mean squared cloud-to-node distance) / 3.
+    sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
+    inextensible, max_stretch: project the result onto segments no longer than max_stretch times
+        the rest spacing after EM (None: exactly the rest spacing).
+    predict: constant-velocity prediction, X_pred = X_t + predict * (X_t - X_{t-1}); 0 is off.
+    radius: rope radius; camera: (3,) camera centre in the cloud's frame; with both, the seen-half
+        bias is removed (``view_offset`` * radius). view_offset: pi / 4 for depth cameras.
+    max_points: clouds larger than this are voxel-downsampled (voxels of half the node spacing).
+    min_points: fewer finite points than this make a frame unusable (the estimate is held).
+    min_explained: a fit explaining less than this share of the points is poor.
+    max_sigma: a final sigma above this is poor (default: the node spacing).
+    max_jump: a cloud whose median distance to the prediction exceeds this is not the rope
+        (default: a fifth of the rope length).
+    lost_after: poor frames in a row after which the track is lost.
+    reinitialize: when lost, find the rope again in the next usable cloud.
+    """
+
+    n_nodes: int = 50
+    beta: float = 0.3
+    lam: float = 100.0
+    mu: float = 0.1
+    gamma: float = 10.0
+    lle_k: int = 2
+    max_iter: int = 10
+    tol: float = 5e-4
+    sigma2_scale: float = 2.0
+    sigma2_min: float | None = None
+    inextensible: bool = False
+    max_stretch: float | None = 1.02
+    predict: float = 0.0
+    radius: float | None = None
+    camera: tuple[float, float, float] | None = None
+    view_offset: float = math.pi / 4
+    max_points: int = 1500
+    min_points: int = 10
+    min_explained: float = 0.5
+    max_sigma: float | None = None
+    max_jump: float | None = None
+    lost_after: int = 3
+    reinitialize: bool = True
+
+    def __post_init__(self) -> None:
+        if int(self.n_nodes) != self.n_nodes or self.n_nodes < 3:
+            raise ValueError(f"n_nodes must be an integer >= 3, got {self.n_nodes!r}")
+        for name in ("beta", "sigma2_scale"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        for name in ("lam", "gamma", "predict", "view_offset"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not 0.0 <= self.mu < 1.0:
+            raise ValueError(f"mu must lie in [0, 1), got {self.mu!r}")
+        if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"radius must be a finite number > 0, got {self.radius!r}")
+        if self.camera is not None:
+            c = np.asarray(self.camera, dtype=float)
+            if c.shape != (3,) or not np.isfinite(c).all():
+                raise ValueError(f"camera must be a finite (3,) position, got {self.camera!r}")
+        if int(self.max_iter) < 1 or int(self.lle_k) < 1 or int(self.lost_after) < 1:
+            raise ValueError("max_iter, lle_k and lost_after must be >= 1")
+
+
+@dataclass(frozen=True)
+class FitQuality:
+    """How well one frame's estimate fits its cloud.
+
+    sigma2: final sigma^2, m^2. explained: Np / M, the share of cloud points not taken as
+    outliers. visible: share of nodes with posterior mass P1 >= 0.5 point. iterations: EM
+    iterations run. points: cloud points used (after dropping non-finite rows and downsampling);
+    dropped: non-finite rows dropped. stretch: length of the EM result over the rest length
+    (before the inextensibility projection). ok: the fit passed every check; lost: the tracker
+    has lost the rope (the nodes are the last good estimate, held); reason: why not ok, else "".
+    """
+
+    sigma2: float
+    explained: float
+    visible: float
+    iterations: int
+    points: int
+    dropped: int
+    stretch: float
+    ok: bool
+    lost: bool
+    reason: str = ""
+
+
+@dataclass
+class _State:
+    nodes: np.ndarray  # (N, 3) current estimate, metres
+    previous: np.ndarray  # (N, 3) estimate one frame earlier (for the prediction)
+    rest: np.ndarray  # (N - 1,) rest segment lengths, metres
+    sigma2: float = math.nan
+    bad: int = 0
+    lost: bool = False
+    quality: FitQuality | None = None
+    extras: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def lle_weights(X: np.ndarray, k: int = 2, reg: float = 1e-3) -> np.ndarray:
+    """(N, N) LLE weights: row n reconstructs x_n from its chain neighbours n-k..n+k (rows sum to 1).
+
+    Solves min |x_n - sum_j w_j x_j|^2 subject to sum_j w_j = 1 with the local Gram matrix
+    regularised by reg * trace (Roweis & Saul 2000), batched over nodes.
+    """
+    N = len(X)
+    offs = np.array([o for o in range(-k, k + 1) if o != 0])
+    idx = np.arange(N)[:, None] + offs[None, :]
+    # at the ends, mirror into the chain so every node has 2k distinct neighbours
+    idx = np.where(idx < 0, -idx + k, idx)
+    idx = np.where(idx >= N, 2 * (N - 1) - idx - k, idx)
+    idx = np.clip(idx, 0, N - 1)
+    Z = X[idx] - X[:, None, :]  # (N, 2k, 3)
+    C = Z @ Z.transpose(0, 2, 1)  # (N, 2k, 2k)
+    tr = np.trace(C, axis1=1, axis2=2)
+    C += (reg * np.maximum(tr, 1e-12))[:, None, None] * np.eye(len(offs))
+    w = np.linalg.solve(C, np.ones((N, len(offs), 1)))[..., 0]
+    w /= w.sum(axis=1, keepdims=True)
+    Lm = np.zeros((N, N))
+    np.add.at(Lm, (np.repeat(np.arange(N), len(offs)), idx.ravel()), w.ravel())
+    return Lm
+
+
+def project_inextensible(
+    X: np.ndarray,
+    rest: np.ndarray,
+    inv_mass: np.ndarray | None = None,
+    iterations: int = 6,
+    max_stretch: float | None = None,
+) -> np.ndarray:
+    """Nearest chain (in the inv_mass-weighted norm) to X (N, D) with |x_{i+1} - x_i| = rest_i.
+
+    With ``max_stretch`` the constraints are one-sided, |x_{i+1} - x_i| <= max_stretch * rest_i
+    (segments may shorten, as a rope's chord does where it bends). Gauss-Newton on the active
+    constraints C_i = |x_{i+1} - x_i| - limit_i: each step solves the tridiagonal system
+    (J M^-1 J^T) dlam = -C and moves x by M^-1 J^T dlam.
+    """
+    X = np.array(X, dtype=float)
+    N = len(X)
+    w = np.ones(N) if inv_mass is None else np.asarray(inv_mass, dtype=float)
+    limit = rest if max_stretch is None else rest * max_stretch
+    for _ in range(iterations):
+        d = X[1:] - X[:-1]
+        n = np.linalg.norm(d, axis=1)
+        C = n - limit
+        active = np.ones(N - 1, bool) if max_stretch is None else C > 0
+        C = np.where(active, C, 0.0)
+        if np.max(np.abs(C)) <= 1e-9 * max(float(rest.mean()), 1e-12):
+            break
+        u = d / np.maximum(n, 1e-12)[:, None]
+        ab = np.zeros((3, N - 1))
+        ab[1] = np.where(active, w[:-1] + w[1:], 1.0)
+        off = -w[1:-1] * np.einsum("sd,sd->s", u[:-1], u[1:]) * (active[:-1] & active[1:])
+        ab[0, 1:] = off
+        ab[2, :-1] = off
+        lam = scipy.linalg.solve_banded((1, 1), ab, -C, check_finite=False)
+        g = lam[:, None] * u  # force on x_{i+1}, minus force on x_i
+        dx = np.zeros_like(X)
+        dx[1:] += g
+        dx[:-1] -= g
+        X += w[:, None] * dx
+    return X
+
+
+def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
+    """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent."""
+    T = np.gradient(X, axis=0)
+    T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-12)
+    V = camera[None, :] - X
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    nv = np.linalg.norm(V, axis=1, keepdims=True)
+    return np.where(nv > 1e-9, V / np.maximum(nv, 1e-12), 0.0) * amount
+
+
+def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y32: np.ndarray, sigma2: float, mu: float):
+    """P1 (N,), Pt1 (M,), PY (N, D) of the E-step (see cpd.py) for Xbar (N, D).
+
+    Ya (D + 2, M) float32 is [y, 1, -|y|^2 / 2]^T, so that one product of augmented sets gives
+    -|y - x|^2 / (2 sigma2) for all pairs. The (N, M) block is float32: exp is the cost here, and
+    the posteriors' relative error, about 1e-7 (|x|^2 + |y|^2) / sigma2 in working units, stays
+    below 1e-3 for the sigma2 the tracker uses, which moves no node measurably. Columns are never
+    normalised in place: P1 = K (1 / den), PY = K (Y / den), Pt1 = 1 - c / den.
+    """
+    N, D = Xbar.shape
+    M = Y32.shape[0]
+    inv = 1.0 / sigma2
+    Xa = np.empty((N, D + 2), dtype=np.float32)
+    Xa[:, :D] = Xbar * inv
+    Xa[:, D] = -0.5 * inv * np.einsum("nd,nd->n", Xbar, Xbar)
+    Xa[:, D + 1] = inv
+    A = Xa @ Ya  # <= 0 up to round-off of about 1e-7 (|x|^2 + |y|^2) / (2 sigma2)
+    np.exp(A, out=A)
+    c = max((2.0 * math.pi * sigma2) ** (0.5 * D) * mu / (1.0 - mu) * N / M, 1e-30)
+    den = A.sum(axis=0).astype(np.float64)
+    den += c
+    r = 1.0 / den
+    P1 = (A @ r.astype(np.float32)).astype(np.float64)
+    PY = (A @ (Y32 * r[:, None].astype(np.float32))).astype(np.float64)
+    return P1, 1.0 - c * r, PY
+
+
+def _finite_rows(cloud: object) -> tuple[np.ndarray, int]:
+    try:
+        Y = np.asarray(cloud, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
+    if Y.ndim != 2 or Y.shape[1] != 3:
+        raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
+    good = np.isfinite(Y).all(axis=1)
+    return np.ascontiguousarray(Y[good]), int(len(Y) - good.sum())
+
+
+# --------------------------------------------------------------------------------------------
+# Tracker
+
+
+class Tracker:
+    """Tracks one rope: ``initialize`` or ``reset``, then ``update`` once per cloud.
+
+    Keyword arguments are the fields of :class:`TrackerConfig`. ``nodes`` is the current (N, 3)
+    estimate in metres, ``quality`` the :class:`FitQuality` of the last frame.
+    """
+
+    def __init__(self, n_nodes: int = 50, **config: object) -> None:
+        self.config = TrackerConfig(n_nodes=n_nodes, **config)  # type: ignore[arg-type]
+        self._state: _State | None = None
+        self._camera = None if self.config.camera is None else np.asarray(self.config.camera, float)
+
+    # ---- state
+
+    @property
+    def nodes(self) -> np.ndarray:
+        """(N, 3) current estimate, metres (a copy)."""
+        if self._state is None:
+            raise RuntimeError("the tracker has no estimate yet: call initialize(cloud) or reset(nodes)")
+        return self._state.nodes.copy()
+
+    @property
+    def quality(self) -> FitQuality | None:
+        """Fit quality of the last frame (None before the first update)."""
+        return None if self._state is None else self._state.quality
+
+    @property
+    def lost(self) -> bool:
+        return self._state is not None and self._state.lost
+
+    @property
+    def rest_length(self) -> float:
+        """Rest length of the chain, metres."""
+        if self._state is None:
+            raise RuntimeError("the tracker has no estimate yet")
+        return float(self._state.rest.sum())
+
+    def reset(self, nodes: np.ndarray, rest_length: float | None = None) -> None:
+        """Start from known nodes (n_nodes, 3), metres, ordered end to end.
+
+        rest_length: the rope's length; default the polyline length of ``nodes``. Spacing is
+        taken as even.
+        """
+        X = np.asarray(nodes, dtype=np.float64)
+        N = self.config.n_nodes
+        if X.shape != (N, 3):
+            raise ValueError(f"nodes must have shape ({N}, 3), got {X.shape}")
+        if not np.isfinite(X).all():
+            raise ValueError("nodes contain NaN or inf")
+        L = float(np.linalg.norm(np.diff(X, axis=0), axis=1).sum()) if rest_length is None else rest_length
+        if not (np.isfinite(L) and L > 0):
+            raise ValueError(f"rest length must be > 0, got {L!r}")
+        self._state = _State(nodes=X.copy(), previous=X.copy(), rest=np.full(N - 1, L / (N - 1)))
+
+    def initialize(self, cloud: np.ndarray) -> np.ndarray:
+        """Find the rope in one cloud (M, 3) and start from it; returns the (n_nodes, 3) chain.
+
+        Raises ValueError when no rope can be found (see :func:`ropecpd.initialize.find_chain`).
+        """
+        fit = self._find(cloud)
+        self.reset(fit.nodes, fit.length)
+        return self.nodes
+
+    def _find(self, cloud: np.ndarray) -> ChainFit:
+        cfg = self.config
+        fit = find_chain(cloud, cfg.n_nodes)
+        if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
+            nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * cfg.radius)
+            fit = replace(fit, nodes=nodes)
+        return fit
+
+    # ---- per frame
+
+    def update(self, cloud: np.ndarray) -> np.ndarray:
+        """Register the estimate to ``cloud`` (M, 3), metres; returns the new (n_nodes, 3) estimate.
+
+        A poor or unusable frame returns a flagged estimate (see ``quality``), never NaN.
+        Raises ValueError for a cloud that is not an (M, 3) numeric array.
+        """
+        if self._state is None:
+            raise RuntimeError("the tracker has no estimate yet: call initialize(cloud) or reset(nodes)")
+        Y, dropped = _finite_rows(cloud)
+        st = self._state
+        cfg = self.config
+        if st.lost and cfg.reinitialize and len(Y) >= max(cfg.min_points, 8):
+            try:
+                fit = self._find(Y)
+            except ValueError:
+                fit = None
+            if fit is not None:
+                nodes = fit.nodes
+                # keep the end order of the last good estimate
+                if np.linalg.norm(nodes[0] - st.nodes[0]) > np.linalg.norm(nodes[-1] - st.nodes[0]):
+                    nodes = nodes[::-1].copy()
+                self.reset(nodes, fit.length)
+                st = self._state
+                st.extras["reinitialized"] = True
+        if len(Y) < cfg.min_points:
+            return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
+        nodes, q = self._register(Y, dropped)
+        return self._accept(nodes, q)
+
+    def _hold(self, dropped: int, points: int, reason: str) -> np.ndarray:
+        st = self._state
+        st.bad += 1
+        st.lost = st.lost or st.bad >= self.config.lost_after
+        st.quality = FitQuality(math.nan, 0.0, 0.0, 0, points, dropped, 1.0, False, st.lost, reason)
+        st.previous = st.nodes.copy()  # no velocity through a held frame
+        return st.nodes.copy()
+
+    def _accept(self, nodes: np.ndarray, q: FitQuality) -> np.ndarray:
+        st = self._state
+        if not np.isfinite(nodes).all():  # defensive: never hand out NaN
+            return self._hold(q.dropped, q.points, "registration diverged (non-finite nodes)")
+        if q.ok:
+            st.bad = 0
+            st.lost = False
+        else:
+            st.bad += 1
+            st.lost = st.lost or st.bad >= self.config.lost_after
+        if st.lost:
+            st.quality = replace(q, ok=False, lost=True)
+            return st.nodes.copy()
+        st.previous, st.nodes = st.nodes, nodes
+        st.sigma2 = q.sigma2
+        st.quality = q
+        return nodes.copy()
+
+    def _register(self, Y: np.ndarray, dropped: int) -> tuple[np.ndarray, FitQuality]:
+        cfg = self.config
+        st = self._state
+        N = cfg.n_nodes
+        L = float(st.rest.sum())
+        spacing = L / (N - 1)
+
+        Xc = st.nodes + cfg.predict * (st.nodes - st.previous)
+        if len(Y) > cfg.max_points:
+            Y = _voxel_centroids(Y, 0.5 * spacing)
+        M = len(Y)
+        shift = None
+        if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
+            shift = _view_shift(Xc, self._camera, cfg.view_offset * cfg.radius)
+            Xc = Xc + shift
+
+        # cloud far from the rope?
+        dist, _ = cKDTree(Xc).query(Y)
+        max_jump = 0.2 * L if cfg.max_jump is None else cfg.max_jump
+        if float(np.median(dist)) > max_jump:
+            q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
+                           f"cloud is far from the rope (median distance {np.median(dist):.3f} m)")
+            return st.nodes.copy(), q
+
+        # working coordinates: centred on the prediction, in rope lengths
+        off = Xc.mean(axis=0)
+        X = (Xc - off) / L
+        Yw = (Y - off) / L
+        Y32 = Yw.astype(np.float32)
+        y2_64 = np.einsum("md,md->m", Yw, Yw)
+        Ya = np.empty((5, M), dtype=np.float32)
+        Ya[:3] = Y32.T
+        Ya[3] = 1.0
+        Ya[4] = -0.5 * y2_64
+        keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
+        d2 = np.partition(dist * dist, keep - 1)[:keep] if keep < M else dist * dist
+        sig2 = cfg.sigma2_scale * float(d2.mean()) / 3.0 / L**2
+        floor = (cfg.sigma2_min if cfg.sigma2_min is not None
+                 else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)) / L**2
+        sig2 = max(sig2, floor)
+
+        G = gaussian_kernel(X, X, cfg.beta)
+        if cfg.gamma > 0:
+            Lw = lle_weights(X, cfg.lle_k)
+            ImL = np.eye(N) - Lw
+            Mlle = ImL.T @ ImL
+            MG = Mlle @ G
+            MX = Mlle @ X
+        W = np.zeros((N, 3))
+        Xbar = X
+        it = 0
+        P1 = np.zeros(N)
+        Np = 0.0
+        for it in range(1, cfg.max_iter + 1):  # noqa: B007
+            P1, Pt1, PY = _estep(Xbar, Ya, Y32, sig2, cfg.mu)
+            Np = float(P1.sum())
+            if Np <= 1e-9 * M:
+                break
+            A = G * P1[:, None]
+            A.flat[:: N + 1] += cfg.lam * sig2
+            F = PY - P1[:, None] * X
+            if cfg.gamma > 0:
+                A += (cfg.gamma * sig2) * MG
+                F -= (cfg.gamma * sig2) * MX
+            _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
+            if info != 0:
+                break
+            Xnew = X + G @ W
+            moved = float(np.max(np.abs(Xnew - Xbar)))
+            Xbar = Xnew
+            wsum = float(Pt1 @ y2_64 - 2.0 * np.sum(PY * Xbar) + P1 @ np.einsum("nd,nd->n", Xbar, Xbar))
+            new = max(wsum / (Np * 3.0), floor)
+            done = moved <= cfg.tol
+            sig2 = new
+            if done:
+                break
+
+        out = Xbar * L + off
+        if shift is not None:
+            out = out - shift
+        seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
+        stretch = float(seg.sum() / L)
+        if cfg.inextensible:
+            out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
+
+        sigma2 = sig2 * L**2
+        explained = Np / M
+        visible = float(np.mean(P1 >= 0.5))
+        max_sigma = spacing if cfg.max_sigma is None else cfg.max_sigma
+        reasons = []
+        if explained < cfg.min_explained:
+            reasons.append(f"only {explained:.0%} of the points explained")
+        if math.sqrt(sigma2) > max_sigma:
+            reasons.append(f"sigma {math.sqrt(sigma2):.3f} m above {max_sigma:.3f} m")
+        if not 0.7 <= stretch <= 1.3:
+            reasons.append(f"fit stretched the rope to {stretch:.2f} of its length")
+        why = "; ".join(reasons)
+        q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
+        return out, q
