@@ -78,12 +78,14 @@ def waypoint_arrays(
         P = np.array([w.position for w in wps], dtype=np.float64).reshape(-1, 3)
         R = np.array([w.rotation for w in wps], dtype=np.float64).reshape(-1, 3, 3)
         for k, r in enumerate(R):
-            err = float(np.abs(r @ r.T - np.eye(3)).max())
-            if err > 1e-3 or np.linalg.det(r) < 0:
+            with np.errstate(all="ignore"):
+                err = float(np.abs(r @ r.T - np.eye(3)).max())
+                det = float(np.linalg.det(r))
+            if not err <= 1e-3 or det < 0:
                 raise ApiError(
                     422,
                     f"waypoints.{arm}[{k}].rotation is not a rotation matrix "
-                    f"(|R R^T - I| = {err:.2g}, det = {np.linalg.det(r):.3g})",
+                    f"(|R R^T - I| = {err:.2g}, det = {det:.3g})",
                 )
         if len(R):
             R = Rotation.from_matrix(R).as_matrix()
