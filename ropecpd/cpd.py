@@ -118,10 +118,16 @@ def estep_dense(
     if y2 is None:
         y2 = np.einsum("md,md->m", Y, Y)
     inv = 1.0 / (2.0 * sigma2)
+    x2 = np.einsum("nd,nd->n", Xbar, Xbar)
+    # without a column max when the uniform term is large enough to normalise every column and
+    # the round-off of the expanded square (eps |x|^2 / sigma2) cannot reach exp's overflow
+    eps = float(np.finfo(dtype).eps)
+    direct = logc > -575.0 and eps * inv * (float(x2.max()) + float(y2.max())) < 1.0
+    c = math.exp(logc) if direct else 0.0
     Xa = np.empty((N, D + 2), dtype=dtype)
     Xa[:, :D] = Xbar
     Xa[:, :D] *= 2.0 * inv
-    Xa[:, D] = np.einsum("nd,nd->n", Xbar, Xbar)
+    Xa[:, D] = x2
     Xa[:, D] *= -inv
     Xa[:, D + 1] = 1.0
     P1 = np.zeros(N)
@@ -136,15 +142,24 @@ def estep_dense(
         Ya[D] = 1.0
         Ya[D + 1] = y2[lo : lo + step] * -inv
         A = Xa @ Ya  # (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
-        amax = A.max(axis=0)
-        A -= amax
-        # terms below e^-600 of the column's largest are < 1e-260 of it; clipping them keeps exp
-        # out of its (very slow) underflow path
-        np.maximum(A, -600.0, out=A)
-        np.exp(A, out=A)
-        s = A.sum(axis=0)  # >= 1: the largest term is exp(0)
-        lognorm = np.logaddexp(amax.astype(np.float64) + np.log(s, dtype=np.float64), logc)
-        f = np.exp(amax - lognorm)
+        if direct:
+            # c >= e^-575: terms clipped at e^-700 are < 1e-50 of every column's normaliser
+            np.maximum(A, -700.0, out=A)
+            np.exp(A, out=A)
+            s = A.sum(axis=0)
+            den = s + c
+            lognorm = np.log(den, dtype=np.float64)
+            f = 1.0 / den.astype(np.float64)
+        else:
+            amax = A.max(axis=0)
+            A -= amax
+            # terms below e^-600 of the column's largest are < 1e-260 of it; clipping them keeps
+            # exp out of its (very slow) underflow path
+            np.maximum(A, -600.0, out=A)
+            np.exp(A, out=A)
+            s = A.sum(axis=0)  # >= 1: the largest term is exp(0)
+            lognorm = np.logaddexp(amax.astype(np.float64) + np.log(s, dtype=np.float64), logc)
+            f = np.exp(amax - lognorm)
         Pt1[lo : lo + step] = s * f
         if weights is not None:
             wc = weights[lo : lo + step]
@@ -294,6 +309,7 @@ class _EStep:
     def __init__(self, Y: np.ndarray, N: int, method: Method):
         self.Y = Y
         self.y2 = np.einsum("md,md->m", Y, Y)
+        self.extent2 = float(self.y2.max())
         M = Y.shape[0]
         self.N = N
         self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
@@ -324,7 +340,7 @@ class _EStep:
         k = self._neighbours(cKDTree(Xbar), sigma2)
         options = [(float(N * M), "dense")]
         approx = not (final or self.settled)
-        if approx:
+        if approx and sigma2 >= 1e-4 * self.extent2:  # float32 round-off: eps |y|^2 / sigma2 small
             options.append((0.5 * N * M, "dense32"))
         if k < N:
             options.append((self._trunc_cost("points", M, k), "truncated"))
