@@ -36,7 +36,7 @@ class ChainFit:
     """A chain found in a cloud.
 
     nodes: (n_nodes, 3) metres, ordered end to end, equally spaced along the fitted centreline.
-    length: centreline length, metres. spacing: length / (n_nodes - 1), metres.
+    length: polyline length of the nodes, metres. spacing: length / (n_nodes - 1), metres.
     used: (downsampled) points kept as rope; dropped: (downsampled) points taken as noise.
     residual: median distance of the kept points to the chain polyline, metres.
     """
@@ -212,7 +212,7 @@ def find_chain(
     spline = _pspline(t, P, t_max, n_knots, smooth=1e-3 * len(P) / n_knots)
     curve = spline(np.linspace(0.0, t_max, max(20 * n_nodes, 200)))
     nodes = resample_chain(curve, n_nodes)
-    length = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).sum())
+    length = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).sum())  # the dense curve carries noise
     resid = _polyline_distance(P, nodes)
     spacing = length / (n_nodes - 1)
     return ChainFit(nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)))

@@ -41,7 +41,7 @@ import scipy.linalg.lapack
 from scipy.spatial import cKDTree
 
 from .cpd import gaussian_kernel
-from .initialize import ChainFit, _voxel_centroids, find_chain
+from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 
 __all__ = ["FitQuality", "Tracker", "TrackerConfig", "project_inextensible", "lle_weights"]
 
@@ -58,6 +58,8 @@ class TrackerConfig:
         in an iteration.
     sigma2_scale: sigma0^2 = sigma2_scale * (trimmed mean squared cloud-to-node distance) / 3.
     sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
+    respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
+        sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
     inextensible, max_stretch: project the result onto segments no longer than max_stretch times
         the rest spacing after EM (None: exactly the rest spacing).
     predict: constant-velocity prediction, X_pred = X_t + predict * (X_t - X_{t-1}); 0 is off.
@@ -83,6 +85,7 @@ class TrackerConfig:
     tol: float = 5e-4
     sigma2_scale: float = 2.0
     sigma2_min: float | None = None
+    respace: bool = True
     inextensible: bool = False
     max_stretch: float | None = 1.02
     predict: float = 0.0
@@ -487,6 +490,8 @@ class Tracker:
             out = out - shift
         seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
         stretch = float(seg.sum() / L)
+        if cfg.respace:
+            out = resample_chain(out, N)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
 

@@ -1,0 +1,210 @@
+"""Tracker: follows a moving rope, survives occlusion and bad input, flags what it cannot fit."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ropecpd
+from ropecpd.initialize import resample_chain
+from ropecpd.tracker import lle_weights, project_inextensible
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+CAMERA = np.array([0.3, 0.0, 1.5])
+RADIUS = 0.008
+
+
+def rope(t: float, n: int = 400) -> np.ndarray:
+    """Centreline of a 0.8 m rope on a table, bending more as t grows (length kept exactly)."""
+    s = np.linspace(0.0, 1.0, n)
+    theta = 0.3 * t + 1.5 * t * np.sin(2 * np.pi * s)
+    ds = 0.8 / (n - 1)
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(ds * np.stack([np.cos(theta), np.sin(theta)], 1)[:-1], 0)])
+    return np.column_stack([xy, np.full(n, 0.02)])
+
+
+def seen_cloud(curve: np.ndarray, rng: np.random.Generator, hide: tuple[float, float] | None = None,
+               outliers: float = 0.05) -> np.ndarray:
+    """Half tube facing CAMERA (samples uniform across the projected width), 2 mm noise, outliers."""
+    T = np.gradient(curve, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    V = CAMERA - curve
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    B = np.cross(T, V)
+    u = rng.uniform(-1, 1, size=(len(curve), 2))
+    P = curve[:, None] + RADIUS * (u[..., None] * B[:, None] + np.sqrt(1 - u * u)[..., None] * V[:, None])
+    s = np.repeat(np.linspace(0, 1, len(curve)), 2)
+    P = P.reshape(-1, 3)
+    if hide is not None:
+        P = P[(s < hide[0]) | (s > hide[1])]
+    P = P + rng.normal(0, 0.002, size=P.shape)
+    n_out = int(outliers * len(P))
+    lo, hi = curve.min(axis=0) - 0.1, curve.max(axis=0) + 0.1
+    return np.concatenate([P, rng.uniform(lo, hi, size=(n_out, 3))])
+
+
+def chain_error(nodes: np.ndarray, curve: np.ndarray) -> float:
+    return float(np.linalg.norm(nodes - resample_chain(curve, len(nodes)), axis=1).mean())
+
+
+def make(**kw) -> ropecpd.Tracker:
+    return ropecpd.Tracker(40, radius=RADIUS, camera=tuple(CAMERA), **kw)
+
+
+def test_tracks_a_bending_rope_and_reports_fit_quality():
+    rng = np.random.default_rng(0)
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    for t in np.linspace(0.0, 0.6, 25):
+        nodes = tr.update(seen_cloud(rope(t), rng))
+        q = tr.quality
+        assert q.ok and not q.lost, q.reason
+    assert chain_error(nodes, rope(0.6)) < 0.006
+    assert q.explained > 0.8 and q.visible > 0.9
+    assert 0 < q.sigma2 < 0.01**2
+
+
+def test_registered_to_itself_the_ends_stay_put():
+    rng = np.random.default_rng(1)
+    truth = resample_chain(rope(0.3), 40)
+    tr = make()
+    tr.reset(truth)
+    for _ in range(5):
+        nodes = tr.update(seen_cloud(rope(0.3), rng, outliers=0.0))
+    # plain CPD at the default initial sigma2 pulls the ends of a 1 m rope in by ~2.4 cm
+    assert np.linalg.norm(nodes[0] - truth[0]) < 0.012
+    assert np.linalg.norm(nodes[-1] - truth[-1]) < 0.012
+
+
+def test_seen_half_bias_is_removed_when_camera_and_radius_are_known():
+    rng = np.random.default_rng(2)
+    truth = resample_chain(rope(0.2), 40)
+    clouds = [seen_cloud(rope(0.2), rng, outliers=0.0) for _ in range(5)]
+    errs = {}
+    for name, kw in {"aware": dict(radius=RADIUS, camera=tuple(CAMERA)), "blind": {}}.items():
+        tr = ropecpd.Tracker(40, **kw)
+        tr.reset(truth)
+        for Y in clouds:
+            nodes = tr.update(Y)
+        errs[name] = float(np.mean((nodes - truth)[:, 2]))  # signed height error; the camera is above
+    assert errs["blind"] > 0.004  # the visible half lies ~pi/4 r = 6 mm above the centreline
+    assert abs(errs["aware"]) < 0.002
+
+
+def test_occluded_third_follows_its_neighbours():
+    rng = np.random.default_rng(3)
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    for t in np.linspace(0.0, 0.4, 20):
+        nodes = tr.update(seen_cloud(rope(t), rng, hide=(0.33, 0.66)))
+        assert tr.quality.ok, tr.quality.reason
+    assert chain_error(nodes, rope(0.4)) < 0.012
+    assert tr.quality.visible < 0.8  # the hidden nodes are reported as unseen
+
+
+@pytest.mark.parametrize(
+    "cloud, reason",
+    [
+        (np.empty((0, 3)), "too few points"),
+        (np.zeros((4, 3)), "too few points"),
+        (np.full((200, 3), np.nan), "too few points"),
+    ],
+)
+def test_unusable_clouds_hold_the_estimate_and_say_why(cloud, reason):
+    tr = make()
+    start = resample_chain(rope(0.0), 40)
+    tr.reset(start)
+    nodes = tr.update(cloud)
+    assert np.array_equal(nodes, start)
+    assert not tr.quality.ok and reason in tr.quality.reason
+
+
+def test_nan_rows_are_dropped_and_counted():
+    rng = np.random.default_rng(4)
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    Y = seen_cloud(rope(0.05), rng)
+    Y[::10] = np.nan
+    nodes = tr.update(Y)
+    assert np.isfinite(nodes).all()
+    assert tr.quality.dropped == len(Y[::10]) and tr.quality.ok
+
+
+def test_far_cloud_is_flagged_then_lost_then_reinitialized():
+    rng = np.random.default_rng(5)
+    tr = make(lost_after=2)
+    start = resample_chain(rope(0.0), 40)
+    tr.reset(start)
+    far = seen_cloud(rope(0.0), rng) + np.array([3.0, 0.0, 0.0])
+    tr.update(far)
+    assert not tr.quality.ok and "far" in tr.quality.reason and not tr.lost
+    nodes = tr.update(far)
+    assert tr.lost and tr.quality.lost
+    assert np.array_equal(nodes, start)  # the last good estimate, not garbage
+    # the rope is back where it was: the lost tracker finds it again from the cloud
+    nodes = tr.update(seen_cloud(rope(0.0), rng))
+    assert not tr.lost and tr.quality.ok
+    assert chain_error(nodes, rope(0.0)) < 0.02
+
+
+def test_malformed_input_raises_clear_errors():
+    tr = make()
+    with pytest.raises(RuntimeError, match="initialize"):
+        tr.update(np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        tr.reset(np.zeros((39, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        tr.reset(np.full((40, 3), np.nan))
+    tr.reset(resample_chain(rope(0.0), 40))
+    with pytest.raises(ValueError, match="shape"):
+        tr.update(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="numeric"):
+        tr.update([["a", "b", "c"]])
+    with pytest.raises(ValueError, match="mu"):
+        ropecpd.Tracker(40, mu=1.0)
+
+
+def test_initialize_returns_an_ordered_even_chain():
+    rng = np.random.default_rng(6)
+    tr = make()
+    nodes = tr.initialize(seen_cloud(rope(0.3, 2000), rng))
+    ref = resample_chain(rope(0.3), 40)
+    err = min(np.linalg.norm(nodes - ref, axis=1).mean(), np.linalg.norm(nodes[::-1] - ref, axis=1).mean())
+    assert err < 0.015
+    assert math.isclose(tr.rest_length, np.linalg.norm(np.diff(rope(0.3), axis=0), axis=1).sum(), rel_tol=0.05)
+
+
+def test_lle_weights_reconstruct_each_node_from_its_neighbours():
+    X = resample_chain(rope(0.5), 30)
+    Lw = lle_weights(X, 2)
+    assert np.allclose(Lw.sum(axis=1), 1.0)
+    assert np.allclose(np.diag(Lw), 0.0)
+    assert np.abs(Lw @ X - X)[2:-2].max() < 2e-3
+
+
+def test_projection_restores_rest_spacing():
+    X = resample_chain(rope(0.5), 30)
+    rest = np.linalg.norm(np.diff(X, axis=0), axis=1)
+    Z = X * 1.05 + np.random.default_rng(7).normal(0, 1e-3, X.shape)
+    P = project_inextensible(Z, rest)
+    assert np.abs(np.linalg.norm(np.diff(P, axis=0), axis=1) - rest).max() < 1e-8
+    Q = project_inextensible(Z, rest, max_stretch=1.01)
+    assert (np.linalg.norm(np.diff(Q, axis=0), axis=1) <= 1.01 * rest + 1e-8).all()
+
+
+@pytest.mark.skipif(not (DATA / "realsense_rope").is_dir(), reason="../shared/data/realsense_rope is absent")
+def test_real_depth_clouds_tracked_close_to_the_cloud():
+    from scipy.spatial import cKDTree
+
+    files = sorted((DATA / "realsense_rope").glob("frame_*.npz"))
+    tr = ropecpd.Tracker(35, radius=0.005, camera=(0.0, 0.0, 0.0))
+    tr.initialize(np.load(files[0])["points"])
+    for f in files:
+        P = np.load(f)["points"].astype(float)
+        nodes = tr.update(P)
+        assert tr.quality.ok, tr.quality.reason
+        assert np.median(cKDTree(P).query(nodes)[0]) < 0.01
