@@ -175,7 +175,8 @@ def test_initialize_returns_an_ordered_even_chain():
     ref = resample_chain(rope(0.3), 40)
     err = min(np.linalg.norm(nodes - ref, axis=1).mean(), np.linalg.norm(nodes[::-1] - ref, axis=1).mean())
     assert err < 0.015
-    assert math.isclose(tr.rest_length, np.linalg.norm(np.diff(rope(0.3), axis=0), axis=1).sum(), rel_tol=0.05)
+    true_length = np.linalg.norm(np.diff(rope(0.3), axis=0), axis=1).sum()
+    assert math.isclose(tr.rest_length, true_length, rel_tol=0.05)
 
 
 def test_lle_weights_reconstruct_each_node_from_its_neighbours():
