@@ -1,0 +1,195 @@
+"""``ropecpd track``: offline tracking of our recordings and of ROS 2 bags (PointCloud2)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from mcap_ros2.writer import Writer as Ros2Writer
+
+from ropecpd.cli import main
+from server.recordings import Decoder, McapFile, RecordingReader, scene_lines
+
+POINTCLOUD2 = """\
+std_msgs/Header header
+uint32 height
+uint32 width
+sensor_msgs/PointField[] fields
+bool is_bigendian
+uint32 point_step
+uint32 row_step
+uint8[] data
+bool is_dense
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+================================================================================
+MSG: sensor_msgs/PointField
+uint8 INT8    = 1
+uint8 UINT8   = 2
+uint8 INT16   = 3
+uint8 UINT16  = 4
+uint8 INT32   = 5
+uint8 UINT32  = 6
+uint8 FLOAT32 = 7
+uint8 FLOAT64 = 8
+string name
+uint32 offset
+uint8  datatype
+uint32 count
+"""
+
+FRAMES = 12
+T0 = 1_700_000_000_000_000_000
+
+
+def rope_at(i: int, n: int = 50) -> np.ndarray:
+    """The rope of frame i: 1 m along x, sliding 5 mm per frame along y, metres."""
+    t = np.linspace(0.0, 1.0, n)
+    return np.stack([t, np.full(n, 0.005 * i), np.full(n, 0.01)], axis=1)
+
+
+def cloud_at(i: int, m: int = 500) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    u = rng.uniform(0.0, 1.0, m)
+    return np.stack([u, np.full(m, 0.005 * i), np.full(m, 0.01)], axis=1) + rng.normal(0.0, 0.002, (m, 3))
+
+
+def write_ros2_bag(path, topic: str = "/camera/depth/points") -> None:
+    """A ROS 2 bag of organized PointCloud2 messages: x y z float32 plus rgb, with NaN holes."""
+    with open(path, "wb") as f:
+        writer = Ros2Writer(f)
+        schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2)
+        for i in range(FRAMES):
+            pts = cloud_at(i)
+            rec = np.zeros(len(pts) + 20, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+            rec["x"][:-20], rec["y"][:-20], rec["z"][:-20] = pts.T
+            rec["x"][-20:] = np.nan  # holes, as depth cameras give
+            rec["rgb"] = 0xFF0000
+            fields = [
+                {"name": n, "offset": 4 * k, "datatype": 7 if n != "rgb" else 6, "count": 1}
+                for k, n in enumerate(("x", "y", "z", "rgb"))
+            ]
+            msg = {
+                "header": {"stamp": {"sec": 1_700_000_000 + i, "nanosec": 0}, "frame_id": "world"},
+                "height": 1,
+                "width": len(rec),
+                "fields": fields,
+                "is_bigendian": False,
+                "point_step": 16,
+                "row_step": 16 * len(rec),
+                "data": rec.tobytes(),
+                "is_dense": False,
+            }
+            writer.write_message(topic, schema, msg, log_time=T0 + i * 100_000_000)
+        writer.finish()
+
+
+def tracked_ropes(path) -> tuple[list[np.ndarray], set[str]]:
+    reader = RecordingReader(path)
+    decode = Decoder(reader)
+    ropes, schemas = [], set()
+    for msg in reader.messages():
+        schemas.add(f"{msg.topic} {msg.schema_name}")
+        if msg.topic == "/rope":
+            ropes.append(scene_lines(decode(msg))[0])
+    return ropes, schemas
+
+
+def test_track_follows_the_rope_through_a_ros2_bag(tmp_path, capsys):
+    bag = tmp_path / "bag.mcap"
+    write_ros2_bag(bag)
+    out = tmp_path / "out.mcap"
+    assert main(["track", str(bag), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"tracked {FRAMES} of {FRAMES} clouds" in err and "sensor_msgs/msg/PointCloud2" in err
+    assert "cloud/s" in err  # the progress bar, on stderr
+    ropes, schemas = tracked_ropes(out)
+    assert {
+        "/rope foxglove.SceneUpdate",
+        "/cloud foxglove.PointCloud",
+        "/rope/estimate ropecpd.TrackerEstimate",
+    } <= schemas
+    assert len(ropes) == FRAMES and ropes[0].shape == (50, 3)
+    for i, nodes in enumerate(ropes):
+        assert abs(nodes[:, 1].mean() - 0.005 * i) < 0.004, i  # followed the slide
+        assert np.ptp(nodes[:, 0]) > 0.9
+
+
+def test_track_reads_our_own_recordings_and_writes_beside_them(tmp_path):
+    src = tmp_path / "session.mcap"
+    with McapFile(src) as f:
+        for i in range(FRAMES):
+            f.cloud("/trackers/a/cloud", cloud_at(i), T0 + i * 33_000_000)
+            f.rope("/trackers/a/rope", rope_at(i), T0 + i * 33_000_000)
+    # a real process, as a user runs it
+    done = subprocess.run(
+        [sys.executable, "-m", "ropecpd.cli", "track", str(src)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "session.tracked.mcap"
+    ropes, _ = tracked_ropes(out)
+    assert len(ropes) == FRAMES
+    np.testing.assert_allclose(ropes[-1][:, 1].mean(), 0.005 * (FRAMES - 1), atol=0.004)
+
+
+def test_track_reads_a_recording_cut_off_by_a_crash_to_its_last_chunk(tmp_path, capsys):
+    src = tmp_path / "cut.mcap"
+    with McapFile(src, chunk_size=4096) as f:
+        for i in range(FRAMES):
+            f.cloud("/cloud", cloud_at(i), T0 + i)
+    data = src.read_bytes()
+    src.write_bytes(data[: int(len(data) * 0.6)])
+    assert main(["track", str(src), "-o", str(tmp_path / "o.mcap"), "-q"]) == 0
+    err = capsys.readouterr().err
+    assert "cut off" in err
+    ropes, _ = tracked_ropes(tmp_path / "o.mcap")
+    assert 0 < len(ropes) < FRAMES
+
+
+@pytest.mark.parametrize("case", ["missing", "not-mcap", "no-clouds", "two-topics", "wrong-topic"])
+def test_track_says_what_is_wrong_with_its_input(tmp_path, capsys, case):
+    path = tmp_path / "in.mcap"
+    args = ["track", str(path), "-q"]
+    if case == "not-mcap":
+        path.write_bytes(b"hello")
+    elif case == "no-clouds":
+        with McapFile(path) as f:
+            f.rope("/rope", rope_at(0), T0)
+    elif case in ("two-topics", "wrong-topic"):
+        with McapFile(path) as f:
+            f.cloud("/a", cloud_at(0), T0)
+            f.cloud("/b", cloud_at(1), T0)
+        if case == "wrong-topic":
+            args += ["--topic", "/c"]
+    code = main(args)
+    err = capsys.readouterr().err
+    expected = {
+        "missing": (2, "no such file"),
+        "not-mcap": (2, "not a readable MCAP"),
+        "no-clouds": (1, "no point cloud topic"),
+        "two-topics": (2, "--topic: /a (foxglove.PointCloud), /b"),
+        "wrong-topic": (2, "no cloud topic '/c'"),
+    }[case]
+    assert code == expected[0], err
+    assert expected[1] in err
+
+
+def test_console_and_repeat_say_they_are_not_available_yet(capsys):
+    import importlib.util
+
+    for command, module in (
+        (["console"], "app.console"),
+        (["repeat", "--task", "x", "--trials", "1"], "app.repeat"),
+    ):
+        if importlib.util.find_spec(module) is not None:
+            continue  # the issue that adds it has landed
+        assert main(command) == 2
+        assert "not available yet" in capsys.readouterr().err
