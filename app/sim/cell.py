@@ -67,7 +67,7 @@ class SimConfig:
     """
 
     time_step: float = 1.0 / 120.0
-    solver_iterations: int = 15
+    solver_iterations: int = 20
     solver_erp: float = 0.9
     table_half: tuple[float, float] = (0.6, 0.42)
     arm_y: float = 0.5
@@ -76,7 +76,7 @@ class SimConfig:
     rope_length: float = 1.0
     rope_radius: float = 0.008
     rope_mass: float = 0.5
-    rope_friction: float = 0.8
+    rope_friction: float = 0.6
     rope_damping: float = 0.5
     link_force: float = 200.0
     rope_inertia: float = 2e-5
