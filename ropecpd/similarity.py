@@ -8,27 +8,34 @@ and with the units. Here Q is fixed as follows, so that eta lies in [0, 1], eta(
    (metres). Both Q's use this one sigma; nothing depends on the units or on N.
 2. **Placement.** The template X (N, 3) is first placed on the current state Y (N, 3) by a rigid
    motion of the table plane: a rotation about the world z axis (z up) and a 3-D translation. It is
-   started from the ordered-node (Kabsch) fit, trying both node orders, and refined by rigid CPD EM
-   at the fixed sigma. Flipping the rope over is not allowed: it would swap crossings and turn
-   grippers upside down, and it is ambiguous for a straight rope.
+   started from the ordered-node (Kabsch) fit, trying both node orders, and refined by rigid
+   CPD EM at the fixed sigma (over-relaxed, at most ``MAX_ITER`` iterations, the first ones on
+   every other node; like CPD itself a local search). Flipping the rope over is not allowed: it
+   would swap crossings and turn grippers upside down, and it is ambiguous for a straight rope.
 3. **Likelihood.** The mixture of eq. (2)-(3): N Gaussians of variance sigma^2 with weight
    (1 - mu) / N and a uniform component of weight mu = ``MU`` over a cube of side L
    (density 1 / L^3). l(Y | X) is the mean over the points of Y of their log density under the
    mixture centred on X, in nats per point. No smoothness term: the nonrigid stage can bend any
    rope onto any other, so what counts is how much bending the rigidly placed template would need.
-4. **Q and eta.** Q_ts = (l(Y | TX) + l(TX | Y)) / 2, symmetric so a template with extra parts the
-   current state lacks is penalised too; Q_tt = (l(Y | Y) + l(X | X)) / 2, each state registered
-   to itself (the identity). eta = min(1, exp(Q_ts - Q_tt)), the ratio of the two geometric-mean
-   per-point likelihoods (exp(Q) in place of the paper's Q, which fixes the sign and scale).
-   For identical shapes the identity is a stationary point of Q_ts (it is symmetric under
-   T -> T^-1), so exact rigid motions are recovered exactly and eta = 1.
+4. **Q and eta.** Two per-point log-likelihood ratios, each of a state under the other's mixture
+   against that state under its own (registering X_t to itself is the identity, as in the paper):
+   fit_current = l(Y | TX) - l(Y | Y) and fit_template = l(TX | Y) - l(X | X), nats per point.
+   eta = min(1, exp(min(fit_current, fit_template))): the paper's Q_tt / Q_ts becomes the ratio of
+   geometric-mean per-point likelihoods exp(Q / N), which has a fixed sign and scale. Taking the
+   worse direction catches what one direction alone misses: a template with parts the current
+   state lacks, or rope doubled where the other has one strand (in an average the two density
+   ratios would cancel). The placement T maximises the mean of the two (smooth, symmetric under
+   T -> T^-1), so for identical shapes the identity is a stationary point: exact rigid motions
+   are recovered exactly and eta(X, X) = 1 to round-off.
 
-**Calibration.** For two chains an RMS distance d apart (node to nearest part of the other
-chain, d small against the shape's features), eta ~= exp(-d^2 / (2 sigma^2)). With
+**Calibration.** For two chains an RMS distance d apart (each node to the nearest part of the
+other chain, d small against the shape's features), each fit is about -d^2 / (2 sigma^2), so
+eta ~= exp(-d^2 / (2 sigma^2)) with d the larger of the two directions' RMS distances. With
 ``SIGMA_FRACTION`` = 0.045 the paper's 80 % threshold sits at d = 0.67 sigma = 3 % of the rope
 length (3 cm on a 1 m rope, 1.5 node spacings at N = 50); eta = 0.9 at 2.1 % and 0.5 at 5.3 %.
-Tracking noise of 3 mm per node costs less than 1 %. This choice is physical (half a gripper jaw
-of the paper's robot), not fitted to any benchmark.
+Tracking noise of 3 mm per node costs less than 1 %. The 3 % was chosen from the task (about half
+the jaw width of the paper's grippers), before and not from any benchmark. Rope doubled onto a
+single strand halves the density: fit -0.69, eta <= 0.5, however close the strands lie.
 """
 
 from __future__ import annotations
@@ -51,6 +58,8 @@ TOL = 1e-5
 """Stop the alignment when Q_ts changes by less than this, in nats per point."""
 RELAX = 1.8
 """Over-relaxation of the alignment's EM steps (1 is plain EM); the best visited Q is kept."""
+Q_ROUNDOFF = 1e-6
+"""A searched pose replaces the best so far only if Q_ts rises by more than this (nats per point)."""
 FINE_ITER = 4
 """Of ``max_iter``, the last iterations run on all nodes; the first ones on every other node."""
 COARSE_MIN_NODES = 15
@@ -186,7 +195,7 @@ def _search(
     while True:
         inv, c_t, c_s, lmu = _consts(sigma2[act], log_mu_u[act], mu, N, M)
         q, E, lp_t, lp_s = _estep(A[act], R[act], t[act], Y, (inv, c_t, c_s, lmu), np.float32)
-        better = q > best_q[act]
+        better = q > best_q[act] + Q_ROUNDOFF  # float32 round-off must not move an exact start
         idx = act[better]
         best_q[idx], best_R[idx], best_t[idx] = q[better], R[idx], t[idx]
         moving = np.abs(q - q_old[act]) > tol
@@ -228,9 +237,9 @@ class TableAlignment:
 
     R: np.ndarray
     t: np.ndarray
-    eta: float  # similarity in [0, 1]
-    q_ts: float  # Q_ts, nats per point
-    q_tt: float  # Q_tt, nats per point
+    eta: float  # similarity in [0, 1]: exp(min(fit_current, fit_template)), clipped
+    fit_current: float  # l(Y | TX) - l(Y | Y), nats per point: the current state explained by the template
+    fit_template: float  # l(TX | Y) - l(X | X), nats per point: the template explained by the current state
     sigma: float  # reference sigma, metres
     reversed: bool  # the template's node order was reversed to start the fit
     iterations: int
@@ -332,15 +341,16 @@ class TemplateSet:
             R, t, it = _search(A[:, ::2], Y[::2], R, t, sigma2, log_mu_u, mu, max_iter - FINE_ITER, tol)
         R, t, it_f = _search(A, Y, R, t, sigma2, log_mu_u, mu, min(max_iter, FINE_ITER), tol)
         it += it_f
-        q = _estep(A, R, t, Y, _consts(sigma2, log_mu_u, mu, N, M), np.float64)[0]
+        _, _, lp_t, lp_s = _estep(A, R, t, Y, _consts(sigma2, log_mu_u, mu, N, M), np.float64)
 
         y2 = np.einsum("md,md->m", Y, Y)
         dyy = np.broadcast_to(_sq_dists(Y[None], Y, y2)[0], (S, N, N))
-        q_tt = 0.5 * (_self_loglik(dyy, sigma2, log_u, mu) + _self_loglik(self._self_d2, sigma2, log_u, mu))
-        eta = np.clip(np.exp(q - q_tt), 0.0, 1.0)
+        fit_current = lp_t.mean(axis=1) - _self_loglik(dyy, sigma2, log_u, mu)
+        fit_template = lp_s.mean(axis=1) - _self_loglik(self._self_d2, sigma2, log_u, mu)
+        eta = np.clip(np.exp(np.minimum(fit_current, fit_template)), 0.0, 1.0)
         t = t + y_mean - np.einsum("bij,bj->bi", R, self._centroids)  # world: y = R x + t
         return [
-            TableAlignment(R[s], t[s], float(eta[s]), float(q[s]), float(q_tt[s]),
+            TableAlignment(R[s], t[s], float(eta[s]), float(fit_current[s]), float(fit_template[s]),
                            float(math.sqrt(sigma2[s])), bool(rev[s]), it)
             for s in range(S)
         ]
@@ -359,8 +369,9 @@ def similarity(template: np.ndarray, current: np.ndarray, **kwargs: float) -> fl
     """eta of eq. (11) in [0, 1] for rope states ``template`` and ``current`` (N, 3), metres.
 
     1 for identical states, the same wherever and however the pair lies on the table (rotation
-    about z, translation), 0.8 at an RMS shape difference of 3 % of the rope length. See the module
-    docstring for how Q is fixed. Keywords as :func:`align_on_table`.
+    about z, translation), 0.8 at an RMS shape difference of 3 % of the rope length, symmetric in
+    its arguments up to the placement search. See the module docstring for how Q is fixed.
+    Keywords as :func:`align_on_table`.
     """
     return align_on_table(template, current, **kwargs).eta
 

@@ -102,7 +102,7 @@ def test_eighty_percent_sits_at_three_percent_rms_of_the_length():
         placed = al.apply(STRAIGHT)
         # RMS distance of each chain from the other (nearest node), both directions
         d2 = ((placed[:, None] - Y[None]) ** 2).sum(-1)
-        rms = np.sqrt(0.5 * (d2.min(0).mean() + d2.min(1).mean())) / rope_length(Y)
+        rms = np.sqrt(max(d2.min(0).mean(), d2.min(1).mean())) / rope_length(Y)  # the worse direction
         assert (al.eta > 0.8) == expect_above
         assert (rms < 0.03) == expect_above
         # the documented approximation eta ~ exp(-d^2 / 2 sigma^2)
@@ -131,6 +131,15 @@ def test_a_flipped_rope_is_not_the_same_state():
     end_hook = chain(smooth_turn(np.radians(150), 0.05, 0.35))
     flipped = Rotation.from_euler("x", 180, degrees=True).apply(end_hook)
     assert ropecpd.similarity(end_hook, flipped) < 0.7
+
+
+def test_rope_doubled_onto_one_strand_is_not_similar():
+    # a 1 m rope folded in the middle lies along 0.5 m: as close as can be to a 0.5 m straight rope,
+    # but with twice the rope per metre
+    folded = chain(smooth_turn(np.pi, 0.47, 0.53))
+    half = chain(lambda s: 0 * s, length=0.5)
+    assert ropecpd.similarity(half, folded) < 0.5
+    assert ropecpd.similarity(folded, half) < 0.5
 
 
 def test_similarity_is_symmetric_for_close_shapes():
