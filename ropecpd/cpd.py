@@ -93,81 +93,101 @@ def _log_c(sigma2: float, mu: float, N: int, M: int, D: int) -> float:
     return 0.5 * D * math.log(2.0 * math.pi * sigma2) + math.log(mu / (1.0 - mu)) + math.log(N / M)
 
 
+class DenseTarget:
+    """A target set laid out for the blocked E-step: per block, [y, 1, |y|^2] as a (D + 2, m) array.
+
+    Built once per registration (it does not change with sigma2), so an E-step is one matrix
+    product [2 x / (2 sigma2), -|x|^2 / (2 sigma2), -1 / (2 sigma2)] . [y, 1, |y|^2] per block.
+    ``weights`` (M,) counts each point that many times and ``n_target`` is then the M of the
+    mixture (the grid E-step, where Y holds cell centroids).
+    """
+
+    def __init__(
+        self,
+        Y: np.ndarray,
+        N: int,
+        weights: np.ndarray | None = None,
+        n_target: int | None = None,
+        dtype: type = np.float64,
+    ):
+        M, D = Y.shape
+        self.M = M
+        self.n_target = M if n_target is None else n_target
+        self.dtype = dtype
+        self.y2max = float(np.einsum("md,md->m", Y, Y).max()) if M else 0.0
+        step = max(1, _BLOCK // max(N, 1))
+        self.blocks = []
+        for lo in range(0, M, step):
+            Yc = Y[lo : lo + step]
+            Ya = np.empty((D + 2, len(Yc)), dtype=dtype)
+            Ya[:D] = Yc.T
+            Ya[D] = 1.0
+            Ya[D + 1] = np.einsum("md,md->m", Yc, Yc)
+            wc = None if weights is None else weights[lo : lo + step]
+            self.blocks.append((lo, Ya, np.ascontiguousarray(Yc, dtype=dtype), wc))
+
+
 def estep_dense(
     Xbar: np.ndarray,
-    Y: np.ndarray,
+    Y: np.ndarray | DenseTarget,
     sigma2: float,
     mu: float,
-    y2: np.ndarray | None = None,
     weights: np.ndarray | None = None,
     n_target: int | None = None,
     dtype: type = np.float64,
 ) -> Posterior:
-    """Exact E-step, processed in blocks of target points; log-domain normalisation.
+    """Exact E-step, processed in blocks of target points.
 
-    -|y - x|^2 / (2 sigma2) is formed by one matrix product of augmented sets
-    [x / sigma2, -|x|^2 / (2 sigma2), 1] . [y, 1, -|y|^2 / (2 sigma2)].
-    ``weights`` (M,) counts each target point that many times and ``n_target`` is then the M of
-    the mixture (used by the grid E-step, where Y holds cell centroids); ``Pt1`` is per point.
-    ``dtype=np.float32`` halves the cost of the block arithmetic at a relative error of about
-    1e-7 |exponent| on each kernel value (used only for iterations that are not the last ones).
+    ``Y`` is the (M, D) target or a prepared :class:`DenseTarget` (then ``weights``, ``n_target``
+    and ``dtype`` are its own). ``Pt1`` is per target point. The normalisation runs without a
+    column max where the uniform term c >= e^-575 normalises every column (terms clipped at e^-700
+    are then below 1e-50 of it) and the round-off of the expanded square cannot overflow exp;
+    otherwise in the log domain with the column max taken out, so nothing underflows to 0 / 0.
+    ``dtype=np.float32`` halves the block arithmetic at a relative error of about 1e-7 |exponent|
+    on each kernel value (used only for iterations that are not the last ones).
     """
     N, D = Xbar.shape
-    M = Y.shape[0] if n_target is None else n_target
-    logc = _log_c(sigma2, mu, N, M, D)
-    if y2 is None:
-        y2 = np.einsum("md,md->m", Y, Y)
+    T = Y if isinstance(Y, DenseTarget) else DenseTarget(Y, N, weights, n_target, dtype)
+    dtype = T.dtype
+    logc = _log_c(sigma2, mu, N, T.n_target, D)
     inv = 1.0 / (2.0 * sigma2)
     x2 = np.einsum("nd,nd->n", Xbar, Xbar)
-    # without a column max when the uniform term is large enough to normalise every column and
-    # the round-off of the expanded square (eps |x|^2 / sigma2) cannot reach exp's overflow
     eps = float(np.finfo(dtype).eps)
-    direct = logc > -575.0 and eps * inv * (float(x2.max()) + float(y2.max())) < 1.0
+    direct = logc > -575.0 and eps * inv * (float(x2.max()) + T.y2max) < 1.0
     c = math.exp(logc) if direct else 0.0
     Xa = np.empty((N, D + 2), dtype=dtype)
-    Xa[:, :D] = Xbar
-    Xa[:, :D] *= 2.0 * inv
-    Xa[:, D] = x2
-    Xa[:, D] *= -inv
-    Xa[:, D + 1] = 1.0
+    np.multiply(Xbar, 2.0 * inv, out=Xa[:, :D], casting="unsafe")
+    np.multiply(x2, -inv, out=Xa[:, D], casting="unsafe")
+    Xa[:, D + 1] = -inv
     P1 = np.zeros(N)
-    Pt1 = np.empty(Y.shape[0])
+    Pt1 = np.empty(T.M)
     PY = np.zeros((N, D))
     log_norm = 0.0
-    step = max(1, _BLOCK // max(N, 1))
-    for lo in range(0, Y.shape[0], step):
-        Yc = Y[lo : lo + step]
-        Ya = np.empty((D + 2, len(Yc)), dtype=dtype)
-        Ya[:D] = Yc.T
-        Ya[D] = 1.0
-        Ya[D + 1] = y2[lo : lo + step] * -inv
+    for lo, Ya, Yc, wc in T.blocks:
         A = Xa @ Ya  # (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
         if direct:
-            # c >= e^-575: terms clipped at e^-700 are < 1e-50 of every column's normaliser
             np.maximum(A, -700.0, out=A)
             np.exp(A, out=A)
-            s = A.sum(axis=0)
-            den = s + c
-            lognorm = np.log(den, dtype=np.float64)
-            f = 1.0 / den.astype(np.float64)
+            den = A.sum(axis=0, dtype=np.float64)
+            den += c
+            lognorm = np.log(den)
+            f = 1.0 / den
+            Pt1[lo : lo + len(f)] = 1.0 - c * f
         else:
             amax = A.max(axis=0)
             A -= amax
-            # terms below e^-600 of the column's largest are < 1e-260 of it; clipping them keeps
-            # exp out of its (very slow) underflow path
-            np.maximum(A, -600.0, out=A)
+            np.maximum(A, -600.0, out=A)  # < 1e-260 of the column's largest; keeps exp fast
             np.exp(A, out=A)
-            s = A.sum(axis=0)  # >= 1: the largest term is exp(0)
-            lognorm = np.logaddexp(amax.astype(np.float64) + np.log(s, dtype=np.float64), logc)
+            s = A.sum(axis=0, dtype=np.float64)  # >= 1: the largest term is exp(0)
+            lognorm = np.logaddexp(amax + np.log(s), logc)
             f = np.exp(amax - lognorm)
-        Pt1[lo : lo + step] = s * f
-        if weights is not None:
-            wc = weights[lo : lo + step]
-            f *= wc
-            lognorm *= wc
-        A *= f.astype(dtype)
+            Pt1[lo : lo + len(f)] = s * f
+        if wc is not None:
+            f = f * wc
+            lognorm = lognorm * wc
+        A *= f.astype(dtype, copy=False)
         P1 += A.sum(axis=1, dtype=np.float64)
-        PY += A @ Yc.astype(dtype)
+        PY += A @ Yc
         log_norm += float(lognorm.sum())
     return Posterior(P1, Pt1, PY, log_norm, 0.0, 0)
 
@@ -180,7 +200,6 @@ def estep_truncated(
     idx: np.ndarray,
     excluded: np.ndarray,
     tol: float = ESTEP_TOL,
-    y2: np.ndarray | None = None,
     weights: np.ndarray | None = None,
     n_target: int | None = None,
 ) -> Posterior | None:
@@ -237,7 +256,6 @@ def estep_truncated(
             Y[bad],
             sigma2,
             mu,
-            None if y2 is None else y2[bad],
             weights=None if weights is None else weights[bad],
             n_target=M if n_target is None else n_target,
         )
@@ -289,6 +307,7 @@ class _Grid:
         for d in range(D):
             sums[:, d] = np.bincount(inverse, weights=Y[:, d], minlength=len(counts))
         self.centroids = sums / self.counts[:, None]
+        self.dense: DenseTarget | None = None
 
     def __len__(self) -> int:
         return len(self.counts)
@@ -312,6 +331,7 @@ class _EStep:
         self.extent2 = float(self.y2.max())
         M = Y.shape[0]
         self.N = N
+        self.targets: dict[type, DenseTarget] = {}
         self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
         self.grid_ok = self.enabled and M >= _GRID_MIN_M
         self.cand: dict[str, _Candidates | None] = {"points": None, "grid": None}
@@ -335,7 +355,7 @@ class _EStep:
         self.last_was_grid = False
         if not self.enabled:
             self.used["dense"] += 1
-            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+            return estep_dense(Xbar, self._dense(np.float64), sigma2, mu)
         M, N = self.Y.shape[0], self.N
         k = self._neighbours(cKDTree(Xbar), sigma2)
         options = [(float(N * M), "dense")]
@@ -359,6 +379,12 @@ class _EStep:
                 return post
         raise AssertionError("the exact E-step always succeeds")  # pragma: no cover
 
+    def _dense(self, dtype: type) -> DenseTarget:
+        T = self.targets.get(dtype)
+        if T is None:
+            T = self.targets[dtype] = DenseTarget(self.Y, self.N, dtype=dtype)
+        return T
+
     def settle(self, sig2_old: float, sig2_new: float) -> None:
         """Turn the approximate E-steps off for good once sigma2 falls by less than 10 %."""
         if sig2_new > 0.9 * sig2_old:
@@ -372,15 +398,17 @@ class _EStep:
     def _run(self, kind: str, Xbar: np.ndarray, sigma2: float, mu: float, k: int) -> Posterior | None:
         M = self.Y.shape[0]
         if kind == "dense":
-            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2)
+            return estep_dense(Xbar, self._dense(np.float64), sigma2, mu)
         if kind == "dense32":
-            return estep_dense(Xbar, self.Y, sigma2, mu, self.y2, dtype=np.float32)
+            return estep_dense(Xbar, self._dense(np.float32), sigma2, mu)
         if kind == "truncated":
             return self._truncated("points", self.Y, None, Xbar, sigma2, mu, k)
         g = self.grid
         assert g is not None
         if kind == "grid":
-            post = estep_dense(Xbar, g.centroids, sigma2, mu, weights=g.counts, n_target=M)
+            if g.dense is None:
+                g.dense = DenseTarget(g.centroids, self.N, g.counts, M)
+            post = estep_dense(Xbar, g.dense, sigma2, mu)
         else:
             post = self._truncated("grid", g.centroids, g.counts, Xbar, sigma2, mu, k)
             if post is None:
@@ -390,13 +418,12 @@ class _EStep:
 
     def _truncated(self, which, T, weights, Xbar, sigma2, mu, k) -> Posterior | None:
         n_target = self.Y.shape[0]
-        y2 = self.y2 if which == "points" else None
         for fresh in (False, True):
             cand = self.cand[which]
             if fresh or cand is None or cand.k < k or cand.k > 1.6 * k:
                 cand = self.cand[which] = _Candidates(Xbar, T, k)
             post = estep_truncated(
-                Xbar, T, sigma2, mu, cand.idx, cand.excluded(Xbar), ESTEP_TOL, y2, weights, n_target
+                Xbar, T, sigma2, mu, cand.idx, cand.excluded(Xbar), ESTEP_TOL, weights, n_target
             )
             if post is not None:
                 return post
