@@ -310,7 +310,9 @@ def realsense() -> None:
             R = f["reference_nodes"].astype(float)
             # reference chains differ in count (34 in frame 005): compare at equal arclength fractions
             Rr = resample_chain(R, n)
-            e = float(np.mean(np.linalg.norm(nodes - Rr, axis=1)))
+            # the reference's end order flips between frames: compare with either end first
+            e = float(min(np.mean(np.linalg.norm(nodes - Rr, axis=1)),
+                          np.mean(np.linalg.norm(nodes - Rr[::-1], axis=1))))
             refd.append(e)
             r = f"{e * 1e3:.1f}"
         q = tr.quality
