@@ -1,0 +1,581 @@
+"""Teaching and repeating, as state: what the console does, without viser or a browser.
+
+Three objects, each usable from a script or a test as well as from the console::
+
+    station = Station(cell)                       # the cell, a tracker on its camera, one lock
+    obs = station.observe()                       # fresh cloud -> tracked nodes (never ground truth)
+    station.step(0.5)                             # advance the cell (arms follow their targets)
+
+    teach = TeachSession(station, library)        # library: server.library.Library
+    teach.start_step("lay-flat", "push-left")     # records the rope state X_s from the camera
+    r = teach.add_waypoint("left")                # at the arm's current pose; r.index, r.ok
+    r = teach.move_waypoint(0, position, rotation)  # the arm follows by IK; r.ok False: no IK
+    teach.wait_arms()                             # step the cell until the arms are there
+    r = teach.set_gripper(0, "closed")            # actuated in the cell when the arm is there
+    teach.delete_waypoint(1); teach.reorder(0, 2)
+    scenario = teach.save()                       # ropecpd.Scenario, written to the library file
+
+    repeat = Repeater(station, library)
+    plan = repeat.plan("lay-flat")                # decision, similarities, warped waypoints, grid
+    report = repeat.execute(plan)                 # runs the warped trajectories in the cell
+    report = repeat.run_step("lay-flat")          # plan + execute (or stop at needs_recovery)
+    reports = repeat.run_task("lay-flat")         # step after step until the last step is done
+    repeat.stop()                                 # from any thread: stops between chunks
+
+    teach.start_recovery("lay-flat", report.plan.failure)   # the failure's state becomes X_s
+    ...; teach.save()                             # kind 'recovery'; joins the planner at once
+
+Waypoints of both arms live in one ordered list (the order the operator made them); ``save``
+splits it per arm, keeping that order. Poses are world frame, metres; rotations 3x3 matrices
+(world from tool). Every call that can fail for operator reasons returns a :class:`Result` with a
+sentence saying why; programming errors (bad index, unknown arm) raise ``ValueError``.
+Everything touching the cell holds ``station.lock``, so a console's drawing thread and its
+callbacks can share one station.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+import ropecpd
+from app.cell import ARMS, Cell, Cloud, Outcome
+from app.cell import Waypoint as CellWaypoint
+from server.library import Library, LibraryError, PerArm, Step, Task, _write_task
+from server.security import check_name
+
+AT_WAYPOINT = 0.01
+"""An arm within this distance (metres) of a waypoint is there (its gripper may act)."""
+
+
+# --------------------------------------------------------------------------------------------
+# The station: cell + tracker + lock
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One camera frame and the rope tracked in it: cloud (M, 3) m, nodes (N, 3) m, cell time s."""
+
+    cloud: Cloud
+    nodes: np.ndarray
+    time: float
+    quality: ropecpd.FitQuality | None = None
+
+
+class Station:
+    """A cell, a tracker fed by its camera, and the lock every user of the cell holds.
+
+    cloud_target: points per cloud asked of the cell (None: every segmented point).
+    """
+
+    def __init__(
+        self, cell: Cell, tracker: ropecpd.Tracker | None = None, *, cloud_target: int | None = None
+    ):
+        self.cell = cell
+        if tracker is None:
+            cfg = getattr(cell, "config", None)
+            extra: dict[str, object] = {}
+            if cfg is not None:  # a simulated cell says where its camera is and how thick the rope is
+                extra = {"radius": cfg.rope_radius, "camera": tuple(cfg.camera.eye)}
+            tracker = ropecpd.Tracker(n_nodes=50, **extra)
+        self.tracker = tracker
+        self.cloud_target = cloud_target
+        self.lock = threading.RLock()
+        self.latest: Observation | None = None
+        self._started = False
+
+    def observe(self) -> Observation:
+        """Take a cloud and track the rope in it (the first frame finds the rope from scratch)."""
+        with self.lock:
+            cloud = self.cell.cloud(self.cloud_target)
+            if not self._started:
+                nodes = self.tracker.initialize(cloud.points)
+                self._started = True
+            else:
+                nodes = self.tracker.update(cloud.points)
+            self.latest = Observation(cloud, nodes, cloud.time, self.tracker.quality)
+            return self.latest
+
+    def restart_tracking(self) -> None:
+        """Find the rope from scratch in the next frame (after a reset of the cell)."""
+        with self.lock:
+            self._started = False
+
+    def step(self, seconds: float) -> None:
+        with self.lock:
+            self.cell.step(seconds)
+
+    def state(self) -> np.ndarray:
+        """(N, 3) the current tracked rope, from a fresh frame."""
+        return self.observe().nodes
+
+
+# --------------------------------------------------------------------------------------------
+# Teaching
+
+
+@dataclass(frozen=True)
+class Result:
+    """What became of an operator action: ok, the waypoint it concerns, and a sentence."""
+
+    ok: bool
+    index: int | None = None
+    detail: str = ""
+
+
+@dataclass
+class DraftWaypoint:
+    arm: str
+    position: np.ndarray  # (3,) metres
+    rotation: np.ndarray  # (3, 3)
+    gripper: str = "open"
+
+
+@dataclass
+class Draft:
+    """A step (or recovery) being taught: task, name, kind, the rope state X_s and the waypoints."""
+
+    task: str
+    name: str
+    kind: str  # 'step' or 'recovery'
+    state: np.ndarray  # (N, 3) metres, recorded when teaching began
+    waypoints: list[DraftWaypoint] = field(default_factory=list)
+    index: int | None = None  # place among the task's steps (None: last)
+    failure: str | None = None  # the failure a recovery answers
+
+    def per_arm(self) -> PerArm:
+        """{arm: ((K, 3) positions, (K, 3, 3) rotations, K grippers)} in the taught order."""
+        out: PerArm = {}
+        for arm in ARMS:
+            wps = [w for w in self.waypoints if w.arm == arm]
+            P = np.array([w.position for w in wps], dtype=np.float64).reshape(-1, 3)
+            R = np.array([w.rotation for w in wps], dtype=np.float64).reshape(-1, 3, 3)
+            out[arm] = (P, R, [w.gripper for w in wps])
+        return out
+
+
+def scenario_of(step: Step) -> ropecpd.Scenario:
+    """The library's step as a ``ropecpd.Scenario`` (a trajectory per arm that has waypoints)."""
+    trajectories = {}
+    for arm, (P, R, grippers) in step.waypoints.items():
+        if len(P):
+            trajectories[arm] = ropecpd.Trajectory(
+                ropecpd.Waypoint(arm, p, r, g) for p, r, g in zip(P, R, grippers, strict=True)
+            )
+    metadata = {} if step.failure is None else {"failure": step.failure}
+    return ropecpd.Scenario(step.name, step.state, trajectories, step.kind, step.index, metadata)
+
+
+class TeachSession:
+    """Teach steps and recoveries by lead-through: waypoints drive the arms through the cell's IK."""
+
+    def __init__(self, station: Station, library: Library):
+        self.station = station
+        self.library = library
+        self.draft: Draft | None = None
+        self._lock = threading.RLock()
+
+    # ---- starting
+
+    def start_step(self, task: str, name: str, index: int | None = None) -> Draft:
+        """Begin teaching step ``name`` of ``task`` from the rope as the camera sees it now."""
+        check_name(task, "task name")
+        check_name(name, "step name")
+        existing = self.library.tasks.get(task)
+        if existing is not None and existing.find(name) is not None:
+            raise ValueError(f"task {task!r} has a step or recovery named {name!r} already")
+        state = self.station.state()
+        with self._lock:
+            self.draft = Draft(task, name, "step", state, index=index)
+            return self.draft
+
+    def start_recovery(self, task: str, failure_id: str, name: str | None = None) -> Draft:
+        """Begin teaching the recovery for a failure: the failure's rope state becomes X_s."""
+        failure = self.library.failure(task, failure_id)
+        if failure.recovery is not None:
+            raise ValueError(f"failure {failure_id!r} has a recovery already: {failure.recovery!r}")
+        name = check_name(name or f"recovery-{failure_id}", "recovery name")
+        with self._lock:
+            self.draft = Draft(task, name, "recovery", failure.state.copy(), failure=failure_id)
+            return self.draft
+
+    def cancel(self) -> None:
+        with self._lock:
+            self.draft = None
+
+    def _need_draft(self) -> Draft:
+        if self.draft is None:
+            raise ValueError("no step is being taught: start a step (or a recovery) first")
+        return self.draft
+
+    def _waypoint(self, i: int) -> DraftWaypoint:
+        d = self._need_draft()
+        if not (isinstance(i, int | np.integer) and 0 <= i < len(d.waypoints)):
+            raise ValueError(f"no waypoint {i}: the draft has {len(d.waypoints)}")
+        return d.waypoints[int(i)]
+
+    # ---- waypoints
+
+    def add_waypoint(
+        self,
+        arm: str,
+        position: np.ndarray | None = None,
+        rotation: np.ndarray | None = None,
+        gripper: str | None = None,
+        *,
+        wait: bool = False,
+    ) -> Result:
+        """Append a waypoint for ``arm``: at the given pose (the arm follows) or at its current
+        pose. gripper: default the arm's previous waypoint's (or 'open'). ``wait``: step the cell
+        until the arm is there. The gripper acts in the cell once the arm is at the waypoint."""
+        if arm not in ARMS:
+            raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}")
+        with self._lock:
+            d = self._need_draft()
+            with self.station.lock:
+                here = self.station.cell.pose(arm)
+            p = here.position if position is None else ropecpd.task.as_position("position", position)
+            r = here.rotation if rotation is None else ropecpd.task.as_rotation("rotation", rotation)
+            if gripper is None:
+                previous = [w for w in d.waypoints if w.arm == arm]
+                gripper = previous[-1].gripper if previous else "open"
+            if gripper not in ("open", "closed"):
+                raise ValueError(f"gripper must be 'open' or 'closed', got {gripper!r}")
+            if position is not None or rotation is not None:
+                with self.station.lock:
+                    if not self.station.cell.follow(arm, p, r):
+                        return Result(
+                            False, None, f"{arm} arm: no IK solution at {_fmt(p)}; no waypoint added"
+                        )
+            d.waypoints.append(DraftWaypoint(arm, np.array(p, float), np.array(r, float), gripper))
+            i = len(d.waypoints) - 1
+        if wait:
+            self.wait_arms()
+        return Result(True, i, f"waypoint {i} ({arm}) at {_fmt(p)}; " + self._actuate(i))
+
+    def move_waypoint(self, i: int, position: np.ndarray, rotation: np.ndarray | None = None) -> Result:
+        """Move waypoint ``i``; its arm follows there by IK. Refused (the waypoint stays where it
+        was, ``ok`` False) when the pose has no IK solution."""
+        with self._lock:
+            w = self._waypoint(i)
+            p = ropecpd.task.as_position("position", position)
+            r = w.rotation if rotation is None else ropecpd.task.as_rotation("rotation", rotation)
+            with self.station.lock:
+                ok = self.station.cell.follow(w.arm, p, r)
+            if not ok:
+                return Result(
+                    False, i, f"{w.arm} arm cannot reach {_fmt(p)} (no IK solution): waypoint {i} stays put"
+                )
+            w.position, w.rotation = np.array(p, float), np.array(r, float)
+            return Result(True, i, f"waypoint {i} ({w.arm}) at {_fmt(p)}")
+
+    def go_to(self, i: int) -> Result:
+        """Send waypoint ``i``'s arm to it (to act its gripper there, or after a reorder)."""
+        w = self._waypoint(i)
+        return self.move_waypoint(i, w.position, w.rotation)
+
+    def set_gripper(self, i: int, gripper: str) -> Result:
+        """Open or close the gripper at waypoint ``i``; the cell's gripper acts if the arm is there."""
+        if gripper not in ("open", "closed"):
+            raise ValueError(f"gripper must be 'open' or 'closed', got {gripper!r}")
+        with self._lock:
+            self._waypoint(i).gripper = gripper
+        return Result(True, i, f"waypoint {i}: gripper {gripper}; " + self._actuate(i))
+
+    def _actuate(self, i: int) -> str:
+        w = self._waypoint(i)
+        arm = w.arm
+        with self.station.lock:
+            cell = self.station.cell
+            far = float(np.linalg.norm(cell.pose(arm).position - w.position))
+            if far > AT_WAYPOINT:
+                return f"the {arm} gripper acts when the arm gets there ({far * 100:.0f} cm away)"
+            if w.gripper == "closed":
+                held = cell.close_gripper(arm)
+                return f"{arm} gripper closed, " + ("holding the rope" if held else "holding nothing")
+            cell.open_gripper(arm)
+            return f"{arm} gripper open"
+
+    def delete_waypoint(self, i: int) -> Result:
+        with self._lock:
+            w = self._waypoint(i)
+            del self._need_draft().waypoints[i]
+            return Result(True, None, f"waypoint {i} ({w.arm}) deleted")
+
+    def reorder(self, i: int, j: int) -> Result:
+        """Move waypoint ``i`` to place ``j`` (the others shift)."""
+        with self._lock:
+            d = self._need_draft()
+            self._waypoint(i)
+            if not (0 <= j < len(d.waypoints)):
+                raise ValueError(f"no place {j}: the draft has {len(d.waypoints)} waypoints")
+            d.waypoints.insert(j, d.waypoints.pop(i))
+            return Result(True, j, f"waypoint {i} is now waypoint {j}")
+
+    def wait_arms(self, timeout: float = 10.0, tick: float = 0.05) -> bool:
+        """Step the cell until every arm is within ``AT_WAYPOINT`` of its last waypoint (simulated
+        seconds up to ``timeout``); True when they all are. Then act the grippers there."""
+        d = self._need_draft()
+        goals = {}
+        for k, w in enumerate(d.waypoints):
+            goals[w.arm] = k
+        t = 0.0
+        while True:
+            with self.station.lock:
+                cell = self.station.cell
+                far = [
+                    k
+                    for arm, k in goals.items()
+                    if np.linalg.norm(cell.pose(arm).position - d.waypoints[k].position) > AT_WAYPOINT
+                ]
+                if not far or t >= timeout:
+                    break
+                cell.step(tick)
+            t += tick
+        for k in goals.values():
+            self._actuate(k)
+        return not far
+
+    # ---- saving
+
+    def save(self) -> ropecpd.Scenario:
+        """Write the draft to the library (the task's MCAP file) and return it as a Scenario. A
+        recovery joins the task's planner at once. Raises ``ValueError`` when there is nothing to
+        save or the library refuses (its reason)."""
+        with self._lock:
+            d = self._need_draft()
+            if not d.waypoints:
+                raise ValueError("the step has no waypoints: add at least one before saving")
+            try:
+                if d.kind == "recovery":
+                    assert d.failure is not None
+                    step = self.library.teach_recovery(
+                        d.task, d.failure, d.per_arm(), name=d.name, state=d.state
+                    )
+                else:
+                    step = self.library.teach_step(d.task, d.name, d.state, d.per_arm(), d.index)
+            except LibraryError as exc:
+                raise ValueError(exc.detail) from None
+            self.draft = None
+            return scenario_of(step)
+
+
+def delete_recovery(library: Library, task_name: str, name: str) -> None:
+    """Remove a recovery from a task (its failure stays, without a recovery); saved at once."""
+    task = library.task(task_name)
+    with task.lock:
+        step = next((r for r in task.recoveries if r.name == name), None)
+        if step is None:
+            raise ValueError(f"task {task_name!r} has no recovery {name!r}")
+        index = task.recoveries.index(step)
+        task.recoveries.remove(step)
+        failure = task.failures.get(step.failure or "")
+        if failure is not None:
+            failure.recovery = None
+        _save_or_undo(task, lambda: _undo_delete(task, index, step, failure))
+
+
+def _undo_delete(task: Task, index: int, step: Step, failure: object) -> None:
+    task.recoveries.insert(index, step)
+    if failure is not None:
+        failure.recovery = step.name
+
+
+def relabel_recovery(library: Library, task_name: str, name: str, new_name: str) -> None:
+    """Rename a recovery; saved at once."""
+    check_name(new_name, "recovery name")
+    task = library.task(task_name)
+    with task.lock:
+        step = next((r for r in task.recoveries if r.name == name), None)
+        if step is None:
+            raise ValueError(f"task {task_name!r} has no recovery {name!r}")
+        if new_name != name and task.find(new_name) is not None:
+            raise ValueError(f"task {task_name!r} has a step or recovery named {new_name!r} already")
+        failure = task.failures.get(step.failure or "")
+
+        def rename(to: str) -> None:
+            step.name = to
+            if failure is not None:
+                failure.recovery = to
+
+        rename(new_name)
+        _save_or_undo(task, lambda: rename(name))
+
+
+def _save_or_undo(task: Task, undo: Callable[[], None]) -> None:
+    task._planner = None  # rebuilt from the records on the next plan
+    try:
+        _write_task(task)
+    except BaseException:
+        undo()
+        raise
+
+
+# --------------------------------------------------------------------------------------------
+# Repeating
+
+
+@dataclass(frozen=True)
+class RepeatPlan:
+    """A planner decision ready to run, computed before anything moves.
+
+    plan: the library's decision (step, kind, similarities, needs_recovery, failure id, grid).
+    taught / warped: {arm: (K, 3) positions} of the chosen scenario, as taught and warped onto
+    the current state. trajectories: the warped waypoints per arm, as the cell runs them.
+    observation: the frame the decision was made on.
+    """
+
+    plan: object  # server.library.Plan
+    taught: dict[str, np.ndarray]
+    warped: dict[str, np.ndarray]
+    trajectories: dict[str, list[CellWaypoint]]
+    observation: Observation
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
+    'failed' (the cell refused or timed out: outcome says why), 'stopped' (by ``stop``)."""
+
+    status: str
+    plan: RepeatPlan
+    outcome: Outcome | None = None
+    detail: str = ""
+
+
+GRID_BOUNDS = (np.array([-0.6, -0.42, 0.0]), np.array([0.6, 0.42, 0.0]))
+GRID_SPACING = 0.06
+
+
+class Repeater:
+    """Plan a step from the tracked rope and run its warped trajectory in the cell.
+
+    spacing: the warped trajectory is sampled this densely (metres) and run ``chunk`` samples
+    at a time, the rope tracked between chunks (``on_frame`` is called with each observation,
+    so a console redraws). chunk None runs each step in one ``cell.execute`` call.
+    """
+
+    def __init__(
+        self,
+        station: Station,
+        library: Library,
+        *,
+        spacing: float = 0.04,
+        chunk: int | None = 3,
+        on_frame: Callable[[Observation], None] | None = None,
+        on_plan: Callable[[RepeatPlan], None] | None = None,
+    ):
+        self.station = station
+        self.library = library
+        self.spacing = spacing
+        self.chunk = chunk
+        self.on_frame = on_frame
+        self.on_plan = on_plan
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Ask a running step or task to stop (between chunks; the arms stop where they are)."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def plan(self, task: str) -> RepeatPlan:
+        """The decision for the rope as the camera sees it now; a failure is recorded when it
+        needs a recovery. Raises ``ValueError`` (the library's reason) e.g. for a task without steps."""
+        obs = self.station.observe()
+        try:
+            plan = self.library.plan(
+                task, obs.nodes, cloud=obs.cloud.points, grid=(*GRID_BOUNDS, GRID_SPACING)
+            )
+        except LibraryError as exc:
+            raise ValueError(exc.detail) from None
+        chosen = self.library.task(task).find(plan.step)
+        taught = {a: np.asarray(w[0]) for a, w in (chosen.waypoints.items() if chosen else ()) if len(w[0])}
+        warped = {a: np.asarray(w[0]) for a, w in plan.waypoints.items() if len(w[0])}
+        trajectories = {}
+        for arm, (P, R, g) in plan.waypoints.items():
+            if len(P):
+                tr = ropecpd.Trajectory.from_poses(arm, P, R, g)
+                s = tr.sample(spacing=self.spacing)
+                trajectories[arm] = [
+                    CellWaypoint(s.positions[k], s.rotations[k], s.grippers[k]) for k in range(len(s))
+                ]
+        rp = RepeatPlan(plan, taught, warped, trajectories, obs)
+        if self.on_plan is not None:
+            self.on_plan(rp)
+        return rp
+
+    def execute(self, rp: RepeatPlan, timeout: float = 60.0) -> StepReport:
+        """Run the plan's warped trajectories (refused when the plan needs a recovery)."""
+        if rp.plan.needs_recovery:
+            return StepReport("needs_recovery", rp, None, _needs(rp))
+        trs = rp.trajectories
+        size = max(len(v) for v in trs.values())
+        pieces = 1 if self.chunk is None else max(1, int(np.ceil(size / self.chunk)))
+        started = time.monotonic()
+        outcome: Outcome | None = None
+        for j in range(pieces):
+            if self._stop.is_set():
+                return StepReport("stopped", rp, outcome, f"stopped after {j} of {pieces} parts")
+            part = {}
+            for arm, wps in trs.items():
+                a, b = round(j * len(wps) / pieces), round((j + 1) * len(wps) / pieces)
+                if b > a:
+                    part[arm] = wps[a:b]
+            with self.station.lock:
+                outcome = self.station.cell.execute(part, timeout=timeout)
+            if self.on_frame is not None or j == pieces - 1:
+                obs = self.station.observe()
+                if self.on_frame is not None:
+                    self.on_frame(obs)
+            if not outcome.ok:
+                return StepReport("failed", rp, outcome, outcome.detail)
+        took = time.monotonic() - started
+        return StepReport("done", rp, outcome, f"{rp.plan.step} done in {took:.1f} s")
+
+    def run_step(self, task: str) -> StepReport:
+        """Plan one step and run it (nothing moves when it needs a recovery)."""
+        self._stop.clear()
+        return self.execute(self.plan(task))
+
+    def run_task(self, task: str, max_steps: int | None = None) -> list[StepReport]:
+        """Step after step until the task's last taught step has run; stops early at a failure,
+        a needed recovery or ``stop``. max_steps: decisions at most (default 2 x steps + 2)."""
+        self._stop.clear()
+        steps = self.library.task(task).steps
+        last = steps[-1].name if steps else None
+        limit = max_steps if max_steps is not None else 2 * len(steps) + 2
+        reports: list[StepReport] = []
+        for _ in range(limit):
+            if self._stop.is_set():
+                break
+            report = self.execute(self.plan(task))
+            reports.append(report)
+            if report.status != "done" or report.plan.plan.step == last:
+                break
+        return reports
+
+
+def _needs(rp: RepeatPlan) -> str:
+    p = rp.plan
+    return (
+        f"best match {p.step!r} at {p.similarity:.0%} is below the {p.threshold:.0%} threshold: "
+        "teach a recovery"
+    )
+
+
+def _fmt(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:+.3f}" for v in p) + ") m"
+
+
+def tool_down(arm: str) -> np.ndarray:
+    """A tool rotation pointing straight down, the fingers across the arm's reach (for scripts)."""
+    yaw = -np.pi / 2 if arm == "left" else np.pi / 2
+    return (Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)).as_matrix()

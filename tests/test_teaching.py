@@ -1,0 +1,179 @@
+"""The console's state handling (app/teaching.py) on a real SimCell and a real task library."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.sim import SimCell
+from app.teaching import Repeater, Station, TeachSession, delete_recovery, relabel_recovery, tool_down
+from server.library import Library, read_task
+
+
+@pytest.fixture(scope="module")
+def cell() -> SimCell:
+    c = SimCell(seed=2, shape="bent")
+    yield c
+    c.close()
+
+
+@pytest.fixture()
+def fresh(cell: SimCell, tmp_path: Path) -> tuple[Station, Library]:
+    cell.reset(seed=2, shape="bent")
+    station = Station(cell)
+    return station, Library(tmp_path).load()
+
+
+def _teach_drag(teach: TeachSession, end: np.ndarray) -> None:
+    """Grasp the rope at ``end`` with the left arm, drag it 10 cm, let go."""
+    R = tool_down("left")
+    assert teach.add_waypoint("left", end + [0, 0, 0.08], R, wait=True).ok
+    assert teach.add_waypoint("left", end, R, wait=True).ok
+    assert "holding the rope" in teach.set_gripper(1, "closed").detail
+    assert teach.add_waypoint("left", end + [0.1, 0.1, 0.05], R, wait=True).ok
+    assert teach.add_waypoint("left", end + [0.1, 0.1, 0.0], R, "open", wait=True).ok
+
+
+def test_start_step_records_the_tracked_rope_not_ground_truth(fresh: tuple[Station, Library]) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    draft = teach.start_step("demo", "first")
+    truth = station.cell.ground_truth()
+    # the tracked chain lies along the rope (within 2 cm per node, either end first)...
+    err = min(
+        np.linalg.norm(draft.state - truth, axis=1).mean(),
+        np.linalg.norm(draft.state[::-1] - truth, axis=1).mean(),
+    )
+    assert err < 0.02
+    # ...and is the tracker's estimate, not the simulator's nodes
+    assert not np.allclose(draft.state, truth) and not np.allclose(draft.state[::-1], truth)
+
+
+def test_dragging_a_waypoint_moves_the_arm_and_unreachable_poses_are_refused(
+    fresh: tuple[Station, Library],
+) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    teach.start_step("demo", "drag")
+    cell = station.cell
+    q0 = cell.joints("left").positions.copy()
+    r = teach.add_waypoint("left")
+    assert r.ok and r.index == 0
+    target = cell.pose("left").position + np.array([0.05, -0.1, -0.15])
+    assert teach.move_waypoint(0, target).ok
+    station.step(1.0)
+    assert np.linalg.norm(cell.pose("left").position - target) < 0.01
+    assert np.abs(cell.joints("left").positions - q0).max() > 0.05
+    before = teach.draft.waypoints[0].position.copy()
+    refused = teach.move_waypoint(0, [0.0, 3.0, 0.2])
+    assert not refused.ok and "no IK solution" in refused.detail
+    assert np.array_equal(teach.draft.waypoints[0].position, before)
+    station.step(0.5)
+    assert np.linalg.norm(cell.pose("left").position - target) < 0.01
+
+
+def test_waypoints_delete_reorder_and_grippers(fresh: tuple[Station, Library]) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    teach.start_step("demo", "edit")
+    home = station.cell.pose("right").position
+    for dz in (0.0, -0.05, -0.1):
+        assert teach.add_waypoint("right", home + [0, 0, dz], tool_down("right")).ok
+    teach.reorder(2, 0)
+    z = [w.position[2] for w in teach.draft.waypoints]
+    assert z == pytest.approx([home[2] - 0.1, home[2], home[2] - 0.05])
+    teach.delete_waypoint(1)
+    assert len(teach.draft.waypoints) == 2
+    r = teach.set_gripper(0, "closed")
+    assert teach.draft.waypoints[0].gripper == "closed"
+    assert "acts when the arm gets there" in r.detail  # the arm is elsewhere: the gripper waits
+    assert not station.cell.holding("right")
+    with pytest.raises(ValueError):
+        teach.move_waypoint(5, home)
+
+
+def test_save_writes_the_step_to_the_library_file(fresh: tuple[Station, Library]) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    with pytest.raises(ValueError, match="no waypoints"):
+        teach.start_step("demo", "empty")
+        teach.save()
+    draft = teach.start_step("demo", "drag-end")
+    _teach_drag(teach, draft.state[0])
+    scenario = teach.save()
+    assert scenario.name == "drag-end" and scenario.kind == "step"
+    assert len(scenario.trajectories["left"]) == 4 and "right" not in scenario.trajectories
+    assert scenario.trajectories["left"].grippers == ("open", "closed", "closed", "open")
+    on_disk = read_task(library.root / "demo.mcap")
+    assert [s.name for s in on_disk.steps] == ["drag-end"]
+    assert np.allclose(on_disk.steps[0].state, draft.state)
+    assert teach.draft is None
+
+
+def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
+    cell.reset(seed=2, shape="bent")
+    station = Station(cell)
+    library = Library(tmp_path).load()
+    teach = TeachSession(station, library)
+    draft = teach.start_step("demo", "drag-end")
+    _teach_drag(teach, draft.state[0])
+    teach.save()
+
+    # the same rope again: the planner picks the step with high similarity and it runs
+    cell.reset(seed=2, shape="bent")
+    station.restart_tracking()
+    frames: list[object] = []
+    repeat = Repeater(station, library, on_frame=frames.append)
+    plan = repeat.plan("demo")
+    assert plan.plan.step == "drag-end" and not plan.plan.needs_recovery
+    assert plan.plan.similarities["drag-end"] > 0.9
+    assert np.linalg.norm(plan.warped["left"] - plan.taught["left"], axis=1).max() < 0.03
+    report = repeat.execute(plan)
+    assert report.status == "done", report.detail
+    assert len(frames) > 1  # tracked between chunks
+    end = station.observe().nodes
+    assert np.linalg.norm(end[0] - draft.state[0]) > 0.05  # the rope was dragged
+
+    # now the rope lies as the demonstration left it: unlike the step, so a recovery is needed
+    report = repeat.run_step("demo")
+    assert report.status == "needs_recovery"
+    failure = report.plan.plan.failure
+    assert failure in {f.id for f in library.failures("demo")}
+    draft = teach.start_recovery("demo", failure)
+    assert draft.kind == "recovery"
+    assert np.allclose(draft.state, library.failure("demo", failure).state)
+    assert teach.add_waypoint("right", cell.pose("right").position + [0, 0, -0.05], tool_down("right")).ok
+    recovery = teach.save()
+    assert recovery.kind == "recovery" and recovery.metadata["failure"] == failure
+    # it joins the planner at once: the same state now plans to the recovery
+    again = repeat.plan("demo")
+    assert again.plan.step == recovery.name and not again.plan.needs_recovery
+    assert library.failure("demo", failure).recovery == recovery.name
+
+    relabel_recovery(library, "demo", recovery.name, "lift-right")
+    assert read_task(library.root / "demo.mcap").recoveries[0].name == "lift-right"
+    assert repeat.plan("demo").plan.step == "lift-right"
+    delete_recovery(library, "demo", "lift-right")
+    assert read_task(library.root / "demo.mcap").recoveries == []
+    assert library.failure("demo", failure).recovery is None
+
+
+def test_stop_before_a_step_moves_nothing(cell: SimCell, tmp_path: Path) -> None:
+    cell.reset(seed=2, shape="bent")
+    station = Station(cell)
+    library = Library(tmp_path).load()
+    teach = TeachSession(station, library)
+    draft = teach.start_step("demo", "drag-end")
+    _teach_drag(teach, draft.state[0])
+    teach.save()
+    cell.reset(seed=2, shape="bent")
+    station.restart_tracking()
+    repeat = Repeater(station, library)
+    plan = repeat.plan("demo")
+    q = cell.joints("left").positions.copy()
+    repeat.stop()
+    report = repeat.execute(plan)
+    assert report.status == "stopped"
+    assert np.allclose(cell.joints("left").positions, q)
