@@ -140,8 +140,8 @@ def estep_dense(
 
     ``Y`` is the (M, D) target or a prepared :class:`DenseTarget` (then ``weights``, ``n_target``
     and ``dtype`` are its own). ``Pt1`` is per target point. The normalisation runs without a
-    column max where the uniform term c >= e^-575 normalises every column (terms clipped at e^-700
-    are then below 1e-50 of it) and the round-off of the expanded square cannot overflow exp;
+    column max where the uniform term c >= e^-575 normalises every column (terms are clipped at
+    e^-40 c / N, below 1e-17 of it) and the round-off of the expanded square cannot overflow exp;
     otherwise in the log domain with the column max taken out, so nothing underflows to 0 / 0.
     ``dtype=np.float32`` halves the block arithmetic at a relative error of about 1e-7 |exponent|
     on each kernel value (used only for iterations that are not the last ones).
@@ -155,6 +155,9 @@ def estep_dense(
     eps = float(np.finfo(dtype).eps)
     direct = logc > -575.0 and eps * inv * (float(x2.max()) + T.y2max) < 1.0
     c = math.exp(logc) if direct else 0.0
+    # direct: terms below e^-40 c / N add < 1e-17 of c to any normaliser; clipping them there
+    # keeps exp off its slow path near underflow
+    lo_clip = max(-700.0, logc - math.log(N) - 40.0) if direct else -600.0
     Xa = np.empty((N, D + 2), dtype=dtype)
     np.multiply(Xbar, 2.0 * inv, out=Xa[:, :D], casting="unsafe")
     np.multiply(x2, -inv, out=Xa[:, D], casting="unsafe")
@@ -166,7 +169,7 @@ def estep_dense(
     for lo, Ya, Yc, wc in T.blocks:
         A = Xa @ Ya  # (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
         if direct:
-            np.maximum(A, -700.0, out=A)
+            np.maximum(A, lo_clip, out=A)
             np.exp(A, out=A)
             den = A.sum(axis=0, dtype=np.float64)
             den += c
@@ -176,7 +179,7 @@ def estep_dense(
         else:
             amax = A.max(axis=0)
             A -= amax
-            np.maximum(A, -600.0, out=A)  # < 1e-260 of the column's largest; keeps exp fast
+            np.maximum(A, lo_clip, out=A)  # < 1e-260 of the column's largest; keeps exp fast
             np.exp(A, out=A)
             s = A.sum(axis=0, dtype=np.float64)  # >= 1: the largest term is exp(0)
             lognorm = np.logaddexp(amax + np.log(s), logc)
