@@ -59,6 +59,11 @@ class Planner:
 
     All scenarios must have the same node count N and unique names. Per-scenario work that does not
     depend on the current state (centred templates, lengths, self-likelihood distances) is cached.
+
+    threshold: eta below which ``needs_recovery`` (the paper's 80 %). sigma_fraction, mu: the
+    similarity's reference sigma (fraction of rope length) and uniform weight. beta, lam, cpd_mu,
+    max_iter: the nonrigid CPD of the chosen scenario (beta in units of the current state's RMS
+    radius, as ``register(normalize="shared")``).
     """
 
     def __init__(
@@ -71,6 +76,7 @@ class Planner:
         beta: float = 2.0,
         lam: float = 3.0,
         cpd_mu: float = 0.1,
+        max_iter: int = 60,
     ) -> None:
         pool = tuple(scenarios)
         if not pool:
@@ -84,6 +90,7 @@ class Planner:
         self.beta = beta
         self.lam = lam
         self.cpd_mu = cpd_mu
+        self.max_iter = max_iter
         self._check_pool(pool)
         # (scenarios, templates) swapped as one tuple, so a concurrent plan() sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]))
@@ -140,7 +147,9 @@ class Planner:
         etas = np.array([a.eta for a in als])
         best = int(np.argmax(etas))
         chosen = pool[best]
-        reg = register_on_table(chosen.state, Y, als[best], beta=self.beta, lam=self.lam, mu=self.cpd_mu)
+        reg = register_on_table(
+            chosen.state, Y, als[best], beta=self.beta, lam=self.lam, mu=self.cpd_mu, max_iter=self.max_iter
+        )
         sims = MappingProxyType({s.name: float(e) for s, e in zip(pool, etas, strict=True)})
         return Decision(
             step=chosen.name,

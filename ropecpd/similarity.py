@@ -8,7 +8,8 @@ and with the units. Here Q is fixed as follows, so that eta lies in [0, 1], eta(
    (metres). Both Q's use this one sigma; nothing depends on the units or on N.
 2. **Placement.** The template X (N, 3) is first placed on the current state Y (N, 3) by a rigid
    motion of the table plane: a rotation about the world z axis (z up) and a 3-D translation. It is
-   started from the ordered-node (Kabsch) fit, trying both node orders, and refined by rigid
+   started from the ordered-node (Kabsch) fit (the reversed node order only where it fits much
+   better, so symmetric shapes keep the tracker's order), and refined by rigid
    CPD EM at the fixed sigma (over-relaxed, at most ``MAX_ITER`` iterations, the first ones on
    every other node; like CPD itself a local search). Flipping the rope over is not allowed: it
    would swap crossings and turn grippers upside down, and it is ambiguous for a straight rope.
@@ -58,6 +59,8 @@ TOL = 1e-5
 """Stop the alignment when Q_ts changes by less than this, in nats per point."""
 RELAX = 1.8
 """Over-relaxation of the alignment's EM steps (1 is plain EM); the best visited Q is kept."""
+REVERSE_MARGIN = 0.5
+"""The template's node order is reversed only if that ordered RMS fit is below this fraction."""
 Q_ROUNDOFF = 1e-6
 """A searched pose replaces the best so far only if Q_ts rises by more than this (nats per point)."""
 FINE_ITER = 4
@@ -331,7 +334,9 @@ class TemplateSet:
         ones = np.ones((2 * S, N))
         R, t = _procrustes_z(ones, ones, np.broadcast_to(Y, A2.shape), A2, Y)
         rms = np.einsum("bnd,bnd->b", *(2 * [A2 @ R.transpose(0, 2, 1) + t[:, None] - Y]))
-        rev = rms[S:] < rms[:S]
+        # the reversed order only when clearly closer: for a symmetric shape (a straight rope) both
+        # fit, and the node order the tracker keeps is what tells the ends apart
+        rev = rms[S:] < REVERSE_MARGIN**2 * rms[:S]
         pick = np.arange(S) + S * rev
         A, R, t = A2[pick], R[pick], t[pick]
 

@@ -79,6 +79,16 @@ def test_similarity_is_the_same_for_ropes_of_any_length():
     assert ropecpd.similarity(long_a, long_b) == pytest.approx(eta, abs=1e-3)
 
 
+@pytest.mark.parametrize("yaw", [0.0, 12.0, 179.0])
+def test_a_symmetric_rope_keeps_its_node_order(yaw):
+    # a straight rope turned by 180 degrees is the same point set; the node order tells the ends apart
+    Y = place(STRAIGHT, yaw, [0.1, 0.05, 0.0])
+    al = align_on_table(STRAIGHT, Y)
+    assert not al.reversed
+    assert np.degrees(al.yaw) == pytest.approx(yaw, abs=1e-6)
+    np.testing.assert_allclose(al.apply(STRAIGHT), Y, atol=1e-9)
+
+
 def test_node_order_does_not_count():
     assert ropecpd.similarity(HOOK, place(HOOK, 10, [0.02, 0, 0])[::-1]) > 0.999
 
