@@ -53,7 +53,7 @@ SIGMA_FRACTION = 0.045
 """Reference sigma of the similarity as a fraction of the rope's arc length."""
 MU = 0.1
 """Weight of the uniform (outlier) component in the similarity's mixture."""
-MAX_ITER = 12
+MAX_ITER = 8
 """Most EM iterations of the table-plane alignment."""
 TOL = 1e-5
 """Stop the alignment when Q_ts changes by less than this, in nats per point."""
@@ -63,7 +63,7 @@ REVERSE_MARGIN = 0.5
 """The template's node order is reversed only if that ordered RMS fit is below this fraction."""
 Q_ROUNDOFF = 1e-6
 """A searched pose replaces the best so far only if Q_ts rises by more than this (nats per point)."""
-FINE_ITER = 4
+FINE_ITER = 2
 """Of ``max_iter``, the last iterations run on all nodes; the first ones on every other node."""
 COARSE_MIN_NODES = 15
 """The coarse stage runs only when it keeps at least this many nodes."""
