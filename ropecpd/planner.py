@@ -15,7 +15,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from .checks import as_points
+from .checks import as_points, positive, positive_int, unit_interval
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -85,12 +85,12 @@ class Planner:
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], got {threshold!r}")
         self.threshold = threshold
-        self.sigma_fraction = sigma_fraction
-        self.mu = mu
-        self.beta = beta
-        self.lam = lam
-        self.cpd_mu = cpd_mu
-        self.max_iter = max_iter
+        self.sigma_fraction = positive("sigma_fraction", sigma_fraction)
+        self.mu = unit_interval("mu", mu)
+        self.beta = positive("beta", beta)
+        self.lam = positive("lam", lam)
+        self.cpd_mu = unit_interval("cpd_mu", cpd_mu)
+        self.max_iter = positive_int("max_iter", max_iter)
         self._check_pool(pool)
         # (scenarios, templates) swapped as one tuple, so a concurrent plan() sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]))

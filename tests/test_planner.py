@@ -86,4 +86,6 @@ def test_bad_inputs_raise_clear_errors():
         planner.plan(bad)
     with pytest.raises(ValueError, match="threshold"):
         Planner(steps(), threshold=1.5)
+    with pytest.raises(ValueError, match="beta"):
+        Planner(steps(), beta=0.0)
     assert len(planner) == 4  # failed add left the pool unchanged
