@@ -9,7 +9,6 @@ from typing import Annotated, Any
 import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Path, Request, Response, WebSocket, WebSocketDisconnect
-from starlette.concurrency import run_in_threadpool
 
 from ..convert import ApiError, points, raw_points
 from ..models import ErrorOut, Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut, TrackerParams
@@ -76,6 +75,21 @@ def track(service: Service, live: LiveTracker, cloud: np.ndarray, t_start: float
     }
 
 
+INLINE_POINTS = 5000
+"""Frames up to this many points are tracked on the event loop: at 50 nodes that takes a few
+milliseconds, less than handing the frame to a worker thread and back costs under load. Larger
+frames (and frames for a tracker busy in a worker) go to the thread pool, so a big cloud never
+holds up the other clients."""
+
+
+async def track_async(
+    service: Service, live: LiveTracker, cloud: np.ndarray, t_start: float
+) -> dict[str, Any]:
+    if len(cloud) <= INLINE_POINTS and not live.lock.locked():
+        return track(service, live, cloud, t_start)
+    return await anyio.to_thread.run_sync(track, service, live, cloud, t_start)
+
+
 @router.post("", status_code=201, response_model=TrackerOut, responses=ERRORS)
 def create_tracker(body: TrackerCreate, service: ServiceDep) -> TrackerOut:
     """Create a tracker. With ``nodes`` it starts from them, with ``cloud`` it finds the rope in
@@ -129,12 +143,12 @@ def delete_tracker(id: TrackerId, service: ServiceDep) -> Response:
 
 
 @router.post("/{id}/frames", response_model=FrameOut, responses=ERRORS)
-def post_frame(id: TrackerId, body: FrameIn, service: ServiceDep) -> dict[str, Any]:
+async def post_frame(id: TrackerId, body: FrameIn, service: ServiceDep) -> dict[str, Any]:
     """Track one cloud sent as JSON; answers the new nodes, fit quality and timing."""
     t0 = time.perf_counter()
     live = _live(service, id)
     cloud = points("points", body.points, max_points=service.settings.max_points)
-    return track(service, live, cloud, t0)
+    return await track_async(service, live, cloud, t0)
 
 
 async def _raw(id: str, count: int | None, request: Request, service: Service) -> dict[str, Any]:
@@ -142,7 +156,7 @@ async def _raw(id: str, count: int | None, request: Request, service: Service) -
     live = _live(service, id)
     body = await request.body()
     cloud = raw_points(body, count, max_points=service.settings.max_points)
-    return await run_in_threadpool(track, service, live, cloud, t0)
+    return await track_async(service, live, cloud, t0)
 
 
 @router.post("/{id}/frames/raw", response_model=FrameOut, responses=ERRORS, openapi_extra=RAW_BODY)
@@ -211,7 +225,7 @@ async def stream(websocket: WebSocket, id: str) -> None:
             t0 = time.perf_counter()
             try:
                 cloud = _stream_frame(service, message)
-                answer = await anyio.to_thread.run_sync(track, service, live, cloud, t0)
+                answer = await track_async(service, live, cloud, t0)
             except ApiError as exc:
                 answer = {"error": exc.detail, "frame": None}
             await websocket.send_text(json.dumps(answer))
