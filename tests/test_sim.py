@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pybullet as pb
 import pytest
@@ -282,6 +284,34 @@ def _scripted_run(seed: int) -> tuple[np.ndarray, np.ndarray]:
             }
         )
         return c.ground_truth(), c.cloud().points
+
+
+def test_reset_with_the_same_seed_replays_the_same_rope(cell: SimCell) -> None:
+    cell.reset(31, "bent")
+    first = cell.ground_truth()
+    cell.step(0.5)
+    cell.reset(31, "bent")
+    np.testing.assert_array_equal(cell.ground_truth(), first)
+    cell.reset(32, "bent")
+    assert np.abs(cell.ground_truth() - first).max() > 0.01
+
+
+def test_planned_joint_motion_keeps_within_velocity_limits(cell: SimCell) -> None:
+    cell.reset(3, "s")
+    kin = cell.kinematics("left")
+    config = cell.config
+    # a wrist turn asked at 6 rad/s (peak 11 rad/s) and a long move: the planner must slow down
+    cell.config = replace(config, move_turn=6.0, move_speed=1.0)
+    try:
+        r = _down(cell, "left") @ Rotation.from_euler("z", 1.5).as_matrix()
+        wps = [Waypoint([0.3, 0.1, 0.1], r), Waypoint([-0.3, 0.1, 0.3], _down(cell, "left"))]
+        samples, _, bad, msg = cell._plan_arm("left", wps)
+    finally:
+        cell.config = config
+    assert bad is None, msg
+    speed = np.abs(np.diff(np.vstack([cell.joints("left").positions, samples]), axis=0)) / config.time_step
+    assert np.all(speed <= kin.velocity_limit * 1.0001)
+    assert speed[:, 6].max() > 0.5 * kin.velocity_limit[6]  # and it does not crawl either
 
 
 def test_same_seed_gives_the_same_run() -> None:

@@ -14,9 +14,13 @@ within ``grasp_radius`` of a capsule centre); the other arm links do collide wit
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +34,7 @@ from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 
 FloatArray = npt.NDArray[np.float64]
+T = TypeVar("T")
 
 ARM_JOINTS = list(range(7))
 FINGERS = (9, 10)
@@ -147,16 +152,33 @@ def _arm_base(y: float) -> FloatArray:
     return t
 
 
+def _locked(method: Callable[..., T]) -> Callable[..., T]:
+    """Run the method under the cell's lock: the console calls in from several threads."""
+
+    @functools.wraps(method)
+    def wrapper(self: SimCell, *args: object, **kwargs: object) -> T:
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 def _smoothstep(u: FloatArray) -> FloatArray:
     """Quintic time scaling: zero velocity and acceleration at both ends; peak speed 1.875."""
     return u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
 
 
 class SimCell:
-    """The simulated cell; implements ``app.cell.Cell``. Construct, then ``reset(seed, shape)``."""
+    """The simulated cell; implements ``app.cell.Cell``.
+
+    Constructing it resets it (``seed``, ``shape``); ``reset`` starts over at any time. Public
+    methods hold a lock, so threads may share one cell; ``execute`` holds it until it returns.
+    Call ``close`` (or use it as a context manager) to free the physics client.
+    """
 
     def __init__(self, config: SimConfig | None = None, seed: int = 0, shape: Shape = "random") -> None:
         self.config = config or SimConfig()
+        self._lock = threading.RLock()
         self._client = pb.connect(pb.DIRECT)
         self._kin = {arm: PandaKinematics(_arm_base(y)) for arm, y in zip(ARMS, self._arm_ys(), strict=True)}
         self._arms: dict[Arm, _ArmState] = {}
@@ -201,6 +223,7 @@ class SimCell:
         """The pybullet client id (for tests and tools inside app/sim)."""
         return self._client
 
+    @_locked
     def reset(self, seed: int = 0, shape: str = "random") -> None:
         """Rebuild the world: arms at home, grippers open, a fresh rope of ``shape`` from ``seed``,
         settled on the table."""
@@ -332,6 +355,7 @@ class SimCell:
         except KeyError:
             raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}") from None
 
+    @_locked
     def pose(self, arm: Arm) -> Pose:
         s = self._arm(arm)
         state = pb.getLinkState(
@@ -340,6 +364,7 @@ class SimCell:
         rot = np.asarray(pb.getMatrixFromQuaternion(state[5]), dtype=np.float64).reshape(3, 3)
         return Pose(np.asarray(state[4], dtype=np.float64), rot)
 
+    @_locked
     def joints(self, arm: Arm) -> JointState:
         s = self._arm(arm)
         states = pb.getJointStates(s.body, ARM_JOINTS + list(FINGERS), physicsClientId=self._client)
@@ -348,18 +373,22 @@ class SimCell:
         width = float(states[7][0] + states[8][0])
         return JointState(q, dq, width, tuple(f"panda_joint{i}" for i in range(1, 8)))
 
+    @_locked
     def holding(self, arm: Arm) -> bool:
         return self._arm(arm).grasp is not None
 
+    @_locked
     def grasped_node(self, arm: Arm) -> int | None:
         """Index of the capsule the arm holds, or None."""
         return self._arm(arm).grasped
 
+    @_locked
     def ground_truth(self) -> FloatArray:
         """(50, 3) capsule centres, metres, world frame, ordered end to end."""
         c = self._client
         return np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in self._rope])
 
+    @_locked
     def link_gaps(self) -> FloatArray:
         """(49,) distance between the two sides of each point-to-point link, metres: how far the
         constraints give. Their sum over the rope length is the rope's stretch."""
@@ -389,6 +418,7 @@ class SimCell:
             physicsClientId=self._client,
         )
 
+    @_locked
     def close_gripper(self, arm: Arm) -> bool:
         """Close the gripper; grasps the nearest capsule whose centre is within ``grasp_radius``
         of the tool point. Returns whether something is held."""
@@ -424,6 +454,7 @@ class SimCell:
         s.grasp, s.grasped = cid, i
         return True
 
+    @_locked
     def open_gripper(self, arm: Arm) -> None:
         s = self._arm(arm)
         s.gripper = "open"
@@ -457,6 +488,7 @@ class SimCell:
             physicsClientId=self._client,
         )
 
+    @_locked
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
         """Lead-through target. The arm's setpoint moves towards it at up to ``follow_speed`` and
         ``follow_turn`` while time advances. False (target unchanged) when there is no IK solution."""
@@ -545,6 +577,7 @@ class SimCell:
         for i in np.unique(np.concatenate([bent, bent + 1])):
             pb.applyExternalTorque(self._rope[i], -1, torque[i].tolist(), pb.WORLD_FRAME, physicsClientId=c)
 
+    @_locked
     def step(self, seconds: float) -> None:
         """Advance by ``seconds`` (rounded to whole physics steps); arms follow their targets."""
         if not np.isfinite(seconds) or seconds < 0:
@@ -574,18 +607,24 @@ class SimCell:
             dist = float(np.linalg.norm(wp.position - pos))
             angle = float((goal_rot * rot.inv()).magnitude())
             duration = max(1.875 * dist / cfg.move_speed, 1.875 * angle / cfg.move_turn, 2 * dt)
-            n = int(np.ceil(duration / dt))
-            u = _smoothstep(np.arange(1, n + 1) / n)
-            slerp = Slerp([0.0, 1.0], Rotation.concatenate([rot, goal_rot]))
-            rots = slerp(u).as_matrix()
-            points = pos + u[:, None] * (wp.position - pos)
-            for i in range(n):
-                sol = s.kin.ik(points[i], rots[i], q0=q, restarts=2)
-                if not sol.success or np.abs(sol.q - q).max() > 0.3:
-                    where = "at" if i == n - 1 else "on the way to"
-                    return [], {}, k, f"{arm} arm: no IK solution {where} waypoint {k}"
-                q = sol.q
-                samples.append(q)
+            # slow the segment down until the joints keep within their limits (finer steps also
+            # help IK follow the path); fail after a few tries
+            for _ in range(4):
+                qs = self._solve_segment(s.kin, q, pos, rot, wp.position, goal_rot, duration)
+                if qs is None:
+                    ratio = 2.0 / 1.1
+                else:
+                    speed = np.abs(np.diff(np.vstack([q, qs]), axis=0)).max(axis=0) / dt
+                    ratio = float(np.max(speed / s.kin.velocity_limit))
+                    if ratio <= 1.0:
+                        break
+                duration *= 1.1 * ratio
+            else:
+                if qs is None:
+                    return [], {}, k, f"{arm} arm: no IK solution on the way to or at waypoint {k}"
+                return [], {}, k, f"{arm} arm: waypoint {k} needs joint speeds beyond the limits"
+            samples.extend(qs)
+            q = qs[-1]
             pos, rot = wp.position.copy(), goal_rot
             if wp.gripper != gripper:
                 events[len(samples) - 1] = k
@@ -593,6 +632,34 @@ class SimCell:
                 samples.extend([q] * int(np.ceil(cfg.gripper_time / dt)))
         return samples, events, None, ""
 
+    def _solve_segment(
+        self,
+        kin: PandaKinematics,
+        q: FloatArray,
+        pos: FloatArray,
+        rot: Rotation,
+        goal_pos: FloatArray,
+        goal_rot: Rotation,
+        duration: float,
+    ) -> list[FloatArray] | None:
+        """Joint angles at every physics step of one segment (linear position, slerped rotation,
+        quintic time scaling), each solved from the previous; None if a pose has no solution or
+        the solution jumps (a change of IK branch)."""
+        dt = self.config.time_step
+        n = int(np.ceil(duration / dt))
+        u = _smoothstep(np.arange(1, n + 1) / n)
+        rots = Slerp([0.0, 1.0], Rotation.concatenate([rot, goal_rot]))(u).as_matrix()
+        points = pos + u[:, None] * (goal_pos - pos)
+        out = []
+        for i in range(n):
+            sol = kin.ik(points[i], rots[i], q0=q, restarts=2)
+            if not sol.success or np.abs(sol.q - q).max() > 0.3:
+                return None
+            q = sol.q
+            out.append(q)
+        return out
+
+    @_locked
     def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
@@ -689,6 +756,7 @@ class SimCell:
         return dp <= self.config.reach_tol[0] and da <= self.config.reach_tol[1]
 
     # ----------------------------------------------------------------- camera
+    @_locked
     def cloud(self, target: int | None = 200) -> Cloud:
         """Render the camera, segment the red rope, add depth noise, and return world points
         downsampled by a voxel grid to about ``target`` points (None: all rope pixels)."""
@@ -697,6 +765,7 @@ class SimCell:
         points, colours = rope_cloud(self.config.camera, rgb, depth, self._noise_rng, target=target)
         return Cloud(points, colours, self.time)
 
+    @_locked
     def camera_image(self) -> tuple[npt.NDArray[np.uint8], FloatArray]:
         """(H, W, 3) uint8 RGB and (H, W) noise-free metric depth, metres."""
         return render(self.config.camera, self._client)
