@@ -286,6 +286,15 @@ def _scripted_run(seed: int) -> tuple[np.ndarray, np.ndarray]:
         return c.ground_truth(), c.cloud().points
 
 
+def test_reset_can_lay_the_rope_along_given_nodes(cell: SimCell) -> None:
+    xy = np.column_stack([np.linspace(-0.49, 0.49, 50), 0.1 * np.sin(np.linspace(0, np.pi, 50))])
+    cell.reset(4, nodes=xy)
+    np.testing.assert_allclose(cell.ground_truth()[:, :2], xy, atol=3e-3)
+    with pytest.raises(ValueError, match="nodes"):
+        cell.reset(4, nodes=xy[:10])
+    cell.reset(3, "s")
+
+
 def test_reset_with_the_same_seed_replays_the_same_rope(cell: SimCell) -> None:
     cell.reset(31, "bent")
     first = cell.ground_truth()

@@ -224,12 +224,20 @@ class SimCell:
         return self._client
 
     @_locked
-    def reset(self, seed: int = 0, shape: str = "random") -> None:
+    def reset(self, seed: int = 0, shape: str = "random", nodes: npt.ArrayLike | None = None) -> None:
         """Rebuild the world: arms at home, grippers open, a fresh rope of ``shape`` from ``seed``,
-        settled on the table."""
+        settled on the table. ``nodes`` (rope_nodes, 2), metres, lays the rope along the given
+        table positions instead (``shape`` is then ignored; ``seed`` still drives camera noise)."""
         if shape not in SHAPES:
             raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
         cfg, c = self.config, self._client
+        xy = None
+        if nodes is not None:
+            xy = np.array(nodes, dtype=np.float64)
+            if xy.shape != (cfg.rope_nodes, 2) or not np.all(np.isfinite(xy)):
+                raise ValueError(f"nodes must be ({cfg.rope_nodes}, 2) finite metres, got shape {xy.shape}")
+            if np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) < 1e-4):
+                raise ValueError("nodes must be distinct neighbours")
         self._seed = int(seed)
         rng = np.random.default_rng(self._seed)
         self._noise_rng = np.random.default_rng([self._seed, 1])
@@ -247,11 +255,11 @@ class SimCell:
         self._frames = 0
         self._build_table()
         self._build_arms()
-        self._build_rope(
-            rope_centreline(
+        if xy is None:
+            xy = rope_centreline(
                 shape, rng, n_nodes=cfg.rope_nodes, length=cfg.rope_length, workspace=cfg.workspace
             )
-        )
+        self._build_rope(xy)
         self._advance(cfg.settle_time)
         self._steps = 0
 
