@@ -9,8 +9,9 @@ the pool at once.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 
 import numpy as np
@@ -39,9 +40,17 @@ class Decision:
     scenario: Scenario
     similarities: Mapping[str, float]  # {name: eta}, every scenario, in pool order
     needs_recovery: bool  # max eta < threshold
-    registration: TableRegistration  # the chosen scenario's template onto the current state
     alignment: TableAlignment  # its table-plane placement and eta
     threshold: float
+    _register: Callable[[], TableRegistration] = field(repr=False)
+
+    @cached_property
+    def registration(self) -> TableRegistration:
+        """The chosen scenario's template registered onto the current state (nonrigid CPD).
+
+        Computed on first use: a decision that only asks for a recovery never needs it.
+        """
+        return self._register()
 
     @property
     def eta(self) -> float:
@@ -147,16 +156,20 @@ class Planner:
         etas = np.array([a.eta for a in als])
         best = int(np.argmax(etas))
         chosen = pool[best]
-        reg = register_on_table(
-            chosen.state, Y, als[best], beta=self.beta, lam=self.lam, mu=self.cpd_mu, max_iter=self.max_iter
-        )
+        def register() -> TableRegistration:
+            kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}
+            return register_on_table(chosen.state, Y, als[best], **kw)
+
         sims = MappingProxyType({s.name: float(e) for s, e in zip(pool, etas, strict=True)})
-        return Decision(
+        decision = Decision(
             step=chosen.name,
             scenario=chosen,
             similarities=sims,
             needs_recovery=bool(etas[best] < self.threshold),
-            registration=reg,
             alignment=als[best],
             threshold=self.threshold,
+            _register=register,
         )
+        if not decision.needs_recovery:
+            decision.registration  # noqa: B018 - a step that will be executed is registered now
+        return decision

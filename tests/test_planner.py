@@ -47,6 +47,8 @@ def test_unfamiliar_state_needs_recovery_and_the_recovery_then_plans():
     failure = moved(ZIGZAG, -30, [0.1, 0.0, 0.0])
     d = planner.plan(failure)
     assert d.needs_recovery and d.eta < 0.8
+    assert "registration" not in d.__dict__  # a recovery decision is not registered unless asked
+    assert d.registration.points.shape == failure.shape and "registration" in d.__dict__
     planner.add(Scenario("zigzag recovery", ZIGZAG, kind="recovery", metadata={"failure": "zigzag"}))
     assert len(planner) == 5
     again = planner.plan(moved(ZIGZAG, -25, [0.08, 0.02, 0.0], seed=1))
