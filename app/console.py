@@ -1,0 +1,978 @@
+"""The operator console: the cell, the service and a viser UI in one process (``ropecpd console``).
+
+::
+
+    console = Console.start(host="127.0.0.1", port=8080, service_port=8081, task=None)
+    console.url        # the address to open
+    console.rate       # scene updates per second over the last second
+    console.close()
+
+The scene is built once and its handles updated in place by one background thread (step the
+cell, take a cloud, track, draw). Everything the buttons do goes through :mod:`app.teaching`
+(state) and ``server.library`` (files); long actions run on a worker thread with a progress
+notification, and every error becomes a notification. The service (FastAPI, OpenAPI at
+``/docs``) runs in a uvicorn thread on ``service_port`` and shares the console's task library.
+
+Like the service, the console binds 127.0.0.1 unless told otherwise; another host needs
+``$ROPECPD_TOKEN``, which each browser must enter before its clicks are obeyed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import logging
+import os
+import secrets
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+from scipy.spatial.transform import Rotation
+
+from app.cell import ARMS
+from app.sim.cell import SimCell, SimConfig, coarse_panda_urdf
+from app.sim.kinematics import PANDA_URDF
+from app.sim.shapes import SHAPES
+from app.teaching import (
+    Observation,
+    Repeater,
+    RepeatPlan,
+    Station,
+    StepReport,
+    TeachSession,
+    delete_recovery,
+    relabel_recovery,
+)
+from server.settings import TOKEN_ENV, Settings, is_loopback
+
+log = logging.getLogger("ropecpd.console")
+
+COLOURS = {
+    "rope": (230, 40, 40),
+    "nodes": (255, 220, 0),
+    "taught": (40, 110, 255),
+    "warped": (255, 140, 0),
+    "grid": (150, 150, 160),
+    "goal": (30, 200, 80),
+    "failure": (170, 60, 220),
+    "table": (140, 128, 115),
+}
+DEFAULT_TASK = "demo"
+RATE_LOG_SECONDS = 10.0
+
+
+def _wxyz(R: np.ndarray) -> np.ndarray:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+def _matrix(wxyz: np.ndarray) -> np.ndarray:
+    w, x, y, z = wxyz
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+def _polyline(points: np.ndarray) -> np.ndarray:
+    """(P, 3) polyline -> (P - 1, 2, 3) segments (at least one, degenerate if needed)."""
+    P = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    if len(P) < 2:
+        P = np.zeros((2, 3), np.float32) if len(P) == 0 else np.repeat(P, 2, axis=0)
+    return np.stack([P[:-1], P[1:]], axis=1)
+
+
+def _segments(lines: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate([_polyline(x) for x in lines]) if lines else _polyline(np.zeros((0, 3)))
+
+
+def similarity_html(similarities: dict[str, float], threshold: float, chosen: str | None = None) -> str:
+    """Similarities as horizontal bars with a line at the threshold (green above, red below)."""
+    if not similarities:
+        return "<p style='font-size:0.8em'>No decision yet.</p>"
+    rows = []
+    t = 100 * threshold
+    for name, eta in similarities.items():
+        pct = max(0.0, min(100.0, 100 * eta))
+        colour = "#2e9e55" if eta >= threshold else "#d9534f"
+        bold = "font-weight:bold;" if name == chosen else ""
+        rows.append(
+            f"<div style='font-size:0.75em;{bold}'>{html.escape(name)} {pct:.0f} %</div>"
+            "<div style='position:relative;height:10px;background:#ddd;border-radius:2px;margin:0 0 4px 0'>"
+            f"<div style='width:{pct:.1f}%;height:100%;background:{colour};border-radius:2px'></div>"
+            f"<div style='position:absolute;left:{t:.0f}%;top:-2px;width:2px;height:14px;"
+            "background:#222'></div>"
+            "</div>"
+        )
+    return (
+        f"<div class='ropecpd-similarities' style='padding:0 12px'>{''.join(rows)}"
+        f"<div style='font-size:0.7em'>line: {t:.0f} % threshold</div></div>"
+    )
+
+
+class _Note:
+    """The same notification in several browsers; ``update`` changes them all."""
+
+    def __init__(self, handles: list[Any]):
+        self.handles = handles
+
+    def update(self, **props: Any) -> None:
+        for h in self.handles:
+            for k, v in props.items():
+                try:
+                    setattr(h, k, v)
+                except Exception:  # noqa: BLE001 - a client that left
+                    pass
+
+
+@dataclass
+class _Controls:
+    """Transform controls of the draft's waypoints (rebuilt when the list changes)."""
+
+    handles: list[viser.TransformControlsHandle]
+    labels: list[viser.LabelHandle]
+
+
+class Console:
+    """The viser console over one station (cell + tracker), one task library and the service."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        station: Station,
+        service: Any,
+        *,
+        task: str | None = None,
+        token: str = "",
+        url: str = "",
+    ):
+        self.server = server
+        self.station = station
+        self.service = service
+        self.library = service.library
+        self.token = token
+        self.url = url
+        self.authorized: set[int] = set()
+        self.teach = TeachSession(station, self.library)
+        self.repeater = Repeater(station, self.library, on_frame=self._on_frame, on_plan=self._on_plan)
+        self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="console-action")
+        self._busy = threading.Event()
+        self._stop = threading.Event()
+        self._draw_lock = threading.Lock()
+        self._ui_lock = threading.RLock()
+        self._controls = _Controls([], [])
+        self._updates: deque[float] = deque(maxlen=400)
+        self._last_q: dict[str, np.ndarray] = {}
+        self._last_plan: RepeatPlan | None = None
+        self._failure_view: str | None = None
+        self.last_error: str = ""
+        self.recovery_modal: viser.GuiModalHandle | None = None
+        self._build_scene()
+        self._build_gui()
+        self.server.on_client_connect(self._on_connect)
+        self._loop = threading.Thread(target=self._run_loop, name="console-loop", daemon=True)
+        self._loop.start()
+
+    # ================================================================ life cycle
+
+    @classmethod
+    def start(
+        cls,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        service_port: int | None = None,
+        task: str | None = None,
+        recordings: Path | None = None,
+        cell: SimCell | None = None,
+        seed: int = 0,
+        shape: str = "bent",
+    ) -> Console:
+        """Start the cell, the service (uvicorn thread) and the viser server; raises
+        ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``."""
+        import uvicorn
+
+        from server.app import create_app
+        from server.service import Service
+
+        token = os.environ.get(TOKEN_ENV, "")
+        if not is_loopback(host) and not token:
+            raise ValueError(
+                f"host {host!r} is reachable from other machines: set {TOKEN_ENV}, or bind 127.0.0.1"
+            )
+        service_port = port + 1 if service_port is None else service_port
+        settings = Settings.from_env(host=host, port=service_port, recordings_dir=recordings)
+        service = Service.start(settings)
+        if task is not None and task not in service.library.tasks:
+            log.warning("task %r is not in the library yet: teaching it creates it", task)
+        app = create_app(settings, service)
+        config = uvicorn.Config(
+            app, host=host, port=service_port, log_level="warning", ws="websockets-sansio"
+        )
+        api = uvicorn.Server(config)
+        api.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+        threading.Thread(target=api.run, name="service", daemon=True).start()
+        cell = cell or SimCell(SimConfig(), seed=seed, shape=shape)  # type: ignore[arg-type]
+        station = Station(cell)
+        station.observe()
+        server = viser.ViserServer(host=host, port=port, label="RopeCPD", verbose=False)
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        console = cls(server, station, service, task=task, token=token, url=f"http://{shown}:{port}")
+        console._api = api
+        console.service_url = f"http://{shown}:{service_port}"
+        return console
+
+    def close(self) -> None:
+        self._stop.set()
+        self.repeater.stop()
+        self._loop.join(timeout=5)
+        self._worker.shutdown(wait=False, cancel_futures=True)
+        api = getattr(self, "_api", None)
+        if api is not None:
+            api.should_exit = True
+        self.server.stop()
+        self.service.close()
+        close = getattr(self.station.cell, "close", None)
+        with self.station.lock:
+            if close is not None:
+                close()
+
+    # ================================================================ scene
+
+    def _build_scene(self) -> None:
+        import yourdfpy
+        from viser.extras import ViserUrdf
+
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        cfg = getattr(self.station.cell, "config", None)
+        hx, hy = cfg.table_half if cfg is not None else (0.6, 0.42)
+        scene.add_box(
+            "/table", color=COLOURS["table"], dimensions=(2 * hx, 2 * hy, 0.04), position=(0, 0, -0.021)
+        )
+        scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.05), plane="xy")
+        root = os.path.dirname(PANDA_URDF)
+
+        def meshes(fname: str) -> str:
+            return fname.replace("package://", root + os.sep)
+
+        urdf = yourdfpy.URDF.load(coarse_panda_urdf(), filename_handler=meshes, load_meshes=True)
+        self.urdf: dict[str, ViserUrdf] = {}
+        kinematics = getattr(self.station.cell, "kinematics", None)
+        for arm in ARMS:
+            base = kinematics(arm).base if kinematics is not None else np.eye(4)
+            scene.add_frame(f"/{arm}", position=base[:3, 3], wxyz=_wxyz(base[:3, :3]), show_axes=False)
+            self.urdf[arm] = ViserUrdf(self.server, urdf, root_node_name=f"/{arm}")
+        self._draw_arms(force=True)
+        empty = np.zeros((1, 3), np.float32)
+        self.cloud_handle = scene.add_point_cloud(
+            "/cloud", empty, colors=(200, 200, 200), point_size=0.004, precision="float32"
+        )
+        self.rope_handle = scene.add_line_segments(
+            "/rope", _polyline(empty), COLOURS["rope"], thickness=0.008
+        )
+        self.nodes_handle = scene.add_point_cloud(
+            "/rope_nodes", empty, colors=COLOURS["nodes"], point_size=0.012, precision="float32"
+        )
+        self.grid_handle = scene.add_line_segments(
+            "/warp/grid", _polyline(empty), COLOURS["grid"], thickness=0.003, visible=False
+        )
+        self.taught_handle = scene.add_line_segments(
+            "/trajectory/taught", _polyline(empty), COLOURS["taught"], thickness=0.005, visible=False
+        )
+        self.warped_handle = scene.add_line_segments(
+            "/trajectory/warped", _polyline(empty), COLOURS["warped"], thickness=0.006, visible=False
+        )
+        self.goal_handle = scene.add_line_segments(
+            "/goal", _polyline(empty), COLOURS["goal"], thickness=0.006, visible=False
+        )
+        self.failure_rope = scene.add_line_segments(
+            "/review/rope", _polyline(empty), COLOURS["failure"], thickness=0.008, visible=False
+        )
+        self.failure_cloud = scene.add_point_cloud(
+            "/review/cloud",
+            empty,
+            colors=COLOURS["failure"],
+            point_size=0.004,
+            precision="float32",
+            visible=False,
+        )
+        self.replay_marker = scene.add_icosphere(
+            "/review/marker", radius=0.02, color=COLOURS["failure"], visible=False
+        )
+        self._draw_goal()
+
+    def _draw_arms(self, force: bool = False) -> None:
+        cell = self.station.cell
+        with self.station.lock:
+            joints = {arm: cell.joints(arm) for arm in ARMS}
+        for arm, js in joints.items():
+            q = np.concatenate([js.positions, [js.gripper_width / 2]])
+            last = self._last_q.get(arm)
+            if force or last is None or np.abs(q - last).max() > 1e-4:
+                self.urdf[arm].update_cfg(q)
+                self._last_q[arm] = q
+
+    def _draw_goal(self) -> None:
+        task = self.library.tasks.get(self.task)
+        goal = None if task is None else task.goal
+        if goal is not None:
+            self.goal_handle.points = _polyline(goal)
+        self.goal_handle.visible = goal is not None
+
+    def draw_observation(self, obs: Observation) -> None:
+        """Put a frame in the scene: cloud, tracked rope (line and nodes), arms."""
+        with self._draw_lock:
+            pts = obs.cloud.points.astype(np.float32)
+            self.cloud_handle.points = pts if len(pts) else np.zeros((1, 3), np.float32)
+            if obs.cloud.colours is not None and len(pts):
+                self.cloud_handle.colors = obs.cloud.colours
+            nodes = obs.nodes.astype(np.float32)
+            self.rope_handle.points = _polyline(nodes)
+            self.nodes_handle.points = nodes
+            self._draw_arms()
+            self._updates.append(time.monotonic())
+
+    def _draw_plan(self, rp: RepeatPlan | None) -> None:
+        if rp is None:
+            for h in (self.taught_handle, self.warped_handle, self.grid_handle):
+                h.visible = False
+            return
+        self.taught_handle.points = _segments(list(rp.taught.values()))
+        self.warped_handle.points = _segments(list(rp.warped.values()))
+        grid = [g + [0.0, 0.0, 0.004] for g in (rp.plan.grid or [])]  # just above the table top
+        self.grid_handle.points = _segments(grid)
+        for h in (self.taught_handle, self.warped_handle):
+            h.visible = True
+        self.grid_handle.visible = bool(grid)
+
+    def _draw_draft(self) -> None:
+        """Transform controls and a taught-path line for the draft's waypoints."""
+        with self._ui_lock:
+            for h in self._controls.handles:
+                h.remove()
+            for lab in self._controls.labels:
+                lab.remove()
+            self._controls = _Controls([], [])
+            draft = self.teach.draft
+            if draft is None:
+                self.taught_handle.visible = False
+                self._refresh_teach()
+                return
+            for i, w in enumerate(draft.waypoints):
+                h = self.server.scene.add_transform_controls(
+                    f"/waypoints/{i}", scale=0.12, position=w.position, wxyz=_wxyz(w.rotation), line_width=3.0
+                )
+                lab = self.server.scene.add_label(
+                    f"/waypoints/{i}/label", f"{i} {w.arm} {w.gripper}", position=(0, 0, 0.03)
+                )
+                h.on_update(self._drag_callback(i))
+                self._controls.handles.append(h)
+                self._controls.labels.append(lab)
+            lines = [
+                np.array([w.position for w in draft.waypoints if w.arm == arm]).reshape(-1, 3) for arm in ARMS
+            ]
+            lines = [x for x in lines if len(x)]
+            self.taught_handle.points = _segments(lines)
+            self.taught_handle.visible = bool(lines)
+            self._refresh_teach()
+
+    def _drag_callback(self, i: int) -> Callable[[Any], None]:
+        def on_drag(event: Any) -> None:
+            if not self._allowed(event.client):
+                return
+            self.drag_waypoint(
+                i, np.asarray(event.target.position), np.asarray(event.target.wxyz), event.phase
+            )
+
+        return on_drag
+
+    # ================================================================ loop
+
+    def _run_loop(self) -> None:
+        last_log = time.monotonic()
+        last = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            dt, last = min(now - last, 0.1), now
+            if self._busy.is_set():  # a long action drives the cell and draws its own frames
+                time.sleep(0.02)
+                continue
+            try:
+                if not self.station.lock.acquire(timeout=0.2):
+                    continue
+                try:
+                    self.station.cell.step(dt)
+                    obs = self.station.observe()
+                finally:
+                    self.station.lock.release()
+                self.draw_observation(obs)
+                self.status_rate.content = self._status_text(obs)
+            except Exception as exc:  # noqa: BLE001 - the loop must live on
+                self._error("Scene update failed", exc)
+                time.sleep(0.5)
+            if now - last_log > RATE_LOG_SECONDS:
+                log.info(
+                    "scene updates: %.1f /s (cloud %d points)",
+                    self.rate,
+                    len(self.station.latest.cloud.points),
+                )
+                last_log = now
+
+    @property
+    def rate(self) -> float:
+        """Scene updates per second over the last second."""
+        now = time.monotonic()
+        return float(sum(1 for t in self._updates if now - t <= 1.0))
+
+    def _status_text(self, obs: Observation) -> str:
+        q = obs.quality
+        fit = "" if q is None else (" · fit ok" if q.ok else f" · fit poor: {q.reason}")
+        return (
+            f"**Task** `{self.task}` · {self.rate:.0f} updates/s · cloud {len(obs.cloud.points)} pts"
+            f" · t = {obs.time:.1f} s{fit}"
+        )
+
+    def _on_frame(self, obs: Observation) -> None:
+        self.draw_observation(obs)
+
+    def _on_plan(self, rp: RepeatPlan) -> None:
+        self._last_plan = rp
+        self._draw_plan(rp)
+        p = rp.plan
+        self.similarity_html.content = similarity_html(p.similarities, p.threshold, p.step)
+
+    # ================================================================ GUI
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.status_rate = gui.add_markdown("**RopeCPD** starting…")
+        names = sorted(set(self.library.tasks) | {self.task})
+        self.task_dropdown = gui.add_dropdown("Task", options=names, initial_value=self.task)
+        self.new_task = gui.add_text("New task", initial_value="")
+        self.new_task.on_update(self._guard(self._on_new_task))
+        self.task_dropdown.on_update(self._guard(self._on_task))
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Teach"):
+            self.step_name = gui.add_text("Step name", initial_value=self._next_step_name())
+            self.start_button = gui.add_button("Start step")
+            self.start_button.on_click(self._guard(lambda _: self.start_step()))
+            with gui.add_folder("Waypoints"):
+                self.add_left = gui.add_button("Add left waypoint")
+                self.add_right = gui.add_button("Add right waypoint")
+                self.add_left.on_click(self._guard(lambda _: self.add_waypoint("left")))
+                self.add_right.on_click(self._guard(lambda _: self.add_waypoint("right")))
+                self.waypoint_pick = gui.add_dropdown("Waypoint", options=["-"], initial_value="-")
+                self.offset = gui.add_vector3("Offset (m)", initial_value=(0.0, 0.0, -0.05), step=0.01)
+                self.nudge = gui.add_button("Move by offset")
+                self.nudge.on_click(self._guard(lambda _: self.nudge_waypoint()))
+                self.gripper_buttons = gui.add_button_group("Gripper", options=["open", "closed"])
+                self.gripper_buttons.on_click(self._guard(lambda e: self.set_gripper(e.target.value)))
+                self.order_buttons = gui.add_button_group("Order", options=["up", "down", "go to", "delete"])
+                self.order_buttons.on_click(self._guard(lambda e: self.edit_waypoint(e.target.value)))
+            self.waypoint_list = gui.add_markdown("No step being taught.")
+            self.save_button = gui.add_button("Save step", color="green")
+            self.save_button.on_click(self._guard(lambda _: self.save()))
+            self.cancel_button = gui.add_button("Discard draft")
+            self.cancel_button.on_click(self._guard(lambda _: self.discard()))
+        with tabs.add_tab("Repeat"):
+            self.plan_button = gui.add_button("Plan (show warped trajectory)")
+            self.plan_button.on_click(self._guard(lambda _: self.action("Planning", self._plan_only)))
+            self.one_button = gui.add_button("Repeat one step", color="blue")
+            self.one_button.on_click(
+                self._guard(lambda _: self.action("Repeating one step", self._repeat_one))
+            )
+            self.all_button = gui.add_button("Repeat whole task")
+            self.all_button.on_click(
+                self._guard(lambda _: self.action("Repeating the task", self._repeat_all))
+            )
+            self.stop_button = gui.add_button("Stop", color="red")
+            self.stop_button.on_click(self._guard(lambda _: self.stop()))
+            self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+            gui.add_markdown("**Similarity to each step**")
+            self.similarity_html = gui.add_html(similarity_html({}, 0.8))
+            self.repeat_text = gui.add_markdown("")
+            with gui.add_folder("Rope", expand_by_default=False):
+                self.shape = gui.add_dropdown("Shape", options=list(SHAPES), initial_value="random")
+                self.seed = gui.add_number("Seed", initial_value=1, step=1)
+                self.reset_button = gui.add_button("Reset rope and arms")
+                self.reset_button.on_click(
+                    self._guard(
+                        lambda _: self.action(
+                            "Resetting", lambda: self.reset(int(self.seed.value), self.shape.value)
+                        )
+                    )
+                )
+                self.show_grid = gui.add_checkbox("Show warped grid", initial_value=True)
+                self.show_grid.on_update(self._guard(lambda _: self._toggle_grid()))
+        with tabs.add_tab("Review"):
+            self.failure_pick = gui.add_dropdown("Failure", options=["-"], initial_value="-")
+            self.failure_pick.on_update(self._guard(lambda _: self.show_failure()))
+            self.failure_text = gui.add_markdown("No failures.")
+            self.review_buttons = gui.add_button_group("", options=["show", "teach recovery", "replay"])
+            self.review_buttons.on_click(self._guard(lambda e: self._review(e.target.value)))
+            self.relabel = gui.add_text("Recovery name", initial_value="")
+            self.recovery_buttons = gui.add_button_group("Recovery", options=["relabel", "delete"])
+            self.recovery_buttons.on_click(self._guard(lambda e: self._recovery_edit(e.target.value)))
+        self.tabs = tabs
+        self._refresh_teach()
+        self._refresh_review()
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        client.camera.position = (1.3, -0.9, 1.05)
+        client.camera.look_at = (0.0, 0.0, 0.05)
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        if not self.token:
+            self.authorized.add(client.client_id)
+            return
+        with client.gui.add_modal("Token required") as modal:
+            client.gui.add_markdown(f"This console listens beyond this machine: enter `${TOKEN_ENV}`.")
+            entry = client.gui.add_text("Token", initial_value="")
+            go = client.gui.add_button("Unlock")
+
+            @go.on_click
+            def _(_: Any) -> None:
+                if secrets.compare_digest(entry.value.encode(), self.token.encode()):
+                    self.authorized.add(client.client_id)
+                    modal.close()
+                else:
+                    client.add_notification(
+                        "Wrong token", "The console stays locked.", color="red", auto_close_seconds=4
+                    )
+
+    def _allowed(self, client: viser.ClientHandle | None) -> bool:
+        if not self.token:
+            return True
+        if client is not None and client.client_id in self.authorized:
+            return True
+        if client is not None:
+            client.add_notification("Locked", f"Enter ${TOKEN_ENV} first.", color="red", auto_close_seconds=4)
+        return False
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """A GUI callback that checks the token and turns exceptions into notifications."""
+
+        def callback(event: Any) -> None:
+            if not self._allowed(getattr(event, "client", None)):
+                return
+            try:
+                fn(event)
+            except Exception as exc:  # noqa: BLE001 - shown to the operator
+                self._error("Could not do that", exc)
+
+        return callback
+
+    def notify(
+        self,
+        title: str,
+        body: str,
+        *,
+        color: str | None = None,
+        seconds: float | None = 5.0,
+        loading: bool = False,
+    ) -> _Note:
+        """A notification in every connected browser (viser's are per client)."""
+        handles = []
+        for client in list(self.server.get_clients().values()):
+            try:
+                handles.append(
+                    client.add_notification(
+                        title,
+                        body,
+                        color=color,
+                        auto_close_seconds=seconds,
+                        loading=loading,
+                        with_close_button=not loading,
+                    )
+                )
+            except Exception:  # noqa: BLE001 - a client that just left
+                pass
+        return _Note(handles)
+
+    def _error(self, title: str, exc: BaseException | str) -> None:
+        text = str(exc) if isinstance(exc, str) else f"{exc}" or type(exc).__name__
+        self.last_error = text
+        log.warning("%s: %s", title, text)
+        try:
+            self.notify(title, text, color="red", seconds=8.0)
+        except Exception:  # noqa: BLE001 - no client, or the server is closing
+            pass
+
+    # ---- long actions
+
+    def action(self, title: str, fn: Callable[[], str | None]) -> Any:
+        """Run ``fn`` on the worker thread with a progress notification; returns the future."""
+        if self._busy.is_set():
+            self.notify("Busy", "Another action is running: wait, or press Stop.", color="yellow")
+            return None
+        self._busy.set()
+        note = self.notify(title, "working…", loading=True, seconds=None)
+        self.progress.visible = True
+        self.progress.value = 100.0
+
+        def run() -> None:
+            try:
+                result = fn()
+                note.update(
+                    title=title,
+                    body=result or "done",
+                    loading=False,
+                    with_close_button=True,
+                    auto_close_seconds=5.0,
+                )
+            except Exception as exc:  # noqa: BLE001 - shown to the operator
+                self.last_error = str(exc) or type(exc).__name__
+                note.update(
+                    title=f"{title} failed",
+                    body=self.last_error,
+                    loading=False,
+                    with_close_button=True,
+                    color="red",
+                )
+                log.warning("%s failed: %s", title, exc)
+            finally:
+                self.progress.visible = False
+                self._busy.clear()
+
+        return self._worker.submit(run)
+
+    # ================================================================ teach
+
+    def _next_step_name(self) -> str:
+        task = self.library.tasks.get(self.task)
+        n = 0 if task is None else len(task.steps)
+        return f"step-{n + 1}"
+
+    def _on_task(self, _: Any) -> None:
+        self.task = self.task_dropdown.value
+        self.step_name.value = self._next_step_name()
+        self._draw_goal()
+        self._refresh_review()
+
+    def _on_new_task(self, _: Any) -> None:
+        name = self.new_task.value.strip()
+        if not name:
+            return
+        from server.security import check_name
+
+        check_name(name, "task name")
+        options = list(self.task_dropdown.options)
+        if name not in options:
+            self.task_dropdown.options = [*options, name]
+        self.task_dropdown.value = name
+        self.task = name
+        self.step_name.value = self._next_step_name()
+
+    def start_step(self) -> None:
+        name = self.step_name.value.strip()
+        self.teach.start_step(self.task, name)
+        self.notify("Teaching", f"step {name!r} of {self.task!r}: rope state recorded. Add waypoints.")
+        self._draw_draft()
+
+    def add_waypoint(self, arm: str) -> None:
+        r = self.teach.add_waypoint(arm)
+        self._draw_draft()
+        if r.index is not None:
+            self.waypoint_pick.value = str(r.index)
+        self.notify("Waypoint added", r.detail, seconds=3.0)
+
+    def _picked(self) -> int:
+        if self.teach.draft is None or not self.teach.draft.waypoints:
+            raise ValueError("no waypoint to act on: start a step and add one")
+        v = self.waypoint_pick.value
+        return int(v) if v.isdigit() else len(self.teach.draft.waypoints) - 1
+
+    def drag_waypoint(self, i: int, position: np.ndarray, wxyz: np.ndarray, phase: str = "end") -> bool:
+        """The path of a gizmo drag: the arm follows; an unreachable pose is refused visibly and
+        the gizmo snaps back to the last reachable pose. Returns whether it was accepted."""
+        if self.teach.draft is None or i >= len(self.teach.draft.waypoints):
+            return False
+        r = self.teach.move_waypoint(i, position, _matrix(wxyz))
+        w = self.teach.draft.waypoints[i]
+        if not r.ok:
+            if i < len(self._controls.handles):
+                h = self._controls.handles[i]
+                h.position, h.wxyz = w.position, _wxyz(w.rotation)
+            if phase != "update":
+                self._error("Out of reach", r.detail)
+            self.waypoint_list.content = self._waypoint_text(refused=r.detail)
+            return False
+        if phase != "update":
+            self._draw_draft()
+        return True
+
+    def nudge_waypoint(self) -> None:
+        i = self._picked()
+        w = self.teach.draft.waypoints[i]
+        self.drag_waypoint(i, w.position + np.asarray(self.offset.value), _wxyz(w.rotation))
+
+    def set_gripper(self, gripper: str) -> None:
+        r = self.teach.set_gripper(self._picked(), gripper)
+        self._draw_draft()
+        self.notify("Gripper", r.detail, seconds=3.0)
+
+    def edit_waypoint(self, what: str) -> None:
+        i = self._picked()
+        n = len(self.teach.draft.waypoints)
+        if what == "delete":
+            self.teach.delete_waypoint(i)
+        elif what == "up" and i > 0:
+            self.teach.reorder(i, i - 1)
+            self.waypoint_pick.value = str(i - 1)
+        elif what == "down" and i < n - 1:
+            self.teach.reorder(i, i + 1)
+            self.waypoint_pick.value = str(i + 1)
+        elif what == "go to":
+            r = self.teach.go_to(i)
+            if not r.ok:
+                self._error("Out of reach", r.detail)
+        self._draw_draft()
+
+    def save(self) -> None:
+        draft = self.teach.draft
+        scenario = self.teach.save()
+        kind = "recovery" if scenario.kind == "recovery" else "step"
+        self.notify(
+            "Saved", f"{kind} {scenario.name!r} of {draft.task!r} is in the library and planning with it."
+        )
+        if draft.task not in self.task_dropdown.options:
+            self.task_dropdown.options = [*self.task_dropdown.options, draft.task]
+        self.step_name.value = self._next_step_name()
+        self._draw_draft()
+        self._refresh_review()
+
+    def discard(self) -> None:
+        self.teach.cancel()
+        self._draw_draft()
+
+    def _waypoint_text(self, refused: str = "") -> str:
+        d = self.teach.draft
+        if d is None:
+            return "No step being taught."
+        head = f"**Teaching {d.kind} `{d.name}`** of `{d.task}` · {len(d.waypoints)} waypoint(s)"
+        rows = [
+            f"{i}. {w.arm} · ({w.position[0]:+.2f}, {w.position[1]:+.2f}, {w.position[2]:+.2f}) · {w.gripper}"
+            for i, w in enumerate(d.waypoints)
+        ]
+        warn = f"\n\n**Refused:** {refused}" if refused else ""
+        return head + ("\n\n" + "\n".join(rows) if rows else "") + warn
+
+    def _refresh_teach(self) -> None:
+        d = self.teach.draft
+        n = 0 if d is None else len(d.waypoints)
+        options = [str(i) for i in range(n)] or ["-"]
+        current = self.waypoint_pick.value
+        self.waypoint_pick.options = options
+        self.waypoint_pick.value = current if current in options else options[-1]
+        self.waypoint_list.content = self._waypoint_text()
+
+    # ================================================================ repeat
+
+    def _plan_only(self) -> str:
+        rp = self.repeater.plan(self.task)
+        p = rp.plan
+        self.repeat_text.content = self._plan_text(rp)
+        if p.needs_recovery:
+            self.open_recovery(rp)
+        return f"{p.step} at {p.similarity:.0%}"
+
+    def _repeat_one(self) -> str:
+        self.repeater._stop.clear()
+        rp = self.repeater.plan(self.task)  # drawn (warped trajectory, grid) before anything moves
+        self.repeat_text.content = self._plan_text(rp)
+        report = self.repeater.execute(rp)
+        return self._after(report)
+
+    def _repeat_all(self) -> str:
+        reports = self.repeater.run_task(self.task)
+        if not reports:
+            return "nothing ran"
+        for r in reports[:-1]:
+            log.info("repeat: %s %s", r.plan.plan.step, r.status)
+        return self._after(reports[-1], count=len(reports))
+
+    def _after(self, report: StepReport, count: int = 1) -> str:
+        self.repeat_text.content = self._plan_text(report.plan) + f"\n\n**{report.status}**: {report.detail}"
+        if report.status == "needs_recovery":
+            self.open_recovery(report.plan)
+            self._refresh_review()
+        elif report.status == "failed":
+            raise RuntimeError(report.detail)
+        return f"{count} decision(s); last: {report.plan.plan.step} {report.status}"
+
+    def _plan_text(self, rp: RepeatPlan) -> str:
+        p = rp.plan
+        verdict = "needs a recovery" if p.needs_recovery else "ready"
+        took = f"planned in {p.seconds * 1000:.0f} ms"
+        return f"Chose **{p.step}** ({p.kind}) at {p.similarity:.0%} · {verdict} · {took}"
+
+    def stop(self) -> None:
+        self.repeater.stop()
+        self.notify("Stopping", "the arms stop after the current part of the trajectory", color="yellow")
+
+    def reset(self, seed: int, shape: str) -> str:
+        with self.station.lock:
+            self.station.cell.reset(seed=seed, shape=shape)
+            self.station.restart_tracking()
+            obs = self.station.observe()
+        self._last_q.clear()
+        self.draw_observation(obs)
+        self._draw_plan(None)
+        self.similarity_html.content = similarity_html({}, 0.8)
+        return f"{shape} rope, seed {seed}"
+
+    def _toggle_grid(self) -> None:
+        self.grid_handle.visible = bool(self.show_grid.value and self._last_plan is not None)
+
+    # ================================================================ recovery
+
+    def open_recovery(self, rp: RepeatPlan) -> None:
+        """The modal that asks for a recovery demonstration for the plan's failure."""
+        p = rp.plan
+        if self.recovery_modal is not None:
+            self.recovery_modal.close()
+        gui = self.server.gui
+        with gui.add_modal("Recovery needed") as modal:
+            gui.add_markdown(
+                f"The rope matches no step well enough: best **{p.step}** at **{p.similarity:.0%}**, "
+                f"below the {p.threshold:.0%} threshold. The failure `{p.failure}` is in Review."
+            )
+            gui.add_html(similarity_html(p.similarities, p.threshold, p.step))
+            gui.add_markdown(
+                "Teach a recovery: add waypoints in **Teach** that bring the rope back to a taught shape, "
+                "then **Save step**. It is planned with at once."
+            )
+            teach = gui.add_button("Teach recovery now", color="green")
+            later = gui.add_button("Later")
+
+            @teach.on_click
+            def _(event: Any) -> None:
+                if self._allowed(event.client):
+                    modal.close()
+                    self._guard(lambda _: self.start_recovery(p.failure))(event)
+
+            @later.on_click
+            def _(_: Any) -> None:
+                modal.close()
+
+        self.recovery_modal = modal
+
+    def start_recovery(self, failure_id: str | None) -> None:
+        if failure_id is None:
+            raise ValueError("this decision recorded no failure")
+        self.teach.start_recovery(self.task, failure_id)
+        self.show_failure(failure_id)
+        self._draw_draft()
+        self.notify("Teaching a recovery", f"for {failure_id}: add waypoints, then Save step.")
+
+    # ================================================================ review
+
+    def _refresh_review(self) -> None:
+        task = self.library.tasks.get(self.task)
+        failures = [] if task is None else list(task.failures.values())
+        options = [f.id for f in reversed(failures)] or ["-"]
+        self.failure_pick.options = options
+        if self.failure_pick.value not in options:
+            self.failure_pick.value = options[0]
+        self.failure_text.content = self._failure_text()
+
+    def _failure_text(self) -> str:
+        task = self.library.tasks.get(self.task)
+        failures = [] if task is None else list(task.failures.values())
+        if not failures:
+            return "No failures."
+        rows = ["| time | step | best | recovery |", "|---|---|---|---|"]
+        for f in reversed(failures[-12:]):
+            when = datetime.fromtimestamp(f.time).strftime("%H:%M:%S")
+            rows.append(f"| {when} | {f.best_step} | {f.best_similarity:.0%} | {f.recovery or '—'} |")
+        return f"**{len(failures)} failure(s)** of `{self.task}`\n\n" + "\n".join(rows)
+
+    def show_failure(self, failure_id: str | None = None) -> None:
+        fid = failure_id or self.failure_pick.value
+        if fid == "-":
+            for h in (self.failure_rope, self.failure_cloud, self.replay_marker):
+                h.visible = False
+            return
+        f = self.library.failure(self.task, fid)
+        self.failure_rope.points = _polyline(f.state)
+        self.failure_rope.visible = True
+        if f.cloud is not None and len(f.cloud):
+            self.failure_cloud.points = f.cloud.astype(np.float32)
+            self.failure_cloud.visible = True
+        self._failure_view = fid
+
+    def _review(self, what: str) -> None:
+        fid = self.failure_pick.value
+        if fid == "-":
+            raise ValueError("no failure selected")
+        if what == "show":
+            self.show_failure(fid)
+        elif what == "teach recovery":
+            self.start_recovery(fid)
+        elif what == "replay":
+            self.action("Replaying the recovery", lambda: self.replay(fid))
+
+    def replay(self, failure_id: str, seconds: float = 3.0) -> str:
+        """Show the failure and move a marker along the recovery taught for it."""
+        f = self.library.failure(self.task, failure_id)
+        if f.recovery is None:
+            raise ValueError(f"no recovery was taught for {failure_id}")
+        step = self.library.task(self.task).find(f.recovery)
+        self.show_failure(failure_id)
+        lines = [P for P, _, _ in step.waypoints.values() if len(P)]
+        self.taught_handle.points = _segments(lines)
+        self.taught_handle.visible = True
+        path = np.concatenate(lines)
+        self.replay_marker.visible = True
+        for k in range(len(path) - 1):
+            for u in np.linspace(0, 1, 10):
+                self.replay_marker.position = path[k] + u * (path[k + 1] - path[k])
+                time.sleep(seconds / (10 * max(1, len(path) - 1)))
+        self.replay_marker.visible = False
+        return f"recovery {f.recovery!r}: {len(path)} waypoint(s)"
+
+    def _recovery_edit(self, what: str) -> None:
+        fid = self.failure_pick.value
+        f = self.library.failure(self.task, fid) if fid != "-" else None
+        if f is None or f.recovery is None:
+            raise ValueError("select a failure that has a recovery")
+        if what == "delete":
+            delete_recovery(self.library, self.task, f.recovery)
+            self.notify("Deleted", f"recovery of {fid}")
+        else:
+            relabel_recovery(self.library, self.task, f.recovery, self.relabel.value.strip())
+            self.notify("Renamed", f"recovery of {fid} is now {self.relabel.value.strip()!r}")
+        self._refresh_review()
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ropecpd console``: start everything, print the address, serve until interrupted."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    try:
+        console = Console.start(host=args.host, port=args.port, task=args.task)
+    except (ValueError, OSError) as exc:
+        print(f"ropecpd console: {exc}", file=sys.stderr)
+        return 2
+    tasks = ", ".join(sorted(console.library.tasks)) or "none yet (teach one)"
+    print(
+        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks})",
+        flush=True,
+    )
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        console.close()
+    return 0

@@ -1,0 +1,141 @@
+"""The operator console in a real browser: Playwright driving Debian's Chromium.
+
+Opens the console, finds the scene and the panels, teaches a waypoint through the GUI and sees
+the arm's joints change in the cell, repeats on a rope the step does not match and sees the
+recovery modal, and saves the README's screenshot (docs/console.png).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import socket
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = os.environ.get("ROPECPD_CHROMIUM", "/usr/bin/chromium")
+ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "console.png"
+
+pytestmark = pytest.mark.skipif(
+    not os.path.exists(CHROMIUM),
+    reason=f"no Chromium at {CHROMIUM} (set ROPECPD_CHROMIUM, or apt-get install chromium)",
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _until(what: str, check: Callable[[], object], timeout: float = 30.0) -> object:
+    """Poll ``check`` until it returns something truthy (a condition, not a timing assertion)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"gave up waiting for: {what}")
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
+    from app.console import Console
+
+    c = Console.start(
+        port=_free_port(),
+        service_port=_free_port(),
+        recordings=tmp_path_factory.mktemp("lib"),
+        seed=2,
+        shape="bent",
+    )
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def page(console: object) -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        pg = browser.new_page(viewport={"width": 1100, "height": 680})
+        pg.goto(console.url)
+        yield pg
+        browser.close()
+
+
+def _save_screenshot(png: bytes) -> None:
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    img = img.quantize(colors=192, method=Image.Quantize.MEDIANCUT)
+    SCREENSHOT.parent.mkdir(exist_ok=True)
+    img.save(SCREENSHOT, optimize=True)
+
+
+def test_console_teach_repeat_recover(console: object, page: object) -> None:
+    # the scene and the panels are there
+    page.wait_for_selector("canvas", timeout=60_000)
+    for tab in ("Teach", "Repeat", "Review"):
+        page.get_by_role("tab", name=tab).wait_for(timeout=30_000)
+    _until("the browser to connect", lambda: console.server.get_clients())
+
+    # Teach: start a step, add a waypoint, move it; the arm follows in the cell
+    page.get_by_role("tab", name="Teach").click()
+    page.get_by_role("button", name="Start step").click()
+    _until("the draft to start", lambda: console.teach.draft is not None)
+    page.get_by_role("button", name="Add left waypoint").click()
+    _until("a waypoint", lambda: console.teach.draft and len(console.teach.draft.waypoints) == 1)
+    page.get_by_text("left · (").first.wait_for(timeout=15_000)  # listed in the panel
+    q0 = console.station.cell.joints("left").positions.copy()
+    p0 = console.teach.draft.waypoints[0].position.copy()
+    page.get_by_role("button", name="Move by offset").click()  # the same path as a gizmo drag
+    _until("the waypoint to move", lambda: console.teach.draft.waypoints[0].position[2] < p0[2] - 0.04)
+    _until(
+        "the arm's joints to follow",
+        lambda: np.abs(console.station.cell.joints("left").positions - q0).max() > 0.02,
+    )
+    page.get_by_role("button", name="Save step").click()
+    _until(
+        "the step in the library",
+        lambda: "demo" in console.library.tasks and console.library.tasks["demo"].steps,
+    )
+
+    # Repeat on the same rope: a decision with its similarity bars and the warped trajectory
+    page.get_by_role("tab", name="Repeat").click()
+    page.get_by_role("button", name="Plan (show warped trajectory)").click()
+    page.locator(".ropecpd-similarities").first.wait_for(timeout=30_000)
+    _until("the warped trajectory to be drawn", lambda: console.warped_handle.visible)
+    assert console._last_plan is not None and not console._last_plan.plan.needs_recovery
+    time.sleep(1.0)  # let the software renderer draw a frame for the picture
+    _save_screenshot(page.screenshot())
+
+    # a rope the step does not match: Repeat stops and the recovery modal opens
+    page.get_by_text("Rope", exact=True).click()
+    page.get_by_role("button", name="Reset rope and arms").click()
+    _until("the reset", lambda: not console._busy.is_set() and console._last_plan is not None)
+    time.sleep(0.5)
+    page.get_by_role("button", name="Repeat one step").click()
+    page.get_by_text("Recovery needed").wait_for(timeout=60_000)
+    page.get_by_text("Teach recovery now").wait_for(timeout=5_000)
+    assert console.library.failures("demo"), "the failure was not recorded"
+    page.get_by_role("button", name="Teach recovery now").click()
+    _until(
+        "a recovery draft", lambda: console.teach.draft is not None and console.teach.draft.kind == "recovery"
+    )
+    assert SCREENSHOT.stat().st_size < 300_000
