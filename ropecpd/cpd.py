@@ -888,6 +888,12 @@ def register(
         pre_result = RigidRegistration(
             R, tw, sw, Xw * frame.dst_scale + frame.dst_offset, sig2 * frame.dst_scale**2, it_r, conv_r, q_r
         )
+        # The nonrigid stage starts from the sigma2 the rigid one ends at, but never below the
+        # mean squared distance from the target to its nearest aligned node (/ D): a rigid fit that
+        # locked onto part of the target, calling the rest outliers, ends at a tiny sigma2 from
+        # which the nonrigid stage could not reach the rest.
+        d_near = cKDTree(Xw).query(Yw)[0]
+        sig2 = max(sig2, float(np.mean(d_near**2)) / D)
 
     kernel = _Kernel(Xw, beta, method)
     if w0 is not None:

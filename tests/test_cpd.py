@@ -338,3 +338,12 @@ def test_rigid_registration_recovers_a_rotation_and_translation():
     # (each end node stands for half a spacing of curve, so the chain fits about 1/N shorter)
     sim = ropecpd.register_rigid(X, 1.3 * Y, scale=True)
     assert sim.s == pytest.approx(1.3, rel=3.0 / len(X))
+
+
+def test_rigid_stage_locked_on_part_of_the_target_does_not_freeze_the_nonrigid_stage():
+    s = np.linspace(0, 1, 50)
+    straight = np.c_[s, np.zeros(50), np.zeros(50)]
+    bend = np.c_[np.minimum(s, 0.5), np.maximum(s - 0.5, 0.0), np.zeros(50)]
+    res = ropecpd.register(bend, straight, prealign="rigid", normalize="shared")
+    assert res.prealign.sigma2 < res.sigma2 * 1e3  # started from a sigma2 that could still move
+    assert np.abs(res.points - straight).max() < 0.1  # the bent half came down to the line
