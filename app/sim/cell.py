@@ -69,7 +69,9 @@ class SimConfig:
     gripper_time: time a gripper event takes. settle_time: the rope settles this long on reset.
     reach_tol: position (m) and angle (rad) within which an arm counts as at its last waypoint.
     position_gain, integral_gain: the joint position motors' gain (pybullet's) and the integral
-    term's gain per step.
+    term's gain per step. control_every: physics steps between integral updates; the kink
+    torques are updated twice as often (each read of the rope's 50 bodies costs as much as a
+    fifth of a physics step).
     camera: the RGB-D camera. coarse_visuals: draw the arms with their collision meshes (faster
     rendering; the arms occlude as much as their collision shapes do).
     """
@@ -100,6 +102,7 @@ class SimConfig:
     settle_time: float = 0.5
     reach_tol: tuple[float, float] = (0.005, np.deg2rad(3.0))
     position_gain: float = 0.6
+    control_every: int = 4
     integral_gain: float = 0.03
     camera: CameraModel = field(default_factory=CameraModel)
     coarse_visuals: bool = True
@@ -116,6 +119,7 @@ class _ArmState:
     target_rot: Rotation | None = None
     gripper: Gripper = "open"
     dq_cmd: FloatArray = field(default_factory=lambda: np.zeros(7))
+    dirty: bool = True  # the motors have not been sent the current command
     bias: FloatArray = field(default_factory=lambda: np.zeros(7))  # integral action, rad
     grasp: int | None = None  # constraint id
     grasped: int | None = None  # capsule index
@@ -183,6 +187,7 @@ class SimCell:
         self._kin = {arm: PandaKinematics(_arm_base(y)) for arm, y in zip(ARMS, self._arm_ys(), strict=True)}
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
+        self._kink_torques: list[tuple[int, list[float]]] = []
         self._steps = 0
         self._frames = 0
         self._seed = seed
@@ -253,6 +258,7 @@ class SimCell:
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         self._steps = 0
         self._frames = 0
+        self._kink_torques = []
         self._build_table()
         self._build_arms()
         if xy is None:
@@ -476,14 +482,21 @@ class SimCell:
         """Set the arm's joint setpoint velocity (the setpoint itself is ``q_cmd``)."""
         s = self._arms[arm]
         s.dq_cmd = np.zeros(7) if dq is None else dq
+        s.dirty = True
 
-    def _drive(self, arm: Arm) -> None:
+    def _drive(self, arm: Arm, update_bias: bool) -> None:
         """Send the joint setpoint to the motors, with an integral term that removes the
-        position motors' steady sag under gravity (about 1 cm at the tool without it)."""
+        position motors' steady sag under gravity (about 1 cm at the tool without it). The
+        integral term is updated every ``control_every`` steps; commands go out when they change."""
         s, cfg = self._arms[arm], self.config
-        states = pb.getJointStates(s.body, ARM_JOINTS, physicsClientId=self._client)
-        q = np.array([st[0] for st in states])
-        s.bias = np.clip(s.bias + cfg.integral_gain * (s.q_cmd - q), -0.1, 0.1)
+        if update_bias:
+            states = pb.getJointStates(s.body, ARM_JOINTS, physicsClientId=self._client)
+            q = np.array([st[0] for st in states])
+            gain = cfg.integral_gain * cfg.control_every
+            s.bias = np.clip(s.bias + gain * (s.q_cmd - q), -0.1, 0.1)
+            s.dirty = True
+        if not s.dirty:
+            return
         pb.setJointMotorControlArray(
             s.body,
             ARM_JOINTS,
@@ -495,6 +508,7 @@ class SimCell:
             velocityGains=[1.0] * 7,
             physicsClientId=self._client,
         )
+        s.dirty = False
 
     @_locked
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
@@ -550,17 +564,23 @@ class SimCell:
         self._physics_step()
 
     def _physics_step(self) -> None:
+        every = self.config.control_every
         for arm in ARMS:
-            self._drive(arm)
-        self._bend_rope()
-        pb.stepSimulation(physicsClientId=self._client)
+            self._drive(arm, self._steps % every == 0)
+        if self._steps % every == 0 or self._steps % every == every // 2:
+            self._bend_rope()
+        c = self._client
+        for body, torque in self._kink_torques:
+            pb.applyExternalTorque(body, -1, torque, pb.WORLD_FRAME, physicsClientId=c)
+        pb.stepSimulation(physicsClientId=c)
         self._steps += 1
 
     def _bend_rope(self) -> None:
         """Resist sharp kinks: a torque k (theta - theta0) between neighbouring capsules whose axes
         meet at more than theta0. Gentle curves (what a rope keeps lying on a table) feel nothing,
         so the rope neither straightens by itself nor folds into hairpins a real rope of this
-        thickness cannot make."""
+        thickness cannot make. The torques found here are applied at every step until the next
+        update."""
         cfg, c = self.config, self._client
         if cfg.kink_stiffness <= 0.0:
             return
@@ -576,14 +596,14 @@ class SimCell:
         excess = angle - cfg.kink_angle
         bent = np.nonzero(excess > 0.0)[0]
         if bent.size == 0:
+            self._kink_torques = []
             return
         torque = np.zeros((len(self._rope), 3))
         cross = np.column_stack([cx[bent], cy[bent], cz[bent]])
         t = cross * (cfg.kink_stiffness * excess[bent] / np.maximum(sin[bent], 1e-9))[:, None]
         np.add.at(torque, bent, t)
         np.add.at(torque, bent + 1, -t)
-        for i in np.unique(np.concatenate([bent, bent + 1])):
-            pb.applyExternalTorque(self._rope[i], -1, torque[i].tolist(), pb.WORLD_FRAME, physicsClientId=c)
+        self._kink_torques = [(self._rope[i], torque[i].tolist()) for i in np.unique(np.r_[bent, bent + 1])]
 
     @_locked
     def step(self, seconds: float) -> None:
