@@ -216,6 +216,11 @@ class McapFile:
             self._writer.close()
             for ch in self._channels.values():
                 ch.close()
+                # foxglove-sdk 0.30 keeps every JSON Channel it ever made in a module-level dict
+                # (about 0.7 kB each); drop ours so a long-running service does not accumulate them
+                registry = getattr(foxglove.channel, "_channels_by_id", None)
+                if isinstance(ch, foxglove.Channel) and isinstance(registry, dict):
+                    registry.pop(ch.id(), None)
             self._channels.clear()
 
 

@@ -193,3 +193,15 @@ def test_console_and_repeat_say_they_are_not_available_yet(capsys):
             continue  # the issue that adds it has landed
         assert main(command) == 2
         assert "not available yet" in capsys.readouterr().err
+
+
+def test_importing_the_cli_pulls_in_nothing_beyond_numpy_and_scipy():
+    code = (
+        "import sys, ropecpd, ropecpd.cli; "
+        "heavy = ('fastapi', 'foxglove', 'mcap', 'tqdm', 'server', 'uvicorn'); "
+        "heavy = [m for m in heavy if m in sys.modules]; "
+        "print(heavy)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
