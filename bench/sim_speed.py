@@ -11,6 +11,7 @@ nothing here gates CI.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -45,10 +46,11 @@ def bench_speed(cell: SimCell, seed: int) -> None:
     cfg = cell.config
     print(f"simulation speed (time step {cfg.time_step:.4f} s, {cfg.solver_iterations} solver iterations)")
     cell.reset(seed, "s")
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     cell.step(5.0)
-    idle = 5.0 / (time.perf_counter() - t)
+    idle, idle_cpu = 5.0 / (time.perf_counter() - t), 5.0 / (time.process_time() - c)
     row("idle (arms holding, rope at rest)", f"{idle:.1f}x real time", ">= 5x", idle >= 5)
+    row("  the same per CPU second of this process", f"{idle_cpu:.1f}x", "", None)
 
     cell.reset(seed, "s")
     gt = cell.ground_truth()
@@ -64,9 +66,9 @@ def bench_speed(cell: SimCell, seed: int) -> None:
     # the right arm moves on its own side meanwhile
     right_path = ([-0.2, -0.2, 0.3], [-0.3, -0.25, 0.2], [-0.1, -0.2, 0.35], [-0.25, -0.15, 0.25])
     right = [Waypoint(p, rr) for p in right_path]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     out = cell.execute({"left": left, "right": right})
-    wall = time.perf_counter() - t
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
     moving = out.duration / wall
     row(
         f"both arms moving, left drags the rope ({out.status})",
@@ -74,7 +76,15 @@ def bench_speed(cell: SimCell, seed: int) -> None:
         ">= 5x",
         moving >= 5,
     )
-    print(f"  {'':<48} ({out.duration:.1f} s simulated in {wall:.2f} s, IK planning included)")
+    row("  the same per CPU second of this process", f"{out.duration / cpu:.1f}x", "", None)
+    print(f"  ({out.duration:.1f} s simulated in {wall:.2f} s, IK planning included; load average {load()})")
+
+
+def load() -> str:
+    try:
+        return " ".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
 
 
 def bench_camera(cell: SimCell, seed: int) -> None:

@@ -246,11 +246,15 @@ def test_follow_moves_smoothly_within_the_velocity_limit(cell: SimCell) -> None:
     assert cell.follow("right", goal, cell.pose("right").rotation)
     speed = cell.config.follow_speed
     positions = [start]
-    for _ in range(20):
+    for _ in range(30):
         cell.step(0.05)
         positions.append(cell.pose("right").position)
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     assert steps.max() <= speed * 0.05 * 1.2
+    # it starts and stops gently: no jump to full speed in the first or out of it in the last step
+    assert steps[0] < 0.5 * steps.max()
+    moving = np.nonzero(steps > 1e-3)[0]
+    assert steps[moving[-1]] < 0.5 * steps.max()
     assert np.linalg.norm(positions[-1] - goal) < 0.005
     # a target out of reach is refused and the arm stays
     assert not cell.follow("right", [0.0, 1.4, 0.1], cell.pose("right").rotation)

@@ -64,7 +64,8 @@ class SimConfig:
     kink_angle, kink_stiffness: neighbouring capsules bent by more than kink_angle (rad) feel a
     torque kink_stiffness (N m / rad) per radian beyond it (0 turns this off).
     grasp_radius: a closing gripper grasps the nearest capsule if its centre is this close.
-    follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s.
+    follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s;
+    follow_accel, follow_turn_accel: and on its acceleration, m/s^2 and rad/s^2.
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
     gripper_time: time a gripper event takes. settle_time: the rope settles this long on reset.
     reach_tol: position (m) and angle (rad) within which an arm counts as at its last waypoint.
@@ -96,6 +97,8 @@ class SimConfig:
     grasp_radius: float = 0.03
     follow_speed: float = 0.5
     follow_turn: float = 2.0
+    follow_accel: float = 2.0
+    follow_turn_accel: float = 8.0
     move_speed: float = 0.25
     move_turn: float = 1.0
     gripper_time: float = 0.3
@@ -120,6 +123,8 @@ class _ArmState:
     gripper: Gripper = "open"
     dq_cmd: FloatArray = field(default_factory=lambda: np.zeros(7))
     dirty: bool = True  # the motors have not been sent the current command
+    speed: float = 0.0  # lead-through setpoint speed, m/s
+    turn_rate: float = 0.0  # and turning rate, rad/s
     bias: FloatArray = field(default_factory=lambda: np.zeros(7))  # integral action, rad
     grasp: int | None = None  # constraint id
     grasped: int | None = None  # capsule index
@@ -534,13 +539,21 @@ class SimCell:
         angle = float(turn.magnitude())
         if dist < 1e-6 and angle < 1e-5:
             s.target_pos = s.target_rot = None
+            s.speed = s.turn_rate = 0.0
             return
-        frac = min(1.0, cfg.follow_speed * dt / max(dist, 1e-12), cfg.follow_turn * dt / max(angle, 1e-12))
+        # speed limits that also ramp up and down at the acceleration limits
+        a, alpha = cfg.follow_accel, cfg.follow_turn_accel
+        v = min(cfg.follow_speed, s.speed + a * dt, np.sqrt(2.0 * a * dist))
+        w = min(cfg.follow_turn, s.turn_rate + alpha * dt, np.sqrt(2.0 * alpha * angle))
+        frac = min(1.0, v * dt / max(dist, 1e-12), w * dt / max(angle, 1e-12))
+        s.speed, s.turn_rate = frac * dist / dt, frac * angle / dt
         new_pos = s.set_pos + frac * delta
         new_rot = Rotation.from_rotvec(frac * turn.as_rotvec()) * s.set_rot
         sol = s.kin.ik(new_pos, new_rot.as_matrix(), q0=s.q_cmd, restarts=0)
         if not sol.success:
             s.target_pos = s.target_rot = None  # stop where we are rather than jump
+            s.speed = s.turn_rate = 0.0
+            self._command(arm)
             return
         wanted = sol.q - s.q_cmd
         step = np.clip(wanted, -s.kin.velocity_limit * dt, s.kin.velocity_limit * dt)
