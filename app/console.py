@@ -68,7 +68,7 @@ COLOURS = {
     "table": (140, 128, 115),
 }
 DEFAULT_TASK = "demo"
-RATE_LOG_SECONDS = 10.0
+RATE_LOG_SECONDS = 5.0
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
