@@ -19,7 +19,8 @@ from scipy.spatial.transform import Rotation
 
 import ropecpd
 from app.cell import Waypoint
-from app.sim import SimCell
+from app.sim import SimCell, SimConfig
+from app.sim.cell import arm_base
 from app.sim.kinematics import HOME, PandaKinematics
 
 
@@ -105,10 +106,7 @@ def bench_camera(cell: SimCell, seed: int) -> None:
 def bench_ik(n: int, seed: int) -> None:
     print(f"inverse kinematics (pinocchio, DLS on log6), {n} reachable targets over the table")
     rng = np.random.default_rng(seed)
-    base = np.eye(4)
-    base[:3, :3] = Rotation.from_euler("z", -np.pi / 2).as_matrix()
-    base[:3, 3] = (0.0, 0.5, 0.0)
-    kin = PandaKinematics(base)
+    kin = PandaKinematics(arm_base(SimConfig().arm_y))  # the left arm
     targets = []
     while len(targets) < n:  # reachable by construction: the pose of some joint configuration
         p, r = kin.fk(rng.uniform(kin.lower, kin.upper))

@@ -5,14 +5,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import pybullet as pb
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from app.cell import Cell, Waypoint
 from app.sim import SimCell
-from app.sim.cell import TOOL_LINK, _arm_base
+from app.sim.cell import arm_base
 from app.sim.kinematics import HOME, PandaKinematics
 from app.sim.shapes import SHAPES, rope_centreline
 
@@ -42,23 +41,21 @@ def _reachable_targets(kin: PandaKinematics, n: int, seed: int) -> list[tuple[np
 
 
 # --------------------------------------------------------------------------- kinematics
-def test_pinocchio_fk_matches_pybullet(cell: SimCell) -> None:
+def test_pinocchio_fk_matches_the_simulated_arm(cell: SimCell) -> None:
     kin = cell.kinematics("left")
-    body = cell._arms["left"].body
     rng = np.random.default_rng(0)
     for _ in range(10):
         q = rng.uniform(kin.lower, kin.upper)
-        for j, qj in enumerate(q):
-            pb.resetJointState(body, j, qj, physicsClientId=cell.client)
-        state = pb.getLinkState(body, TOOL_LINK, computeForwardKinematics=True, physicsClientId=cell.client)
+        cell.teleport("left", q)
+        pose = cell.pose("left")  # read back from the physics engine
         p, r = kin.fk(q)
-        np.testing.assert_allclose(p, state[4], atol=1e-6)
-        np.testing.assert_allclose(r, np.reshape(pb.getMatrixFromQuaternion(state[5]), (3, 3)), atol=1e-6)
+        np.testing.assert_allclose(p, pose.position, atol=1e-6)
+        np.testing.assert_allclose(r, pose.rotation, atol=1e-6)
     cell.reset(3, "s")
 
 
 def test_ik_then_fk_returns_the_target_within_1mm_and_half_a_degree() -> None:
-    kin = PandaKinematics(_arm_base(0.5))
+    kin = PandaKinematics(arm_base(0.5))
     targets = _reachable_targets(kin, 150, seed=1)
     solved = 0
     for p, r in targets:
@@ -74,7 +71,7 @@ def test_ik_then_fk_returns_the_target_within_1mm_and_half_a_degree() -> None:
 
 
 def test_ik_reports_failure_on_an_unreachable_target() -> None:
-    kin = PandaKinematics(_arm_base(0.5))
+    kin = PandaKinematics(arm_base(0.5))
     res = kin.ik(np.array([1.5, 0.5, 0.2]), np.eye(3))
     assert not res.success
     assert res.position_error > 0.1

@@ -152,7 +152,7 @@ def coarse_panda_urdf() -> str:
 _COARSE_URDF: str | None = None
 
 
-def _arm_base(y: float) -> FloatArray:
+def arm_base(y: float) -> FloatArray:
     """4x4 base placement of the arm standing at (0, y, 0) and facing the table centre."""
     yaw = -np.pi / 2 if y > 0 else np.pi / 2
     t = np.eye(4)
@@ -189,7 +189,7 @@ class SimCell:
         self.config = config or SimConfig()
         self._lock = threading.RLock()
         self._client = pb.connect(pb.DIRECT)
-        self._kin = {arm: PandaKinematics(_arm_base(y)) for arm, y in zip(ARMS, self._arm_ys(), strict=True)}
+        self._kin = {arm: PandaKinematics(arm_base(y)) for arm, y in zip(ARMS, self._arm_ys(), strict=True)}
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
         self._kink_torques: list[tuple[int, list[float]]] = []
@@ -391,6 +391,24 @@ class SimCell:
         dq = np.array([st[1] for st in states[:7]])
         width = float(states[7][0] + states[8][0])
         return JointState(q, dq, width, tuple(f"panda_joint{i}" for i in range(1, 8)))
+
+    @_locked
+    def teleport(self, arm: Arm, q: npt.ArrayLike) -> None:
+        """Put the arm's joints at q (7,) radians at once, at rest, and hold them there (for
+        tests and tools; a real cell cannot do this)."""
+        s = self._arm(arm)
+        qq = np.asarray(q, dtype=np.float64)
+        if qq.shape != (7,) or not np.all(np.isfinite(qq)):
+            raise ValueError(f"q must be 7 finite joint angles, got shape {qq.shape}")
+        for j, qj in zip(ARM_JOINTS, qq, strict=True):
+            pb.resetJointState(s.body, j, float(qj), 0.0, physicsClientId=self._client)
+        s.q_cmd = qq.copy()
+        s.bias = np.zeros(7)
+        p, r = s.kin.fk(qq)
+        s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+        s.target_pos = s.target_rot = None
+        s.speed = s.turn_rate = 0.0
+        self._command(arm)
 
     @_locked
     def holding(self, arm: Arm) -> bool:
