@@ -253,6 +253,12 @@ def test_follow_moves_smoothly_within_the_velocity_limit(cell: SimCell) -> None:
     moving = np.nonzero(steps > 1e-3)[0]
     assert steps[moving[-1]] < 0.5 * steps.max()
     assert np.linalg.norm(positions[-1] - goal) < 0.005
+    # and again after an executed move, which leaves the setpoint's rotation exactly the target's
+    r = _down(cell, "right")
+    assert cell.execute({"right": [Waypoint(goal + [0.0, 0.0, 0.05], r)]}).ok
+    assert cell.follow("right", goal, r)
+    cell.step(0.5)
+    assert np.linalg.norm(cell.pose("right").position - goal) < 0.005
     # a target out of reach is refused and the arm stays
     assert not cell.follow("right", [0.0, 1.4, 0.1], cell.pose("right").rotation)
     here = cell.pose("right").position

@@ -563,7 +563,7 @@ class SimCell:
         a, alpha = cfg.follow_accel, cfg.follow_turn_accel
         v = min(cfg.follow_speed, s.speed + a * dt, np.sqrt(2.0 * a * dist))
         w = min(cfg.follow_turn, s.turn_rate + alpha * dt, np.sqrt(2.0 * alpha * angle))
-        frac = min(1.0, v * dt / max(dist, 1e-12), w * dt / max(angle, 1e-12))
+        frac = min(1.0, v * dt / dist if dist > 1e-9 else 1.0, w * dt / angle if angle > 1e-9 else 1.0)
         s.speed, s.turn_rate = frac * dist / dt, frac * angle / dt
         new_pos = s.set_pos + frac * delta
         new_rot = Rotation.from_rotvec(frac * turn.as_rotvec()) * s.set_rot
