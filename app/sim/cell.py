@@ -9,7 +9,20 @@ towards -y, the right arm at -y. Everything random comes from the seed given to 
 
 Simplifications, stated: the fingers and the hand do not collide with the rope (a grasp is a
 fixed constraint between the hand and the nearest capsule, created when the gripper closes
-within ``grasp_radius`` of a capsule centre); the other arm links do collide with it.
+within ``grasp_radius`` of a capsule centre); the other arm links do collide with it. Each
+capsule collides as the sphere at its centre. Neighbouring capsules do not collide; bending
+beyond ``kink_angle`` per link meets a torque, so the rope curves freely but does not fold into
+hairpins.
+
+Measured figures (speed, camera time, IK, stretch, tracking): ``bench/sim_speed.py``.
+
+    cell = SimCell(seed=7, shape="s")
+    down = cell.pose("left").rotation  # the home pose points the gripper down
+    node = cell.ground_truth()[25]
+    grab = [Waypoint(node + [0, 0, 0.08], down), Waypoint(node, down), Waypoint(node, down, "closed")]
+    out = cell.execute({"left": grab + [Waypoint(node + [0.1, 0, 0.05], down, "closed")]})
+    # out.status: "reached"; out.events[0].grasped: True
+    cloud = cell.cloud()  # (about 200, 3) world points
 """
 
 from __future__ import annotations
