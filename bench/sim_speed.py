@@ -93,14 +93,16 @@ def bench_camera(cell: SimCell, seed: int) -> None:
     print(f"camera cloud ({cam.width}x{cam.height}, tiny renderer, segmentation, noise, voxel grid)")
     cell.reset(seed, "random")
     for target, label in ((200, "downsampled to ~200 points"), (None, "every rope pixel")):
-        times, sizes = [], []
+        times, cpu, sizes = [], [], []
         for _ in range(15):
-            t = time.perf_counter()
-            c = cell.cloud(target)
+            t, c = time.perf_counter(), time.process_time()
+            cloud = cell.cloud(target)
             times.append(time.perf_counter() - t)
-            sizes.append(len(c.points))
+            cpu.append(time.process_time() - c)
+            sizes.append(len(cloud.points))
         med = 1e3 * float(np.median(times))
         row(f"{label} ({int(np.median(sizes))} points)", f"{med:.1f} ms median", "<= 40 ms", med <= 40)
+        row("  the same in CPU time of this process", f"{1e3 * np.median(cpu):.1f} ms", "", None)
 
 
 def bench_ik(n: int, seed: int) -> None:
