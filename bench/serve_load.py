@@ -20,6 +20,7 @@ a lower bound on what the service does alone. Nothing here gates CI.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import signal
@@ -116,23 +117,21 @@ class Server:
             self.proc.kill()
 
 
-def stream(
-    server: Server, tid: str, payloads: list[bytes], count: int
-) -> tuple[np.ndarray, float, int, np.ndarray]:
-    """Send ``count`` frames one after another on one WebSocket; round trips (s), wall time, errors,
-    and the time the tracker itself took per frame (s, as the service reports it)."""
+async def _stream(url: str, payloads: list[bytes], count: int) -> tuple[np.ndarray, float, int, np.ndarray]:
+    from websockets.asyncio.client import connect as aconnect
+
     rtt = np.empty(count)
     update = np.zeros(count)
     errors = 0
-    with connect(f"{server.ws}/trackers/{tid}/stream", max_size=2**24) as ws:
+    async with aconnect(url, max_size=2**24, compression=None) as ws:
         for k in range(20):  # warm-up
-            ws.send(payloads[k % len(payloads)])
-            ws.recv()
+            await ws.send(payloads[k % len(payloads)])
+            await ws.recv()
         t_start = time.perf_counter()
         for k in range(count):
             t0 = time.perf_counter()
-            ws.send(payloads[k % len(payloads)])
-            answer = ws.recv()
+            await ws.send(payloads[k % len(payloads)])
+            answer = await ws.recv()
             rtt[k] = time.perf_counter() - t0
             if '"error"' in answer[:12]:
                 errors += 1
@@ -140,6 +139,15 @@ def stream(
                 update[k] = json.loads(answer)["timing"]["update_ms"] / 1e3
         wall = time.perf_counter() - t_start
     return rtt, wall, errors, update
+
+
+def stream(
+    server: Server, tid: str, payloads: list[bytes], count: int
+) -> tuple[np.ndarray, float, int, np.ndarray]:
+    """Send ``count`` frames one after another on one WebSocket (an asyncio client, so no thread
+    hop on this side); round trips (s), wall time, errors, and the time the tracker itself took
+    per frame (s, as the service reports it)."""
+    return asyncio.run(_stream(f"{server.ws}/trackers/{tid}/stream", payloads, count))
 
 
 def pct(rtt: np.ndarray) -> dict[str, float]:
@@ -164,17 +172,17 @@ def bench_stream(server: Server, payloads: list[bytes], count: int) -> dict:
 
 def bench_parallel(server: Server, payloads: list[bytes], trackers: int, count: int) -> dict:
     ids = [server.tracker() for _ in range(trackers)]
-    results: list[tuple[np.ndarray, float, int, np.ndarray]] = [None] * trackers  # type: ignore[list-item]
 
-    def run(k: int) -> None:
-        results[k] = stream(server, ids[k], payloads[k:] + payloads[:k], count)
+    async def run_all() -> list[tuple[np.ndarray, float, int, np.ndarray]]:
+        return await asyncio.gather(
+            *(
+                _stream(f"{server.ws}/trackers/{tid}/stream", payloads[k:] + payloads[:k], count)
+                for k, tid in enumerate(ids)
+            )
+        )
 
-    threads = [threading.Thread(target=run, args=(k,)) for k in range(trackers)]
     t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    results = asyncio.run(run_all())
     wall = time.perf_counter() - t0
     for tid in ids:
         server.delete(tid)
@@ -216,7 +224,7 @@ def bench_soak(server: Server, payloads: list[bytes], clouds: list[np.ndarray], 
     def streamer(seed: int) -> None:
         while not stop.is_set():  # a new tracker and connection every 500 frames: churn
             tid = server.tracker()
-            with connect(f"{server.ws}/trackers/{tid}/stream", max_size=2**24) as ws:
+            with connect(f"{server.ws}/trackers/{tid}/stream", max_size=2**24, compression=None) as ws:
                 for k in range(500):
                     if stop.is_set():
                         break
