@@ -174,6 +174,7 @@ class Console:
         self._last_plan: RepeatPlan | None = None
         self._failure_view: str | None = None
         self.last_error: str = ""
+        self.finished: list[str] = []  # titles of the long actions that have ended, in order
         self.recovery_modal: viser.GuiModalHandle | None = None
         self._build_scene()
         self._build_gui()
@@ -642,6 +643,7 @@ class Console:
             finally:
                 self.progress.visible = False
                 self._busy.clear()
+                self.finished.append(title)
 
         return self._worker.submit(run)
 

@@ -121,6 +121,7 @@ def test_console_teach_repeat_recover(console: object, page: object) -> None:
     page.get_by_role("button", name="Plan (show warped trajectory)").click()
     page.locator(".ropecpd-similarities").first.wait_for(timeout=30_000)
     _until("the warped trajectory to be drawn", lambda: console.warped_handle.visible)
+    _until("the planning to finish", lambda: "Planning" in console.finished)
     assert console._last_plan is not None and not console._last_plan.plan.needs_recovery
     time.sleep(1.0)  # let the software renderer draw a frame for the picture
     _save_screenshot(page.screenshot())
@@ -128,8 +129,7 @@ def test_console_teach_repeat_recover(console: object, page: object) -> None:
     # a rope the step does not match: Repeat stops and the recovery modal opens
     page.get_by_text("Rope", exact=True).click()
     page.get_by_role("button", name="Reset rope and arms").click()
-    _until("the reset", lambda: not console._busy.is_set() and console._last_plan is not None)
-    time.sleep(0.5)
+    _until("the reset to finish", lambda: "Resetting" in console.finished)
     page.get_by_role("button", name="Repeat one step").click()
     page.get_by_text("Recovery needed").wait_for(timeout=60_000)
     page.get_by_text("Teach recovery now").wait_for(timeout=5_000)
