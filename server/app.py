@@ -5,9 +5,11 @@ Run it with ``ropecpd serve`` (uvicorn), or mount it in the console process. Ope
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -21,6 +23,8 @@ from .routes import recordings, sessions, tasks, trackers
 from .security import BodyLimitMiddleware, NameError_, TokenMiddleware
 from .service import Service, get_service
 from .settings import Settings
+
+FLUSH_EVERY = 0.5  # seconds: the most a recorded frame waits for the disk once frames stop
 
 DESCRIPTION = """\
 Rope tracking, task planning and recordings on nonrigid coherent point drift (Tang, Wang &
@@ -39,8 +43,18 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        yield
-        service.close()
+        async def flush_sessions() -> None:  # frames that stopped coming still reach the disk
+            while True:
+                await asyncio.sleep(FLUSH_EVERY)
+                for rec in service.sessions.all():
+                    await anyio.to_thread.run_sync(rec.flush_stale, FLUSH_EVERY)
+
+        flusher = asyncio.create_task(flush_sessions())
+        try:
+            yield
+        finally:
+            flusher.cancel()
+            service.close()
 
     app = FastAPI(
         title="RopeCPD",

@@ -415,6 +415,9 @@ class Library:
                 for k, s in enumerate(task.steps):
                     s.index = k
                 task._planner = old_planner
+                if not task.scenarios() and not task.path.exists():  # a new task that never got saved
+                    with self._lock:
+                        self.tasks.pop(task.name, None)
 
             self._save(task, undo)
             return step

@@ -127,6 +127,16 @@ class SessionRecorder:
             if self.open:
                 self._flush_locked()
 
+    def flush_stale(self, max_age: float) -> bool:
+        """Flush when something recorded is unflushed and the last flush is older than
+        ``max_age`` seconds (frames that stopped coming are written out all the same)."""
+        with self._lock:
+            pending = self.frames > self.saved_frames or self.events > self.saved_events
+            if self.open and pending and time.monotonic() - self._last_flush >= max_age:
+                self._flush_locked()
+                return True
+            return False
+
     def close(self) -> None:
         with self._lock:
             if self.open:

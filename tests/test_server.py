@@ -276,6 +276,22 @@ def test_teaching_steps_builds_a_task_that_is_saved_and_loaded_again(tmp_path):
         np.testing.assert_allclose(task["goal"], rope(bend=0.3))
 
 
+def test_a_broken_task_file_is_reported_at_start_and_the_rest_is_served(tmp_path):
+    with make_client(tmp_path) as client:
+        assert client.post("/tasks/good/steps", json=step_body("a", rope())).status_code == 201
+    root = tmp_path / "recordings"
+    good = (root / "good.mcap").read_bytes()
+    (root / "cut.mcap").write_bytes(good[: len(good) // 2])  # a task file cut in half
+    (root / "renamed.mcap").write_bytes(good)  # holds task 'good' under another name
+    (root / "notes.mcap").write_bytes(b"not an mcap at all")
+    with make_client(tmp_path) as client:
+        errors = client.get("/health").json()["library_errors"]
+        assert any(e.startswith("renamed.mcap") and "good.mcap" in e for e in errors), errors
+        assert any(e.startswith("cut.mcap") and "cut off" in e for e in errors), errors
+        assert [t["name"] for t in client.get("/tasks").json()] == ["good"]
+        assert client.post("/tasks/good/steps", json=step_body("b", rope(bend=0.1))).status_code == 201
+
+
 def test_bad_steps_are_refused_by_name(client):
     assert client.post("/tasks/t/steps", json=step_body("a", rope())).status_code == 201
     bad_rotation = step_body("b", rope())
@@ -527,6 +543,24 @@ def test_a_session_records_frames_and_events_and_replays_them(client, tmp_path):
     assert listed["sessions/run1.mcap"] == "session"
     r = client.post(f"/trackers/{tid}/frames", json={"points": cloud_of(rope()).tolist()})
     assert r.status_code == 200  # the tracker outlives its session
+
+
+def test_frames_that_stop_coming_still_reach_the_disk(client):
+    import time
+
+    sid = client.post("/sessions", json={"name": "idle"}).json()["id"]
+    tid = new_tracker(client, session=sid)
+    for i in range(3):
+        assert (
+            client.post(
+                f"/trackers/{tid}/frames", json={"points": cloud_of(rope(), seed=i).tolist()}
+            ).status_code
+            == 200
+        )
+    deadline = time.monotonic() + 20
+    while client.get(f"/sessions/{sid}").json()["saved_frames"] < 3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert client.get(f"/sessions/{sid}").json()["saved_frames"] == 3
 
 
 def test_bad_session_requests_are_refused(client):
