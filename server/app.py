@@ -31,6 +31,11 @@ Rope tracking, task planning and recordings on nonrigid coherent point drift (Ta
 Tomizuka, RA-L 2018). World frame, metres, z up; rotations as 3x3 matrices (world from tool) and
 scalar-last quaternions; times in seconds since the epoch.
 
+Tracker frames also stream over a WebSocket, `WS /trackers/{id}/stream` (not listed below, as
+OpenAPI has no WebSockets): send each cloud as a binary message of little-endian float32 x, y, z
+(12 bytes per point) or as JSON text `{"points": [[x, y, z], ...]}`; each is answered with a
+FrameOut as JSON text, or `{"error": ..., "frame": null}` when refused (the stream goes on).
+
 When the service listens beyond 127.0.0.1 every route and WebSocket needs the token
 (`Authorization: Bearer <ROPECPD_TOKEN>`, or `X-RopeCPD-Token`; WebSockets may pass `?token=`).
 """

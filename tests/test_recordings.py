@@ -223,3 +223,27 @@ def test_a_session_reads_back_frames_and_events_in_order(tmp_path):
     assert [e.kind for e in log.events] == ["GraspEvent"]
     assert log.events[0].data["arm"] == "left"
     assert json.loads(json.dumps(log.events[0].data)) == log.events[0].data
+
+
+def test_a_recorded_session_replays_through_a_fresh_tracker(tmp_path):
+    import ropecpd
+    from server.session import replay_tracking
+    from server.trackers import fit_of
+
+    rng = np.random.default_rng(0)
+    tracker = ropecpd.Tracker(n_nodes=50)
+    tracker.reset(rope())
+    rec = SessionRecorder(tmp_path / "s.mcap")
+    recorded = []
+    for i in range(8):
+        u = rng.uniform(0.0, 1.0, 400)
+        cloud = np.stack([u, np.full(400, 0.004 * i), np.full(400, 0.01)], 1) + rng.normal(0, 0.002, (400, 3))
+        nodes = tracker.update(cloud)
+        recorded.append(nodes)
+        rec.frame("t1", i, cloud, nodes, fit_of(tracker.quality), {"update_ms": 1.0, "total_ms": 1.0})
+    rec.close()
+    replayed = list(replay_tracking(tmp_path / "s.mcap", ropecpd.Tracker(n_nodes=50)))
+    assert [f.frame for f, _ in replayed] == list(range(8))
+    np.testing.assert_allclose(replayed[0][1], recorded[0])  # starts from the first recorded estimate
+    for (_, again), first in zip(replayed[1:], recorded[1:], strict=True):
+        assert np.abs(again - first).max() < 0.005  # the same clouds (float32 on disk) track the same
