@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 from typing import Annotated, Any
 
@@ -15,6 +16,7 @@ from ..models import ErrorOut, Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut
 from ..service import Service, get_service, ws_service
 from ..trackers import LiveTracker, NotStarted, TrackerLimit, UnknownTracker
 
+log = logging.getLogger(__name__)
 router = APIRouter(prefix="/trackers", tags=["trackers"])
 ServiceDep = Annotated[Service, Depends(get_service)]
 TrackerId = Annotated[str, Path(description="tracker id", max_length=64)]
@@ -228,6 +230,12 @@ async def stream(websocket: WebSocket, id: str) -> None:
                 answer = await track_async(service, live, cloud, t0)
             except ApiError as exc:
                 answer = {"error": exc.detail, "frame": None}
+            except Exception as exc:  # a bug on one frame must not end the stream
+                log.exception("tracker %s failed on a streamed frame", id)
+                answer = {
+                    "error": f"internal error on this frame ({type(exc).__name__}); see the service log",
+                    "frame": None,
+                }
             await websocket.send_text(json.dumps(answer))
     except WebSocketDisconnect:
         return
