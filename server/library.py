@@ -287,6 +287,11 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
     n_nodes = {len(s.state) for s in task.scenarios()}
     if len(n_nodes) > 1:
         raise BadRecording(f"the task's steps have different node counts: {sorted(n_nodes)}")
+    for step in task.scenarios():
+        try:
+            _scenario(step)
+        except ValueError as exc:
+            raise BadRecording(f"step {step.name!r} is not a valid scenario: {exc}") from None
     return task
 
 
@@ -453,7 +458,14 @@ class Library:
             if grid is not None:
                 check_grid(*grid)
             t0 = time.perf_counter()
-            decision = _planner(task).plan(state)
+            try:
+                planner = _planner(task)
+            except ValueError as exc:
+                raise LibraryError(409, f"task {task_name!r} cannot be planned: {exc}") from None
+            try:
+                decision = planner.plan(state)
+            except ValueError as exc:
+                raise LibraryError(422, f"the planner refused the state: {exc}") from None
             chosen = task.find(decision.step)
             if chosen is None:  # the planner only knows our scenarios
                 raise RuntimeError(f"the planner chose an unknown scenario {decision.step!r}")

@@ -451,7 +451,9 @@ def test_uploads_are_validated_stored_listed_and_downloaded(client, tmp_path):
         (b"PK\x03\x04 a zip file", "not an MCAP file"),
         ("half", "cut off"),
         ("flip", "refused"),
-        ("bad-task", "task"),
+        ("bad-task", "threshold"),
+        ("ghost-step", "no record"),
+        ("skewed-rotation", "not a valid scenario"),
     ],
 )
 def test_broken_or_hostile_uploads_are_refused_with_a_reason(client, tmp_path, body, words):
@@ -462,10 +464,18 @@ def test_broken_or_hostile_uploads_are_refused_with_a_reason(client, tmp_path, b
         flipped = bytearray(data)
         flipped[len(data) // 3] ^= 0xFF
         body = bytes(flipped)
-    elif body == "bad-task":
+    elif body in ("bad-task", "ghost-step", "skewed-rotation"):
+        header = {"name": "x", "threshold": 7 if body == "bad-task" else 0.8, "steps": ["ghost"]}
         with McapFile(tmp_path / "task.mcap") as f:
             f.metadata("ropecpd", {"kind": "task", "task": "x", "format": "1"})
-            f.json("/task", "ropecpd.Task", {}, {"name": "x", "threshold": 7, "steps": ["ghost"]}, 1)
+            if body == "skewed-rotation":
+                header["steps"] = ["s"]
+                wp = {"position": [0, 0, 0], "rotation": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}
+                wp |= {"quaternion": [0, 0, 0, 1], "gripper": "open"}
+                step = {"task": "x", "name": "s", "index": 0, "state": rope().tolist(), "time": 1.0}
+                step["waypoints"] = {"left": [wp], "right": []}
+                f.json("/task/steps", "ropecpd.TaughtStep", {}, step, 2)
+            f.json("/task", "ropecpd.Task", {}, header, 1)
         body = (tmp_path / "task.mcap").read_bytes()
     r = client.post("/recordings/bad.mcap", content=body)
     assert r.status_code == 422, r.text
