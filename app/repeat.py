@@ -1,0 +1,392 @@
+"""``ropecpd repeat``: repeat a taught task headless on rope shapes it has never seen.
+
+Each trial lays a new rope (``app.scenes.trial_rope``: the training rope bent, turned up to 20
+degrees and shifted up to 5 cm, from the trial's seed) in a fresh simulated cell, then loops the
+console's own repeat path (``app.teaching.Repeater``): camera cloud -> tracker (never the ground
+truth) -> planner (the most similar taught step or recovery, eq. 12) -> its trajectory warped onto
+the tracked rope (eqs. 13-14) -> IK and execution in the cell, tracking between chunks. It stops
+when the task's last step has run, when the planner asks for a recovery (best similarity below
+80 %), or when the cell refuses a trajectory. The trial is then judged against the task's goal
+shape (``app.tasks.judge``: shape distance after the paper's normalisation, and a closed loop for
+``loop``).
+
+Every trial is recorded as a session MCAP (``server.session``: clouds, tracked rope, decisions
+with their warped waypoints, grasp events, failures; the simulator's rope at the end on tracker
+``ground_truth``), under ``recordings/sessions/repeat-<task>-<time>/``, which the console's review
+and Foxglove open. A progress bar runs on stderr; ``--json`` prints one JSON object on stdout.
+
+``--inject-failures`` runs ``app.failures``: each trial suffers one failure (the rope slips from
+the gripper, or is knocked into a shape no step has); the first failure of each kind is answered
+by a scripted recovery demonstration, later ones must be recovered without help.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from app import tasks
+from app.scenes import training_rope, trial_rope
+from app.sim import SimCell
+from app.teaching import Observation, Repeater, RepeatPlan, Station
+from server import messages
+from server.convert import quaternions
+from server.library import Library, Task
+from server.session import SessionRecorder
+from server.settings import default_recordings_dir
+
+FRAME_TRACKER = "rope"
+"""Tracker id of the tracked rope in a trial's session file."""
+TRUTH_TRACKER = "ground_truth"
+"""Tracker id under which the simulator's own rope is recorded at the end of a trial (review only)."""
+
+
+# --------------------------------------------------------------------------------------------
+# What a trial reports
+
+
+@dataclass
+class StepRecord:
+    """One planner decision of a trial and what became of it.
+
+    step / kind: the chosen scenario; eta: its similarity; similarities: {scenario: eta};
+    status: 'done', 'needs_recovery', 'failed' (the cell refused or timed out) or 'recovered'
+    (a recovery was taught for this failure and demonstrated); seconds: wall time of the step.
+    """
+
+    step: str
+    kind: str
+    eta: float
+    similarities: dict[str, float]
+    status: str
+    detail: str = ""
+    seconds: float = 0.0
+
+
+@dataclass
+class TrialResult:
+    """One trial: its seed, success and why, the steps it took, its wall time and its recording."""
+
+    index: int
+    seed: int
+    success: bool
+    reason: str
+    distance: float | None = None
+    loop: bool | None = None
+    steps: list[StepRecord] = field(default_factory=list)
+    seconds: float = 0.0
+    recording: str = ""
+    injected: dict[str, Any] | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# One trial
+
+
+class TrialRecorder:
+    """The session MCAP of one trial: frames, decisions, grasp events, failures."""
+
+    def __init__(self, path: Path):
+        path.unlink(missing_ok=True)  # a trial run again replaces its recording
+        self.session = SessionRecorder(path)
+        self.frames = 0
+
+    def frame(self, obs: Observation, tracker: str = FRAME_TRACKER) -> None:
+        q = obs.quality
+        fit = {} if q is None else asdict(q)
+        self.session.frame(
+            tracker, self.frames, obs.cloud.points, obs.nodes, fit, {"update_ms": 0.0, "total_ms": 0.0}
+        )
+        self.frames += 1
+
+    def decision(self, rp: RepeatPlan) -> None:
+        plan = rp.plan
+        wps = {arm: (P, quaternions(R)) for arm, (P, R, _) in plan.waypoints.items() if len(P)}
+        self.session.decision(plan.record(), wps, plan.grid)
+
+    def grasps(self, report: Any) -> None:
+        outcome = report.outcome
+        for e in () if outcome is None else outcome.events:
+            rec = messages.GraspRecord(arm=e.arm, waypoint=e.waypoint, gripper=e.gripper, grasped=e.grasped,
+                                       time=time.time())
+            self.session.event("/events/grasp", rec)
+
+    def failure(self, library: Library, task: str, failure_id: str | None) -> None:
+        if failure_id is not None:
+            self.session.event("/events/failure", library.failure(task, failure_id).record(task))
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@dataclass
+class Trial:
+    """What one trial works with: the task, its library, the cell and the station on it."""
+
+    spec: tasks.TaskSpec
+    library: Library
+    cell: SimCell
+    station: Station
+    out: Path
+
+    @property
+    def task(self) -> Task:
+        return self.library.task(self.spec.name)
+
+
+def lay_trial_rope(cell: SimCell, seed: int) -> np.ndarray:
+    """Start the cell over with this seed's trial rope; returns its (N, 2) nodes."""
+    base = training_rope(cell.config.rope_nodes, cell.config.rope_length)
+    xy = trial_rope(base, np.random.default_rng(seed))
+    cell.reset(seed, nodes=xy)
+    return xy
+
+
+# A hook run on every tracked frame while a step executes, and one run before each decision:
+# app.failures uses them to make the rope slip or to knock it.
+FrameHook = Callable[[Trial, Observation], None]
+PlanHook = Callable[[Trial, int], None]
+FailureHook = Callable[[Trial, RepeatPlan, "TrialRecorder"], bool]
+
+
+def run_trial(
+    trial: Trial,
+    index: int,
+    seed: int,
+    *,
+    on_frame: FrameHook | None = None,
+    before_plan: PlanHook | None = None,
+    on_failure: FailureHook | None = None,
+) -> TrialResult:
+    """Run one trial (see the module docstring) and judge it.
+
+    on_failure(trial, plan, recorder) is asked when the planner needs a recovery; True means a
+    recovery was taught and demonstrated there, and the trial goes on.
+    """
+    started = time.perf_counter()
+    cell, station, spec = trial.cell, trial.station, trial.spec
+    lay_trial_rope(cell, seed)
+    station.restart_tracking()
+    path = trial.out / f"trial-{index:03d}.mcap"
+    rec = TrialRecorder(path)
+    result = TrialResult(index, seed, False, "", recording=str(path))
+
+    def frame(obs: Observation) -> None:
+        rec.frame(obs)
+        if on_frame is not None:
+            on_frame(trial, obs)
+
+    repeater = Repeater(station, trial.library, on_frame=frame)
+    rest = tasks.rest_poses(cell)
+    try:
+        rec.frame(station.observe())
+        tasks.settle(station, on_frame=rec.frame)
+        steps = trial.task.steps
+        last = steps[-1].name
+        limit = 2 * len(steps) + 2
+        done = False
+        for k in range(limit):
+            if before_plan is not None:
+                before_plan(trial, k)
+            t0 = time.perf_counter()
+            rp = repeater.plan(spec.name)
+            rec.decision(rp)
+            plan = rp.plan
+            step = StepRecord(plan.step, plan.kind, plan.similarity, dict(plan.similarities), "", "")
+            result.steps.append(step)
+            if plan.needs_recovery:
+                rec.failure(trial.library, spec.name, plan.failure)
+                if on_failure is not None and on_failure(trial, rp, rec):
+                    step.status, step.detail = "recovered", "a recovery was taught and demonstrated"
+                    step.seconds = time.perf_counter() - t0
+                    continue
+                step.status = "needs_recovery"
+                step.detail = f"best match {plan.step} at {plan.similarity:.0%} is below {plan.threshold:.0%}"
+                step.seconds = time.perf_counter() - t0
+                result.reason = f"the planner asked for a recovery: {step.detail}"
+                break
+            report = repeater.execute(rp)
+            rec.grasps(report)
+            tasks.clear_view(station, rest, on_frame=rec.frame)
+            step.status, step.detail = report.status, report.detail
+            step.seconds = time.perf_counter() - t0
+            if report.status != "done":
+                result.reason = f"{plan.step}: {report.detail}"
+                break
+            if plan.kind == "step" and plan.step == last:
+                done = True
+                break
+        else:
+            result.reason = f"the last step did not run within {limit} decisions"
+        truth = cell.ground_truth()
+        final = truth if truth is not None else station.state()
+        if truth is not None:
+            obs = station.latest
+            if obs is not None:
+                rec.frame(Observation(obs.cloud, truth, obs.time, None), tracker=TRUTH_TRACKER)
+        goal = trial.task.goal
+        if goal is None:
+            raise RuntimeError(f"task {spec.name!r} has no goal shape: teach it again")
+        verdict = tasks.judge(spec, goal, final)
+        result.distance, result.loop = verdict.distance, verdict.loop
+        if done:
+            result.success = verdict.success
+            result.reason = verdict.detail if verdict.success else f"goal not reached: {verdict.detail}"
+    finally:
+        rec.close()
+    result.seconds = time.perf_counter() - started
+    return result
+
+
+# --------------------------------------------------------------------------------------------
+# Many trials
+
+
+def open_library(task: str, source: Path) -> tuple[Library, Path]:
+    """A working copy of the shipped task library (failures and recoveries of a run go there, not
+    into the shipped file); returns it and its folder."""
+    path = source / f"{task}.mcap"
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no task file {path}; teach it first: python -m app.tasks --task {task}"
+        )
+    work = Path(tempfile.mkdtemp(prefix=f"ropecpd-repeat-{task}-"))
+    shutil.copy(path, work / path.name)
+    library = Library(work).load()
+    if task not in library.tasks:
+        raise ValueError(f"{path} does not load as task {task!r}: {library.errors}")
+    return library, work
+
+
+def new_trial(task: str, source: Path | None = None, out: Path | None = None) -> Trial:
+    """A cell, a station and a working library for repeating ``task``."""
+    spec = tasks.spec(task)
+    library, _ = open_library(task, source or default_recordings_dir())
+    if out is None:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = default_recordings_dir() / "sessions" / f"repeat-{task}-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+    cell = SimCell(seed=0)
+    return Trial(spec, library, cell, Station(cell), out)
+
+
+def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, Any]:
+    """The JSON report of a run."""
+    n = len(results)
+    per_step: dict[str, list[float]] = {}
+    for r in results:
+        for s in r.steps:
+            per_step.setdefault(s.step, []).append(s.eta)
+    return {
+        "task": task,
+        "trials": n,
+        "successes": sum(r.success for r in results),
+        "success_rate": (sum(r.success for r in results) / n) if n else 0.0,
+        "seconds_per_trial": {
+            "mean": float(np.mean([r.seconds for r in results])) if n else 0.0,
+            "max": float(np.max([r.seconds for r in results])) if n else 0.0,
+        },
+        "similarities": {
+            k: {"mean": float(np.mean(v)), "min": float(np.min(v)), "count": len(v)}
+            for k, v in per_step.items()
+        },
+        "failures": [
+            {"trial": r.index, "seed": r.seed, "reason": r.reason, "recording": r.recording}
+            for r in results
+            if not r.success
+        ],
+        "per_trial": [
+            {
+                "trial": r.index,
+                "seed": r.seed,
+                "success": r.success,
+                "reason": r.reason,
+                "shape_distance": r.distance,
+                "closed_loop": r.loop,
+                "seconds": r.seconds,
+                "steps": [asdict(s) for s in r.steps],
+                "recording": r.recording,
+                **({"injected": r.injected} if r.injected is not None else {}),
+            }
+            for r in results
+        ],
+        "seconds": seconds,
+    }
+
+
+def repeat(
+    task: str,
+    trials: int,
+    seed: int = 0,
+    *,
+    progress: bool = True,
+    source: Path | None = None,
+    out: Path | None = None,
+) -> dict[str, Any]:
+    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...); returns the summary."""
+    trial = new_trial(task, source, out)
+    results: list[TrialResult] = []
+    started = time.perf_counter()
+    bar = tqdm(total=trials, desc=f"repeat {task}", file=sys.stderr, disable=not progress, unit="trial")
+    try:
+        for i in range(trials):
+            r = run_trial(trial, i, seed + i)
+            results.append(r)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    finally:
+        bar.close()
+        trial.cell.close()
+    out_summary = summary(results, task, time.perf_counter() - started)
+    out_summary["recordings"] = str(trial.out)
+    return out_summary
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    """The human-readable report of a run, on stdout."""
+    t = s["seconds_per_trial"]
+    print(
+        f"{s['task']}: {s['successes']}/{s['trials']} trials succeeded ({s['success_rate']:.0%}); "
+        f"{t['mean']:.1f} s per trial (max {t['max']:.1f} s)"
+    )
+    for name, v in s["similarities"].items():
+        print(f"  similarity at {name:<16} mean {v['mean']:.0%}  min {v['min']:.0%}  ({v['count']} plans)")
+    for f in s["failures"]:
+        print(f"  trial {f['trial']} (seed {f['seed']}) failed: {f['reason']}")
+    if "injected" in s:
+        print(f"  failures: {json.dumps(s['injected'])}")
+    print(f"  recordings: {s.get('recordings', '')}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ropecpd repeat``: exit code 0 when every trial ran (whatever its outcome), 2 on bad input."""
+    if args.trials < 1:
+        print("ropecpd repeat: --trials must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        tasks.spec(args.task)
+        if getattr(args, "inject_failures", False):
+            from app import failures
+
+            s = failures.repeat_with_failures(args.task, args.trials, args.seed, progress=True)
+        else:
+            s = repeat(args.task, args.trials, args.seed)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"ropecpd repeat: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print_summary(s)
+    return 0

@@ -1,0 +1,368 @@
+"""The shipped tasks, their scripted teacher, and how a repeat is judged against a task's goal.
+
+Two tasks, each taught once on the training scene (``app.scenes.training_rope``: a straight rope
+along x), one demonstration per step, through the console's own teaching path
+(``app.teaching.TeachSession``: the rope state X_s comes from the tracker when a step starts, the
+arm follows every waypoint by IK, grippers act at their waypoints, the step is saved to the task
+library). The scripted teacher plays the operator: it reads grasp points off the tracked rope and
+drags each waypoint where an operator would.
+
+* ``z_shape`` (the paper's Fig. 4): a straight rope to a 'Z' in two steps. The right arm folds
+  the left end back under the rope, the left arm folds the right end back over it.
+* ``loop`` (the first stage of a knot, as in Fig. 10): four steps. The two folds of ``z_shape``,
+  then the left arm swings the upper tail out of the way, then the right arm lifts the lower end
+  over the middle of the rope and lays it down beyond: the rope crosses itself and closes a loop.
+
+Every step is one move of one arm (``Move``): come down on the tracked node nearest a point,
+close, lift, pass over some points, lay the rope down at a point, open, rise.
+
+**Success.** A repeat succeeds when the task's last step has run and the rope's final shape is
+near the goal shape recorded after teaching: ``shape_distance(goal, final) <= SHAPE_TOL``. Shape
+distance follows the paper's normalisation (Section V-A: each node set centred on its mean and
+scaled to unit variance, here unit RMS radius), then the best rotation about the vertical and the
+better of the two node orders; it is the RMS node-to-node distance left, in units of the RMS
+radius (0 for the same shape anywhere on the table; a straight rope and a 'Z' are about 0.9
+apart). For ``loop`` the rope must also cross itself (``crossings``), with a closed loop of at
+least ``LOOP_MIN_NODES`` nodes between the two strands of a crossing, one strand above the other.
+The judge looks at the simulator's rope (the cell's ground truth) where the cell has one, else
+at the tracked rope; the robots never see the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+import ropecpd
+from app.cell import Cell, Pose
+from app.sim.kinematics import HOME
+from app.teaching import AT_WAYPOINT, Observation, Station, TeachSession, tool_down
+from server.library import Library
+
+FloatArray = npt.NDArray[np.float64]
+
+SHAPE_TOL = 0.25
+"""Largest shape distance (RMS, in RMS radii) between the final rope and the goal for success."""
+LOOP_MIN_NODES = 10
+"""A crossing closes a loop when at least this many nodes lie between its two strands."""
+GRASP_DZ = 0.004
+"""The tool comes down this far above a tracked node's centre to grasp it, metres."""
+APPROACH = 0.08
+"""Height above the grasp and the place point at which the tool arrives and leaves, metres."""
+FRAME_EVERY = 0.1
+"""While teaching, the camera frame is tracked this often (simulated seconds)."""
+CLEAR_FRAMES = 6
+"""Frames tracked with the arms out of the camera's view after each step (the tracker loses the
+parts an arm hides and finds them again once they are seen)."""
+
+
+@dataclass(frozen=True)
+class Move:
+    """A scripted step: ``arm`` grasps the rope near ``grasp`` (x, y metres), lifts it by
+    ``lift`` metres, passes over ``via`` (x, y points), lays it at ``place`` and lets go.
+
+    from_end: grasp the node this many nodes in from the chain end nearest ``grasp`` (an
+    operator grasps an end a little way in); None grasps the tracked node nearest ``grasp``.
+    """
+
+    name: str
+    arm: str
+    grasp: tuple[float, float]
+    place: tuple[float, float]
+    via: tuple[tuple[float, float], ...] = ()
+    lift: float = 0.05
+    from_end: int | None = 1
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A shipped task: its name, its steps as scripted moves, and whether its goal is a loop."""
+
+    name: str
+    moves: tuple[Move, ...]
+    loop: bool = False
+    description: str = ""
+
+
+FOLD_LEFT = Move("fold-left", "right", grasp=(-0.47, 0.0), via=((-0.35, -0.2),), place=(0.1, -0.15))
+FOLD_RIGHT = Move("fold-right", "left", grasp=(0.47, 0.0), via=((0.35, 0.2),), place=(-0.1, 0.15))
+
+TASKS: dict[str, TaskSpec] = {
+    "z_shape": TaskSpec(
+        "z_shape",
+        (FOLD_LEFT, FOLD_RIGHT),
+        description="a straight rope to a 'Z' in two steps (Fig. 4)",
+    ),
+    "loop": TaskSpec(
+        "loop",
+        (
+            FOLD_LEFT,
+            Move("swing-tail", "left", grasp=(0.47, 0.0), via=((0.5, 0.1),), place=(0.38, 0.2)),
+            Move("curl", "right", grasp=(0.1, -0.15), via=((0.2, -0.15),), place=(0.26, -0.06), lift=0.015),
+            Move("cross", "right", grasp=(0.26, -0.06), via=((0.27, 0.0),), place=(0.26, 0.1), lift=0.12),
+        ),
+        loop=True,
+        description="four steps ending with the rope crossing itself in a closed loop (Fig. 10)",
+    ),
+}
+
+
+def spec(name: str) -> TaskSpec:
+    """The shipped task ``name``; ``ValueError`` names the known ones."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; shipped tasks: {', '.join(TASKS)}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# The scripted teacher
+
+
+def grasp_node(move: Move, state: np.ndarray) -> int:
+    """Index of the node of ``state`` (N, 3) that ``move`` grasps."""
+    X = np.asarray(state, dtype=np.float64)
+    target = np.asarray(move.grasp, dtype=np.float64)
+    if move.from_end is None:
+        return int(np.argmin(np.linalg.norm(X[:, :2] - target, axis=1)))
+    first = np.linalg.norm(X[0, :2] - target) <= np.linalg.norm(X[-1, :2] - target)
+    return move.from_end if first else len(X) - 1 - move.from_end
+
+
+def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, str]]:
+    """(position (3,), rotation (3, 3), gripper) waypoints of ``move`` on the tracked rope
+    ``state`` (N, 3) metres: above the grasp node, at it (close), lifted, via points, above the
+    place point, down at it (open), up again."""
+    X = np.asarray(state, dtype=np.float64)
+    g = X[grasp_node(move, X)] + [0.0, 0.0, GRASP_DZ]
+    R = tool_down(move.arm)
+    up = np.array([0.0, 0.0, APPROACH])
+    lift = np.array([0.0, 0.0, move.lift])
+    place = np.array([move.place[0], move.place[1], g[2]])
+    out = [(g + up, R, "open"), (g, R, "closed"), (g + lift, R, "closed")]
+    out += [(np.array([x, y, g[2] + move.lift]), R, "closed") for x, y in move.via]
+    out += [(place + lift, R, "closed"), (place + [0, 0, 0.004], R, "open"), (place + up, R, "open")]
+    return out
+
+
+def demonstrate(
+    teach: TeachSession, arm: str, waypoints: list[tuple[np.ndarray, np.ndarray, str]]
+) -> None:
+    """Drag ``arm`` through the waypoints as an operator would: add each one, let the arm follow
+    it by IK while the camera keeps tracking the rope, act the gripper there."""
+    station = teach.station
+    for p, R, gripper in waypoints:
+        r = teach.add_waypoint(arm, p, R, gripper)
+        if not r.ok:
+            raise RuntimeError(r.detail)
+        for _ in range(int(10.0 / FRAME_EVERY)):
+            station.step(FRAME_EVERY)
+            station.observe()
+            if np.linalg.norm(station.cell.pose(arm).position - p) <= AT_WAYPOINT:
+                break
+        if not teach.wait_arms():
+            at = station.cell.pose(arm).position
+            raise RuntimeError(
+                f"the {arm} arm did not reach {np.round(p, 3).tolist()} (it is at {np.round(at, 3).tolist()})"
+            )
+        station.observe()
+    clear_view(station)
+
+
+def clear_view(
+    station: Station,
+    rest: dict[str, Pose] | None = None,
+    on_frame: Callable[[Observation], None] | None = None,
+) -> None:
+    """Send the arms back to their rest poses (out of the camera's view; not part of any taught
+    trajectory, since a rest pose has nothing to do with the rope), tracking the rope meanwhile,
+    then let the rope settle (``settle``). rest: {arm: pose}, default ``rest_poses(cell)``."""
+    cell = station.cell
+    rest = rest or rest_poses(cell)
+    for arm, pose in rest.items():
+        cell.follow(arm, pose.position, pose.rotation)
+    for _ in range(int(10.0 / FRAME_EVERY)):
+        if all(np.linalg.norm(cell.pose(a).position - p.position) <= AT_WAYPOINT for a, p in rest.items()):
+            break
+        station.step(FRAME_EVERY)
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+    settle(station, on_frame=on_frame)
+
+
+def rest_poses(cell: Cell) -> dict[str, Pose]:
+    """Each arm's rest pose: where a simulated cell's arms start (home), above the table."""
+    kin = getattr(cell, "kinematics", None)
+    if kin is None:
+        raise ValueError("the cell has no kinematics: give the rest poses")
+    return {arm: Pose(*kin(arm).fk(HOME)) for arm in cell.arms}
+
+
+def settle(
+    station: Station, frames: int = CLEAR_FRAMES, on_frame: Callable[[Observation], None] | None = None
+) -> None:
+    """Let the rope come to rest with the arms out of view, tracking it meanwhile."""
+    for _ in range(frames):
+        station.step(FRAME_EVERY)
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+
+
+def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropecpd.Scenario]:
+    """Teach every step of ``task`` once on the rope the station's cell holds now, then record the
+    goal shape (the tracked rope after the last step). Returns the taught scenarios."""
+    teach = TeachSession(station, library)
+    out = []
+    for move in task.moves:
+        draft = teach.start_step(task.name, move.name)
+        demonstrate(teach, move.arm, move_waypoints(move, draft.state))
+        out.append(teach.save())
+    library.set_goal(task.name, station.state())
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Judging a repeat
+
+
+def normalized(X: np.ndarray) -> np.ndarray:
+    """(N, 3) the nodes centred on their mean and scaled to unit RMS radius (the paper's
+    normalisation of point sets before registration)."""
+    Z = np.asarray(X, dtype=np.float64) - np.mean(X, axis=0)
+    return Z / max(float(np.sqrt((Z**2).sum(axis=1).mean())), 1e-12)
+
+
+def shape_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Shape distance of two ordered node chains (N, 3): RMS node-to-node distance after the
+    paper's normalisation, the best rotation about z, and the better of the two node orders;
+    in RMS radii (unit-free)."""
+    A = normalized(a)
+    best = math.inf
+    for B in (normalized(b), normalized(np.asarray(b)[::-1])):
+        # yaw Procrustes in the table plane, then the heights as they are
+        h = (A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]).sum()
+        c = (A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1]).sum()
+        t = math.atan2(-h, c)
+        R = np.array([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]])
+        best = min(best, float(np.sqrt(((A - B @ R.T) ** 2).sum(axis=1).mean())))
+    return best
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Segments i and j (i < j) of a chain cross in the table plane; ``over`` says which is on top
+    (``"i"`` or ``"j"``); ``height`` is how far apart the strands are there, metres."""
+
+    i: int
+    j: int
+    over: str
+    height: float
+
+
+def crossings(nodes: np.ndarray) -> list[Crossing]:
+    """Where the chain (N, 3) crosses itself seen from above: pairs of non-neighbouring segments
+    whose xy projections intersect."""
+    X = np.asarray(nodes, dtype=np.float64)
+    P, Q = X[:-1], X[1:]
+    out = []
+    for i in range(len(P)):
+        for j in range(i + 2, len(P)):
+            a, b, c, d = P[i, :2], Q[i, :2], P[j, :2], Q[j, :2]
+            r, s = b - a, d - c
+            den = r[0] * s[1] - r[1] * s[0]
+            if abs(den) < 1e-12:
+                continue
+            w = c - a
+            u = (w[0] * s[1] - w[1] * s[0]) / den
+            v = (w[0] * r[1] - w[1] * r[0]) / den
+            if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
+                zi = P[i, 2] + u * (Q[i, 2] - P[i, 2])
+                zj = P[j, 2] + v * (Q[j, 2] - P[j, 2])
+                out.append(Crossing(i, j, "i" if zi > zj else "j", float(abs(zi - zj))))
+    return out
+
+
+def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: float = 0.008) -> bool:
+    """The chain crosses itself with one strand on top of the other (at least a rope radius
+    apart) and at least ``min_nodes`` nodes in the loop between them."""
+    return any(c.j - c.i >= min_nodes and c.height >= radius for c in crossings(nodes))
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Whether a repeat reached the goal: success, the shape distance, whether a loop is closed."""
+
+    success: bool
+    distance: float
+    loop: bool | None
+    detail: str
+
+
+def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray) -> Verdict:
+    """Success of a repeat whose rope ended as ``final`` (N, 3), against the goal (N, 3)."""
+    d = shape_distance(goal, final)
+    loop = closed_loop(final) if task.loop else None
+    ok = d <= SHAPE_TOL and (loop is None or loop)
+    why = f"shape distance {d:.3f} (tolerance {SHAPE_TOL})"
+    if loop is not None:
+        why += ", closed loop" if loop else ", no closed loop"
+    return Verdict(bool(ok), d, loop, why)
+
+
+# --------------------------------------------------------------------------------------------
+# Teaching the shipped tasks: python -m app.tasks [--task NAME] [--out DIR]
+
+
+def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
+    """Teach task ``name`` on its training scene in a fresh simulated cell and write
+    ``out/<name>.mcap`` (its steps and goal shape); an existing file is replaced. The goal is the
+    simulator's rope after the last step (the tracker's view of a rope crossing itself is not
+    trusted as a reference; the judge compares the simulator's ropes)."""
+    from app.scenes import training_rope
+    from app.sim import SimCell
+
+    task = spec(name)
+    work = Path(tempfile.mkdtemp(prefix=f"ropecpd-teach-{name}-"))
+    library = Library(work).load()
+    with SimCell(seed=seed) as cell:
+        cell.reset(seed, nodes=training_rope(cell.config.rope_nodes, cell.config.rope_length))
+        station = Station(cell)
+        settle(station)
+        teach_task(task, station, library)
+        truth = cell.ground_truth()
+        if truth is not None:
+            library.set_goal(name, truth)
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / f"{name}.mcap"
+    shutil.copy(work / f"{name}.mcap", target)
+    shutil.rmtree(work, ignore_errors=True)
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    from server.settings import default_recordings_dir
+
+    p = argparse.ArgumentParser(prog="python -m app.tasks", description="teach the shipped tasks")
+    p.add_argument("--task", action="append", choices=sorted(TASKS), help="default: every task")
+    p.add_argument("--out", type=Path, default=default_recordings_dir())
+    args = p.parse_args(argv)
+    for name in args.task or list(TASKS):
+        t = time.perf_counter()
+        path = teach_shipped(name, args.out)
+        print(f"{name}: taught in {time.perf_counter() - t:.0f} s -> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
