@@ -80,6 +80,8 @@ class SimConfig:
     follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s;
     follow_accel, follow_turn_accel: and on its acceleration, m/s^2 and rad/s^2.
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
+    plan_every: physics steps between IK solutions along executed trajectories (joint-space
+    interpolation between them).
     gripper_time: time a gripper event takes. settle_time: the rope settles this long on reset.
     reach_tol: position (m) and angle (rad) within which an arm counts as at its last waypoint.
     position_gain, integral_gain: the joint position motors' gain (pybullet's) and the integral
@@ -114,6 +116,7 @@ class SimConfig:
     follow_turn_accel: float = 8.0
     move_speed: float = 0.25
     move_turn: float = 1.0
+    plan_every: int = 2
     gripper_time: float = 0.3
     settle_time: float = 0.5
     reach_tol: tuple[float, float] = (0.005, np.deg2rad(3.0))
@@ -715,21 +718,28 @@ class SimCell:
         duration: float,
     ) -> list[FloatArray] | None:
         """Joint angles at every physics step of one segment (linear position, slerped rotation,
-        quintic time scaling), each solved from the previous; None if a pose has no solution or
-        the solution jumps (a change of IK branch)."""
-        dt = self.config.time_step
+        quintic time scaling). IK is solved every ``plan_every`` steps and at the end, each from
+        the previous solution, and the steps between are interpolated in joint space (they lie
+        within micrometres of the path). None if a pose has no solution or the solution jumps
+        (a change of IK branch)."""
+        dt, every = self.config.time_step, max(1, self.config.plan_every)
         n = int(np.ceil(duration / dt))
-        u = _smoothstep(np.arange(1, n + 1) / n)
+        solved = sorted(set(range(every - 1, n, every)) | {n - 1})  # sample indices, 0-based
+        u = _smoothstep((np.asarray(solved) + 1.0) / n)
         rots = Slerp([0.0, 1.0], Rotation.concatenate([rot, goal_rot]))(u).as_matrix()
         points = pos + u[:, None] * (goal_pos - pos)
-        out = []
-        for i in range(n):
-            sol = kin.ik(points[i], rots[i], q0=q, restarts=2)
+        knots_t, knots_q = [-1], [q]
+        for k, i in enumerate(solved):
+            sol = kin.ik(points[k], rots[k], q0=q, restarts=2)
             if not sol.success or np.abs(sol.q - q).max() > 0.3:
                 return None
             q = sol.q
-            out.append(q)
-        return out
+            knots_t.append(i)
+            knots_q.append(q)
+        kq = np.asarray(knots_q)
+        steps = np.arange(n)
+        joint_path = np.column_stack([np.interp(steps, knots_t, kq[:, j]) for j in range(kq.shape[1])])
+        return list(joint_path)
 
     @_locked
     def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
