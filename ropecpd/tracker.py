@@ -81,11 +81,12 @@ class TrackerConfig:
     mu: float = 0.1
     gamma: float = 10.0
     lle_k: int = 2
-    max_iter: int = 10
+    max_iter: int = 20
     tol: float = 5e-4
-    sigma2_scale: float = 2.0
+    sigma2_scale: float = 20.0
     sigma2_min: float | None = None
     respace: bool = True
+    keep_length: bool = True
     inextensible: bool = False
     max_stretch: float | None = 1.02
     predict: float = 0.0
@@ -226,6 +227,30 @@ def project_inextensible(
         dx[:-1] -= g
         X += w[:, None] * dx
     return X
+
+
+def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
+    """(n, D) nodes at equal arclength along the polyline X, its ends moved along their tangents by
+    the same amount so that the chain is ``length`` long (extended, or trimmed when longer).
+    """
+    seg = np.linalg.norm(np.diff(X, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    Lf = float(s[-1])
+    if Lf <= 0:
+        return np.repeat(X[:1], n, axis=0)
+    ext = 0.5 * (length - Lf)
+    ext = max(ext, -0.25 * Lf)
+    q = np.linspace(-ext, Lf + ext, n)
+    k = min(2, len(X) - 1)
+    t0 = X[0] - X[k]
+    t0 /= max(float(np.linalg.norm(t0)), 1e-12)
+    t1 = X[-1] - X[-1 - k]
+    t1 /= max(float(np.linalg.norm(t1)), 1e-12)
+    out = np.stack([np.interp(q, s, X[:, d]) for d in range(X.shape[1])], axis=1)
+    lo, hi = q < 0, q > Lf
+    out[lo] = X[0] + (-q[lo])[:, None] * t0
+    out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
+    return out
 
 
 def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
@@ -490,7 +515,9 @@ class Tracker:
             out = out - shift
         seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
         stretch = float(seg.sum() / L)
-        if cfg.respace:
+        if cfg.keep_length:
+            out = resample_to_length(out, N, L)
+        elif cfg.respace:
             out = resample_chain(out, N)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
