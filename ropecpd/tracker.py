@@ -38,7 +38,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
-from scipy.spatial import cKDTree
 
 from .cpd import gaussian_kernel
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
@@ -65,7 +64,8 @@ class TrackerConfig:
     predict: constant-velocity prediction, X_pred = X_t + predict * (X_t - X_{t-1}); 0 is off.
     radius: rope radius; camera: (3,) camera centre in the cloud's frame; with both, the seen-half
         bias is removed (``view_offset`` * radius). view_offset: pi / 4 for depth cameras.
-    max_points: clouds larger than this are voxel-downsampled (voxels of half the node spacing).
+    target_points: clouds larger than 1.25 times this are voxel-downsampled to about this many
+        points (the voxel size adapts from frame to frame); 0 keeps every point.
     min_points: fewer finite points than this make a frame unusable (the estimate is held).
     min_explained: a fit explaining less than this share of the points is poor.
     max_sigma: a final sigma above this is poor (default: the node spacing).
@@ -79,10 +79,10 @@ class TrackerConfig:
     beta: float = 0.3
     lam: float = 100.0
     mu: float = 0.1
-    gamma: float = 10.0
+    gamma: float = 0.0
     lle_k: int = 2
-    max_iter: int = 20
-    tol: float = 5e-4
+    max_iter: int = 15
+    tol: float = 1e-3
     sigma2_scale: float = 20.0
     sigma2_min: float | None = None
     respace: bool = True
@@ -93,7 +93,7 @@ class TrackerConfig:
     radius: float | None = None
     camera: tuple[float, float, float] | None = None
     view_offset: float = math.pi / 4
-    max_points: int = 1500
+    target_points: int = 600
     min_points: int = 10
     min_explained: float = 0.5
     max_sigma: float | None = None
@@ -233,20 +233,25 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     """(n, D) nodes at equal arclength along the polyline X, its ends moved along their tangents by
     the same amount so that the chain is ``length`` long (extended, or trimmed when longer).
     """
-    seg = np.linalg.norm(np.diff(X, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    d = X[1:] - X[:-1]
+    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
+    s = np.empty(len(X))
+    s[0] = 0.0
+    np.cumsum(seg, out=s[1:])
     Lf = float(s[-1])
     if Lf <= 0:
         return np.repeat(X[:1], n, axis=0)
-    ext = 0.5 * (length - Lf)
-    ext = max(ext, -0.25 * Lf)
+    ext = max(0.5 * (length - Lf), -0.25 * Lf)
     q = np.linspace(-ext, Lf + ext, n)
     k = min(2, len(X) - 1)
     t0 = X[0] - X[k]
-    t0 /= max(float(np.linalg.norm(t0)), 1e-12)
+    t0 /= max(math.sqrt(float(t0 @ t0)), 1e-12)
     t1 = X[-1] - X[-1 - k]
-    t1 /= max(float(np.linalg.norm(t1)), 1e-12)
-    out = np.stack([np.interp(q, s, X[:, d]) for d in range(X.shape[1])], axis=1)
+    t1 /= max(math.sqrt(float(t1 @ t1)), 1e-12)
+    # linear interpolation inside, one searchsorted for all coordinates
+    j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
+    u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, 1.0)
+    out = X[j] + u[:, None] * d[j]
     lo, hi = q < 0, q > Lf
     out[lo] = X[0] + (-q[lo])[:, None] * t0
     out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
@@ -255,12 +260,15 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
 
 def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
     """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent."""
-    T = np.gradient(X, axis=0)
-    T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-12)
+    T = np.empty_like(X)
+    T[1:-1] = X[2:] - X[:-2]
+    T[0] = X[1] - X[0]
+    T[-1] = X[-1] - X[-2]
+    T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-12)[:, None]
     V = camera[None, :] - X
     V -= np.einsum("nd,nd->n", V, T)[:, None] * T
-    nv = np.linalg.norm(V, axis=1, keepdims=True)
-    return np.where(nv > 1e-9, V / np.maximum(nv, 1e-12), 0.0) * amount
+    nv = np.sqrt(np.einsum("nd,nd->n", V, V))
+    return V * (np.where(nv > 1e-9, amount / np.maximum(nv, 1e-12), 0.0))[:, None]
 
 
 def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y32: np.ndarray, sigma2: float, mu: float):
@@ -441,74 +449,48 @@ class Tracker:
         spacing = L / (N - 1)
 
         Xc = st.nodes + cfg.predict * (st.nodes - st.previous)
-        if len(Y) > cfg.max_points:
-            Y = _voxel_centroids(Y, 0.5 * spacing)
+        Y = self._downsample(Y, spacing)
         M = len(Y)
         shift = None
         if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
             shift = _view_shift(Xc, self._camera, cfg.view_offset * cfg.radius)
             Xc = Xc + shift
 
-        # cloud far from the rope?
-        dist, _ = cKDTree(Xc).query(Y)
-        max_jump = 0.2 * L if cfg.max_jump is None else cfg.max_jump
-        if float(np.median(dist)) > max_jump:
-            q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
-                           f"cloud is far from the rope (median distance {np.median(dist):.3f} m)")
-            return st.nodes.copy(), q
-
         # working coordinates: centred on the prediction, in rope lengths
         off = Xc.mean(axis=0)
         X = (Xc - off) / L
         Yw = (Y - off) / L
         Y32 = Yw.astype(np.float32)
-        y2_64 = np.einsum("md,md->m", Yw, Yw)
+        y2 = np.einsum("md,md->m", Yw, Yw)
         Ya = np.empty((5, M), dtype=np.float32)
         Ya[:3] = Y32.T
         Ya[3] = 1.0
-        Ya[4] = -0.5 * y2_64
+        Ya[4] = -0.5 * y2
+
+        # squared distance of every point to its nearest node (one product, as the E-step does)
+        x2 = np.einsum("nd,nd->n", X, X)
+        D2 = (x2[:, None] - 2.0 * (X @ Yw.T)).min(axis=0) + y2
+        np.maximum(D2, 0.0, out=D2)
+        max_jump = 0.2 * L if cfg.max_jump is None else cfg.max_jump
+        med = math.sqrt(float(np.median(D2))) * L
+        if med > max_jump:
+            q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
+                           f"cloud is far from the rope (median distance {med:.3f} m)")
+            return st.nodes.copy(), q
         keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
-        d2 = np.partition(dist * dist, keep - 1)[:keep] if keep < M else dist * dist
-        sig2 = cfg.sigma2_scale * float(d2.mean()) / 3.0 / L**2
+        d2 = np.partition(D2, keep - 1)[:keep] if keep < M else D2
+        sig2 = cfg.sigma2_scale * float(d2.mean()) / 3.0
         floor = (cfg.sigma2_min if cfg.sigma2_min is not None
                  else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)) / L**2
         sig2 = max(sig2, floor)
 
         G = gaussian_kernel(X, X, cfg.beta)
+        lle = None
         if cfg.gamma > 0:
-            Lw = lle_weights(X, cfg.lle_k)
-            ImL = np.eye(N) - Lw
+            ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
             Mlle = ImL.T @ ImL
-            MG = Mlle @ G
-            MX = Mlle @ X
-        W = np.zeros((N, 3))
-        Xbar = X
-        it = 0
-        P1 = np.zeros(N)
-        Np = 0.0
-        for it in range(1, cfg.max_iter + 1):  # noqa: B007
-            P1, Pt1, PY = _estep(Xbar, Ya, Y32, sig2, cfg.mu)
-            Np = float(P1.sum())
-            if Np <= 1e-9 * M:
-                break
-            A = G * P1[:, None]
-            A.flat[:: N + 1] += cfg.lam * sig2
-            F = PY - P1[:, None] * X
-            if cfg.gamma > 0:
-                A += (cfg.gamma * sig2) * MG
-                F -= (cfg.gamma * sig2) * MX
-            _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
-            if info != 0:
-                break
-            Xnew = X + G @ W
-            moved = float(np.max(np.abs(Xnew - Xbar)))
-            Xbar = Xnew
-            wsum = float(Pt1 @ y2_64 - 2.0 * np.sum(PY * Xbar) + P1 @ np.einsum("nd,nd->n", Xbar, Xbar))
-            new = max(wsum / (Np * 3.0), floor)
-            done = moved <= cfg.tol
-            sig2 = new
-            if done:
-                break
+            lle = (Mlle @ G, Mlle @ X)
+        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg)
 
         out = Xbar * L + off
         if shift is not None:
@@ -536,3 +518,58 @@ class Tracker:
         why = "; ".join(reasons)
         q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
         return out, q
+
+    def _downsample(self, Y: np.ndarray, spacing: float) -> np.ndarray:
+        """Voxel centroids, about ``target_points`` of them; the voxel size adapts frame to frame."""
+        target = self.config.target_points
+        if not target or len(Y) <= 1.25 * target:
+            return Y
+        st = self._state
+        v = st.extras.get("voxel") or 0.25 * spacing
+        for _ in range(4):
+            V = _voxel_centroids(Y, v)
+            ratio = len(V) / target
+            # a rope's count goes as 1 / v (thinner than a voxel) to 1 / v^2 (wider): step by sqrt
+            v *= min(2.0, max(0.5, math.sqrt(ratio)))
+            if 0.7 <= ratio <= 1.4:
+                break
+        st.extras["voxel"] = v
+        return V
+
+
+def _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg):
+    """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
+
+    Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the
+    result afterwards, so slow sliding along the rope, which dominates the last iterations, does
+    not matter and a loose tol costs little accuracy.
+    """
+    N = len(X)
+    M = len(y2)
+    Xbar = X
+    it = 0
+    P1 = np.zeros(N)
+    Np = 0.0
+    lam = cfg.lam
+    for it in range(1, cfg.max_iter + 1):  # noqa: B007
+        P1, Pt1, PY = _estep(Xbar, Ya, Y32, sig2, cfg.mu)
+        Np = float(P1.sum())
+        if Np <= 1e-9 * M:
+            break
+        A = G * P1[:, None]
+        A.flat[:: N + 1] += lam * sig2
+        F = PY - P1[:, None] * X
+        if lle is not None:
+            A += (cfg.gamma * sig2) * lle[0]
+            F -= (cfg.gamma * sig2) * lle[1]
+        _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
+        if info != 0:
+            break
+        Xnew = X + G @ W
+        moved = float(np.abs(Xnew - Xbar).max())
+        Xbar = Xnew
+        wsum = float(Pt1 @ y2 - 2.0 * np.sum(PY * Xbar) + P1 @ np.einsum("nd,nd->n", Xbar, Xbar))
+        sig2 = max(wsum / (Np * 3.0), floor)
+        if moved <= cfg.tol:
+            break
+    return Xbar, P1, Np, sig2, it
