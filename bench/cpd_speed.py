@@ -12,22 +12,31 @@ in world units:
 Peak memory of the large case is the peak resident set of a child process that runs only that
 case (it includes the interpreter and numpy, about 100 MB).
 
+Times: every implementation runs with one BLAS thread, and the table gives the median CPU time
+of this process per registration (what a single core would take on an idle machine, and nearly
+immune to other load on a shared machine) beside the median wall-clock time.
+
     python bench/cpd_speed.py [--repeats 20] [--skip-big]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import resource
-import subprocess
-import sys
-import time
+import os
 
-import numpy as np
-from scipy.spatial import cKDTree
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import ropecpd
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+import ropecpd  # noqa: E402
 
 BETA, LAM, MU, TOL = 2.0, 3.0, 0.1, 1e-5
 
@@ -69,13 +78,15 @@ def errors(points, truth, curve_tree, exact=None) -> dict:
 
 
 def timed(fn, repeats: int):
+    """(result, median CPU seconds, median wall seconds)."""
     out = fn()  # warm-up, and the result
-    times = []
+    cpu, wall = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        c, t = time.process_time(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t)
-    return out, float(np.median(times))
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - t)
+    return out, float(np.median(cpu)), float(np.median(wall))
 
 
 def run_ours(X, Y, method="auto"):
@@ -117,36 +128,73 @@ def case(N: int, M: int, repeats: int, with_dense: bool) -> list[dict]:
     rows = []
     exact = None
     if with_dense:
-        (pts, it, meth), t = timed(lambda: run_ours(X, Y, "dense"), repeats)
+        (pts, it, meth), c, w = timed(lambda: run_ours(X, Y, "dense"), repeats)
         exact = pts
-        rows.append({"impl": "ropecpd dense", "ms": t * 1e3, "iters": it, "path": meth, **errors(pts, truth, tree)})
-    (pts, it, meth), t = timed(lambda: run_ours(X, Y, "auto"), repeats)
-    rows.append({"impl": "ropecpd auto", "ms": t * 1e3, "iters": it, "path": meth, **errors(pts, truth, tree, exact)})
+        rows.append(
+            {
+                "impl": "ropecpd dense",
+                "ms": c * 1e3,
+                "wall_ms": w * 1e3,
+                "iters": it,
+                "path": meth,
+                **errors(pts, truth, tree),
+            }
+        )
+    (pts, it, meth), c, w = timed(lambda: run_ours(X, Y, "auto"), repeats)
+    rows.append(
+        {
+            "impl": "ropecpd auto",
+            "ms": c * 1e3,
+            "wall_ms": w * 1e3,
+            "iters": it,
+            "path": meth,
+            **errors(pts, truth, tree, exact),
+        }
+    )
     peers = [("pycpd 2.0.0", "pycpd", run_pycpd), ("probreg 0.3.8", "probreg", run_probreg)]
     for name, mod, fn in peers:
         if not have(mod):
             rows.append({"impl": name, "skipped": f"{mod} is not installed (make bench installs it)"})
             continue
         reps = max(1, repeats if N * M <= 1e5 else repeats // 4)
-        (pts, it, meth), t = timed(lambda fn=fn: fn(X, Y), reps)
-        rows.append({"impl": name, "ms": t * 1e3, "iters": it, "path": meth, **errors(pts, truth, tree, exact)})
+        (pts, it, meth), c, w = timed(lambda fn=fn: fn(X, Y), reps)
+        rows.append(
+            {
+                "impl": name,
+                "ms": c * 1e3,
+                "wall_ms": w * 1e3,
+                "iters": it,
+                "path": meth,
+                **errors(pts, truth, tree, exact),
+            }
+        )
     return rows
 
 
 def big_case_child(N: int, M: int) -> None:
     X, Y, truth, tree = problem(N, M)
-    t = time.perf_counter()
+    c, t = time.process_time(), time.perf_counter()
     r = ropecpd.register(X, Y, beta=BETA, lam=LAM, mu=MU, tol=TOL)
-    dt = time.perf_counter() - t
+    dc, dt = time.process_time() - c, time.perf_counter() - t
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    row = {"impl": "ropecpd auto", "ms": dt * 1e3, "iters": r.iterations, "path": r.method,
-           "peak_MB": peak_mb, **errors(r.points, truth, tree)}
+    row = {
+        "impl": "ropecpd auto",
+        "ms": dc * 1e3,
+        "wall_ms": dt * 1e3,
+        "iters": r.iterations,
+        "path": r.method,
+        "peak_MB": peak_mb,
+        **errors(r.points, truth, tree),
+    }
     print(json.dumps(row))
 
 
 def print_table(title: str, rows: list[dict]) -> None:
     print(f"\n## {title}")
-    print(f"{'implementation':16} {'time ms':>10} {'iters':>6} {'shape mm':>9} {'node mm':>8} {'dev mm':>8}  path")
+    print(
+        f"{'implementation':16} {'cpu ms':>9} {'wall ms':>9} {'iters':>6} "
+        f"{'shape mm':>9} {'node mm':>8} {'dev mm':>8}  path"
+    )
     ours = next((r for r in rows if r["impl"] == "ropecpd auto"), None)
     for r in rows:
         if "skipped" in r:
@@ -155,11 +203,17 @@ def print_table(title: str, rows: list[dict]) -> None:
         dev = f"{r['dev_mm']:8.4f}" if "dev_mm" in r else f"{'-':>8}"
         it = r["iters"] if r["iters"] >= 0 else "?"
         extra = f"  peak {r['peak_MB']:.0f} MB" if "peak_MB" in r else ""
-        print(f"{r['impl']:16} {r['ms']:10.2f} {it!s:>6} {r['shape_mm']:9.3f} {r['node_mm']:8.3f} {dev}  {r['path']}{extra}")
+        print(
+            f"{r['impl']:16} {r['ms']:9.2f} {r['wall_ms']:9.2f} {it!s:>6} "
+            f"{r['shape_mm']:9.3f} {r['node_mm']:8.3f} {dev}  {r['path']}{extra}"
+        )
     if ours:
         for r in rows:
             if r is not ours and "ms" in r and not r["impl"].startswith("ropecpd"):
-                print(f"  ropecpd auto is {r['ms'] / ours['ms']:.1f}x faster than {r['impl']}")
+                print(
+                    f"  ropecpd auto is {r['ms'] / ours['ms']:.1f}x faster than {r['impl']} in CPU time "
+                    f"({r['wall_ms'] / ours['wall_ms']:.1f}x wall-clock)"
+                )
 
 
 def main() -> None:
@@ -171,12 +225,18 @@ def main() -> None:
     if args.big_child:
         big_case_child(*args.big_child)
         return
-    print(f"ropecpd {ropecpd.__version__}; beta={BETA} lam={LAM} mu={MU} tol={TOL}; medians of {args.repeats} runs")
+    print(
+        f"ropecpd {ropecpd.__version__}; beta={BETA} lam={LAM} mu={MU} tol={TOL}; "
+        f"medians of {args.repeats} runs; one BLAS thread; load average {os.getloadavg()[0]:.1f}"
+    )
     print_table("(N, M) = (50, 200)", case(50, 200, args.repeats, with_dense=False))
     print_table("(N, M) = (500, 5000)", case(500, 5000, max(3, args.repeats // 4), with_dense=True))
     if not args.skip_big:
         out = subprocess.run(
-            [sys.executable, __file__, "--big-child", "1000", "100000"], capture_output=True, text=True, check=True
+            [sys.executable, __file__, "--big-child", "1000", "100000"],
+            capture_output=True,
+            text=True,
+            check=True,
         )
         row = json.loads(out.stdout.strip().splitlines()[-1])
         print_table("(N, M) = (1000, 100000), one run in a child process", [row])
