@@ -56,6 +56,10 @@ class TrackerConfig:
     max_iter, tol: EM iterations per frame; stop once no node moved by more than tol rope lengths
         in an iteration.
     sigma2_scale: sigma0^2 = sigma2_scale * (trimmed mean squared cloud-to-node distance) / 3.
+    anneal: each EM iteration may lower sigma^2 to at most this share of its value (1: plain EM).
+    keep_length: after EM, move the two ends along their tangents by the same amount so that the
+        chain has its rest length, then space the nodes evenly (removes the inward pull of CPD's
+        end nodes, which see points on one side only); respace is then implied.
     sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
     respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
         sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
@@ -85,6 +89,7 @@ class TrackerConfig:
     tol: float = 1e-3
     sigma2_scale: float = 20.0
     sigma2_min: float | None = None
+    anneal: float = 0.3
     respace: bool = True
     keep_length: bool = True
     inextensible: bool = False
@@ -120,6 +125,10 @@ class TrackerConfig:
             c = np.asarray(self.camera, dtype=float)
             if c.shape != (3,) or not np.isfinite(c).all():
                 raise ValueError(f"camera must be a finite (3,) position, got {self.camera!r}")
+        if not (np.isfinite(self.anneal) and 0.0 < self.anneal <= 1.0):
+            raise ValueError(f"anneal must lie in (0, 1], got {self.anneal!r}")
+        if int(self.target_points) != self.target_points or self.target_points < 0:
+            raise ValueError(f"target_points must be an integer >= 0, got {self.target_points!r}")
         if int(self.max_iter) < 1 or int(self.lle_k) < 1 or int(self.lost_after) < 1:
             raise ValueError("max_iter, lle_k and lost_after must be >= 1")
 
@@ -271,17 +280,19 @@ def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
     return V * (np.where(nv > 1e-9, amount / np.maximum(nv, 1e-12), 0.0))[:, None]
 
 
-def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y32: np.ndarray, sigma2: float, mu: float):
+def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y1: np.ndarray, sigma2: float, mu: float):
     """P1 (N,), Pt1 (M,), PY (N, D) of the E-step (see cpd.py) for Xbar (N, D).
 
-    Ya (D + 2, M) float32 is [y, 1, -|y|^2 / 2]^T, so that one product of augmented sets gives
-    -|y - x|^2 / (2 sigma2) for all pairs. The (N, M) block is float32: exp is the cost here, and
-    the posteriors' relative error, about 1e-7 (|x|^2 + |y|^2) / sigma2 in working units, stays
-    below 1e-3 for the sigma2 the tracker uses, which moves no node measurably. Columns are never
-    normalised in place: P1 = K (1 / den), PY = K (Y / den), Pt1 = 1 - c / den.
+    Ya (D + 2, M) float32 is [y, 1, -|y|^2 / 2]^T and Y1 (M, D + 1) float32 is [y, 1]; one
+    product of augmented sets gives -|y - x|^2 / (2 sigma2) for all pairs. The (N, M) block is
+    float32: exp is the cost here, and the posteriors' relative error, about
+    1e-7 (|x|^2 + |y|^2) / sigma2 in working units, stays below 1e-3 for the sigma2 the tracker
+    uses, which moves no node measurably. Columns are never normalised in place:
+    [PY, P1] = K ([y, 1] / den), Pt1 = 1 - c / den. Agrees with :func:`ropecpd.cpd.estep_dense`
+    to within 5e-4 of the largest value (tests/test_tracker.py).
     """
     N, D = Xbar.shape
-    M = Y32.shape[0]
+    M = Y1.shape[0]
     inv = 1.0 / sigma2
     Xa = np.empty((N, D + 2), dtype=np.float32)
     Xa[:, :D] = Xbar * inv
@@ -290,12 +301,12 @@ def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y32: np.ndarray, sigma2: float, mu:
     A = Xa @ Ya  # <= 0 up to round-off of about 1e-7 (|x|^2 + |y|^2) / (2 sigma2)
     np.exp(A, out=A)
     c = max((2.0 * math.pi * sigma2) ** (0.5 * D) * mu / (1.0 - mu) * N / M, 1e-30)
-    den = A.sum(axis=0).astype(np.float64)
+    den = A.sum(axis=0, dtype=np.float64)
     den += c
     r = 1.0 / den
-    P1 = (A @ r.astype(np.float32)).astype(np.float64)
-    PY = (A @ (Y32 * r[:, None].astype(np.float32))).astype(np.float64)
-    return P1, 1.0 - c * r, PY
+    # one product gives P Y and P 1: Y1 is [y, 1] (M, D + 1) float32
+    R = (A @ (Y1 * r.astype(np.float32)[:, None])).astype(np.float64)
+    return R[:, D], 1.0 - c * r, R[:, :D]
 
 
 def _finite_rows(cloud: object) -> tuple[np.ndarray, int]:
@@ -460,10 +471,12 @@ class Tracker:
         off = Xc.mean(axis=0)
         X = (Xc - off) / L
         Yw = (Y - off) / L
-        Y32 = Yw.astype(np.float32)
+        Y1 = np.empty((M, 4), dtype=np.float32)
+        Y1[:, :3] = Yw
+        Y1[:, 3] = 1.0
         y2 = np.einsum("md,md->m", Yw, Yw)
         Ya = np.empty((5, M), dtype=np.float32)
-        Ya[:3] = Y32.T
+        Ya[:3] = Yw.T
         Ya[3] = 1.0
         Ya[4] = -0.5 * y2
 
@@ -490,7 +503,7 @@ class Tracker:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
             Mlle = ImL.T @ ImL
             lle = (Mlle @ G, Mlle @ X)
-        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg)
+        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg)
 
         out = Xbar * L + off
         if shift is not None:
@@ -537,7 +550,7 @@ class Tracker:
         return V
 
 
-def _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg):
+def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
 
     Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the
@@ -552,12 +565,12 @@ def _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg):
     Np = 0.0
     lam = cfg.lam
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
-        P1, Pt1, PY = _estep(Xbar, Ya, Y32, sig2, cfg.mu)
+        P1, Pt1, PY = _estep(Xbar, Ya, Y1, sig2, cfg.mu)
         Np = float(P1.sum())
         if Np <= 1e-9 * M:
             break
         A = G * P1[:, None]
-        A.flat[:: N + 1] += lam * sig2
+        np.einsum("ii->i", A)[:] += lam * sig2
         F = PY - P1[:, None] * X
         if lle is not None:
             A += (cfg.gamma * sig2) * lle[0]
@@ -569,7 +582,7 @@ def _em(X, G, lle, Ya, Y32, y2, sig2, floor, cfg):
         moved = float(np.abs(Xnew - Xbar).max())
         Xbar = Xnew
         wsum = float(Pt1 @ y2 - 2.0 * np.sum(PY * Xbar) + P1 @ np.einsum("nd,nd->n", Xbar, Xbar))
-        sig2 = max(wsum / (Np * 3.0), floor)
+        sig2 = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
         if moved <= cfg.tol:
             break
     return Xbar, P1, Np, sig2, it

@@ -209,3 +209,45 @@ def test_real_depth_clouds_tracked_close_to_the_cloud():
         nodes = tr.update(P)
         assert tr.quality.ok, tr.quality.reason
         assert np.median(cKDTree(P).query(nodes)[0]) < 0.01
+
+
+def test_tracker_estep_agrees_with_the_reference_estep():
+    from ropecpd.cpd import estep_dense
+    from ropecpd.tracker import _estep
+
+    rng = np.random.default_rng(8)
+    X = resample_chain(rope(0.4), 40) - 0.3
+    Y = seen_cloud(rope(0.45), rng) - 0.3
+    Ya = np.vstack([Y.T, np.ones(len(Y)), -0.5 * (Y * Y).sum(1)]).astype(np.float32)
+    Y1 = np.column_stack([Y, np.ones(len(Y))]).astype(np.float32)
+    for sigma2 in (1e-2, 1e-4, 2e-5):
+        P1, Pt1, PY = _estep(X, Ya, Y1, sigma2, 0.1)
+        ref = estep_dense(X, Y, sigma2, 0.1)
+        assert np.abs(P1 - ref.P1).max() <= 5e-4 * ref.P1.max()
+        assert np.abs(Pt1 - ref.Pt1).max() <= 5e-4
+        assert np.abs(PY - ref.PY).max() <= 5e-4 * np.abs(ref.PY).max()
+
+
+def test_resample_to_length_restores_the_rest_length_evenly():
+    from ropecpd.tracker import resample_to_length
+
+    X = resample_chain(rope(0.5), 40)
+    L = np.linalg.norm(np.diff(X, axis=0), axis=1).sum()
+    short = resample_chain(X[1:-1], 40)  # the ends pulled in by a node spacing, as CPD leaves them
+    Z = resample_to_length(short, 40, L)
+    seg = np.linalg.norm(np.diff(Z, axis=0), axis=1)
+    assert math.isclose(seg.sum(), L, rel_tol=0.01)
+    assert seg.std() / seg.mean() < 0.02
+    assert np.linalg.norm(Z[0] - X[0]) < 0.005 and np.linalg.norm(Z[-1] - X[-1]) < 0.005
+
+
+def test_fast_motion_is_followed():
+    # 6 cm per frame along the table plus bending: far beyond the rope's radius
+    rng = np.random.default_rng(9)
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    for k, t in enumerate(np.linspace(0.0, 0.6, 10)):
+        curve = rope(t) + np.array([0.06 * k, 0.03 * k, 0.0])
+        nodes = tr.update(seen_cloud(curve, rng))
+        assert tr.quality.ok, tr.quality.reason
+        assert chain_error(nodes, curve) < 0.01
