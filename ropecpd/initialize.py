@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 from scipy.interpolate import BSpline
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
@@ -144,9 +145,25 @@ def _pspline(t: np.ndarray, Y: np.ndarray, t_max: float, n_knots: int, smooth: f
     knots = np.concatenate([[0.0] * k, inner, [t_max] * k])
     B = BSpline.design_matrix(np.clip(t, 0.0, t_max), knots, k).tocsr()
     nc = B.shape[1]
-    Dm = np.diff(np.eye(nc), n=2, axis=0)
-    A = (B.T @ B).toarray() + smooth * (Dm.T @ Dm) + 1e-9 * np.eye(nc)
-    C = np.linalg.solve(A, np.asarray(B.T @ Y))
+    # the normal matrix is symmetric and banded (k above the diagonal): a banded Cholesky solve,
+    # which also stays clear of multithreaded BLAS (small dense solves there stall on a busy machine)
+    BtB = (B.T @ B).tocsr()
+    ab = np.zeros((k + 1, nc))
+    for d in range(k + 1):
+        ab[k - d, d:] = BtB.diagonal(d)
+    # second differences: D^T D has the bands [1, -4, 6, -4, 1], lighter in the first and last rows
+    ones = np.ones(nc - 2)
+    dd0 = np.zeros(nc)
+    dd0[:-2] += 1.0
+    dd0[1:-1] += 4.0
+    dd0[2:] += 1.0
+    dd1 = np.zeros(nc - 1)
+    dd1[:-1] -= 2.0 * ones
+    dd1[1:] -= 2.0 * ones
+    ab[k] += smooth * dd0 + 1e-9
+    ab[k - 1, 1:] += smooth * dd1
+    ab[k - 2, 2:] += smooth * ones
+    C = scipy.linalg.solveh_banded(ab, np.asarray(B.T @ Y), check_finite=False)
     return BSpline(knots, C, k)
 
 
