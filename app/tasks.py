@@ -44,6 +44,7 @@ import numpy.typing as npt
 
 import ropecpd
 from app.cell import Cell, Pose
+from app.scenes import to_table
 from app.sim.kinematics import HOME
 from app.teaching import AT_WAYPOINT, Observation, Station, TeachSession, tool_down
 from server.library import Library
@@ -68,7 +69,8 @@ parts an arm hides and finds them again once they are seen)."""
 @dataclass(frozen=True)
 class Move:
     """A scripted step: ``arm`` grasps the rope near ``grasp`` (x, y metres), lifts it by
-    ``lift`` metres, passes over ``via`` (x, y points), lays it at ``place`` and lets go.
+    ``lift`` metres, passes over ``via`` (x, y points), lays it at ``place`` and lets go. Points
+    are in the training frame (``app.scenes.to_table`` puts them on the table).
 
     from_end: grasp the node this many nodes in from the chain end nearest ``grasp`` (an
     operator grasps an end a little way in); None grasps the tracked node nearest ``grasp``.
@@ -93,8 +95,12 @@ class TaskSpec:
     description: str = ""
 
 
-FOLD_LEFT = Move("fold-left", "right", grasp=(-0.47, 0.0), via=((-0.35, -0.2),), place=(0.1, -0.15))
-FOLD_RIGHT = Move("fold-right", "left", grasp=(0.47, 0.0), via=((0.35, 0.2),), place=(-0.1, 0.15))
+FOLD_LEFT = Move(
+    "fold-left", "right", grasp=(-0.47, 0.0), via=((-0.35, -0.12),), place=(0.1, -0.15), from_end=4
+)
+FOLD_RIGHT = Move(
+    "fold-right", "left", grasp=(0.47, 0.0), via=((0.35, 0.12),), place=(-0.1, 0.15), from_end=4
+)
 
 TASKS: dict[str, TaskSpec] = {
     "z_shape": TaskSpec(
@@ -106,7 +112,7 @@ TASKS: dict[str, TaskSpec] = {
         "loop",
         (
             FOLD_LEFT,
-            Move("swing-tail", "left", grasp=(0.47, 0.0), via=((0.5, 0.1),), place=(0.38, 0.2)),
+            Move("swing-tail", "left", grasp=(0.47, 0.0), via=((0.5, 0.1),), place=(0.38, 0.2), from_end=4),
             Move("curl", "right", grasp=(0.1, -0.15), via=((0.2, -0.15),), place=(0.26, -0.06), lift=0.015),
             Move("cross", "right", grasp=(0.26, -0.06), via=((0.27, 0.0),), place=(0.26, 0.1), lift=0.12),
         ),
@@ -131,7 +137,7 @@ def spec(name: str) -> TaskSpec:
 def grasp_node(move: Move, state: np.ndarray) -> int:
     """Index of the node of ``state`` (N, 3) that ``move`` grasps."""
     X = np.asarray(state, dtype=np.float64)
-    target = np.asarray(move.grasp, dtype=np.float64)
+    target = to_table(move.grasp)
     if move.from_end is None:
         return int(np.argmin(np.linalg.norm(X[:, :2] - target, axis=1)))
     first = np.linalg.norm(X[0, :2] - target) <= np.linalg.norm(X[-1, :2] - target)
@@ -147,9 +153,9 @@ def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.n
     R = tool_down(move.arm)
     up = np.array([0.0, 0.0, APPROACH])
     lift = np.array([0.0, 0.0, move.lift])
-    place = np.array([move.place[0], move.place[1], g[2]])
+    place = np.append(to_table(move.place), g[2])
     out = [(g + up, R, "open"), (g, R, "closed"), (g + lift, R, "closed")]
-    out += [(np.array([x, y, g[2] + move.lift]), R, "closed") for x, y in move.via]
+    out += [(np.append(to_table(v), g[2] + move.lift), R, "closed") for v in move.via]
     out += [(place + lift, R, "closed"), (place + [0, 0, 0.004], R, "open"), (place + up, R, "open")]
     return out
 
