@@ -253,7 +253,25 @@ def deform(args: argparse.Namespace) -> dict:
                 results[(rope, hz, occl)] = rows
                 print_row(rope, hz, occl, rows)
     results["trace"] = trace
+    summary(results)
     return results
+
+
+def summary(results: dict) -> None:
+    """Targets of issue 3, per rope, rate and occlusion (ropecpd.Tracker started from the markers)."""
+    print("\ntargets: mean <= 0.7 cm (0.9 cm occluded), no frame with a marker > 5 cm off, "
+          ">= 5x faster than pycpd")
+    for key, rows in results.items():
+        if key == "trace" or not rows["ours"].errors:
+            continue
+        rope, hz, occl = key
+        mean, _, over, t, _ = rows["ours"].summary()
+        peer = np.median(rows["pycpd"].times) if rows["pycpd"].times else math.nan
+        ok_mean = mean <= (0.009 if occl else 0.007)
+        sp = peer / t
+        verdict = "met" if ok_mean and over == 0 and sp >= 5 else "SHORT"
+        print(f"  {rope} {hz:2d} Hz {'occluded' if occl else 'clear   '}: mean {mean * 100:.2f} cm "
+              f"{'ok' if ok_mean else 'over'}, >5 cm {over}, speed-up {sp:.1f}x -> {verdict}")
 
 
 HEADER = (f"{'rope':5} {'Hz':>3} {'occl':>4} | {'estimator':10} {'frames':>6} {'mean cm':>8} {'p95 cm':>7} "
@@ -296,7 +314,7 @@ def realsense() -> None:
     print(f"\nrealsense_rope: initialize on frame 0 ({len(frames[0]['points'])} points): "
           f"{t_init * 1e3:.1f} ms, rope length {tr.rest_length:.3f} m, {n} nodes")
     print(f"{'frame':>5} {'points':>6} {'ms':>7} {'node-cloud mm (median)':>23} "
-          f"{'to reference mm (mean)':>23} {'ok':>3}")
+          f"{'to reference mm (mean)':>23} {'to ref. line mm (med)':>22} {'ref. length m':>13} {'ok':>3}")
     dists, refd = [], []
     for i, f in enumerate(frames):
         P = f["points"].astype(float)
@@ -314,9 +332,19 @@ def realsense() -> None:
             e = float(min(np.mean(np.linalg.norm(nodes - Rr, axis=1)),
                           np.mean(np.linalg.norm(nodes - Rr[::-1], axis=1))))
             refd.append(e)
+            # distance of the reference nodes to our chain's polyline: fair even where the reference
+            # is missing part of the rope (frame 005: 34 nodes, 0.92 m, 667 cloud points > 3 cm away)
+            from ropecpd.initialize import _polyline_distance
+
+            line = float(np.median(_polyline_distance(R, nodes)))
+            ref_len = float(np.linalg.norm(np.diff(R, axis=0), axis=1).sum())
             r = f"{e * 1e3:.1f}"
+            extra = f"{line * 1e3:22.1f} {ref_len:13.3f}"
+        else:
+            extra = f"{'':22} {'':13}"
         q = tr.quality
-        print(f"{i:5d} {len(P):6d} {dt * 1e3:7.1f} {d * 1e3:23.1f} {r:>23} {'yes' if q.ok else 'no':>3}")
+        ok = "yes" if q.ok else "no"
+        print(f"{i:5d} {len(P):6d} {dt * 1e3:7.1f} {d * 1e3:23.1f} {r:>23} {extra} {ok:>3}")
     print(f"median node-to-cloud distance {np.median(dists) * 1e3:.1f} mm; mean distance to reference "
           f"{np.mean(refd) * 1e3:.1f} mm over {len(refd)} frames")
 
@@ -359,12 +387,14 @@ def main() -> None:
         args.clips = 3
     if not (DATA / "deform").is_dir():
         sys.exit(f"no data at {DATA}: this benchmark reads ../shared/data")
+    t_start = time.perf_counter()
     print(HEADER)
     res = deform(args)
     if res.get("trace") and args.plot:
         plot(res["trace"], Path(args.plot))
     if not args.no_realsense:
         realsense()
+    print(f"\nbenchmark time {time.perf_counter() - t_start:.0f} s")
 
 
 if __name__ == "__main__":
