@@ -57,6 +57,8 @@ def test_at_least_500_generated_cases_ran():
 
 
 def teardown_module() -> None:
+    import shutil
     from collections import Counter
 
     print(f"\nschemathesis: {len(calls)} cases", dict(Counter(s for _, s in calls)))
+    shutil.rmtree(_dir, ignore_errors=True)

@@ -10,6 +10,8 @@ from typing import Annotated, Any
 import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Path, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from ..convert import ApiError, points, raw_points
 from ..models import ErrorOut, Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut, TrackerParams
@@ -144,10 +146,26 @@ def delete_tracker(id: TrackerId, service: ServiceDep) -> Response:
     return Response(status_code=204)
 
 
-@router.post("/{id}/frames", response_model=FrameOut, responses=ERRORS)
-async def post_frame(id: TrackerId, body: FrameIn, service: ServiceDep) -> dict[str, Any]:
-    """Track one cloud sent as JSON; answers the new nodes, fit quality and timing."""
+JSON_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": FrameIn.model_json_schema()}},
+        "description": 'the cloud as JSON: {"points": [[x, y, z], ...]}, metres',
+    }
+}
+
+
+@router.post("/{id}/frames", response_model=FrameOut, responses=ERRORS, openapi_extra=JSON_BODY)
+async def post_frame(id: TrackerId, request: Request, service: ServiceDep) -> dict[str, Any]:
+    """Track one cloud sent as JSON; answers the new nodes, fit quality and timing.
+
+    The body is validated as ``FrameIn`` straight from its bytes (pydantic's JSON parser), which
+    is several times cheaper than parsing it to Python objects first."""
     t0 = time.perf_counter()
+    try:
+        body = FrameIn.model_validate_json(await request.body())
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
     live = _live(service, id)
     cloud = points("points", body.points, max_points=service.settings.max_points)
     return await track_async(service, live, cloud, t0)
