@@ -22,10 +22,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+# one BLAS thread for both estimators (as bench/cpd_speed.py): small dense solves in a
+# multithreaded OpenBLAS stall on a busy machine, and a tracker shares its cores anyway
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported
 
 import numpy as np
 from scipy.interpolate import CubicSpline
