@@ -28,6 +28,9 @@ ARGS = [
     "--no-first-run",
 ]
 SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "console.png"
+# the screenshot goes to the README only when asked (ROPECPD_UPDATE_SCREENSHOT=1); otherwise to a
+# temporary folder, so that a test run leaves the checkout as it found it
+UPDATE_SCREENSHOT = os.environ.get("ROPECPD_UPDATE_SCREENSHOT") == "1"
 
 pytestmark = pytest.mark.skipif(
     not os.path.exists(CHROMIUM),
@@ -79,16 +82,18 @@ def page(console: object) -> Iterator[object]:
         browser.close()
 
 
-def _save_screenshot(png: bytes) -> None:
+def _save_screenshot(png: bytes, folder: Path) -> Path:
     from PIL import Image
 
     img = Image.open(io.BytesIO(png)).convert("RGB")
     img = img.quantize(colors=192, method=Image.Quantize.MEDIANCUT)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    img.save(SCREENSHOT, optimize=True)
+    target = SCREENSHOT if UPDATE_SCREENSHOT else folder / "console.png"
+    target.parent.mkdir(exist_ok=True)
+    img.save(target, optimize=True)
+    return target
 
 
-def test_console_teach_repeat_recover(console: object, page: object) -> None:
+def test_console_teach_repeat_recover(console: object, page: object, tmp_path: Path) -> None:
     # the scene and the panels are there
     page.wait_for_selector("canvas", timeout=60_000)
     for tab in ("Teach", "Repeat", "Review"):
@@ -124,7 +129,8 @@ def test_console_teach_repeat_recover(console: object, page: object) -> None:
     _until("the planning to finish", lambda: "Planning" in console.finished)
     assert console._last_plan is not None and not console._last_plan.plan.needs_recovery
     time.sleep(1.0)  # let the software renderer draw a frame for the picture
-    _save_screenshot(page.screenshot())
+    shot = _save_screenshot(page.screenshot(), tmp_path)
+    assert shot.stat().st_size > 10_000  # a rendered page, not a blank one
 
     # a rope the step does not match: Repeat stops and the recovery modal opens
     page.get_by_text("Rope", exact=True).click()
