@@ -239,7 +239,8 @@ def run_trial(
         goal = trial.task.goal
         if goal is None:
             raise RuntimeError(f"task {spec.name!r} has no goal shape: teach it again")
-        verdict = tasks.judge(spec, goal, final)
+        tol = tasks.tolerance(goal, [s.state for s in steps])
+        verdict = tasks.judge(spec, goal, final, tol)
         result.distance, result.loop = verdict.distance, verdict.loop
         if done:
             result.success = verdict.success
@@ -254,7 +255,7 @@ def run_trial(
 # Many trials
 
 
-WARP_LAM = 300.0
+WARP_LAM = float(__import__("os").environ.get("ROPECPD_WARP_LAM", "300"))
 """lambda of the nonrigid CPD that warps a chosen step's trajectory (the planner's default is the
 paper's tracking value, 3). Registering one 50-node chain onto another lets sigma^2 collapse
 towards zero within a few EM iterations; lambda * sigma^2 then no longer regularises W, which

@@ -17,15 +17,18 @@ Every step is one move of one arm (``Move``): come down on the tracked node near
 close, lift, pass over some points, lay the rope down at a point, open, rise.
 
 **Success.** A repeat succeeds when the task's last step has run and the rope's final shape is
-near the goal shape recorded after teaching: ``shape_distance(goal, final) <= SHAPE_TOL``. Shape
+near the goal shape recorded after teaching: ``shape_distance(goal, final) <= tolerance``. Shape
 distance follows the paper's normalisation (Section V-A: each node set centred on its mean and
 scaled to unit variance, here unit RMS radius), then the best rotation about the vertical and the
 better of the two node orders; it is the RMS node-to-node distance left, in units of the RMS
-radius (0 for the same shape anywhere on the table; a straight rope and a 'Z' are about 0.9
-apart). For ``loop`` the rope must also cross itself (``crossings``), with a closed loop of at
-least ``LOOP_MIN_NODES`` nodes between the two strands of a crossing, one strand above the other.
-The judge looks at the simulator's rope (the cell's ground truth) where the cell has one, else
-at the tracked rope; the robots never see the ground truth.
+radius (0 for the same shape anywhere on the table). The tolerance is half the distance from the
+goal to the nearest state the task passes through on the way (the taught start of any step), so
+a final rope counts only when it is nearer the goal than halfway to anything before it (about 0.3
+for both shipped tasks). For ``loop`` the rope must also cross itself (``crossings``), with a
+closed loop of at least ``LOOP_MIN_NODES`` nodes between the two strands of a crossing, one strand
+lying on the other (``closed_loop``). The judge looks at the simulator's rope (the cell's ground
+truth) where the cell has one, else at the tracked rope; the robots never see the ground truth, and the goal
+shape of a shipped task is the simulator's rope after teaching.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 import ropecpd
 from app.cell import Cell, Pose
@@ -51,8 +55,6 @@ from server.library import Library
 
 FloatArray = npt.NDArray[np.float64]
 
-SHAPE_TOL = 0.25
-"""Largest shape distance (RMS, in RMS radii) between the final rope and the goal for success."""
 LOOP_MIN_NODES = 10
 """A crossing closes a loop when at least this many nodes lie between its two strands."""
 GRASP_DZ = 0.004
@@ -113,8 +115,10 @@ TASKS: dict[str, TaskSpec] = {
         (
             FOLD_LEFT,
             Move("swing-tail", "left", grasp=(0.47, 0.0), via=((0.5, 0.1),), place=(0.38, 0.2), from_end=4),
-            Move("curl", "right", grasp=(0.1, -0.15), via=((0.2, -0.15),), place=(0.26, -0.06), lift=0.015),
-            Move("cross", "right", grasp=(0.26, -0.06), via=((0.27, 0.0),), place=(0.26, 0.1), lift=0.12),
+            Move("curl", "right", grasp=(0.1, -0.15), via=((0.2, -0.15),), place=(0.28, -0.08), lift=0.015,
+                 from_end=3),
+            Move("cross", "right", grasp=(0.28, -0.08), via=((0.28, -0.02),), place=(0.25, 0.12), lift=0.2,
+                 from_end=3),
         ),
         loop=True,
         description="four steps ending with the rope crossing itself in a closed loop (Fig. 10)",
@@ -217,12 +221,61 @@ def rest_poses(cell: Cell) -> dict[str, Pose]:
 def settle(
     station: Station, frames: int = CLEAR_FRAMES, on_frame: Callable[[Observation], None] | None = None
 ) -> None:
-    """Let the rope come to rest with the arms out of view, tracking it meanwhile."""
+    """Let the rope come to rest with the arms out of view, tracking it meanwhile; then make sure
+    the estimate covers the whole rope the camera sees (``reacquire``)."""
     for _ in range(frames):
         station.step(FRAME_EVERY)
         obs = station.observe()
         if on_frame is not None:
             on_frame(obs)
+    if reacquire(station):
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+
+
+UNEXPLAINED = 0.015
+"""A cloud point farther than this from the tracked chain is not explained by it, metres."""
+MAX_UNEXPLAINED = 0.02
+"""Share of unexplained points above which the estimate is checked against a fresh chain."""
+
+
+def unexplained(cloud: np.ndarray, nodes: np.ndarray, far: float = UNEXPLAINED) -> float:
+    """Share of the cloud's points (M, 3) farther than ``far`` metres from the chain (N, 3)."""
+    if len(cloud) == 0:
+        return 0.0
+    u = np.linspace(0.0, 1.0, 5, endpoint=False)
+    X = np.asarray(nodes, dtype=np.float64)
+    dense = (X[:-1, None] + u[None, :, None] * (X[1:] - X[:-1])[:, None]).reshape(-1, 3)
+    d, _ = cKDTree(np.vstack([dense, X[-1:]])).query(np.asarray(cloud, dtype=np.float64))
+    return float(np.mean(d > far))
+
+
+def reacquire(station: Station) -> bool:
+    """With the arms out of view, a tracker can be left with part of the rope it lost while an
+    arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
+    back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
+    the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
+    if it explains the cloud better. Uses the camera only; True when the tracker was reset."""
+    obs = station.latest
+    if obs is None:
+        return False
+    cloud = obs.cloud.points
+    before = unexplained(cloud, obs.nodes)
+    if before <= MAX_UNEXPLAINED:
+        return False
+    tracker = station.tracker
+    old, rest = tracker.nodes, tracker.rest_length
+    try:
+        found = tracker.initialize(cloud)  # as the first frame: find_chain, seen-half corrected
+    except ValueError:
+        tracker.reset(old, rest)
+        return False
+    if unexplained(cloud, found) >= before:
+        tracker.reset(old, rest)
+        return False
+    tracker.reset(found, rest)
+    return True
 
 
 def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropecpd.Scenario]:
@@ -300,9 +353,11 @@ def crossings(nodes: np.ndarray) -> list[Crossing]:
 
 
 def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: float = 0.008) -> bool:
-    """The chain crosses itself with one strand on top of the other (at least a rope radius
-    apart) and at least ``min_nodes`` nodes in the loop between them."""
-    return any(c.j - c.i >= min_nodes and c.height >= radius for c in crossings(nodes))
+    """The chain crosses itself with one strand lying on the other and at least ``min_nodes``
+    nodes in the loop between them. Lying on it means the strands' centres are at least half a
+    rope radius apart in height there (two strands side by side on the table differ by far less;
+    a strand resting on another sits up to a diameter higher, less where it sags between nodes)."""
+    return any(c.j - c.i >= min_nodes and c.height >= 0.5 * radius for c in crossings(nodes))
 
 
 @dataclass(frozen=True)
@@ -315,12 +370,18 @@ class Verdict:
     detail: str
 
 
-def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray) -> Verdict:
-    """Success of a repeat whose rope ended as ``final`` (N, 3), against the goal (N, 3)."""
+def tolerance(goal: np.ndarray, states: list[np.ndarray]) -> float:
+    """Half the shape distance from the goal to the nearest of ``states`` (the taught starts)."""
+    return 0.5 * min(shape_distance(goal, X) for X in states)
+
+
+def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Verdict:
+    """Success of a repeat whose rope ended as ``final`` (N, 3), against the goal (N, 3), with
+    shape tolerance ``tol`` (see ``tolerance``)."""
     d = shape_distance(goal, final)
     loop = closed_loop(final) if task.loop else None
-    ok = d <= SHAPE_TOL and (loop is None or loop)
-    why = f"shape distance {d:.3f} (tolerance {SHAPE_TOL})"
+    ok = d <= tol and (loop is None or loop)
+    why = f"shape distance {d:.3f} (tolerance {tol:.3f})"
     if loop is not None:
         why += ", closed loop" if loop else ", no closed loop"
     return Verdict(bool(ok), d, loop, why)

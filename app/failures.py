@@ -1,0 +1,307 @@
+"""Failures injected into repeats, the planner's answer to them, and scripted recoveries.
+
+Two kinds of failure, each made the same way every time it happens (the same part of the rope,
+the same moment), on whatever trial rope the trial started from:
+
+* **slip**: while the first step runs, the rope slips out of the gripper once the gripper has
+  carried it ``SLIP_DISTANCE`` across the table (the gripper opens; the arm carries on without the
+  rope), leaving the fold half made;
+* **knock**: just before the second step is planned, something knocks the middle of the rope
+  sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
+  ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
+
+The planner must flag either (best similarity to every taught step below 80 %) instead of acting.
+The first time a kind is flagged, a scripted operator teaches a recovery through the console's
+teaching path (``TeachSession.start_recovery``: the failure's tracked state becomes X_s): up to
+three grasp-and-place moves of one arm that bring the rope back to the state the failed step
+should have reached (slip) or to the start of the step about to run (knock); each grasps the node
+farthest from where that state, placed rigidly on the rope, has it, and lays it there. The
+recovery joins the planner at once. Later failures of the same kind must be recognised (the
+recovery is the most similar scenario) and recovered with no help; no second recovery is ever
+taught for a kind.
+
+``repeat_with_failures`` (``ropecpd repeat --inject-failures``) runs trials with one failure each,
+alternating kinds, and reports failures injected, flagged, detected, recovered automatically and
+missed.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet as pb
+from tqdm import tqdm
+
+import ropecpd
+from app import repeat as rp_hooks
+from app import tasks
+from app.repeat import Trial, TrialRecorder, TrialResult, new_trial, run_trial, summary
+from app.sim import SimCell
+from app.teaching import Observation, RepeatPlan, TeachSession, tool_down
+
+KINDS = ("slip", "knock")
+SLIP_DISTANCE = 0.25
+"""The rope slips once the gripper has carried it this far across the table, metres (checked at
+every tracked frame, i.e. between execution chunks)."""
+KNOCK_CENTRE = 30
+"""Node of the simulated rope (its own numbering) at the middle of the knocked part."""
+KNOCK_NODES = 15
+"""Nodes swept by a knock."""
+KNOCK_DISTANCE = 0.3
+"""How far a knock sweeps the middle of that part across the table, metres."""
+KNOCK_TIME = 0.4
+"""How long a knock lasts, seconds."""
+RECOVERY_LIFT = 0.05
+"""The scripted recovery lifts the rope this far while carrying it, metres."""
+RECOVERY_MOVES = 3
+"""Most grasp-and-place moves in a scripted recovery."""
+RECOVERED = 0.9
+"""The scripted operator stops once the rope is this similar to the state it restores."""
+
+
+@dataclass(frozen=True)
+class Injection:
+    """One failure: its kind and the decision of the trial it strikes at (0: the first step)."""
+
+    kind: str
+    decision: int
+
+
+def knock(cell: SimCell, centre: int = KNOCK_CENTRE, nodes: int = KNOCK_NODES,
+          distance: float = KNOCK_DISTANCE, seconds: float = KNOCK_TIME) -> None:
+    """Sweep ``nodes`` nodes around ``centre`` sideways by about ``distance`` metres: each capsule's
+    velocity is held, for ``seconds``, at a bell-shaped share of distance / seconds along the
+    rope's left normal there. Simulated cells only (a real cell is knocked by the world)."""
+    g = cell.ground_truth()
+    tangent = g[min(centre + 2, len(g) - 1)] - g[max(centre - 2, 0)]
+    normal = np.array([-tangent[1], tangent[0], 0.0])
+    normal /= max(float(np.linalg.norm(normal)), 1e-9)
+    half = nodes // 2
+    idx = np.arange(max(centre - half, 0), min(centre + half + 1, len(g)))
+    weight = np.cos(0.5 * np.pi * (idx - centre) / (half + 1)) ** 2
+    speed = distance / seconds
+    bodies = cell._rope  # noqa: SLF001 - the simulator's capsules; a knock has no public handle
+    dt = cell.config.time_step
+    for _ in range(int(round(seconds / dt))):
+        for i, w in zip(idx, weight, strict=True):
+            pb.resetBaseVelocity(bodies[i], (speed * w * normal).tolist(), physicsClientId=cell.client)
+        cell.step(dt)
+    cell.step(0.5)
+
+
+@dataclass
+class Injector:
+    """Makes one failure happen in one trial and records what the planner made of it."""
+
+    injection: Injection
+    fired: bool = False
+    decision: int = -1
+    grasped_at: np.ndarray | None = None
+    outcome: dict[str, Any] = field(default_factory=dict)
+
+    def before_plan(self, trial: Trial, k: int) -> None:
+        self.decision = k
+        inj = self.injection
+        if inj.kind == "knock" and not self.fired and k == inj.decision:
+            knock(trial.cell)
+            tasks.settle(trial.station)
+            self.fired = True
+
+    def on_frame(self, trial: Trial, obs: Observation) -> None:
+        inj = self.injection
+        if inj.kind != "slip" or self.fired or self.decision != inj.decision:
+            return
+        cell = trial.cell
+        held = [arm for arm in cell.arms if cell.holding(arm)]
+        if not held:
+            return
+        at = cell.pose(held[0]).position[:2]
+        if self.grasped_at is None:
+            self.grasped_at = at.copy()
+        elif np.linalg.norm(at - self.grasped_at) >= SLIP_DISTANCE:
+            for arm in held:
+                cell.open_gripper(arm)
+            self.fired = True
+
+
+def recovery_move(
+    failure: np.ndarray, target: np.ndarray, arm: str | None = None
+) -> tuple[str, list[tuple[np.ndarray, np.ndarray, str]]]:
+    """One grasp-and-place of the scripted operator from the tracked ``failure`` state towards
+    ``target`` (both (N, 3) metres): the node farthest from where ``target``, placed rigidly on
+    the failure, has it is carried there. Returns the arm (``arm``, or the one on that side of the
+    table) and its waypoints."""
+    al = ropecpd.align_on_table(target, failure)
+    placed = al.apply(target)
+    if al.reversed:
+        placed = placed[::-1]
+    err = np.linalg.norm((failure - placed)[:, :2], axis=1)
+    err[:2] = err[-2:] = -1.0  # grasp a little way in from an end
+    k = int(np.argmax(err))
+    grasp, place = failure[k, :2], placed[k, :2]
+    if arm is None:
+        arm = "left" if (grasp[1] + place[1]) > 0 else "right"
+    g = failure[k] + [0.0, 0.0, tasks.GRASP_DZ]
+    R = tool_down(arm)
+    up = np.array([0.0, 0.0, tasks.APPROACH])
+    lift = np.array([0.0, 0.0, RECOVERY_LIFT])
+    dest = np.array([place[0], place[1], g[2]])
+    wps = [(g + up, R, "open"), (g, R, "closed"), (g + lift, R, "closed"), (dest + lift, R, "closed"),
+           (dest + [0, 0, 0.004], R, "open"), (dest + up, R, "open")]
+    return arm, wps
+
+
+def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVERY_MOVES) -> None:
+    """Demonstrate the recovery of the draft in ``teach`` (its X_s is the failure): up to
+    ``moves`` grasp-and-place moves of one arm, each chosen on the rope as the camera sees it
+    after the previous one, until the rope is ``RECOVERED`` similar to ``target``. One arm, so
+    that the moves run one after another when the recovery is repeated."""
+    station = teach.station
+    kin = getattr(station.cell, "kinematics", None)
+    arm: str | None = None
+    for _ in range(moves):
+        now = station.state()
+        if ropecpd.similarity(target, now) >= RECOVERED:
+            break
+        a, wps = recovery_move(now, target, arm)
+        if kin is not None and not all(kin(a).ik(p, R).success for p, R, _ in wps):
+            break  # that arm cannot reach this move: the operator stops here
+        tasks.demonstrate(teach, a, wps)
+        arm = a
+
+
+@dataclass
+class Recoveries:
+    """The recoveries taught so far in a run, by failure kind, and the failure each answers."""
+
+    taught: dict[str, str] = field(default_factory=dict)  # kind -> recovery name
+
+
+def make_on_failure(injector: Injector, recoveries: Recoveries) -> rp_hooks.FailureHook:
+    """The trial's answer to a needed recovery: the first time a kind is flagged, teach one."""
+
+    def on_failure(trial: Trial, rp: RepeatPlan, rec: TrialRecorder) -> bool:
+        inj = injector.injection
+        if not injector.fired or inj.kind in recoveries.taught:
+            return False  # not ours, or a kind that has had its one recovery already
+        plan = rp.plan
+        if plan.failure is None:
+            return False
+        steps = trial.task.steps
+        # the state the rope should be in: after the slipped step, or before the knocked one
+        k = inj.decision + 1 if inj.kind == "slip" else inj.decision
+        target = steps[k].state if k < len(steps) else trial.task.goal
+        teach = TeachSession(trial.station, trial.library)
+        name = f"recover-{inj.kind}"
+        draft = teach.start_recovery(trial.spec.name, plan.failure, name=name)
+        del draft
+        teach_recovery(teach, target)
+        scenario = teach.save()
+        rec.session.event("/events/recovery", _recovery_record(trial, scenario.name))
+        recoveries.taught[inj.kind] = scenario.name
+        injector.outcome["taught"] = scenario.name
+        return True
+
+    return on_failure
+
+
+def _recovery_record(trial: Trial, name: str) -> Any:
+    step = trial.task.find(name)
+    assert step is not None
+    return step.record(trial.spec.name)
+
+
+def assess(injector: Injector, result: TrialResult, step_names: set[str], recovery_names: set[str],
+           had_recovery: bool) -> dict[str, Any]:
+    """What became of the injected failure in a finished trial."""
+    inj = injector.injection
+    out: dict[str, Any] = {"kind": inj.kind, "decision": inj.decision, "fired": injector.fired}
+    after = inj.decision + 1 if inj.kind == "slip" else inj.decision
+    if not injector.fired or after >= len(result.steps):
+        out.update(flagged=None, detected=None, missed=None, recovered_automatically=None)
+        return out
+    first = result.steps[after]
+    best_step = max((v for k, v in first.similarities.items() if k in step_names), default=0.0)
+    flagged = best_step < 0.8
+    chose_recovery = first.step in recovery_names and first.kind == "recovery"
+    out["best_step_similarity"] = best_step
+    out["chosen"] = first.step
+    out["flagged"] = flagged
+    out["detected"] = flagged or chose_recovery
+    out["missed"] = not (flagged or chose_recovery)
+    out["had_recovery"] = had_recovery
+    out["taught"] = injector.outcome.get("taught")
+    out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
+    return out
+
+
+def repeat_with_failures(
+    task: str,
+    trials: int,
+    seed: int = 0,
+    *,
+    progress: bool = True,
+    source: Path | None = None,
+    out: Path | None = None,
+) -> dict[str, Any]:
+    """Trials of ``task`` with one injected failure each (kinds alternating); returns the summary
+    of ``app.repeat.summary`` plus ``injected``: the failure counts."""
+    trial = new_trial(task, source, out)
+    recoveries = Recoveries()
+    results: list[TrialResult] = []
+    started = time.perf_counter()
+    bar = tqdm(total=trials, desc=f"repeat {task} with failures", file=sys.stderr, disable=not progress,
+               unit="trial")
+    try:
+        for i in range(trials):
+            kind = KINDS[i % len(KINDS)]
+            injector = Injector(Injection(kind, 0 if kind == "slip" else 1))
+            had = kind in recoveries.taught
+            r = run_trial(trial, i, seed + i, on_frame=injector.on_frame, before_plan=injector.before_plan,
+                          on_failure=make_on_failure(injector, recoveries))
+            names = {s.name for s in trial.task.steps}
+            rnames = {s.name for s in trial.task.recoveries}
+            r.injected = assess(injector, r, names, rnames, had)
+            results.append(r)
+            bar.update(1)
+    finally:
+        bar.close()
+        trial.cell.close()
+    s = summary(results, task, time.perf_counter() - started)
+    s["recordings"] = str(trial.out)
+    s["injected"] = count(results)
+    return s
+
+
+def count(results: list[TrialResult]) -> dict[str, Any]:
+    """Failure counts over trials: injected, flagged (below 80 % against every taught step),
+    detected (flagged, or answered by its recovery), missed, recoveries taught, repeats after a
+    recovery was taught and how many of those were recovered with no help."""
+    inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
+    repeats = [x for x in inj if x["had_recovery"]]
+    out: dict[str, Any] = {
+        "injected": len(inj),
+        "flagged": sum(x["flagged"] for x in inj),
+        "detected": sum(x["detected"] for x in inj),
+        "missed": sum(x["missed"] for x in inj),
+        "recoveries_taught": sum(1 for x in inj if x.get("taught")),
+        "repeats_after_recovery": len(repeats),
+        "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),
+    }
+    out["flagged_rate"] = out["flagged"] / len(inj) if inj else 0.0
+    out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0
+    by_kind: dict[str, dict[str, int]] = {}
+    for x in inj:
+        k = by_kind.setdefault(x["kind"], {"injected": 0, "flagged": 0, "repeats": 0, "recovered": 0})
+        k["injected"] += 1
+        k["flagged"] += int(x["flagged"])
+        k["repeats"] += int(x["had_recovery"])
+        k["recovered"] += int(x["recovered_automatically"])
+    out["by_kind"] = by_kind
+    return out
+

@@ -1,0 +1,145 @@
+"""Success rate of teach-and-repeat on the shipped tasks, and of failure recovery (issue 8).
+
+Run: ``.venv/bin/python bench/repeat.py [--trials 50] [--failure-trials 20] [--seed S]
+[--task NAME ...] [--json OUT.json] [--picture docs/trial.png]``; one task alone is also
+``ropecpd repeat --task NAME --trials K [--json] [--inject-failures]``.
+
+Targets: z_shape >= 95 % success over 50 trials; loop >= 85 % over 50 trials; >= 95 % of injected
+failures flagged; after one taught recovery, >= 90 % of repeats of that failure recovered with no
+help; at most 60 s per trial headless. Trials of a task run one after another in one cell; the
+shipped task files in ``recordings/`` are copied, never changed. Wall-clock times depend on the
+machine and its load; nothing here gates CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import failures, repeat  # noqa: E402
+
+TARGETS = {"z_shape": 0.95, "loop": 0.85}
+FLAGGED_TARGET = 0.95
+RECOVERED_TARGET = 0.90
+SECONDS_TARGET = 60.0
+
+
+def row(name: str, value: str, target: str, ok: bool | None) -> None:
+    mark = "" if ok is None else ("ok" if ok else "MISSED")
+    print(f"  {name:<52} {value:>22}   target {target:<10} {mark}")
+
+
+def picture(path: Path, task: str = "z_shape", seed: int = 7) -> None:
+    """Taught versus warped trajectories over the rope, one panel per step of one trial."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from app import tasks
+    from app.teaching import Repeater
+
+    trial = repeat.new_trial(task, out=Path(repeat.default_recordings_dir() / "sessions" / "picture"))
+    plans: list = []
+    repeat.lay_trial_rope(trial.cell, seed)
+    trial.station.restart_tracking()
+    trial.station.observe()
+    tasks.settle(trial.station)
+    rp = Repeater(trial.station, trial.library)
+    for _ in trial.task.steps:
+        p = rp.plan(task)
+        if p.plan.needs_recovery:
+            break
+        plans.append(p)
+        if rp.execute(p).status != "done":
+            break
+        tasks.clear_view(trial.station)
+    final = trial.cell.ground_truth()
+    trial.cell.close()
+    fig, axes = plt.subplots(1, len(plans) + 1, figsize=(3.4 * (len(plans) + 1), 3.0))
+    for ax, p in zip(axes, plans, strict=False):
+        step = trial.task.find(p.plan.step)
+        X_s, X_t = step.state, p.observation.nodes
+        ax.plot(X_s[:, 0], X_s[:, 1], color="0.6", lw=2, label="taught rope")
+        ax.plot(X_t[:, 0], X_t[:, 1], color="tab:red", lw=2, label="rope now (tracked)")
+        for arm in p.taught:
+            ax.plot(*p.taught[arm][:, :2].T, "--", color="tab:blue", lw=1.2, label="taught trajectory")
+            ax.plot(*p.warped[arm][:, :2].T, "-", color="tab:green", lw=1.5, label="warped trajectory")
+            ax.plot(*p.warped[arm][1, :2], "o", color="tab:green", ms=4)
+        ax.set_title(f"{p.plan.step}: similarity {p.plan.similarity:.0%}", fontsize=9)
+    goal = trial.task.goal
+    axes[-1].plot(goal[:, 0], goal[:, 1], color="0.6", lw=2, label="goal")
+    axes[-1].plot(final[:, 0], final[:, 1], color="tab:red", lw=2, label="final rope")
+    axes[-1].set_title("goal and final rope", fontsize=9)
+    for ax in axes:
+        ax.set_aspect("equal")
+        ax.set_xlim(-0.55, 0.55)
+        ax.set_ylim(-0.4, 0.4)
+        ax.tick_params(labelsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    uniq = dict(zip(labels, handles, strict=True))
+    fig.legend(uniq.values(), uniq.keys(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=72)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--failure-trials", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--task", action="append", choices=sorted(TARGETS))
+    p.add_argument("--no-failures", action="store_true")
+    p.add_argument("--json", type=Path, help="write every summary to this file")
+    p.add_argument("--picture", type=Path, help="draw a trial (taught vs warped) to this PNG")
+    args = p.parse_args(argv)
+    out: dict[str, object] = {}
+    for task in args.task or list(TARGETS):
+        s = repeat.repeat(task, args.trials, args.seed)
+        out[task] = s
+        t = s["seconds_per_trial"]
+        print(f"{task} ({s['trials']} trials, seeds {args.seed}-{args.seed + args.trials - 1})")
+        row("success rate", f"{s['success_rate']:.0%} ({s['successes']}/{s['trials']})",
+            f">= {TARGETS[task]:.0%}", s["success_rate"] >= TARGETS[task])
+        secs = f"{t['mean']:.1f} / {t['max']:.1f} s"
+        row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
+        for name, v in s["similarities"].items():
+            row(f"similarity at {name} (mean / min)", f"{v['mean']:.0%} / {v['min']:.0%}", "", None)
+        for f in s["failures"]:
+            print(f"    trial {f['trial']} (seed {f['seed']}): {f['reason']}")
+        print(f"    recordings: {s['recordings']}")
+    if not args.no_failures:
+        task = (args.task or ["z_shape"])[0]
+        s = failures.repeat_with_failures(task, args.failure_trials, args.seed + 5000)
+        out[f"{task}+failures"] = s
+        c = s["injected"]
+        print(f"{task} with injected failures ({args.failure_trials} trials, kinds alternating: "
+              f"{', '.join(failures.KINDS)})")
+        flagged = f"{c['flagged_rate']:.0%} ({c['flagged']}/{c['injected']})"
+        row("failures flagged (best similarity < 80 %)", flagged, f">= {FLAGGED_TARGET:.0%}",
+            c["flagged_rate"] >= FLAGGED_TARGET)
+        row("missed (acted as if nothing happened)", f"{c['missed']}", "0", c["missed"] == 0)
+        row("recoveries taught (scripted)", f"{c['recoveries_taught']}", "", None)
+        row("repeats recovered without help", f"{c['recovered_rate']:.0%} "
+            f"({c['recovered_automatically']}/{c['repeats_after_recovery']})", f">= {RECOVERED_TARGET:.0%}",
+            c["recovered_rate"] >= RECOVERED_TARGET)
+        for kind, k in c["by_kind"].items():
+            print(f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, "
+                  f"repeats {k['repeats']}, recovered {k['recovered']}")
+        print(f"    recordings: {s['recordings']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out))
+    if args.picture:
+        picture(args.picture)
+        print(f"picture: {args.picture}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
