@@ -193,10 +193,13 @@ def lead_through(cell: SimCell, arm: str, path: list[np.ndarray], r: np.ndarray,
         yield
 
 
-def bench_tracker(cell: SimCell, seed: int, rate: float = 30.0, speed: float = 0.15) -> None:
+def bench_tracker(
+    cell: SimCell, seed: int, rate: float = 30.0, speed: float = 0.15, anchored: bool = True
+) -> None:
+    how = "the held node anchored to the hand (forward kinematics)" if anchored else "clouds only"
     print(
         f"ropecpd.Tracker on camera clouds ({rate:.0f} Hz) while the left arm grasps the rope and drags it "
-        f"along the table ({100 * speed:.0f} cm/s)"
+        f"along the table ({100 * speed:.0f} cm/s); {how}"
     )
     if not hasattr(ropecpd, "Tracker"):
         print("  skipped: no Tracker yet")
@@ -225,13 +228,24 @@ def bench_tracker(cell: SimCell, seed: int, rate: float = 30.0, speed: float = 0
                 True,
             ),
         ]
+        held: tuple[int, np.ndarray] | None = None
         for path, grasp in phases:
             if grasp:
                 cell.close_gripper("left")
+                # what the robot knows of what it holds: the tracked node nearest the hand at the
+                # grasp, and its offset in the hand's frame (no ground truth)
+                pose = cell.pose("left")
+                est = tracker.nodes
+                j = int(np.argmin(np.linalg.norm(est - pose.position, axis=1)))
+                held = (j, pose.rotation.T @ (est[j] - pose.position))
             for _ in lead_through(cell, "left", path, r, speed, rate):
                 cloud = cell.cloud()
+                anchors = None
+                if held is not None and anchored:
+                    pose = cell.pose("left")
+                    anchors = {held[0]: pose.position + pose.rotation @ held[1]}
                 t = time.perf_counter()
-                nodes = tracker.update(cloud.points)
+                nodes = tracker.update(cloud.points, anchors=anchors)
                 times.append(time.perf_counter() - t)
                 truth = cell.ground_truth()
                 errors.append(float(np.mean(np.linalg.norm(nodes - truth, axis=1))))
@@ -264,13 +278,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ik", type=int, default=1000, help="IK targets")
+    ap.add_argument("--tracker-only", action="store_true", help="only the tracking-while-dragging part")
     args = ap.parse_args()
     with SimCell(seed=args.seed) as cell:
-        bench_speed(cell, args.seed)
-        bench_camera(cell, args.seed)
-        bench_ik(args.ik, args.seed)
-        bench_stretch(cell, args.seed)
-        bench_tracker(cell, args.seed)
+        if not args.tracker_only:
+            bench_speed(cell, args.seed)
+            bench_camera(cell, args.seed)
+            bench_ik(args.ik, args.seed)
+            bench_stretch(cell, args.seed)
+        bench_tracker(cell, args.seed, anchored=True)
+        bench_tracker(cell, args.seed, anchored=False)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ Working coordinates are centred on the previous estimate and scaled by the rope'
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -267,6 +268,46 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     return out
 
 
+def walk_polyline(X: np.ndarray, n: int, step: float) -> np.ndarray:
+    """(n, D) points at arclength 0, step, ..., (n - 1) step along the polyline X from X[0];
+    past its end the walk goes on along the last segment's direction."""
+    d = X[1:] - X[:-1]
+    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = step * np.arange(n)
+    if len(X) < 2 or s[-1] <= 0:
+        return np.repeat(X[:1], n, axis=0)
+    j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
+    u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, None)
+    return X[j] + u[:, None] * d[j]
+
+
+def anchored_resample(X: np.ndarray, anchors: dict[int, np.ndarray], spacing: float) -> np.ndarray:
+    """Nodes along the fitted chain X (N, D) with the anchored nodes at their known positions.
+
+    Between two anchors the nodes are spaced evenly along X; beyond the first and the last anchor
+    they are walked out from it along X at the rest ``spacing``, so the free ends keep the rope's
+    length and node i stays at arclength i * spacing from the held node.
+    """
+    N = len(X)
+    idx = sorted(anchors)
+    out = X.copy()
+    for i in idx:
+        out[i] = anchors[i]
+    first, last = idx[0], idx[-1]
+    if first > 0:
+        poly = np.vstack([anchors[first], X[first - 1 :: -1]])
+        out[first::-1] = walk_polyline(poly, first + 1, spacing)
+    if last < N - 1:
+        poly = np.vstack([anchors[last], X[last + 1 :]])
+        out[last:] = walk_polyline(poly, N - last, spacing)
+    for a, b in zip(idx[:-1], idx[1:], strict=True):
+        if b - a > 1:
+            poly = np.vstack([anchors[a], X[a + 1 : b], anchors[b]])
+            out[a : b + 1] = resample_chain(poly, b - a + 1)
+    return out
+
+
 def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
     """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent."""
     T = np.empty_like(X)
@@ -397,12 +438,18 @@ class Tracker:
 
     # ---- per frame
 
-    def update(self, cloud: np.ndarray) -> np.ndarray:
+    def update(self, cloud: np.ndarray, anchors: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
         """Register the estimate to ``cloud`` (M, 3), metres; returns the new (n_nodes, 3) estimate.
 
+        anchors: {node index: (3,) position, metres} of nodes whose position is known, such as a
+            node held in a gripper (from the arm's forward kinematics). Each enters the M-step as
+            a strongly weighted observation of that node, and the chain is laid out from it, so
+            the nodes hidden around a gripper, and the rope's correspondence along its length,
+            follow the hand instead of sliding (as CDCPD does with gripper constraints).
         A poor or unusable frame returns a flagged estimate (see ``quality``), never NaN.
-        Raises ValueError for a cloud that is not an (M, 3) numeric array.
+        Raises ValueError for a cloud that is not an (M, 3) numeric array, or bad anchors.
         """
+        anchors = self._check_anchors(anchors)
         if self._state is None:
             raise RuntimeError("the tracker has no estimate yet: call initialize(cloud) or reset(nodes)")
         Y, dropped = _finite_rows(cloud)
@@ -423,8 +470,20 @@ class Tracker:
                 st.extras["reinitialized"] = True
         if len(Y) < cfg.min_points:
             return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
-        nodes, q = self._register(Y, dropped)
+        nodes, q = self._register(Y, dropped, anchors)
         return self._accept(nodes, q)
+
+    def _check_anchors(self, anchors: Mapping[int, np.ndarray] | None) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        N = self.config.n_nodes
+        for k, v in (anchors or {}).items():
+            if isinstance(k, bool) or int(k) != k or not 0 <= int(k) < N:
+                raise ValueError(f"anchors: node index must be an integer in [0, {N}), got {k!r}")
+            p = np.asarray(v, dtype=float)
+            if p.shape != (3,) or not np.isfinite(p).all():
+                raise ValueError(f"anchors[{k}] must be a finite (3,) position, got {v!r}")
+            out[int(k)] = p
+        return out
 
     def _hold(self, dropped: int, points: int, reason: str) -> np.ndarray:
         st = self._state
@@ -452,7 +511,9 @@ class Tracker:
         st.quality = q
         return nodes.copy()
 
-    def _register(self, Y: np.ndarray, dropped: int) -> tuple[np.ndarray, FitQuality]:
+    def _register(
+        self, Y: np.ndarray, dropped: int, anchors: dict[int, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, FitQuality]:
         cfg = self.config
         st = self._state
         N = cfg.n_nodes
@@ -503,14 +564,24 @@ class Tracker:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
             Mlle = ImL.T @ ImL
             lle = (Mlle @ G, Mlle @ X)
-        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg)
+        pins = None
+        if anchors:
+            ai = np.array(sorted(anchors))
+            ap = np.array([anchors[i] for i in ai])
+            if shift is not None:
+                ap = ap + shift[ai]
+            # each anchor weighs as much as the points of ten nodes' worth of rope
+            pins = (ai, (ap - off) / L, 10.0 * max(1.0, M / N))
+        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins)
 
         out = Xbar * L + off
         if shift is not None:
             out = out - shift
         seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
         stretch = float(seg.sum() / L)
-        if cfg.keep_length:
+        if anchors:
+            out = anchored_resample(out, anchors, spacing)
+        elif cfg.keep_length:
             out = resample_to_length(out, N, L)
         elif cfg.respace:
             out = resample_chain(out, N)
@@ -550,7 +621,7 @@ class Tracker:
         return V
 
 
-def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg):
+def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
 
     Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the
@@ -569,9 +640,17 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg):
         Np = float(P1.sum())
         if Np <= 1e-9 * M:
             break
-        A = G * P1[:, None]
+        if pins is not None:  # known node positions as heavily weighted observations
+            ai, ap, w = pins
+            P1m = P1.copy()
+            P1m[ai] += w
+            PYm = PY.copy()
+            PYm[ai] += w * ap
+        else:
+            P1m, PYm = P1, PY
+        A = G * P1m[:, None]
         np.einsum("ii->i", A)[:] += lam * sig2
-        F = PY - P1[:, None] * X
+        F = PYm - P1m[:, None] * X
         if lle is not None:
             A += (cfg.gamma * sig2) * lle[0]
             F -= (cfg.gamma * sig2) * lle[1]

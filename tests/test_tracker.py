@@ -251,3 +251,36 @@ def test_fast_motion_is_followed():
         nodes = tr.update(seen_cloud(curve, rng))
         assert tr.quality.ok, tr.quality.reason
         assert chain_error(nodes, curve) < 0.01
+
+
+def test_an_anchored_node_follows_the_hand_and_the_rope_keeps_its_correspondence():
+    # the rope is pulled along its own length: the cloud alone cannot tell (the shape is the same
+    # curve, shifted along itself), the held node can
+    rng = np.random.default_rng(5)
+    s = np.linspace(0.0, 1.6, 800)
+    line = np.column_stack([s, 0.05 * np.sin(4 * s), np.full(len(s), 0.02)])
+    held = 20
+    anchored, plain = make(), make()
+    start = resample_chain(line[:400], 40)
+    anchored.reset(start)
+    plain.reset(start)
+    for k in range(1, 16):
+        part = line[8 * k : 8 * k + 400]  # the rope slid 1.6 cm along itself per frame
+        truth = resample_chain(part, 40)
+        cloud = seen_cloud(part, rng)
+        a = anchored.update(cloud, anchors={held: truth[held]})
+        p = plain.update(cloud)
+    assert np.linalg.norm(a[held] - truth[held]) < 0.005
+    err_a = np.linalg.norm(a - truth, axis=1).mean()
+    err_p = np.linalg.norm(p - truth, axis=1).mean()
+    assert err_a < 0.01 and err_a < 0.5 * err_p
+
+
+def test_bad_anchors_raise_clear_errors():
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    cloud = seen_cloud(rope(0.0), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="node index"):
+        tr.update(cloud, anchors={40: [0.0, 0.0, 0.0]})
+    with pytest.raises(ValueError, match="finite"):
+        tr.update(cloud, anchors={3: [np.nan, 0.0, 0.0]})
