@@ -13,7 +13,7 @@ the same moment), on whatever trial rope the trial started from:
 The planner must flag either (best similarity to every taught step below 80 %) instead of acting.
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
 teaching path (``TeachSession.start_recovery``: the failure's tracked state becomes X_s): up to
-three grasp-and-place moves of one arm that bring the rope back to the state the failed step
+four grasp-and-place moves of one arm that bring the rope back to the state the failed step
 should have reached (slip) or to the start of the step about to run (knock); each grasps the node
 farthest from where that state, placed rigidly on the rope, has it, and lays it there. The
 recovery joins the planner at once. Later failures of the same kind must be recognised (the
@@ -52,13 +52,13 @@ KNOCK_CENTRE = 30
 """Node of the simulated rope (its own numbering) at the middle of the knocked part."""
 KNOCK_NODES = 15
 """Nodes swept by a knock."""
-KNOCK_DISTANCE = 0.3
+KNOCK_DISTANCE = 0.22
 """How far a knock sweeps the middle of that part across the table, metres."""
 KNOCK_TIME = 0.4
 """How long a knock lasts, seconds."""
 RECOVERY_LIFT = 0.05
 """The scripted recovery lifts the rope this far while carrying it, metres."""
-RECOVERY_MOVES = 3
+RECOVERY_MOVES = 4
 """Most grasp-and-place moves in a scripted recovery."""
 RECOVERED = 0.9
 """The scripted operator stops once the rope is this similar to the state it restores."""
@@ -129,6 +129,30 @@ class Injector:
             self.fired = True
 
 
+def placed_on(target: np.ndarray, failure: np.ndarray, rounds: int = 4) -> np.ndarray:
+    """``target`` (N, 3) moved rigidly on the table (yaw, shift) onto the part of ``failure``
+    (N, 3) that the failure left as it was, in the failure's node order: an ordered fit of all
+    nodes, then refits on the half that fits best (trimmed Procrustes), for either node order."""
+    best, best_err = target, np.inf
+    for T in (target, target[::-1]):
+        keep = np.ones(len(T), dtype=bool)
+        for _ in range(rounds):
+            A, B = T[keep, :2], failure[keep, :2]
+            ca, cb = A.mean(axis=0), B.mean(axis=0)
+            h = ((A - ca)[:, 0] * (B - cb)[:, 1] - (A - ca)[:, 1] * (B - cb)[:, 0]).sum()
+            c = ((A - ca) * (B - cb)).sum()
+            a = np.arctan2(h, c)
+            R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+            moved = T.copy()
+            moved[:, :2] = (T[:, :2] - ca) @ R.T + cb
+            err = np.linalg.norm((moved - failure)[:, :2], axis=1)
+            keep = err <= np.median(err)
+        score = float(np.median(err))
+        if score < best_err:
+            best, best_err = moved, score
+    return best
+
+
 def recovery_move(
     failure: np.ndarray, target: np.ndarray, arm: str | None = None
 ) -> tuple[str, list[tuple[np.ndarray, np.ndarray, str]]]:
@@ -136,10 +160,7 @@ def recovery_move(
     ``target`` (both (N, 3) metres): the node farthest from where ``target``, placed rigidly on
     the failure, has it is carried there. Returns the arm (``arm``, or the one on that side of the
     table) and its waypoints."""
-    al = ropecpd.align_on_table(target, failure)
-    placed = al.apply(target)
-    if al.reversed:
-        placed = placed[::-1]
+    placed = placed_on(target, failure)
     err = np.linalg.norm((failure - placed)[:, :2], axis=1)
     err[:2] = err[-2:] = -1.0  # grasp a little way in from an end
     k = int(np.argmax(err))
@@ -168,11 +189,32 @@ def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVER
         now = station.state()
         if ropecpd.similarity(target, now) >= RECOVERED:
             break
-        a, wps = recovery_move(now, target, arm)
-        if kin is not None and not all(kin(a).ik(p, R).success for p, R, _ in wps):
-            break  # that arm cannot reach this move: the operator stops here
-        tasks.demonstrate(teach, a, wps)
-        arm = a
+        first, _ = recovery_move(now, target, arm)
+        candidates = [first] if arm is not None else [first, "right" if first == "left" else "left"]
+        for a in candidates:
+            a, wps = recovery_move(now, target, a)
+            if kin is not None and not all(kin(a).ik(p, R).success for p, R, _ in wps):
+                continue  # that arm cannot reach this move
+            if _demonstrate_or_undo(teach, a, wps):
+                arm = a
+                break
+        else:
+            break  # no arm can make this move: the operator stops here
+
+
+def _demonstrate_or_undo(teach: TeachSession, arm: str, wps: list) -> bool:
+    """Demonstrate one move; if the arm cannot follow it, take its waypoints back (False)."""
+    draft = teach.draft
+    assert draft is not None
+    before = len(draft.waypoints)
+    try:
+        tasks.demonstrate(teach, arm, wps)
+    except RuntimeError:
+        for i in reversed(range(before, len(draft.waypoints))):
+            teach.delete_waypoint(i)
+        tasks.clear_view(teach.station)
+        return False
+    return True
 
 
 @dataclass
@@ -199,8 +241,10 @@ def make_on_failure(injector: Injector, recoveries: Recoveries) -> rp_hooks.Fail
         teach = TeachSession(trial.station, trial.library)
         name = f"recover-{inj.kind}"
         draft = teach.start_recovery(trial.spec.name, plan.failure, name=name)
-        del draft
         teach_recovery(teach, target)
+        if not draft.waypoints:  # the operator found no move that helps
+            teach.cancel()
+            return False
         scenario = teach.save()
         rec.session.event("/events/recovery", _recovery_record(trial, scenario.name))
         recoveries.taught[inj.kind] = scenario.name

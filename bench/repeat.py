@@ -90,7 +90,7 @@ def picture(path: Path, task: str = "z_shape", seed: int = 7) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--trials", type=int, default=50, help="trials per task (0: failures only)")
     p.add_argument("--failure-trials", type=int, default=20)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--task", action="append", choices=sorted(TARGETS))
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--picture", type=Path, help="draw a trial (taught vs warped) to this PNG")
     args = p.parse_args(argv)
     out: dict[str, object] = {}
-    for task in args.task or list(TARGETS):
+    for task in (args.task or list(TARGETS)) if args.trials > 0 else []:
         s = repeat.repeat(task, args.trials, args.seed)
         out[task] = s
         t = s["seconds_per_trial"]

@@ -1,0 +1,144 @@
+"""Teach and repeat end to end (app/repeat.py, app/tasks.py, app/failures.py): trial ropes, the
+success criterion, real repeats of the shipped z_shape task, failure injection and recovery."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ropecpd
+from app import failures, repeat, tasks
+from app.scenes import SHIFT_MAX, TURN_MAX, training_rope, trial_rope
+from ropecpd.cli import main as cli_main
+from server.library import read_task
+from server.session import read_session
+
+SHIPPED = Path(__file__).resolve().parent.parent / "recordings"
+
+
+@pytest.fixture()
+def shipped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A recordings folder holding a copy of the shipped task files (runs write sessions there)."""
+    root = tmp_path / "recordings"
+    root.mkdir()
+    for name in ("z_shape", "loop"):
+        shutil.copy(SHIPPED / f"{name}.mcap", root / f"{name}.mcap")
+    monkeypatch.setenv("ROPECPD_RECORDINGS", str(root))
+    return root
+
+
+def _rigid(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
+    """Turn (radians) and shift (2,) of the best rigid fit of a onto b, both (N, 2)."""
+    A, B = a - a.mean(0), b - b.mean(0)
+    h = (A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]).sum()
+    c = (A * B).sum()
+    return float(np.arctan2(h, c)), b.mean(0) - a.mean(0)
+
+
+def test_trial_ropes_are_bent_turned_and_shifted_within_the_limits() -> None:
+    base = training_rope()
+    seg = np.linalg.norm(np.diff(base, axis=0), axis=1)
+    turns, shifts, bends = [], [], []
+    for seed in range(200):
+        t = trial_rope(base, np.random.default_rng(seed))
+        np.testing.assert_allclose(np.linalg.norm(np.diff(t, axis=0), axis=1), seg, rtol=1e-9)
+        turn, shift = _rigid(base, t)
+        turns.append(abs(turn))
+        shifts.append(np.linalg.norm(shift))
+        bends.append(tasks.shape_distance(np.c_[base, np.zeros(50)], np.c_[t, np.zeros(50)]))
+    assert max(shifts) <= SHIFT_MAX + 1e-9 and max(shifts) > 0.8 * SHIFT_MAX
+    # the bend turns the rope's best-fit direction a little as well
+    assert max(turns) <= TURN_MAX + np.deg2rad(8) and max(turns) > 0.8 * TURN_MAX
+    assert min(bends) > 0.0 and np.median(bends) > 0.02  # every trial rope is bent
+    again = trial_rope(base, np.random.default_rng(7))
+    np.testing.assert_array_equal(again, trial_rope(base, np.random.default_rng(7)))
+
+
+def test_shape_distance_ignores_placement_and_node_order_but_not_shape() -> None:
+    goal = read_task(SHIPPED / "z_shape.mcap").goal
+    a = np.deg2rad(35.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    moved = goal @ R.T + [0.2, -0.1, 0.0]
+    assert tasks.shape_distance(goal, moved[::-1]) < 1e-9
+    straight = np.c_[training_rope(), np.full(50, 0.008)]
+    assert tasks.shape_distance(goal, straight) > 0.5
+    mirrored = goal * [1, -1, 1]  # an 'S' is not a 'Z'
+    assert tasks.shape_distance(goal, mirrored) > 0.3
+
+
+def test_closed_loop_needs_a_crossing_with_one_strand_on_the_other() -> None:
+    # the nodal cubic y^2 = x^2 (x + 1): a loop whose strands cross at t = -1 and t = 1
+    t = np.linspace(-1.6, 1.6, 50)
+    xy = 0.2 * np.c_[t**2 - 1.0, t * (t**2 - 1.0)]
+    flat = np.c_[xy, np.full(50, 0.008)]
+    assert tasks.crossings(flat)
+    assert not tasks.closed_loop(flat)  # strands through each other, both on the table
+    raised = flat.copy()
+    c = tasks.crossings(flat)[0]
+    raised[c.j - 1 : c.j + 3, 2] = 0.024  # the later strand lies on the earlier one
+    assert tasks.closed_loop(raised)
+    straight = np.c_[training_rope(), np.full(50, 0.008)]
+    assert not tasks.crossings(straight) and not tasks.closed_loop(straight)
+
+
+def test_shipped_tasks_hold_their_taught_steps_and_goals() -> None:
+    z = read_task(SHIPPED / "z_shape.mcap")
+    loop = read_task(SHIPPED / "loop.mcap")
+    assert [s.name for s in z.steps] == [m.name for m in tasks.spec("z_shape").moves]
+    assert len(loop.steps) >= 4
+    assert tasks.closed_loop(loop.goal) and not tasks.crossings(z.goal)
+    for t in (z, loop):
+        assert t.goal is not None and t.goal.shape == (50, 3)
+        for step in t.steps:
+            assert any(len(w[0]) for w in step.waypoints.values())
+            assert "closed" in [g for w in step.waypoints.values() for g in w[2]]  # each step grasps
+    # every step changes the rope enough that the planner tells its result from its start
+    for t in (z, loop):
+        states = [s.state for s in t.steps] + [t.goal]
+        for a, b in zip(states[:-1], states[1:], strict=True):
+            assert ropecpd.similarity(a, b) < 0.8
+
+
+def test_repeat_cli_runs_real_trials_and_records_them(shipped: Path, capsys: pytest.CaptureFixture) -> None:
+    code = cli_main(["repeat", "--task", "z_shape", "--trials", "2", "--seed", "11", "--json"])
+    assert code == 0
+    out = capsys.readouterr()
+    report = json.loads(out.out)  # one JSON object on stdout; the progress bar went to stderr
+    assert report["trials"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    assert "repeat z_shape" in out.err
+    assert report["successes"] >= 1
+    for t in report["per_trial"]:
+        names = [s["step"] for s in t["steps"]]
+        assert names[0] == "fold-left"
+        assert all(0.0 <= s["eta"] <= 1.0 for s in t["steps"])
+        if t["success"]:
+            assert names == ["fold-left", "fold-right"]
+            assert t["shape_distance"] < 0.3
+        log = read_session(t["recording"])
+        decisions = [e for e in log.events if e.kind == "PlannerDecision"]
+        assert [d.data["step"] for d in decisions] == names
+        tracked = [f for f in log.frames if f.tracker == repeat.FRAME_TRACKER]
+        truth = [f for f in log.frames if f.tracker == repeat.TRUTH_TRACKER]
+        assert len(tracked) > 10 and len(truth) == 1
+        # the planner saw the tracker's estimate, never the simulator's rope
+        assert not np.allclose(tracked[-1].nodes, truth[0].nodes, atol=1e-4)
+    assert (shipped / "z_shape.mcap").read_bytes() == (SHIPPED / "z_shape.mcap").read_bytes()
+
+
+def test_injected_failures_are_flagged_and_a_taught_recovery_is_picked_next_time(shipped: Path) -> None:
+    s = failures.repeat_with_failures("z_shape", 3, seed=21, progress=False)
+    first, knock, second = (t["injected"] for t in s["per_trial"])
+    assert first["kind"] == "slip" and knock["kind"] == "knock" and second["kind"] == "slip"
+    for x in (first, knock, second):
+        assert x["flagged"], x  # below 80 % against every taught step
+    assert first["taught"] == "recover-slip" and not first["had_recovery"]
+    assert second["had_recovery"] and second["chosen"] == "recover-slip"  # recognised, no new teaching
+    c = s["injected"]
+    assert c["injected"] == 3 and c["missed"] == 0 and c["recoveries_taught"] == 2
+    assert c["repeats_after_recovery"] == 1
+    # the recoveries went into the run's working library, linked to their failures
+    assert not read_task(shipped / "z_shape.mcap").recoveries
