@@ -388,7 +388,12 @@ def print_summary(s: dict[str, Any]) -> None:
     for f in s["failures"]:
         print(f"  trial {f['trial']} (seed {f['seed']}) failed: {f['reason']}")
     if "injected" in s:
-        print(f"  failures: {json.dumps(s['injected'])}")
+        c = s["injected"]
+        print(
+            f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['detected']} detected, "
+            f"{c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
+            f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered automatically"
+        )
     print(f"  recordings: {s.get('recordings', '')}")
 
 
