@@ -36,11 +36,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-import ropecpd
 from app import tasks
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
-from app.teaching import Observation, Repeater, RepeatPlan, Station, scenario_of
+from app.teaching import Observation, Repeater, RepeatPlan, Station
 from server import messages
 from server.convert import quaternions
 from server.library import Library, Task
@@ -255,26 +254,6 @@ def run_trial(
 # Many trials
 
 
-WARP_LAM = float(__import__("os").environ.get("ROPECPD_WARP_LAM", "300"))
-"""lambda of the nonrigid CPD that warps a chosen step's trajectory (the planner's default is the
-paper's tracking value, 3). Registering one 50-node chain onto another lets sigma^2 collapse
-towards zero within a few EM iterations; lambda * sigma^2 then no longer regularises W, which
-grows to hundreds, and the map swings off the rope: waypoints 5-10 cm above the rope moved up to
-3 cm (measured over trial ropes). At 300 the same registrations fit the nodes within 4 mm on
-average and move those waypoints by at most 1-2 mm in height; rigid motions are warped exactly
-at any lambda."""
-
-
-def use_planner(library: Library, task: str, lam: float = WARP_LAM) -> ropecpd.Planner:
-    """Give the library's task a planner whose trajectory warp uses ``lam``; recoveries taught
-    later join it (``Library.teach_recovery`` adds them to the task's planner)."""
-    t = library.task(task)
-    with t.lock:
-        planner = ropecpd.Planner([scenario_of(s) for s in t.scenarios()], threshold=t.threshold, lam=lam)
-        t._planner = planner
-    return planner
-
-
 def open_library(task: str, source: Path) -> tuple[Library, Path]:
     """A working copy of the shipped task library (failures and recoveries of a run go there, not
     into the shipped file); returns it and its folder."""
@@ -288,7 +267,6 @@ def open_library(task: str, source: Path) -> tuple[Library, Path]:
     library = Library(work).load()
     if task not in library.tasks:
         raise ValueError(f"{path} does not load as task {task!r}: {library.errors}")
-    use_planner(library, task)
     return library, work
 
 

@@ -30,6 +30,14 @@ from .warp import warp_trajectory
 
 THRESHOLD = 0.8
 """The paper's eta_thre: below it the current state matches no scenario."""
+WARP_LAM = 300.0
+"""lambda of the nonrigid CPD that registers the chosen template onto the current state (the
+warp of eqs. 13-14). The paper's 3 suits tracking (a node chain onto a dense cloud); registering
+one 50-node chain onto another lets sigma^2 collapse towards zero within a few EM iterations, so
+lambda sigma^2 no longer regularises W, which grows to hundreds, and waypoints 5-10 cm above the
+rope moved by up to 3 cm over trial ropes. At 300 the same registrations fit the nodes within
+4 mm on average and move those waypoints by 1-2 mm at most; a rigid motion is warped exactly at
+any lambda (measured in the repeat runs of issue 8)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,7 +91,7 @@ class Planner:
         sigma_fraction: float = SIGMA_FRACTION,
         mu: float = MU,
         beta: float = 2.0,
-        lam: float = 3.0,
+        lam: float = WARP_LAM,
         cpd_mu: float = 0.1,
         max_iter: int = 60,
     ) -> None:
