@@ -499,6 +499,7 @@ class _Kernel:
     def __init__(self, X: np.ndarray, beta: float, method: Method):
         N = X.shape[0]
         self.G = gaussian_kernel(X, X, beta)
+        self._diag = np.diag_indices(N)
         self.Q: np.ndarray | None = None
         self.evals: np.ndarray | None = None
         self.error = 0.0  # verified ||G - Q Lambda Q^T||_F (an upper bound of the spectral error)
@@ -514,9 +515,9 @@ class _Kernel:
     def solve(self, P1: np.ndarray, F: np.ndarray, reg: float) -> np.ndarray:
         """W with (diag(P1) G + reg I) W = F (low-rank: G ~ Q Lambda Q^T, W in span(Q))."""
         if self.Q is None:
-            A = self.G * P1[:, None]
-            A.flat[:: A.shape[0] + 1] += reg
-            _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
+            A = np.multiply(self.G, P1[:, None], order="F")  # LAPACK's layout: no copy in dgesv
+            A[self._diag] += reg
+            _, _, W, info = scipy.linalg.lapack.dgesv(A, F, overwrite_a=True)
             if info != 0:  # cannot happen for reg > 0 (the matrix is similar to an SPD one)
                 raise np.linalg.LinAlgError(f"M-step solve failed (dgesv info={info})")
             return W
@@ -739,9 +740,8 @@ def _log_likelihood(post: Posterior, sig2: float, mu: float, N: int, M: int, D: 
 
 def _weighted_sq(post: Posterior, Y2: np.ndarray, Xbar: np.ndarray) -> float:
     """sum_nm P[n, m] |y_m - x_bar_n|^2 = Pt1 . |y|^2 - 2 tr(PY^T X_bar) + P1 . |x_bar|^2."""
-    return float(
-        post.Pt1 @ Y2 - 2.0 * np.sum(post.PY * Xbar) + post.P1 @ np.einsum("nd,nd->n", Xbar, Xbar)
-    )
+    xb = Xbar.ravel()
+    return float(post.Pt1 @ Y2 - 2.0 * (post.PY.ravel() @ xb) + post.P1 @ (Xbar * Xbar).sum(axis=1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -910,14 +910,17 @@ def register(
     L_old = sig2_old = None
     converged = False
     it = 0
+    GW = Xbar - Xw
     for it in range(1, max_iter + 1):  # noqa: B007
         post = estep(Xbar, sig2, mu)
-        L = -post.log_norm + 0.5 * M * D * math.log(sig2) + 0.5 * lam * kernel.smoothness(W)
+        # tr(W^T G W) of eq. (9) from the G W already formed for X_bar
+        L = -post.log_norm + 0.5 * M * D * math.log(sig2) + 0.5 * lam * float(W.ravel() @ GW.ravel())
         Np = post.Np
         if Np <= 1e-12 * M:  # every point taken as an outlier: nothing to fit
             break
         W = kernel.solve(post.P1, post.PY - post.P1[:, None] * Xw, lam * sig2)
-        Xbar = Xw + kernel.apply(W)
+        GW = kernel.apply(W)
+        Xbar = Xw + GW
         sig2_prev, sig2 = sig2, max(_weighted_sq(post, y2, Xbar) / (Np * D), floor)
         estep.settle(sig2_prev, sig2)
         if not estep.last_was_grid and _converged(L, L_old, sig2, sig2_old, tol, r2):
