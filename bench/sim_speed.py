@@ -196,7 +196,7 @@ def lead_through(cell: SimCell, arm: str, path: list[np.ndarray], r: np.ndarray,
 def bench_tracker(
     cell: SimCell, seed: int, rate: float = 30.0, speed: float = 0.15, anchored: bool = True
 ) -> None:
-    how = "the held node anchored to the hand (forward kinematics)" if anchored else "clouds only"
+    how = "the held nodes anchored to the hand (forward kinematics)" if anchored else "clouds only"
     print(
         f"ropecpd.Tracker on camera clouds ({rate:.0f} Hz) while the left arm grasps the rope and drags it "
         f"along the table ({100 * speed:.0f} cm/s); {how}"
@@ -228,7 +228,7 @@ def bench_tracker(
                 True,
             ),
         ]
-        held: tuple[int, np.ndarray] | None = None
+        held: dict[int, np.ndarray] | None = None
         for path, grasp in phases:
             if grasp:
                 cell.close_gripper("left")
@@ -237,13 +237,16 @@ def bench_tracker(
                 pose = cell.pose("left")
                 est = tracker.nodes
                 j = int(np.argmin(np.linalg.norm(est - pose.position, axis=1)))
-                held = (j, pose.rotation.T @ (est[j] - pose.position))
+                # the fixed grasp holds the capsule's position and direction: its node and the
+                # two beside it keep their offsets in the hand's frame
+                held = {i: pose.rotation.T @ (est[i] - pose.position) for i in (j - 1, j, j + 1)
+                        if 0 <= i < len(est)}
             for _ in lead_through(cell, "left", path, r, speed, rate):
                 cloud = cell.cloud()
                 anchors = None
                 if held is not None and anchored:
                     pose = cell.pose("left")
-                    anchors = {held[0]: pose.position + pose.rotation @ held[1]}
+                    anchors = {i: pose.position + pose.rotation @ off for i, off in held.items()}
                 t = time.perf_counter()
                 nodes = tracker.update(cloud.points, anchors=anchors)
                 times.append(time.perf_counter() - t)
