@@ -75,17 +75,7 @@ def _step_out(step: Step) -> StepOut:
 
 
 def _failure_out(task: str, f: Failure) -> FailureOut:
-    return FailureOut(
-        id=f.id,
-        task=task,
-        time=f.time,
-        state=f.state.tolist(),
-        cloud=None if f.cloud is None else f.cloud.tolist(),
-        similarities=f.similarities,
-        best_step=f.best_step,
-        best_similarity=f.best_similarity,
-        recovery=f.recovery,
-    )
+    return FailureOut(**f.record(task).model_dump(), recovery=f.recovery)
 
 
 def _state(service: Service, name: str, value: Any) -> np.ndarray:
