@@ -158,16 +158,9 @@ async def plan(task: TaskName, body: PlanIn, service: ServiceDep) -> PlanOut:
         except (KeyError, RuntimeError):
             pass  # the session was stopped meanwhile; the plan stands
     return PlanOut(
-        task=result.task,
-        step=result.step,
-        kind=result.kind,
-        similarities=result.similarities,
-        similarity=result.similarity,
-        threshold=result.threshold,
-        needs_recovery=result.needs_recovery,
+        **result.record().model_dump(exclude={"time"}),
         waypoints=waypoints_out(result.waypoints),
         grid=None if result.grid is None else [line.tolist() for line in result.grid],
-        failure=result.failure,
         timing_ms=result.seconds * 1e3,
     )
 
