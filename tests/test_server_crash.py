@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from netutil import free_port
 
 from server.library import read_task
 from server.session import read_session
@@ -34,12 +34,6 @@ def cloud(shift: float, seed: int, m: int = 400) -> np.ndarray:
     rng = np.random.default_rng(seed)
     u = rng.uniform(0.0, 1.0, m)
     return np.stack([u, np.full(m, shift), np.full(m, 0.01)], axis=1) + rng.normal(0.0, 0.002, (m, 3))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(recordings: Path) -> tuple[subprocess.Popen, str]:

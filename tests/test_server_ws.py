@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -13,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
+from netutil import free_port
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -29,12 +29,6 @@ def cloud(shift: float = 0.0, m: int = 400, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     u = rng.uniform(0.0, 1.0, m)
     return np.stack([u, np.full(m, shift), np.full(m, 0.01)], axis=1) + rng.normal(0.0, 0.002, (m, 3))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -112,7 +113,8 @@ def test_save_writes_the_step_to_the_library_file(fresh: tuple[Station, Library]
     assert teach.draft is None
 
 
-def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
+def _taught_drag_step(cell: SimCell, tmp_path: Path) -> tuple[Station, Library, TeachSession, Any]:
+    """A library with one taught step, 'drag-end' of task 'demo', on the bent rope of seed 2."""
     cell.reset(seed=2, shape="bent")
     station = Station(cell)
     library = Library(tmp_path).load()
@@ -120,6 +122,11 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     draft = teach.start_step("demo", "drag-end")
     _teach_drag(teach, draft.state[0])
     teach.save()
+    return station, library, teach, draft
+
+
+def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
+    station, library, teach, draft = _taught_drag_step(cell, tmp_path)
 
     # the same rope again: the planner picks the step with high similarity and it runs
     cell.reset(seed=2, shape="bent")
@@ -161,13 +168,7 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
 
 
 def test_stop_before_a_step_moves_nothing(cell: SimCell, tmp_path: Path) -> None:
-    cell.reset(seed=2, shape="bent")
-    station = Station(cell)
-    library = Library(tmp_path).load()
-    teach = TeachSession(station, library)
-    draft = teach.start_step("demo", "drag-end")
-    _teach_drag(teach, draft.state[0])
-    teach.save()
+    station, library, teach, draft = _taught_drag_step(cell, tmp_path)
     cell.reset(seed=2, shape="bent")
     station.restart_tracking()
     repeat = Repeater(station, library)
