@@ -553,10 +553,6 @@ class _Frame:
     dst_offset: np.ndarray
     dst_scale: float
 
-    @staticmethod
-    def identity(D: int) -> _Frame:
-        return _Frame(np.zeros(D), 1.0, np.zeros(D), 1.0)
-
 
 def _rms_frame(P: np.ndarray) -> tuple[np.ndarray, float]:
     mean = P.mean(axis=0)
@@ -565,7 +561,6 @@ def _rms_frame(P: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _make_frame(X: np.ndarray, Y: np.ndarray, normalize: bool | Literal["shared"]) -> _Frame:
-    D = X.shape[1]
     if normalize is False:
         # keep world units; only the target mean is removed, for round-off (distances are unchanged)
         off = Y.mean(axis=0)
@@ -582,7 +577,6 @@ def _make_frame(X: np.ndarray, Y: np.ndarray, normalize: bool | Literal["shared"
         sx = sy = 1.0
     sx = sx if sx > 0 else sy
     sy = sy if sy > 0 else sx
-    del D
     return _Frame(ox, sx, oy, sy)
 
 
