@@ -19,20 +19,26 @@ Fast paths (``method="auto"`` picks them only where their stated error holds):
   span(Q), so the exact kernel evaluated anywhere (``transform``) reproduces the points the
   iteration used. If no rank <= ``MAX_RANK`` reaches the bound, the exact dense solve is used.
 * **Grid E-step** (large targets, early iterations). While sigma is large, target points are
-  pooled into cubic cells of side h <= sigma / 20 and each cell enters the E-step once, at its
+  pooled into cubic cells of side h <= sigma / (10 sqrt 2) and each cell enters the E-step once, at its
   centroid, weighted by its count. The first-order error cancels at the centroid; the second-order
   relative error of every Gaussian sum is about (h / sigma)^2 D (1 + d^2 / sigma^2) / 24, below
-  1e-3 for the nodes within 3 sigma of a cell. It is used only while the cells are at most a
-  quarter of the points and never on the last iterations: convergence is only declared after an
+  1e-3 for the nodes within 3 sigma of a cell. It is used only while the cells are at most
+  half the points and never on the last iterations: convergence is only declared after an
   exact or bound-checked E-step, and the returned statistics come from one.
-* **Truncated E-step.** Once sigma is small, each target point only sees its k nearest nodes
-  (``scipy.spatial.cKDTree``). The dropped kernel terms are each at most exp(-r_k^2 / 2 sigma2),
-  r_k the distance to the k-th neighbour, so the error of every posterior, relative to its
-  column's normaliser, is bounded by (N - k) exp(-r_k^2 / 2 sigma2) / (sum_k K + c). That bound is
-  computed for every point at every iteration; where it exceeds ``ESTEP_TOL`` (1e-8), k is doubled
-  and, past N / 4, the exact chunked E-step runs instead.
+* **Cell E-step.** Once sigma is small against the target's extent, the target points are
+  sorted into cubic cells (side about r / 2, r below) and each cell meets only the nodes within
+  r + its radius of its centre (``scipy.spatial.cKDTree``), one dense block product per cell. Every
+  dropped node is farther than r from each point of the cell, so its term is below
+  exp(-r^2 / 2 sigma2) and the error of every posterior, relative to its column's normaliser, is
+  bounded by (N - k) exp(-r^2 / 2 sigma2) / (sum_k K + c). r is chosen so that the bound is
+  ``ESTEP_TOL`` (1e-8) for any point whose normaliser is at least 1e-3; the bound is computed for
+  every point at every iteration, and points above it (outliers far from every node) get their
+  exact columns.
+* **float32** (dense or cells) for the iterations in which sigma2 still falls by more than 10 % per
+  iteration and only where eps32 |y|^2 / sigma2 is small: a relative error of about
+  1e-7 |y - x|^2 / (2 sigma2) on each kernel value. Like the grid, never for the last E-steps.
 
-The exact dense path never holds more than an N x 2^22/N block of K at once, so memory stays
+The exact dense path never holds more than an N x 2^18/N block of K (2 MB) at once, so memory stays
 O(N D + M D + 32 MB) whatever M is; there is no (M, N, D) temporary anywhere.
 """
 
@@ -61,6 +67,7 @@ ESTEP_TOL = 1e-8
 """Truncated E-step: bound on each posterior's error relative to its column normaliser."""
 GRID_RATIO = 10.0
 """Grid E-step: cell side at most sigma / GRID_RATIO."""
+_EPS = {"d": float(np.finfo(np.float64).eps), "f": float(np.finfo(np.float32).eps)}
 _BLOCK = 1 << 18  # elements of one dense E-step block (2 MB of float64: stays in cache)
 _GRID_MIN_M = 2000
 _AUTO_LOWRANK_N = 300
@@ -97,7 +104,8 @@ class DenseTarget:
     """A target set laid out for the blocked E-step: per block, [y, 1, |y|^2] as a (D + 2, m) array.
 
     Built once per registration (it does not change with sigma2), so an E-step is one matrix
-    product [2 x / (2 sigma2), -|x|^2 / (2 sigma2), -1 / (2 sigma2)] . [y, 1, |y|^2] per block.
+    product [2 x / (2 sigma2), -|x|^2 / (2 sigma2), -1 / (2 sigma2)] . [y, 1, |y|^2] per block,
+    and the statistics [P Y, P1] one more, against [y, 1] (m, D + 1).
     ``weights`` (M,) counts each point that many times and ``n_target`` is then the M of the
     mixture (the grid E-step, where Y holds cell centroids).
     """
@@ -109,22 +117,93 @@ class DenseTarget:
         weights: np.ndarray | None = None,
         n_target: int | None = None,
         dtype: type = np.float64,
+        step: int | None = None,
     ):
         M, D = Y.shape
         self.M = M
         self.n_target = M if n_target is None else n_target
         self.dtype = dtype
         self.y2max = float(np.einsum("md,md->m", Y, Y).max()) if M else 0.0
-        step = max(1, _BLOCK // max(N, 1))
+        step = max(1, _BLOCK // max(N, 1)) if step is None else step
         self.blocks = []
         for lo in range(0, M, step):
             Yc = Y[lo : lo + step]
-            Ya = np.empty((D + 2, len(Yc)), dtype=dtype)
-            Ya[:D] = Yc.T
-            Ya[D] = 1.0
-            Ya[D + 1] = np.einsum("md,md->m", Yc, Yc)
             wc = None if weights is None else weights[lo : lo + step]
-            self.blocks.append((lo, Ya, np.ascontiguousarray(Yc, dtype=dtype), wc))
+            self.blocks.append((lo, *_block_layout(Yc, dtype), wc))
+
+
+def _block_layout(Yc: np.ndarray, dtype: type) -> tuple[np.ndarray, np.ndarray]:
+    """[y, 1, |y|^2]^T (D + 2, m) in Fortran order and [y, 1] (m, D + 1) for one block of points.
+
+    Fortran order for both factors of the distance product and for the product itself: OpenBLAS
+    runs this inner-dimension-5 product two to three times faster in that layout than in C order.
+    """
+    m, D = Yc.shape
+    Ya = np.empty((D + 2, m), dtype=dtype, order="F")
+    Ya[:D] = Yc.T
+    Ya[D] = 1.0
+    Ya[D + 1] = np.einsum("md,md->m", Yc, Yc)
+    Y1 = np.empty((m, D + 1), dtype=dtype)
+    Y1[:, :D] = Yc
+    Y1[:, D] = 1.0
+    return Ya, Y1
+
+
+@dataclass(frozen=True)
+class _Scale:
+    """The per-sigma2 constants of an E-step (module docstring, and :func:`estep_dense`)."""
+
+    logc: float
+    c: float
+    inv: float  # 1 / (2 sigma2)
+    direct: bool
+    lo_clip: float
+
+    @staticmethod
+    def of(x2max: float, y2max: float, sigma2: float, mu: float, N: int, M: int, D: int, dtype) -> _Scale:
+        logc = _log_c(sigma2, mu, N, M, D)
+        inv = 1.0 / (2.0 * sigma2)
+        eps = _EPS[np.dtype(dtype).char]
+        direct = logc > -575.0 and eps * inv * (x2max + y2max) < 1.0
+        c = math.exp(logc) if direct else 0.0
+        # direct: terms below e^-40 c / N add < 1e-17 of c to any normaliser; clipping them there
+        # keeps exp off its slow path near underflow
+        lo_clip = max(-700.0, logc - math.log(N) - 40.0) if direct else -600.0
+        return _Scale(logc, c, inv, direct, lo_clip)
+
+
+def _node_factor(Xbar: np.ndarray, x2: np.ndarray, inv: float, dtype: type) -> np.ndarray:
+    """[2 x / (2 sigma2), -|x|^2 / (2 sigma2), -1 / (2 sigma2)] (N, D + 2), Fortran order."""
+    N, D = Xbar.shape
+    Xa = np.empty((N, D + 2), dtype=dtype, order="F")
+    np.multiply(Xbar, 2.0 * inv, out=Xa[:, :D], casting="unsafe")
+    np.multiply(x2, -inv, out=Xa[:, D], casting="unsafe")
+    Xa[:, D + 1] = -inv
+    return Xa
+
+
+def _normalise(A: np.ndarray, sc: _Scale) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exponentiate a block of exponents A (k, m) in place and normalise its columns.
+
+    Returns (f, lognorm, pt1) per column: the posteriors are A * f, lognorm = log(sum_k K + c) and
+    pt1 the column's inlier share. Direct where ``sc.direct``; otherwise in the log domain with
+    the column max taken out, so nothing underflows to 0 / 0.
+    """
+    if sc.direct:
+        np.maximum(A, sc.lo_clip, out=A)
+        np.exp(A, out=A)
+        den = A.sum(axis=0, dtype=np.float64)
+        den += sc.c
+        f = 1.0 / den
+        return f, np.log(den), 1.0 - sc.c * f
+    amax = A.max(axis=0)
+    A -= amax
+    np.maximum(A, sc.lo_clip, out=A)  # < 1e-260 of the column's largest; keeps exp fast
+    np.exp(A, out=A)
+    s = A.sum(axis=0, dtype=np.float64)  # >= 1: the largest term is exp(0)
+    lognorm = np.logaddexp(amax + np.log(s), sc.logc)
+    f = np.exp(amax - lognorm)
+    return f, lognorm, s * f
 
 
 def estep_dense(
@@ -149,149 +228,150 @@ def estep_dense(
     N, D = Xbar.shape
     T = Y if isinstance(Y, DenseTarget) else DenseTarget(Y, N, weights, n_target, dtype)
     dtype = T.dtype
-    logc = _log_c(sigma2, mu, N, T.n_target, D)
-    inv = 1.0 / (2.0 * sigma2)
     x2 = np.einsum("nd,nd->n", Xbar, Xbar)
-    eps = float(np.finfo(dtype).eps)
-    direct = logc > -575.0 and eps * inv * (float(x2.max()) + T.y2max) < 1.0
-    c = math.exp(logc) if direct else 0.0
-    # direct: terms below e^-40 c / N add < 1e-17 of c to any normaliser; clipping them there
-    # keeps exp off its slow path near underflow
-    lo_clip = max(-700.0, logc - math.log(N) - 40.0) if direct else -600.0
-    Xa = np.empty((N, D + 2), dtype=dtype)
-    np.multiply(Xbar, 2.0 * inv, out=Xa[:, :D], casting="unsafe")
-    np.multiply(x2, -inv, out=Xa[:, D], casting="unsafe")
-    Xa[:, D + 1] = -inv
-    P1 = np.zeros(N)
+    sc = _Scale.of(float(x2.max()), T.y2max, sigma2, mu, N, T.n_target, D, dtype)
+    Xa = _node_factor(Xbar, x2, sc.inv, dtype)
+    stats = np.zeros((N, D + 1))
     Pt1 = np.empty(T.M)
-    PY = np.zeros((N, D))
     log_norm = 0.0
-    for lo, Ya, Yc, wc in T.blocks:
-        A = Xa @ Ya  # (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
-        if direct:
-            np.maximum(A, lo_clip, out=A)
-            np.exp(A, out=A)
-            den = A.sum(axis=0, dtype=np.float64)
-            den += c
-            lognorm = np.log(den)
-            f = 1.0 / den
-            Pt1[lo : lo + len(f)] = 1.0 - c * f
-        else:
-            amax = A.max(axis=0)
-            A -= amax
-            np.maximum(A, lo_clip, out=A)  # < 1e-260 of the column's largest; keeps exp fast
-            np.exp(A, out=A)
-            s = A.sum(axis=0, dtype=np.float64)  # >= 1: the largest term is exp(0)
-            lognorm = np.logaddexp(amax + np.log(s), logc)
-            f = np.exp(amax - lognorm)
-            Pt1[lo : lo + len(f)] = s * f
+    for lo, Ya, Y1, wc in T.blocks:
+        A = np.matmul(Xa, Ya, out=np.empty((N, Ya.shape[1]), dtype=dtype, order="F"))
+        f, lognorm, pt1 = _normalise(A, sc)  # A (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
+        Pt1[lo : lo + len(f)] = pt1
         if wc is not None:
             f = f * wc
             lognorm = lognorm * wc
-        A *= f.astype(dtype, copy=False)
-        P1 += A.sum(axis=1, dtype=np.float64)
-        PY += A @ Yc
+        stats += A @ (Y1 * f[:, None].astype(dtype, copy=False))
         log_norm += float(lognorm.sum())
-    return Posterior(P1, Pt1, PY, log_norm, 0.0, 0)
+    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0, 0)
 
 
-def estep_truncated(
+class _Cells:
+    """Target points sorted into cubic cells of side h, each cell one contiguous block.
+
+    Per cell: the centre of its points' bounding box and ``radius``, the largest distance from that
+    centre to one of its points. A node farther than r + radius from the centre is farther than r
+    from every point of the cell.
+    """
+
+    def __init__(self, Y: np.ndarray, h: float):
+        M, D = Y.shape
+        cells = np.floor((Y - Y.min(axis=0)) / h).astype(np.int64)
+        keys = np.ravel_multi_index(cells.T, tuple(int(c) + 1 for c in cells.max(axis=0)))
+        order = np.argsort(keys, kind="stable")
+        sk = keys[order]
+        starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+        Ys = Y[order]
+        self.h = h
+        self.order = order
+        self.bounds = np.r_[starts, M]
+        self.sizes = np.diff(self.bounds).astype(np.float64)
+        lo = np.minimum.reduceat(Ys, starts, axis=0)
+        hi = np.maximum.reduceat(Ys, starts, axis=0)
+        self.centres = 0.5 * (lo + hi)
+        own = np.repeat(np.arange(len(starts)), np.diff(self.bounds))
+        off = Ys - self.centres[own]
+        self.radius = np.sqrt(np.maximum.reduceat(np.einsum("md,md->m", off, off), starts))
+        self.Ys = Ys
+        self.y2max = float(np.einsum("md,md->m", Ys, Ys).max())
+        self.layouts: dict[type, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    def layout(self, dtype: type) -> tuple[np.ndarray, np.ndarray]:
+        """[y, 1, |y|^2]^T (D + 2, M) in Fortran order and [y, 1] (M, D + 1) of the sorted points:
+        a cell's columns (rows) are a contiguous slice of either."""
+        L = self.layouts.get(dtype)
+        if L is None:
+            L = self.layouts[dtype] = _block_layout(self.Ys, dtype)
+        return L
+
+    def candidates(self, Xbar: np.ndarray, r: float) -> list:
+        """Per cell, the nodes within r + radius of its centre (a superset of those within r of
+        any of its points)."""
+        return cKDTree(Xbar).query_ball_point(self.centres, r + self.radius)
+
+
+def estep_cells(
     Xbar: np.ndarray,
-    Y: np.ndarray,
+    cells: _Cells,
+    cand: list,
+    r: float,
     sigma2: float,
     mu: float,
-    idx: np.ndarray,
-    excluded: np.ndarray,
     tol: float = ESTEP_TOL,
-    weights: np.ndarray | None = None,
-    n_target: int | None = None,
+    dtype: type = np.float64,
 ) -> Posterior | None:
-    """E-step over candidate nodes ``idx`` (M, k) of each target point, with its error bound.
+    """E-step per cell of target points over that cell's candidate nodes, with its error bound.
 
-    ``weights`` and ``n_target`` as in :func:`estep_dense`.
-
-    ``excluded`` (M,) is a lower bound on the distance from each point to every node not in its
-    row of ``idx``. The N - k dropped terms are then each <= exp(-excluded^2 / 2 sigma2), which
-    bounds the relative error of that point's posteriors (module doc). Points whose bound exceeds
-    ``tol`` get their exact column from :func:`estep_dense`; if more than a tenth of the points
-    need it, returns None so that the caller refreshes the candidates or runs the exact E-step.
+    Every node not among a cell's candidates is farther than r from each of its points, so the
+    N - k dropped terms of a point's normaliser are each below exp(-r^2 / 2 sigma2): the relative
+    error of that point's posteriors is at most (N - k) exp(-r^2 / 2 sigma2) / (sum_k K + c). That
+    bound is computed for every point; points above ``tol`` get their exact column; if more than
+    a tenth of the points need it, returns None (the caller runs another E-step). Each cell is one
+    dense block product, so the arithmetic is that of the exact E-step on k x m blocks.
+    ``dtype=np.float32`` as in :func:`estep_dense`.
     """
     N, D = Xbar.shape
-    M, k = idx.shape
-    logc = _log_c(sigma2, mu, N, M if n_target is None else n_target, D)
-    a = np.zeros((M, k))
-    for d in range(D):
-        t = Xbar[:, d][idx]
-        t -= Y[:, d, None]
-        t *= t
-        a += t
-    a *= -1.0 / (2.0 * sigma2)
-    amax = a.max(axis=1)
-    a -= amax[:, None]
-    np.maximum(a, -600.0, out=a)
-    np.exp(a, out=a)
-    lognorm = np.logaddexp(amax + np.log(a.sum(axis=1)), logc)
-    if k < N:
-        bound = math.log(N - k) - excluded**2 / (2.0 * sigma2) - lognorm
-        bad = bound > math.log(tol)
-        n_bad = int(bad.sum())
-        max_error = float(np.exp(bound[~bad].max())) if n_bad < M else 0.0
-    else:
-        bad, n_bad, max_error = None, 0, 0.0
+    M = len(cells.Ys)
+    x2 = np.einsum("nd,nd->n", Xbar, Xbar)
+    sc = _Scale.of(float(x2.max()), cells.y2max, sigma2, mu, N, M, D, dtype)
+    XaT = _node_factor(Xbar, x2, sc.inv, dtype).T  # (D + 2, N), C order: columns gather cheaply
+    stats = np.zeros((N, D + 1))
+    Pt1s = np.empty(M)
+    bad = np.zeros(M, dtype=bool)
+    log_norm = 0.0
+    max_error = 0.0
+    max_bound = -math.inf
+    log_tol = math.log(tol)
+    log_drop = -r * r * sc.inv  # each dropped term is below exp(log_drop)
+    b = cells.bounds
+    Ya_all, Y1_all = cells.layout(dtype)
+    for i in range(len(cells)):
+        lo, hi = b[i], b[i + 1]
+        Ya, Y1 = Ya_all[:, lo:hi], Y1_all[lo:hi]
+        idx = np.asarray(cand[i], dtype=np.intp)
+        k = len(idx)
+        if k == 0:  # no node within reach: the bound is N exp(log_drop) / c
+            bound = math.log(N) + log_drop - sc.logc
+            if bound > log_tol:
+                bad[lo:hi] = True
+            else:
+                Pt1s[lo:hi] = 0.0
+                log_norm += (hi - lo) * sc.logc
+                max_error = max(max_error, math.exp(bound))
+            continue
+        Xs = XaT[:, idx].T  # (k, D + 2), Fortran order
+        A = np.matmul(Xs, Ya, out=np.empty((k, hi - lo), dtype=dtype, order="F"))
+        f, lognorm, pt1 = _normalise(A, sc)
+        Pt1s[lo:hi] = pt1
+        if k < N:
+            # log of the bound: (N - k) exp(log_drop) / normaliser, per point
+            lead = math.log(N - k) + log_drop
+            worst = lead - float(lognorm.min())
+            if worst > log_tol:
+                out = lognorm < lead - log_tol
+                bad[lo:hi] = out
+                f = np.where(out, 0.0, f)
+                lognorm = lognorm[~out]
+                worst = lead - float(lognorm.min()) if len(lognorm) else -math.inf
+            max_bound = max(max_bound, worst)
+        log_norm += float(lognorm.sum())
+        stats[idx] += A @ (Y1 * f[:, None].astype(dtype, copy=False))
+    max_error = max(max_error, math.exp(max_bound))
+    n_bad = int(bad.sum())
     if n_bad > M // 10:
         return None
-    f = np.exp(amax - lognorm)
     if n_bad:
-        f[bad] = 0.0
-    a *= f[:, None]
-    Pt1 = a.sum(axis=1)
-    if weights is not None:
-        a *= weights[:, None]
-        lognorm = lognorm * weights
-    P = scipy.sparse.csr_matrix((a.ravel(), idx.ravel(), np.arange(0, M * k + 1, k)), shape=(M, N))
-    stats = P.T @ np.column_stack([Y, np.ones(M)])  # (N, D + 1): P Y and P1
-    PY, P1 = np.ascontiguousarray(stats[:, :D]), stats[:, D].copy()
-    log_norm = float(lognorm.sum())
-    if n_bad:
-        log_norm -= float(lognorm[bad].sum())
-        exact = estep_dense(
-            Xbar,
-            Y[bad],
-            sigma2,
-            mu,
-            weights=None if weights is None else weights[bad],
-            n_target=M if n_target is None else n_target,
-        )
-        P1 += exact.P1
-        PY += exact.PY
-        Pt1[bad] = exact.Pt1
+        exact = estep_dense(Xbar, cells.Ys[bad], sigma2, mu, n_target=M)
+        stats[:, :D] += exact.PY
+        stats[:, D] += exact.P1
+        Pt1s[bad] = exact.Pt1
         log_norm += exact.log_norm
-    return Posterior(P1, Pt1, PY, log_norm, max_error, k)
-
-
-class _Candidates:
-    """k nearest nodes of every target point, found at reference node positions and reused.
-
-    While the nodes have moved by at most delta since the query, every node outside a point's
-    list is at least (r_k - delta) away, r_k that point's k-th distance at query time.
-    """
-
-    def __init__(self, Xbar: np.ndarray, Y: np.ndarray, k: int):
-        tree = cKDTree(Xbar)
-        dist, idx = tree.query(Y, k=k, workers=-1 if len(Y) >= 20000 else 1)
-        if k == 1:
-            dist, idx = dist[:, None], idx[:, None]
-        self.ref = Xbar.copy()
-        self.idx = np.ascontiguousarray(idx)
-        self.rk = dist[:, -1].copy()
-
-    @property
-    def k(self) -> int:
-        return self.idx.shape[1]
-
-    def excluded(self, Xbar: np.ndarray) -> np.ndarray:
-        delta = float(np.sqrt(np.einsum("nd,nd->n", Xbar - self.ref, Xbar - self.ref).max()))
-        return np.maximum(self.rk - delta, 0.0)
+    Pt1 = np.empty(M)
+    Pt1[cells.order] = Pt1s
+    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, max_error, -1)
 
 
 class _Grid:
@@ -319,14 +399,14 @@ class _Grid:
 class _EStep:
     """Chooses the E-step per iteration (see the module docstring), and remembers which ran.
 
-    The candidates are the exact blocked E-step and the bound-checked truncated one, each on the
-    target points or (while the cell side h <= sigma / ``GRID_RATIO``, and never for the last
-    E-step of a run) on grid cells; the cheapest by a flop-count model is run.
+    The candidates are the exact blocked E-step, the bound-checked cell E-step (each cell of
+    target points against the nodes within reach of it), float32 variants of both while sigma2
+    still falls fast, and, while the cell side h <= sigma / ``GRID_RATIO`` and never for the last
+    E-step of a run, the grid E-step on pooled points; the cheapest by a cost model is run.
     """
 
-    # relative cost per (target, node) entry, measured on numpy 2.4: dense 1, truncated 3.5
-    _TRUNC_COST = 3.5
-    _QUERY_COST = 7.0
+    _CELL_COST = 4000.0  # the fixed cost of one cell's block, in dense (node, point) entries
+    _CELL_MIN_POINTS = 128  # cells are made coarser until they hold this many points on average
 
     def __init__(self, Y: np.ndarray, N: int, method: Method):
         self.Y = Y
@@ -337,11 +417,13 @@ class _EStep:
         self.targets: dict[type, DenseTarget] = {}
         self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
         self.grid_ok = self.enabled and M >= _GRID_MIN_M
-        self.cand: dict[str, _Candidates | None] = {"points": None, "grid": None}
-        step = max(1, M // 256)
-        self.sample = Y[::step]
         self.grid: _Grid | None = None
-        self.used = {"dense": 0, "dense32": 0, "truncated": 0, "grid": 0, "grid+truncated": 0}
+        self.used = {"dense": 0, "dense32": 0, "cells": 0, "cells32": 0, "grid": 0}
+        self.radius = max(math.sqrt(float(np.mean(self.y2))), 1e-300)  # RMS radius about the mean
+        self.cells: _Cells | None = None
+        self._finest_j = -1100  # cells of side radius * 2^j with j below this hold too few points
+        self._finest = 0.0
+        self._cand: tuple[_Cells, float, list] | None = None
         self.settled = not self.enabled  # approximate E-steps only while sigma2 still falls fast
         self.last_was_grid = False
         self.max_error = 0.0
@@ -351,33 +433,36 @@ class _EStep:
         if self.grid is None or self.grid.h > h or self.grid.h < h / 2:
             # cells a little finer than needed, so that they stay valid while sigma shrinks
             self.grid = _Grid(self.Y, h / math.sqrt(2.0))
-            self.cand["grid"] = None
         return self.grid
 
     def __call__(self, Xbar: np.ndarray, sigma2: float, mu: float, final: bool = False) -> Posterior:
         self.last_was_grid = False
+        self._cand = None
         if not self.enabled:
             self.used["dense"] += 1
             return estep_dense(Xbar, self._dense(np.float64), sigma2, mu)
         M, N = self.Y.shape[0], self.N
-        k = self._neighbours(cKDTree(Xbar), sigma2)
         options = [(float(N * M), "dense")]
         approx = not (final or self.settled)
-        if approx and sigma2 >= 1e-4 * self.extent2:  # float32 round-off: eps |y|^2 / sigma2 small
+        single_ok = sigma2 >= 1e-4 * self.extent2  # float32 round-off: eps |y|^2 / sigma2 small
+        if approx and single_ok:
             options.append((0.5 * N * M, "dense32"))
-        if k < N:
-            options.append((self._trunc_cost("points", M, k), "truncated"))
+        cells, r, cand = self._cand = self._cells_candidates(Xbar, sigma2)
+        work = float(np.fromiter(map(len, cand), dtype=np.float64, count=len(cells)) @ cells.sizes)
+        if work < N * M:
+            work += self._CELL_COST * len(cells)
+            options.append((work, "cells"))
+            if approx and single_ok:
+                options.append((0.5 * work, "cells32"))
         if self.grid_ok and approx:
             C = len(self._grid_for(sigma2))
             if 2 * C <= M:  # pooling must at least halve the targets to be worth its error
                 options.append((float(N * C), "grid"))
-                if k < N:
-                    options.append((self._trunc_cost("grid", C, k), "grid+truncated"))
         for _, kind in sorted(options):
-            post = self._run(kind, Xbar, sigma2, mu, k)
+            post = self._run(kind, Xbar, sigma2, mu)
             if post is not None:
                 self.used[kind] += 1
-                self.last_was_grid = kind.startswith("grid") or kind == "dense32"
+                self.last_was_grid = kind in ("grid", "dense32", "cells32")
                 self.max_error = max(self.max_error, post.max_error)
                 return post
         raise AssertionError("the exact E-step always succeeds")  # pragma: no cover
@@ -393,56 +478,46 @@ class _EStep:
         if sig2_new > 0.9 * sig2_old:
             self.settled = True
 
-    def _trunc_cost(self, which: str, C: int, k: int) -> float:
-        cand = self.cand[which]
-        fresh = cand is None or cand.k < k or cand.k > 1.6 * k
-        return self._TRUNC_COST * C * k + (self._QUERY_COST * C * k if fresh else 0.0)
+    def _cells_candidates(self, Xbar: np.ndarray, sigma2: float) -> tuple[_Cells, float, list]:
+        """Cells for this sigma2 and each cell's candidate nodes.
 
-    def _run(self, kind: str, Xbar: np.ndarray, sigma2: float, mu: float, k: int) -> Posterior | None:
+        r is the radius at which N exp(-r^2 / 2 sigma2) = ESTEP_TOL * 1e-3, so points whose
+        normaliser is at least 1e-3 are within the bound. Cell sides are powers of two times the
+        target's radius, between r / 4 and r (candidates then reach at most about 1.9 r from a
+        point), made coarser while the cells hold fewer than ``_CELL_MIN_POINTS`` points on average.
+        """
+        N, M = self.N, self.Y.shape[0]
+        r = math.sqrt(2.0 * sigma2 * (math.log(N / ESTEP_TOL) + math.log(1e3)))
+        c = self.cells
+        if c is None or not (r / 4.0 <= c.h <= r or (c.h > r and c.h <= self._finest)):
+            j = max(math.floor(math.log2(max(r / 2.0, 1e-300) / self.radius)), self._finest_j)
+            while True:
+                c = _Cells(self.Y, self.radius * 2.0**j)
+                if len(c) * self._CELL_MIN_POINTS <= M or len(c) == 1:
+                    break
+                j += 1
+                self._finest_j = j  # finer cells than these would hold too few points
+            self._finest = self.radius * 2.0**self._finest_j
+            self.cells = c
+        return c, r, c.candidates(Xbar, r)
+
+    def _run(self, kind: str, Xbar: np.ndarray, sigma2: float, mu: float) -> Posterior | None:
         M = self.Y.shape[0]
         if kind == "dense":
             return estep_dense(Xbar, self._dense(np.float64), sigma2, mu)
         if kind == "dense32":
             return estep_dense(Xbar, self._dense(np.float32), sigma2, mu)
-        if kind == "truncated":
-            return self._truncated("points", self.Y, None, Xbar, sigma2, mu, k)
+        if kind in ("cells", "cells32"):
+            assert self._cand is not None  # set by __call__ for this E-step
+            cells, r, cand = self._cand
+            dtype = np.float32 if kind == "cells32" else np.float64
+            return estep_cells(Xbar, cells, cand, r, sigma2, mu, ESTEP_TOL, dtype)
         g = self.grid
         assert g is not None
-        if kind == "grid":
-            if g.dense is None:
-                g.dense = DenseTarget(g.centroids, self.N, g.counts, M)
-            post = estep_dense(Xbar, g.dense, sigma2, mu)
-        else:
-            post = self._truncated("grid", g.centroids, g.counts, Xbar, sigma2, mu, k)
-            if post is None:
-                return None
-        Pt1 = post.Pt1[g.inverse]
-        return Posterior(post.P1, Pt1, post.PY, post.log_norm, post.max_error, post.truncated_k)
-
-    def _truncated(self, which, T, weights, Xbar, sigma2, mu, k) -> Posterior | None:
-        n_target = self.Y.shape[0]
-        for fresh in (False, True):
-            cand = self.cand[which]
-            if fresh or cand is None or cand.k < k or cand.k > 1.6 * k:
-                cand = self.cand[which] = _Candidates(Xbar, T, k)
-            post = estep_truncated(
-                Xbar, T, sigma2, mu, cand.idx, cand.excluded(Xbar), ESTEP_TOL, weights, n_target
-            )
-            if post is not None:
-                return post
-        return None
-
-    def _neighbours(self, tree: cKDTree, sigma2: float) -> int:
-        """k so that a sample of target points has all nodes within the bound's radius.
-
-        Radius r with N exp(-r^2 / 2 sigma2) = ESTEP_TOL * 1e-3, widened by 15 % for the nodes'
-        motion over the next iterations: points whose normaliser is at least 1e-3 are then within
-        the bound with their candidates reused; the others get exact columns.
-        """
-        N = tree.n
-        r = 1.15 * math.sqrt(2.0 * sigma2 * (math.log(N / ESTEP_TOL) + math.log(1e3)))
-        counts = tree.query_ball_point(self.sample, r, return_length=True)
-        return min(N, int(1.1 * counts.max()) + 4)
+        if g.dense is None:
+            g.dense = DenseTarget(g.centroids, self.N, g.counts, M)
+        post = estep_dense(Xbar, g.dense, sigma2, mu)
+        return Posterior(post.P1, post.Pt1[g.inverse], post.PY, post.log_norm, post.max_error, 0)
 
     def describe(self) -> list[str]:
         if not self.enabled:

@@ -10,9 +10,10 @@ from hypothesis import strategies as st
 import ropecpd
 from ropecpd.cpd import (
     GRID_RATIO,
+    _Cells,
     _Grid,
+    estep_cells,
     estep_dense,
-    estep_truncated,
     gaussian_kernel,
     low_rank_kernel,
 )
@@ -275,20 +276,41 @@ def test_low_rank_kernel_error_is_verified_and_below_bound():
     assert low_rank_kernel(gaussian_kernel(X, X, 1e-3), max_rank=64) is None
 
 
-def test_truncated_estep_statistics_within_bound():
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_cell_estep_statistics_within_bound(dtype):
     rng = np.random.default_rng(3)
     X = curve(300) / 0.35
     Y = np.vstack([X[rng.integers(0, 300, 3000)] + rng.normal(0, 0.01, (3000, 3)), [[30.0, 0, 0]]])
-    from scipy.spatial import cKDTree
-
-    sigma2 = 5e-4
-    dist, idx = cKDTree(X).query(Y, k=80)
+    # float32 only runs where its round-off, about 1e-7 |y|^2 / (2 sigma2), is small
+    sigma2 = 5e-4 if dtype == np.float64 else 4e-3
+    r = np.sqrt(2 * sigma2 * (np.log(300 / ropecpd.ESTEP_TOL) + np.log(1e3)))
+    cells = _Cells(Y, r / 2)
+    cand = cells.candidates(X, r)
+    assert 1 < len(cells) and max(map(len, cand)) < 300  # really truncated
     exact = estep_dense(X, Y, sigma2, 0.1)
-    approx = estep_truncated(X, Y, sigma2, 0.1, idx, dist[:, -1])
+    approx = estep_cells(X, cells, cand, r, sigma2, 0.1, dtype=dtype)
     assert approx is not None and approx.max_error <= ropecpd.ESTEP_TOL
-    assert rel(approx.P1, exact.P1) < 1e-7
-    assert rel(approx.PY, exact.PY) < 1e-7
-    assert abs(approx.log_norm - exact.log_norm) / abs(exact.log_norm) < 1e-9
+    tol = 1e-7 if dtype == np.float64 else 1e-3
+    assert rel(approx.P1, exact.P1) < tol
+    assert rel(approx.PY, exact.PY) < tol
+    assert rel(approx.Pt1, exact.Pt1) < tol  # in the caller's point order
+    assert abs(approx.log_norm - exact.log_norm) / abs(exact.log_norm) < tol / 100
+
+
+def test_cell_estep_gives_exact_columns_to_points_the_bound_does_not_cover():
+    rng = np.random.default_rng(8)
+    X = curve(200) / 0.35
+    far = rng.uniform(-3, 3, (40, 3))  # outliers: their normaliser is about c, far below 1e-3
+    Y = np.vstack([X[rng.integers(0, 200, 2000)] + rng.normal(0, 0.01, (2000, 3)), far])
+    sigma2 = 2e-4
+    r = np.sqrt(2 * sigma2 * (np.log(200 / ropecpd.ESTEP_TOL) + np.log(1e2)))  # outliers fail
+    cells = _Cells(Y, r / 2)
+    approx = estep_cells(X, cells, cells.candidates(X, r), r, sigma2, 0.1)
+    exact = estep_dense(X, Y, sigma2, 0.1)
+    assert approx is not None and approx.max_error <= ropecpd.ESTEP_TOL
+    assert rel(approx.P1, exact.P1) < 1e-7 and rel(approx.Pt1, exact.Pt1) < 1e-7
+    # with every point out of reach the E-step declines, and the caller runs another one
+    assert estep_cells(X + 10.0, cells, cells.candidates(X + 10.0, r), r, sigma2, 0.0) is None
 
 
 def test_grid_estep_close_to_exact_when_cells_are_small_against_sigma():
@@ -310,7 +332,7 @@ def test_fast_path_result_is_within_a_tenth_of_a_millimetre_of_exact():
     Y = deformed(6000, rng=rng, noise=0.003, outliers=100)
     exact = ropecpd.register(X, Y, method="dense")
     fast = ropecpd.register(X, Y, method="fast")
-    assert "lowrank" in fast.method and "truncated" in fast.method
+    assert "lowrank" in fast.method and "cells" in fast.method
     assert np.linalg.norm(fast.points - exact.points, axis=1).mean() < 1e-4
     auto = ropecpd.register(X, Y)
     assert auto.method != "dense"
