@@ -7,12 +7,16 @@ frame in a pybullet client and turns it into a world-frame rope cloud through
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from collections.abc import Callable
+from dataclasses import astuple, dataclass
 
 import numpy as np
 import numpy.typing as npt
 import pybullet as pb
+from scipy.spatial.transform import Rotation
 
+from app.cell import Cloud
 from ropecpd import perception
 
 FloatArray = npt.NDArray[np.float64]
@@ -51,12 +55,15 @@ class CameraModel:
 
     @property
     def cx(self) -> float:
-        """Principal point column, pixels (pixel centres at integer coordinates)."""
-        return 0.5 * self.width - 0.5
+        """Principal point column, pixels: where pybullet's tiny renderer puts the optical axis
+        (it samples column u at normalised x = 2 u / W - 1, so the axis falls on column W / 2)."""
+        return 0.5 * self.width
 
     @property
     def cy(self) -> float:
-        return 0.5 * self.height - 0.5
+        """Principal point row, pixels (the renderer samples row v at normalised
+        y = 1 - 2 (v + 1) / H: the axis falls on row H / 2 - 1)."""
+        return 0.5 * self.height - 1.0
 
     def view_matrix(self) -> list[float]:
         """pybullet's column-major 4x4 view matrix (world to OpenGL camera)."""
@@ -80,6 +87,19 @@ class RopeColour:
     hue: tuple[float, float] = (340.0, 20.0)
     saturation: tuple[float, float] = (0.5, 1.0)
     value: tuple[float, float] = (0.15, 1.0)
+
+    def may_show(self, rgba: tuple[float, ...] | npt.ArrayLike) -> bool:
+        """Whether a surface of this base colour (RGBA in [0, 1]) can show inside the box once
+        shaded: the tiny renderer scales a colour by an intensity of 0.6 to 1 (hue and saturation
+        kept, up to rounding, hence 10 degrees and 0.1 of margin here)."""
+        c = np.asarray(rgba, dtype=np.float64)[:3]
+        hue, sat, val = perception.rgb_to_hsv(c)
+        lo, hi = self.hue
+        dist = lambda a, b: min(abs(a - b) % 360.0, 360.0 - abs(a - b) % 360.0)  # noqa: E731
+        in_hue = (lo <= hue <= hi) if lo <= hi else (hue >= lo or hue <= hi)
+        in_hue = in_hue or min(dist(hue, lo), dist(hue, hi)) <= 10.0
+        in_sat = self.saturation[0] - 0.1 <= sat <= self.saturation[1] + 0.1 or val == 0.0
+        return bool(in_hue and in_sat and val >= self.value[0] - 0.05)
 
 
 def render(camera: CameraModel, client: int) -> tuple[npt.NDArray[np.uint8], FloatArray]:
@@ -107,6 +127,7 @@ def rope_cloud(
     *,
     colour: RopeColour = RopeColour(),
     target: int | None = 200,
+    window: tuple[int, int] = (0, 0),
 ) -> tuple[FloatArray, npt.NDArray[np.uint8] | None]:
     """Segment the rope by colour, add depth noise, back-project, go to the world, downsample.
 
@@ -116,6 +137,8 @@ def rope_cloud(
         rng: source of depth noise; None for a noise-free cloud.
         colour: the HSV box of the rope.
         target: points to downsample to with a voxel grid (None: keep every rope pixel).
+        window: (u0, v0) when rgb and depth are a window of the image starting at column u0,
+            row v0 (the principal point moves by as much).
 
     Returns:
         (M, 3) float64 world points, metres, and their (M, 3) uint8 colours.
@@ -126,9 +149,415 @@ def rope_cloud(
     if rng is not None:
         z = d[mask]
         d[mask] = z + rng.standard_normal(z.shape) * (camera.noise_a + camera.noise_b * (z - 0.4) ** 2)
-    points, colours = perception.depth_to_points(d, camera.fx, camera.fy, camera.cx, camera.cy, rgb=rgb)
+    u0, v0 = window
+    points, colours = perception.depth_to_points(
+        d, camera.fx, camera.fy, camera.cx - u0, camera.cy - v0, rgb=rgb
+    )
     world = perception.transform_points(points, camera.camera_to_world())
     if target is None or world.shape[0] <= target:
         return world, colours
     down, down_colours, _ = perception.voxel_downsample_to_count(world, target, colours=colours)
     return down, down_colours
+
+
+# --------------------------------------------------------------------------------------------
+# A faster render of the same image
+
+
+def _shape_arguments(geom: int, dims: tuple[float, ...], mesh: bytes) -> dict[str, object]:
+    """createVisualShape keywords re-creating a shape from its getVisualShapeData record."""
+    if geom == pb.GEOM_BOX:
+        return {"halfExtents": [0.5 * d for d in dims]}  # the record holds full extents
+    if geom == pb.GEOM_SPHERE:
+        return {"radius": dims[0]}
+    if geom in (pb.GEOM_CAPSULE, pb.GEOM_CYLINDER):
+        return {"length": dims[0], "radius": dims[1]}
+    if geom == pb.GEOM_MESH:
+        return {"fileName": mesh.decode(), "meshScale": list(dims)}
+    raise _Unmirrorable(f"visual geometry type {geom}")
+
+
+def _bounding_radius(geom: int, dims: tuple[float, ...]) -> float | None:
+    """Radius of a sphere about the visual frame's origin holding the shape (None: unknown)."""
+    if geom == pb.GEOM_BOX:
+        return 0.5 * float(np.linalg.norm(dims[:3]))
+    if geom == pb.GEOM_SPHERE:
+        return float(dims[0])
+    if geom == pb.GEOM_CAPSULE:
+        return 0.5 * float(dims[0]) + float(dims[1])
+    if geom == pb.GEOM_CYLINDER:
+        return float(np.hypot(0.5 * dims[0], dims[1]))
+    return None
+
+
+class _Unmirrorable(Exception):
+    """The scene holds something the mirror cannot copy: render the source client directly."""
+
+
+@dataclass
+class _Part:
+    """One link's visuals, copied into a mirror client as a body without mass or collision."""
+
+    client: int  # the mirror client holding the copy
+    body: int  # the copy's id there
+    source: int  # body id in the source client
+    link: int  # -1: the base
+    inertial: tuple[list[float], list[float]] | None  # base only: link frame in the inertial frame
+    visuals: list[tuple[FloatArray, float | None, tuple[float, ...]]]  # (offset, radius, rgba)
+
+
+class MirrorRenderer:
+    """The image ``pb.getCameraImage(..., renderer=ER_TINY_RENDERER)`` gives for a client, in
+    less time, pixel for pixel the same.
+
+    The tiny renderer is a software rasteriser whose time goes into pixels: each triangle's
+    screen bounding box is scanned and shaded, so the table top, two triangles over the whole
+    image, costs more than everything else together. Here:
+
+    - the static bodies (mass 0, no joints: the table, the floor) are rendered once into a cached
+      layer, again only when one of them moves or the camera changes;
+    - the other bodies are copied as visual shapes into a mirror client (the pybullet client of
+      the cell is never touched: no physics state changes), their poses copied each frame, and
+      rendered there; the two layers are merged per pixel by depth, as the z-buffer would;
+    - ``focus``: only the window of the image covering the visuals whose colour lies in the box
+      (with a margin of colour and of pixels) is rendered; outside it the image holds the static
+      layer only. A cloud segmented by that colour is the same as from the whole image; the
+      arms outside the window are not drawn;
+    - a frame whose poses are all bit for bit those of the last one is not rendered again.
+
+    A scene the mirror cannot copy (geometry other than boxes, spheres, capsules, cylinders and
+    meshes) is rendered directly in the source client. Visual textures are not copied (the
+    cell's bodies have none); colours are.
+    """
+
+    def __init__(self, client: int):
+        self.source = client
+        self._lock = threading.Lock()
+        self._mirrors: tuple[int, int] | None = None  # (dynamic, static) clients
+        self._signature: object = None
+        self._parts: list[_Part] = []
+        self._focus_cache: dict[RopeColour, tuple[list[int], FloatArray, FloatArray] | None] = {}
+        self._direct = False
+        self._static_key: object = None
+        self._static: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], FloatArray] | None = None
+        self._last_key: object = None
+        self._last: tuple[npt.NDArray[np.uint8], FloatArray] | None = None
+        self.window: tuple[int, int, int, int] | None = None
+        """The last frame's rendered window (u0, v0, width, height), pixels; None: nothing moving."""
+        self.rendered = 0
+        """Frames rendered (a frame equal to the last one is not counted)."""
+
+    @property
+    def static_layer(self) -> tuple[npt.NDArray[np.uint8], FloatArray] | None:
+        """The static bodies' image as last rendered: (H, W, 3) RGB and (H, W) metric depth;
+        None before the first frame or when the scene is rendered directly."""
+        return None if self._static is None or self._direct else (self._static[0], self._static[2])
+
+    def close(self) -> None:
+        with self._lock:
+            self._drop_mirrors()
+
+    def __del__(self) -> None:
+        try:
+            self._drop_mirrors()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    def _drop_mirrors(self) -> None:
+        if self._mirrors is not None:
+            for c in self._mirrors:
+                pb.disconnect(c)
+            self._mirrors = None
+        self._parts, self._signature, self._static_key, self._last_key = [], None, None, None
+        self._focus_cache = {}
+
+    # ---- building the mirror
+
+    def _scene_signature(self) -> tuple[object, ...]:
+        src, out = self.source, []
+        for i in range(pb.getNumBodies(physicsClientId=src)):
+            b = pb.getBodyUniqueId(i, physicsClientId=src)
+            out.append(
+                (
+                    b,
+                    pb.getNumJoints(b, physicsClientId=src),
+                    pb.getDynamicsInfo(b, -1, physicsClientId=src)[0],
+                    tuple(pb.getVisualShapeData(b, physicsClientId=src)),
+                )
+            )
+        return tuple(out)
+
+    def _build(self, signature: tuple[object, ...]) -> None:
+        self._drop_mirrors()
+        self._direct = False
+        dynamic, static = pb.connect(pb.DIRECT), pb.connect(pb.DIRECT)
+        self._mirrors = (dynamic, static)
+        try:
+            for b, joints, mass, visuals in signature:  # type: ignore[misc]
+                links: dict[int, list[tuple]] = {}
+                for v in visuals:
+                    links.setdefault(v[1], []).append(v)
+                for link, vs in links.items():
+                    client = static if joints == 0 and mass == 0.0 else dynamic
+                    self._add_part(client, b, link, vs)
+        except _Unmirrorable:
+            self._drop_mirrors()
+            self._direct = True
+        self._signature = signature
+
+    def _add_part(self, client: int, b: int, link: int, visuals: list[tuple]) -> None:
+        shapes, kept = [], []
+        for v in visuals:
+            geom, dims, mesh, pos, orn, rgba = v[2], v[3], v[4], v[5], v[6], v[7]
+            if rgba[3] == 0.0:  # invisible
+                continue
+            shapes.append((geom, _shape_arguments(geom, dims, mesh), pos, orn, rgba))
+            kept.append((np.asarray(pos, float), _bounding_radius(geom, dims), tuple(rgba)))
+        if not shapes:
+            return
+        ids = [
+            pb.createVisualShape(
+                geom,
+                rgbaColor=rgba,
+                visualFramePosition=pos,
+                visualFrameOrientation=orn,
+                physicsClientId=client,
+                **kw,
+            )
+            for geom, kw, pos, orn, rgba in shapes
+        ]
+        if len(ids) > 1:  # several visuals on one link: one shape array
+            ids = [
+                pb.createVisualShapeArray(
+                    shapeTypes=[s[0] for s in shapes],
+                    halfExtents=[s[1].get("halfExtents", [0, 0, 0]) for s in shapes],
+                    radii=[s[1].get("radius", 0.0) for s in shapes],
+                    lengths=[s[1].get("length", 0.0) for s in shapes],
+                    fileNames=[s[1].get("fileName", "") for s in shapes],
+                    meshScales=[s[1].get("meshScale", [1, 1, 1]) for s in shapes],
+                    rgbaColors=[s[4] for s in shapes],
+                    visualFramePositions=[s[2] for s in shapes],
+                    visualFrameOrientations=[s[3] for s in shapes],
+                    physicsClientId=client,
+                )
+            ]
+        body = pb.createMultiBody(0.0, -1, ids[0], physicsClientId=client)
+        inertial = None
+        if link < 0:  # getBasePositionAndOrientation gives the inertial frame; visuals hang on the link frame
+            info = pb.getDynamicsInfo(b, -1, physicsClientId=self.source)
+            inertial = pb.invertTransform(info[3], info[4])
+        self._parts.append(_Part(client, body, b, link, inertial, kept))
+
+    # ---- rendering
+
+    def _poses(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        src, out = self.source, []
+        for part in self._parts:
+            if part.link < 0:
+                p, q = pb.getBasePositionAndOrientation(part.source, physicsClientId=src)
+                assert part.inertial is not None
+                p, q = pb.multiplyTransforms(p, q, *part.inertial)
+            else:
+                s = pb.getLinkState(part.source, part.link, computeForwardKinematics=1, physicsClientId=src)
+                p, q = s[4], s[5]
+            out.append((tuple(p), tuple(q)))
+        return out
+
+    def _focus_visuals(self, focus: RopeColour) -> tuple[list[int], FloatArray, FloatArray] | None:
+        """The moving visuals that may show in the focus colour: their parts' indices, offsets
+        (K, 3) in the part's frame and bounding radii (K,). None: one has no known bound."""
+        cached = self._focus_cache.get(focus)
+        if cached is None:
+            index, offsets, radii = [], [], []
+            for i, part in enumerate(self._parts):
+                if part.client != self._mirrors[0]:  # type: ignore[index]
+                    continue
+                for offset, radius, rgba in part.visuals:
+                    if focus.may_show(rgba):
+                        if radius is None:
+                            self._focus_cache[focus] = None
+                            return None
+                        index.append(i)
+                        offsets.append(offset)
+                        radii.append(radius)
+            cached = (index, np.asarray(offsets, float).reshape(-1, 3), np.asarray(radii, float))
+            self._focus_cache[focus] = cached
+        return cached  # type: ignore[return-value]
+
+    def _window(
+        self,
+        camera: CameraModel,
+        poses: list[tuple[tuple[float, ...], tuple[float, ...]]],
+        focus: RopeColour | None,
+    ) -> tuple[int, int, int, int] | None:
+        """The pixel window (u0, v0, w, h) covering every visual that may show in the focus
+        colour (the whole image without focus, or when one is unbounded); None: no such visual."""
+        W, H = camera.width, camera.height
+        found = None if focus is None else self._focus_visuals(focus)
+        if found is None:
+            return (0, 0, W, H)
+        index, offsets, radii = found
+        if not index:
+            return None
+        p = np.array([poses[i][0] for i in index])
+        R = Rotation.from_quat([poses[i][1] for i in index])
+        world_to_cam = np.linalg.inv(camera.camera_to_world())
+        c = (p + R.apply(offsets)) @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        z = c[:, 2] - radii
+        if np.any(z <= camera.near):
+            return (0, 0, W, H)
+        u = camera.cx + camera.fx * c[:, 0] / c[:, 2]
+        v = camera.cy + camera.fy * c[:, 1] / c[:, 2]
+        r = camera.fy * radii / z + _WINDOW_MARGIN  # the bounding sphere's image, and a margin
+        u0, v0 = max(0, int(np.floor((u - r).min()))), max(0, int(np.floor((v - r).min())))
+        u1, v1 = min(W, int(np.ceil((u + r).max())) + 1), min(H, int(np.ceil((v + r).max())) + 1)
+        if u1 <= u0 or v1 <= v0:
+            return None
+        return (u0, v0, u1 - u0, v1 - v0)
+
+    def render(
+        self, camera: CameraModel, focus: RopeColour | None = None
+    ) -> tuple[npt.NDArray[np.uint8], FloatArray]:
+        """(H, W, 3) uint8 RGB and (H, W) metric depth, metres, noise-free: as :func:`render`.
+
+        focus: render only where visuals of this colour may show (see the class docstring)."""
+        with self._lock:
+            signature = self._scene_signature()
+            if signature != self._signature:
+                self._build(signature)
+            if self._direct:
+                return render(camera, self.source)
+            poses = self._poses()
+            key = (camera, focus, poses)
+            if key == self._last_key and self._last is not None:
+                return self._last
+            dynamic, static = self._mirrors  # type: ignore[misc]
+            for part, (p, q) in zip(self._parts, poses, strict=True):
+                pb.resetBasePositionAndOrientation(part.body, p, q, physicsClientId=part.client)
+            static_key = (
+                camera,
+                [pq for part, pq in zip(self._parts, poses, strict=True) if part.client == static],
+            )
+            if static_key != self._static_key or self._static is None:
+                rgb, buf = _tiny(camera, static, camera.projection_matrix(), camera.width, camera.height)
+                metric = perception.depth_buffer_to_metric(buf, camera.near, camera.far)
+                self._static, self._static_key = (np.ascontiguousarray(rgb), buf, metric), static_key
+            rgb, buf, depth = self._static[0].copy(), self._static[1], self._static[2].copy()
+            window = self._window(camera, poses, focus)
+            if window is not None:
+                u0, v0, w, h = window
+                wrgb, wbuf = _tiny(camera, dynamic, _window_projection(camera, u0, v0, w, h), w, h)
+                near = wbuf <= buf[v0 : v0 + h, u0 : u0 + w]  # the later-drawn moving bodies win ties
+                rgb[v0 : v0 + h, u0 : u0 + w][near] = wrgb[near]
+                wdepth = perception.depth_buffer_to_metric(wbuf, camera.near, camera.far)
+                depth[v0 : v0 + h, u0 : u0 + w][near] = wdepth[near]
+            rgb.flags.writeable = False  # handed out again while nothing moves
+            depth.flags.writeable = False
+            self.window = window
+            self.rendered += 1
+            self._last, self._last_key = (rgb, depth), key
+            return rgb, depth
+
+
+_WINDOW_MARGIN = 3.0
+"""Pixels added around each focus visual's projected bounding circle."""
+
+
+def _tiny(
+    camera: CameraModel, client: int, projection: list[float], width: int, height: int
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
+    """One tiny-renderer frame: (h, w, 3) RGB and the (h, w) non-linear depth buffer."""
+    _, _, rgba, buf, _ = pb.getCameraImage(
+        width,
+        height,
+        camera.view_matrix(),
+        projection,
+        renderer=pb.ER_TINY_RENDERER,
+        flags=pb.ER_NO_SEGMENTATION_MASK,
+        shadow=0,
+        physicsClientId=client,
+    )
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
+    return rgb, np.asarray(buf, dtype=np.float32).reshape(height, width)
+
+
+def _window_projection(camera: CameraModel, u0: int, v0: int, w: int, h: int) -> list[float]:
+    """The projection matrix of the camera's frustum cut to the pixel window (u0, v0, w, h):
+    the window's pixels see exactly the rays they see in the whole image."""
+    n, W, H = camera.near, camera.width, camera.height
+    top = n * np.tan(np.deg2rad(camera.fov_y) / 2.0)
+    right = top * W / H
+    left2 = -right + 2.0 * right * u0 / W
+    right2 = -right + 2.0 * right * (u0 + w) / W
+    top2 = top - 2.0 * top * v0 / H
+    bottom2 = top - 2.0 * top * (v0 + h) / H
+    return list(pb.computeProjectionMatrix(left2, right2, bottom2, top2, n, camera.far))
+
+
+class MirrorCamera:
+    """A simulated cell's camera rendered through a :class:`MirrorRenderer` focused on the rope:
+    the clouds :func:`render` and :func:`rope_cloud` give, from a fraction of the work.
+
+    client: the cell's pybullet client. camera: its model. clock: the cell's time, seconds.
+    rng: depth noise (None: noise-free). colour: the rope's colour box.
+
+    Only the window of the image that can hold rope pixels is rendered and segmented; outside it
+    the image is the static layer (table), which holds no rope pixels unless a static body has
+    the rope's colour (then the whole image is segmented, as before).
+    """
+
+    def __init__(
+        self,
+        client: int,
+        camera: CameraModel,
+        clock: Callable[[], float],
+        rng: np.random.Generator | None,
+        colour: RopeColour = RopeColour(),
+    ):
+        self.camera = camera
+        self.clock = clock
+        self.rng = rng
+        self.colour = colour
+        self.renderer = MirrorRenderer(client)
+        self._static_mask: tuple[object, npt.NDArray[np.bool_]] | None = None
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def cloud(self, target: int | None = 200) -> Cloud:
+        """World points of the rope, downsampled to about ``target`` (None: every rope pixel);
+        the time is the clock's when the frame was rendered."""
+        cam, r = self.camera, self.renderer
+        t = self.clock()
+        rgb, depth = r.render(cam, focus=self.colour)
+        layer = r.static_layer
+        if layer is None:  # rendered directly: segment the whole image
+            points, colours = rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
+            return Cloud(points, colours, t)
+        if self._static_mask is None or self._static_mask[0] is not layer[0]:
+            mask = perception.hsv_mask(layer[0], *astuple(self.colour))
+            self._static_mask = (layer[0], mask)
+        mask = self._static_mask[1]
+        win = r.window
+        if win is not None:
+            u0, v0, w, h = win
+            outside = mask.copy()
+            outside[v0 : v0 + h, u0 : u0 + w] = False
+        else:
+            outside = mask
+        if outside.any():  # a static body of the rope's colour: segment the whole image
+            points, colours = rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
+        elif win is None:
+            points, colours = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        else:
+            u0, v0, w, h = win
+            points, colours = rope_cloud(
+                cam,
+                rgb[v0 : v0 + h, u0 : u0 + w],
+                depth[v0 : v0 + h, u0 : u0 + w],
+                self.rng,
+                colour=self.colour,
+                target=target,
+                window=(u0, v0),
+            )
+        return Cloud(points, colours, t)

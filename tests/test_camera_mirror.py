@@ -1,0 +1,109 @@
+"""The console's camera path (app/sim/camera.py): the mirror renderer gives the tiny renderer's
+image and the same rope cloud as the cell's own camera, and the pinhole model matches the
+renderer's pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as pb
+import pytest
+from scipy.spatial import cKDTree
+
+from app.cell import Waypoint
+from app.sim.camera import CameraModel, MirrorCamera, MirrorRenderer, RopeColour, render, rope_cloud
+from app.sim.cell import SimCell
+from app.teaching import tool_down
+
+
+@pytest.fixture(scope="module")
+def cell() -> SimCell:
+    c = SimCell(seed=3, shape="bent")
+    yield c
+    c.close()
+
+
+def _same_cloud(cell: SimCell, camera: MirrorCamera) -> int:
+    """Assert the mirror camera's noise-free cloud is the cell camera's; returns its size."""
+    rgb, depth = render(cell.config.camera, cell.client)
+    direct, _ = rope_cloud(cell.config.camera, rgb, depth, None, target=None)
+    mirrored = camera.cloud(None).points
+    assert mirrored.shape == direct.shape
+    gap, match = cKDTree(direct).query(mirrored)
+    assert gap.max() < 1e-4  # metres: the same pixels, depth up to float rounding
+    assert len(np.unique(match)) == len(direct)  # one to one
+    return len(direct)
+
+
+def test_mirror_render_is_the_tiny_renderers_image(cell: SimCell) -> None:
+    cam = cell.config.camera
+    renderer = MirrorRenderer(cell.client)
+    try:
+        rgb, depth = render(cam, cell.client)
+        rgb2, depth2 = renderer.render(cam)
+        differ = (rgb != rgb2).any(axis=-1)
+        assert differ.mean() < 1e-3  # a few edge pixels at most (float rounding of the poses)
+        assert np.abs(depth2 - depth)[~differ].max() < 1e-4  # metres
+        assert renderer.window == (0, 0, cam.width, cam.height)
+    finally:
+        renderer.close()
+
+
+def test_mirror_camera_cloud_is_the_cells_while_an_arm_hides_the_rope(cell: SimCell) -> None:
+    cell.reset(3, "bent")
+    camera = MirrorCamera(cell.client, cell.config.camera, lambda: cell.time, None)
+    try:
+        free = _same_cloud(cell, camera)
+        u0, v0, w, h = camera.renderer.window
+        assert w * h < 0.8 * cell.config.camera.width * cell.config.camera.height  # only the rope's part
+        # the arm comes down over the middle of the rope: fewer points, the same in both
+        node = cell.ground_truth()[25]
+        R = tool_down("left")
+        out = cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]})
+        assert out.ok
+        hidden = _same_cloud(cell, camera)
+        assert hidden < free - 50
+        # a new rope (pybullet's world rebuilt): the mirror follows
+        cell.reset(5, "s")
+        _same_cloud(cell, camera)
+        assert camera.cloud(None).time == cell.time
+    finally:
+        camera.close()
+        cell.reset(3, "bent")
+
+
+def test_an_unchanged_scene_is_not_rendered_again(cell: SimCell) -> None:
+    renderer = MirrorRenderer(cell.client)
+    try:
+        focus = RopeColour()
+        a = renderer.render(cell.config.camera, focus=focus)
+        n = renderer.rendered
+        b = renderer.render(cell.config.camera, focus=focus)
+        assert renderer.rendered == n and b[0] is a[0]
+        cell.step(0.05)  # the arms hold still, but the rope settles: a new frame
+        renderer.render(cell.config.camera, focus=focus)
+        moved = renderer.rendered
+        assert moved in (n, n + 1)
+    finally:
+        renderer.close()
+
+
+def test_pinhole_model_matches_the_renderers_pixels() -> None:
+    """A sphere's image centre lies where CameraModel projects the sphere's centre (the tiny
+    renderer puts the optical axis on column W / 2 and row H / 2 - 1)."""
+    cam = CameraModel(width=640, height=480)
+    client = pb.connect(pb.DIRECT)
+    try:
+        world_to_cam = np.linalg.inv(cam.camera_to_world())
+        vis = pb.createVisualShape(
+            pb.GEOM_SPHERE, radius=0.03, rgbaColor=[1, 0, 0, 1], physicsClientId=client
+        )
+        body = pb.createMultiBody(0, -1, vis, [0.0, 0.0, 0.1], physicsClientId=client)
+        for p in ([0.0, 0.0, 0.1], [0.0, -0.05, 0.3], [0.02, -0.03, 0.2]):  # near the axis
+            pb.resetBasePositionAndOrientation(body, p, [0, 0, 0, 1], physicsClientId=client)
+            rgb, depth = render(cam, client)
+            v, u = np.nonzero((rgb[..., 1] < 100) & (depth < cam.far * 0.999))
+            c = world_to_cam[:3, :3] @ np.asarray(p) + world_to_cam[:3, 3]
+            assert abs(u.mean() - (cam.cx + cam.fx * c[0] / c[2])) < 0.15
+            assert abs(v.mean() - (cam.cy + cam.fy * c[1] / c[2])) < 0.15
+    finally:
+        pb.disconnect(client)
