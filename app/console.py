@@ -39,7 +39,8 @@ import numpy as np
 import viser
 from scipy.spatial.transform import Rotation
 
-from app.cell import ARMS
+from app.cell import ARMS, Cloud
+from app.sim.camera import CameraModel, MirrorCamera
 from app.sim.cell import SimCell, SimConfig, coarse_panda_urdf
 from app.sim.kinematics import PANDA_URDF
 from app.sim.shapes import SHAPES
@@ -69,6 +70,9 @@ COLOURS = {
 }
 DEFAULT_TASK = "demo"
 RATE_LOG_SECONDS = 5.0
+CAMERA = CameraModel(width=680, height=510)
+"""The console's simulated camera: about 5,000 rope points per cloud (the cell's default 320 x 240
+gives about 1,200)."""
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -132,6 +136,102 @@ class _Note:
                     pass
 
 
+@dataclass(frozen=True)
+class SceneUpdate:
+    """One frame put in the scene: when it was drawn and when its cell state was read (both
+    ``time.monotonic()``, seconds), the cell clock of its cloud, and its sizes."""
+
+    drawn: float
+    captured: float | None  # None: taken outside the console's camera (unknown)
+    cell_time: float
+    points: int
+    nodes: int
+
+    @property
+    def age(self) -> float | None:
+        """Seconds from reading the cell's state to the frame being in the scene."""
+        return None if self.captured is None else self.drawn - self.captured
+
+
+class CameraCell:
+    """A simulated cell whose camera cloud is rendered through ``app.sim.camera.MirrorCamera``
+    (the same clouds as ``SimCell.cloud``, in a fraction of the time: only the window around the
+    rope is rendered, the table once); every other attribute is the cell's own.
+
+    ``captured(cell_time)`` gives the wall-clock time (``time.monotonic()``) at which the cloud
+    of that cell time was taken, for the last few hundred clouds."""
+
+    def __init__(self, cell: SimCell, rng: np.random.Generator | None = None):
+        self.cell = cell
+        self.camera = MirrorCamera(
+            cell.client, cell.config.camera, lambda: cell.time, rng or np.random.default_rng(0)
+        )
+        self._captured: dict[float, float] = {}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.cell, name)
+
+    def cloud(self, target: int | None = 200) -> Cloud:
+        started = time.monotonic()
+        cloud = self.camera.cloud(target)
+        self._captured[cloud.time] = started
+        if len(self._captured) > 512:
+            for k in list(self._captured)[:256]:
+                del self._captured[k]
+        return cloud
+
+    def captured(self, cell_time: float) -> float | None:
+        return self._captured.get(cell_time)
+
+    def close(self) -> None:
+        self.camera.close()
+        self.cell.close()
+
+
+class _ArmDrawing:
+    """An arm's URDF in the scene, posed from joint angles.
+
+    ``viser.extras.ViserUrdf.update_cfg`` recomputes every link's transform and resends all of
+    them (about 10 ms an arm here); the Panda's moving joints only turn about (or slide along)
+    their axes, so this sends the rotation of each revolute joint's frame and the position of each
+    prismatic one, and only for the joints that moved."""
+
+    def __init__(self, urdf: Any):
+        self.urdf = urdf
+        frames = getattr(urdf, "_joint_frames", None)
+        joints = getattr(urdf, "_joint_map_values", None)
+        self._moving: list[tuple[Any, Any, int, float, float]] = []  # frame, joint, index, mimic
+        self._fast = frames is not None and joints is not None
+        if self._fast:
+            names = list(urdf._urdf.actuated_joint_names)
+            for frame, joint in zip(frames, joints, strict=True):
+                source, mult, offset = joint.name, 1.0, 0.0
+                if joint.mimic is not None:
+                    source = joint.mimic.joint
+                    mult, offset = float(joint.mimic.multiplier), float(joint.mimic.offset or 0.0)
+                if joint.type in ("revolute", "continuous", "prismatic") and source in names:
+                    self._moving.append((frame, joint, names.index(source), mult, offset))
+        self._last: np.ndarray | None = None
+
+    def update(self, q: np.ndarray) -> None:
+        if not self._fast or self._last is None:
+            self.urdf.update_cfg(q)  # the first time: every frame, fixed joints too
+            self._last = q.copy()
+            return
+        for frame, joint, k, mult, offset in self._moving:
+            if abs(q[k] - self._last[k]) <= 1e-6:
+                continue
+            value = mult * q[k] + offset
+            origin = joint.origin if joint.origin is not None else np.eye(4)
+            axis = np.asarray(joint.axis, float)
+            if joint.type == "prismatic":
+                frame.position = origin[:3, 3] + origin[:3, :3] @ (axis * value)
+            else:
+                R = origin[:3, :3] @ Rotation.from_rotvec(axis * value).as_matrix()
+                frame.wxyz = _wxyz(R)
+        self._last = q.copy()
+
+
 @dataclass
 class _Controls:
     """Transform controls of the draft's waypoints (rebuilt when the list changes)."""
@@ -169,7 +269,8 @@ class Console:
         self._draw_lock = threading.Lock()
         self._ui_lock = threading.RLock()
         self._controls = _Controls([], [])
-        self._updates: deque[float] = deque(maxlen=400)
+        self.updates: deque[SceneUpdate] = deque(maxlen=2000)
+        """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
         self._last_q: dict[str, np.ndarray] = {}
         self._last_plan: RepeatPlan | None = None
         self._failure_view: str | None = None
@@ -196,9 +297,13 @@ class Console:
         cell: SimCell | None = None,
         seed: int = 0,
         shape: str = "bent",
+        mirror_camera: bool = True,
     ) -> Console:
         """Start the cell, the service (uvicorn thread) and the viser server; raises
-        ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``."""
+        ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``.
+
+        cell: default a ``SimCell`` with the console's camera (``CAMERA``). mirror_camera: take a
+        simulated cell's clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself)."""
         import uvicorn
 
         from server.app import create_app
@@ -221,7 +326,9 @@ class Console:
         api = uvicorn.Server(config)
         api.install_signal_handlers = lambda: None  # type: ignore[method-assign]
         threading.Thread(target=api.run, name="service", daemon=True).start()
-        cell = cell or SimCell(SimConfig(), seed=seed, shape=shape)  # type: ignore[arg-type]
+        cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
+        if mirror_camera and isinstance(cell, SimCell):
+            cell = CameraCell(cell)
         station = Station(cell)
         station.observe()
         server = viser.ViserServer(host=host, port=port, label="RopeCPD", verbose=False)
@@ -267,11 +374,13 @@ class Console:
 
         urdf = yourdfpy.URDF.load(coarse_panda_urdf(), filename_handler=meshes, load_meshes=True)
         self.urdf: dict[str, ViserUrdf] = {}
+        self._arm_drawing: dict[str, _ArmDrawing] = {}
         kinematics = getattr(self.station.cell, "kinematics", None)
         for arm in ARMS:
             base = kinematics(arm).base if kinematics is not None else np.eye(4)
             scene.add_frame(f"/{arm}", position=base[:3, 3], wxyz=_wxyz(base[:3, :3]), show_axes=False)
             self.urdf[arm] = ViserUrdf(self.server, urdf, root_node_name=f"/{arm}")
+            self._arm_drawing[arm] = _ArmDrawing(self.urdf[arm])
         self._draw_arms(force=True)
         empty = np.zeros((1, 3), np.float32)
         self.cloud_handle = scene.add_point_cloud(
@@ -319,7 +428,7 @@ class Console:
             q = np.concatenate([js.positions, [js.gripper_width / 2]])
             last = self._last_q.get(arm)
             if force or last is None or np.abs(q - last).max() > 1e-4:
-                self.urdf[arm].update_cfg(q)
+                self._arm_drawing[arm].update(q)
                 self._last_q[arm] = q
 
     def _draw_goal(self) -> None:
@@ -340,7 +449,16 @@ class Console:
             self.rope_handle.points = _polyline(nodes)
             self.nodes_handle.points = nodes
             self._draw_arms()
-            self._updates.append(time.monotonic())
+            captured = getattr(self.station.cell, "captured", None)
+            self.updates.append(
+                SceneUpdate(
+                    time.monotonic(),
+                    None if captured is None else captured(obs.cloud.time),
+                    obs.cloud.time,
+                    len(obs.cloud.points),
+                    len(obs.nodes),
+                )
+            )
 
     def _draw_plan(self, rp: RepeatPlan | None) -> None:
         if rp is None:
@@ -432,7 +550,7 @@ class Console:
     def rate(self) -> float:
         """Scene updates per second over the last second."""
         now = time.monotonic()
-        return float(sum(1 for t in self._updates if now - t <= 1.0))
+        return float(sum(1 for u in self.updates if now - u.drawn <= 1.0))
 
     def _status_text(self, obs: Observation) -> str:
         q = obs.quality

@@ -3,39 +3,45 @@
 Run: ``.venv/bin/python bench/console_rate.py [--seconds 8]``. Target (issue 7): at least 10
 scene updates per second with 5,000-point clouds while tracking.
 
-Three figures, each from a real ``app.console.Console`` (viser server, both arms as URDFs, cell,
-tracker):
+Every figure comes from a real ``app.console.Console`` (viser server, both arms as URDFs, cell,
+tracker, service). An update counts only when it carries a cloud newer than the last counted one
+(a later cell time) and the rope tracked in it; each row says how many points those clouds had and
+how old they were when drawn (from reading the cell's state for the render to the scene handles
+being set).
 
-1. **track + draw, 5,000-point clouds**: clouds of about 5,000 points from the simulated camera at
-   680 x 510, taken beforehand while the left arm drags the rope; each update tracks one
-   (``Tracker.update``) and puts it in the scene (cloud, rope line, nodes, arms). This is the
-   console's own cost; a real camera renders nothing in this process.
-2. **live loop, 5,000-point clouds**: the console's background loop as it runs (step the cell by
-   the wall-clock time, render the simulated camera, track, draw), camera at 680 x 510.
-3. **live loop, default camera**: the same with the cell's default 320 x 240 camera (the
-   console's default; about 1,200 rope points).
+1. **live, console camera**: the console's own loop (step the cell by the wall-clock time,
+   render the camera at 680 x 510 through ``app.sim.camera.MirrorCamera``, segment, track, draw)
+   while the left arm, holding the rope's end, sweeps it 20 cm back and forth by lead-through.
+2. **live, SimCell.cloud**: the same with the cell's own ``cloud`` (pybullet's tiny renderer on
+   the whole image, table included): what the console did before.
+3. **track + draw**: clouds of the same camera recorded beforehand while dragging, with the
+   arm's joints; each update tracks one and draws it and the arm as it stood (the console's own
+   cost, as with a real camera's frames; nothing simulated or rendered).
 
-With no browser connected viser serialises but sends nothing; wall-clock figures depend on the
-machine and its load (this one has 2 cores); nothing here gates CI.
+With no browser connected viser serialises but sends nothing. Wall-clock figures depend on the
+machine and its load (this one has 2 cores, shared): the load average is printed with them.
+Nothing here gates CI.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from app.cell import Waypoint
-from app.console import Console
-from app.sim.camera import CameraModel
+from app.console import CAMERA, Console
 from app.sim.cell import SimCell, SimConfig
 from app.teaching import Observation, tool_down
 
-BIG = CameraModel(width=680, height=510)
+SWEEP = 0.2  # metres either way
+SWEEP_PERIOD = 4.0  # seconds
 
 
 def _port() -> int:
@@ -44,61 +50,125 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _start(cell: SimCell) -> Console:
-    return Console.start(port=_port(), service_port=_port(), recordings=Path(tempfile.mkdtemp()), cell=cell)
-
-
-def _drag_frames(cell: SimCell, n: int) -> list:
-    """n clouds (all points) while the left arm drags the rope's nearest end sideways."""
-    truth = cell.ground_truth()
-    end = (
-        truth[0]
-        if np.linalg.norm(truth[0] - [0, 0.5, 0]) < np.linalg.norm(truth[-1] - [0, 0.5, 0])
-        else truth[-1]
+def _start(cell: SimCell, mirror: bool = True) -> Console:
+    return Console.start(
+        port=_port(),
+        service_port=_port(),
+        recordings=Path(tempfile.mkdtemp()),
+        cell=cell,
+        mirror_camera=mirror,
     )
+
+
+def _grasp_end(console: Console) -> np.ndarray:
+    """Close the left gripper on the rope end nearer the left arm; returns that end."""
+    cell = console.station.cell
+    truth = cell.ground_truth()
+    base = np.array([0.0, 0.5, 0.0])
+    end = truth[0] if np.linalg.norm(truth[0] - base) < np.linalg.norm(truth[-1] - base) else truth[-1]
     R = tool_down("left")
-    cell.execute({"left": [Waypoint(end + [0, 0, 0.06], R), Waypoint(end + [0, 0, 0.0], R, "closed")]})
-    frames = []
-    for k in range(n):
-        target = end + [0.25 * np.sin(k / n * np.pi), 0.0, 0.04]
-        cell.follow("left", target, R)
-        cell.step(0.05)
-        frames.append(cell.cloud(None))
-    return frames
+    with console.station.lock:
+        out = cell.execute({"left": [Waypoint(end + [0, 0, 0.06], R), Waypoint(end, R, "closed")]})
+    if not out.ok:
+        raise RuntimeError(f"could not grasp the rope's end: {out.detail}")
+    return end
 
 
-def track_and_draw(seconds: float) -> tuple[float, float]:
-    cell = SimCell(SimConfig(camera=BIG), seed=3, shape="bent")
-    console = _start(cell)
+def _counted(updates: list, t0: float, t1: float) -> list:
+    """Updates drawn in [t0, t1] that carry a newer cloud than the previous counted one."""
+    out, last = [], -np.inf
+    for u in updates:
+        if t0 <= u.drawn <= t1 and u.cell_time > last and u.nodes > 0:
+            out.append(u)
+            last = u.cell_time
+    return out
+
+
+def live(seconds: float, mirror: bool) -> dict[str, float]:
+    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    console = _start(cell, mirror)
     try:
-        console._busy.set()  # pause the background loop: this figure drives the scene itself
+        console._busy.set()  # hold the loop while the arm grasps the rope
         time.sleep(0.3)
-        frames = _drag_frames(cell, 60)
-        tracker = console.station.tracker
-        count, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            cloud = frames[count % len(frames)]
-            nodes = tracker.update(cloud.points)
-            console._last_q.clear()  # redraw both arms every time, as when they move
-            console.draw_observation(Observation(cloud, nodes, cloud.time, tracker.quality))
-            count += 1
-        rate = count / (time.perf_counter() - start)
-        return rate, float(np.mean([len(f.points) for f in frames]))
+        end = _grasp_end(console)
+        console._busy.clear()
+        stop = threading.Event()
+
+        def sweep() -> None:  # the operator dragging the rope's end by lead-through
+            R, t_start = tool_down("left"), time.monotonic()
+            while not stop.is_set():
+                phase = 2 * np.pi * (time.monotonic() - t_start) / SWEEP_PERIOD
+                with console.station.lock:
+                    cell.follow("left", end + [SWEEP * np.sin(phase), 0.0, 0.04], R)
+                time.sleep(0.05)
+
+        driver = threading.Thread(target=sweep, daemon=True)
+        driver.start()
+        time.sleep(1.0)
+        load0 = os.getloadavg()[0]
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        t1 = time.monotonic()
+        load1 = os.getloadavg()[0]
+        stop.set()
+        driver.join()
+        ups = _counted(list(console.updates), t0, t1)
+        ages = np.array([u.age for u in ups if u.age is not None])
+        pts = np.array([u.points for u in ups])
+        return {
+            "rate": len(ups) / (t1 - t0),
+            "points_median": float(np.median(pts)) if len(pts) else 0.0,
+            "points_min": float(pts.min()) if len(pts) else 0.0,
+            "age_median": float(np.median(ages)) if len(ages) else float("nan"),
+            "age_p90": float(np.percentile(ages, 90)) if len(ages) else float("nan"),
+            "load": 0.5 * (load0 + load1),
+        }
     finally:
         console.close()
 
 
-def live(camera: CameraModel | None, seconds: float) -> tuple[float, float]:
-    cell = SimCell(SimConfig() if camera is None else SimConfig(camera=camera), seed=3, shape="bent")
+def _drag_frames(console: Console, n: int) -> list:
+    """n (cloud, left arm's joints) from the console's camera while the left arm drags the
+    rope's end."""
+    cell = console.station.cell
+    end = _grasp_end(console)
+    R = tool_down("left")
+    frames = []
+    for k in range(n):
+        with console.station.lock:
+            cell.follow("left", end + [SWEEP * np.sin(k / n * np.pi), 0.0, 0.04], R)
+            cell.step(0.05)
+            js = cell.joints("left")
+            frames.append((cell.cloud(None), np.concatenate([js.positions, [js.gripper_width / 2]])))
+    return frames
+
+
+def track_and_draw(seconds: float) -> dict[str, float]:
+    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
     console = _start(cell)
     try:
-        time.sleep(1.0)
-        t0 = time.monotonic()
-        time.sleep(seconds)
-        t1 = time.monotonic()
-        points = len(console.station.latest.cloud.points)
-        stamps = [t for t in console._updates if t0 <= t <= t1]  # the last 400 update times
-        return len(stamps) / (t1 - t0), float(points)
+        console._busy.set()  # pause the background loop: this figure drives the scene itself
+        time.sleep(0.3)
+        frames = _drag_frames(console, 60)
+        tracker = console.station.tracker
+        load0 = os.getloadavg()[0]
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            cloud, q = frames[count % len(frames)]
+            nodes = tracker.update(cloud.points)
+            console._arm_drawing["left"].update(q)  # the arm as it stood for that frame
+            console.draw_observation(Observation(cloud, nodes, cloud.time, tracker.quality))
+            count += 1
+        rate = count / (time.perf_counter() - start)
+        pts = np.array([len(f.points) for f, _ in frames])
+        return {
+            "rate": rate,
+            "points_median": float(np.median(pts)),
+            "points_min": float(pts.min()),
+            "age_median": float("nan"),
+            "age_p90": float("nan"),
+            "load": 0.5 * (load0 + os.getloadavg()[0]),
+        }
     finally:
         console.close()
 
@@ -108,13 +178,22 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=8.0)
     args = ap.parse_args()
     print("console scene updates per second (target: >= 10 with 5,000-point clouds while tracking)")
+    print(
+        f"camera {CAMERA.width} x {CAMERA.height}; the left arm sweeps the rope's end +-{SWEEP * 100:.0f} cm"
+    )
     rows = [
-        ("track + draw, 680x510 camera clouds", *track_and_draw(args.seconds)),
-        ("live loop (sim + render + track + draw), 680x510", *live(BIG, args.seconds)),
-        ("live loop, default 320x240 camera", *live(None, args.seconds)),
+        ("live, console camera (MirrorCamera)", live(args.seconds, mirror=True)),
+        ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
+        ("track + draw, recorded clouds", track_and_draw(args.seconds)),
     ]
-    for name, rate, points in rows:
-        print(f"  {name:<52} {rate:6.1f} /s   {points:6.0f} points/cloud")
+    print(
+        f"  {'':<38} {'updates/s':>9} {'points (median, min)':>21}"
+        f" {'cloud age ms (median, p90)':>27} {'load':>5}"
+    )
+    for name, r in rows:
+        age = "-" if np.isnan(r["age_median"]) else f"{1000 * r['age_median']:.0f}, {1000 * r['age_p90']:.0f}"
+        pts = f"{r['points_median']:.0f}, {r['points_min']:.0f}"
+        print(f"  {name:<38} {r['rate']:9.1f} {pts:>21} {age:>27} {r['load']:5.2f}")
 
 
 if __name__ == "__main__":
