@@ -171,12 +171,25 @@ def case(N: int, M: int, repeats: int, with_dense: bool) -> list[dict]:
     return rows
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set. VmHWM belongs to the address space exec made, whereas
+    getrusage's ru_maxrss carries over the parent's peak through fork and exec."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def big_case_child(N: int, M: int) -> None:
     X, Y, truth, tree = problem(N, M)
     c, t = time.process_time(), time.perf_counter()
     r = ropecpd.register(X, Y, beta=BETA, lam=LAM, mu=MU, tol=TOL)
     dc, dt = time.process_time() - c, time.perf_counter() - t
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_mb = peak_rss_mb()
     row = {
         "impl": "ropecpd auto",
         "ms": dc * 1e3,
