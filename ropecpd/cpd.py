@@ -419,7 +419,8 @@ class _EStep:
         self.grid_ok = self.enabled and M >= _GRID_MIN_M
         self.grid: _Grid | None = None
         self.used = {"dense": 0, "dense32": 0, "cells": 0, "cells32": 0, "grid": 0}
-        self.radius = max(math.sqrt(float(np.mean(self.y2))), 1e-300)  # RMS radius about the mean
+        # RMS radius about the origin (the target is centred by the caller): the cells' unit
+        self.radius = max(math.sqrt(float(self.y2.sum()) / M), 1e-300) if self.enabled else 1.0
         self.cells: _Cells | None = None
         self._finest_j = -1100  # cells of side radius * 2^j with j below this hold too few points
         self._finest = 0.0
@@ -610,10 +611,6 @@ class _Kernel:
             return self.G @ W
         return self.Q @ (self.evals[:, None] * (self.Q.T @ W))
 
-    def smoothness(self, W: np.ndarray) -> float:
-        """tr(W^T G W), the regulariser of eq. (9)."""
-        return float(np.sum(W * self.apply(W)))
-
 
 # --------------------------------------------------------------------------------------------
 # Results
@@ -630,9 +627,11 @@ class _Frame:
 
 
 def _rms_frame(P: np.ndarray) -> tuple[np.ndarray, float]:
-    mean = P.mean(axis=0)
-    r = math.sqrt(float(np.mean(np.einsum("nd,nd->n", P - mean, P - mean))))
-    return mean, r
+    """(mean, RMS distance from it) of a point set."""
+    n = P.shape[0]
+    mean = P.sum(axis=0) / n
+    C = P - mean
+    return mean, math.sqrt(float(np.einsum("nd,nd->", C, C)) / n)
 
 
 def _make_frame(X: np.ndarray, Y: np.ndarray, normalize: bool | Literal["shared"]) -> _Frame:
@@ -772,16 +771,15 @@ def _check_common(source, target, mu, max_iter, tol, sigma2):
 
 def initial_sigma2(X: np.ndarray, Y: np.ndarray) -> float:
     """sum over all pairs |y_m - x_n|^2 / (D N M), in O((N + M) D)."""
-    N, D = X.shape
-    M = Y.shape[0]
-    mx, my = X.mean(axis=0), Y.mean(axis=0)
-    vx = float(np.sum((X - mx) ** 2)) / N
-    vy = float(np.sum((Y - my) ** 2)) / M
-    return (vx + vy + float(np.sum((mx - my) ** 2))) / D
+    D = X.shape[1]
+    mx, rx = _rms_frame(X)
+    my, ry = _rms_frame(Y)
+    return (rx * rx + ry * ry + float((mx - my) @ (mx - my))) / D
 
 
-def _sigma2_floor(Y: np.ndarray) -> float:
-    _, r = _rms_frame(Y)
+def _sigma2_floor(Y: np.ndarray, r: float | None = None) -> float:
+    """The smallest sigma2 EM may reach: 1e-12 of the squared RMS radius r of Y."""
+    r = _rms_frame(Y)[1] if r is None else r
     return 1e-12 * max(r * r, 1e-12)
 
 
@@ -940,7 +938,8 @@ def register(
     Xw = (X - frame.src_offset) / frame.src_scale
     Yw = (Y - frame.dst_offset) / frame.dst_scale
     sig2 = initial_sigma2(Xw, Yw) if sigma2 is None else sigma2 / frame.dst_scale**2
-    floor = _sigma2_floor(Yw)
+    r2 = _rms_frame(Yw)[1] ** 2
+    floor = _sigma2_floor(Yw, math.sqrt(r2))
     sig2 = max(sig2, floor)
     estep = _EStep(Yw, N, method)
 
@@ -975,7 +974,6 @@ def register(
         W = np.zeros((N, D))
     Xbar = Xw + kernel.apply(W)
     y2 = estep.y2
-    r2 = _rms_frame(Yw)[1] ** 2
     L_old = sig2_old = None
     converged = False
     it = 0
@@ -999,7 +997,7 @@ def register(
 
     post = estep(Xbar, sig2, mu, final=True)
     q = _log_likelihood(post, sig2, mu, N, M, D, _weighted_sq(post, y2, Xbar))
-    objective = q - 0.5 * lam * kernel.smoothness(W)
+    objective = q - 0.5 * lam * float(W.ravel() @ GW.ravel())  # tr(W^T G W)
     parts = ["dense" if kernel.Q is None else f"lowrank(K={kernel.rank})", *estep.describe()]
     return Registration(
         points=Xbar * frame.dst_scale + frame.dst_offset,
