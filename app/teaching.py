@@ -426,7 +426,8 @@ class RepeatPlan:
 
     plan: the library's decision (step, kind, similarities, needs_recovery, failure id, grid).
     taught / warped: {arm: (K, 3) positions} of the chosen scenario, as taught and warped onto
-    the current state. trajectories: the warped waypoints per arm, as the cell runs them.
+    the current state. trajectories: the warped waypoints per arm, as the cell runs them (with
+    the tool tilted where the arm could not otherwise reach, ``fit_reach``; tilts says how far).
     observation: the frame the decision was made on.
     """
 
@@ -435,6 +436,7 @@ class RepeatPlan:
     warped: dict[str, np.ndarray]
     trajectories: dict[str, list[CellWaypoint]]
     observation: Observation
+    tilts: dict[str, float] = field(default_factory=dict)  # {arm: largest tool tilt, radians}
 
 
 @dataclass(frozen=True)
@@ -458,6 +460,8 @@ class Repeater:
     spacing: the warped trajectory is sampled this densely (metres) and run ``chunk`` samples
     at a time, the rope tracked between chunks (``on_frame`` is called with each observation,
     so a console redraws). chunk None runs each step in one ``cell.execute`` call.
+    reach: where the cell would refuse a warped trajectory, tilt the tool so that the arm can
+    follow it (``fit_reach``; cells that cannot check a trajectory beforehand are left alone).
     """
 
     def __init__(
@@ -469,9 +473,11 @@ class Repeater:
         chunk: int | None = 3,
         on_frame: Callable[[Observation], None] | None = None,
         on_plan: Callable[[RepeatPlan], None] | None = None,
+        reach: bool = True,
     ):
         self.station = station
         self.library = library
+        self.reach = reach
         self.spacing = spacing
         self.chunk = chunk
         self.on_frame = on_frame
@@ -507,7 +513,12 @@ class Repeater:
                 trajectories[arm] = [
                     CellWaypoint(s.positions[k], s.rotations[k], s.grippers[k]) for k in range(len(s))
                 ]
-        rp = RepeatPlan(plan, taught, warped, trajectories, obs)
+        tilts: dict[str, float] = {}
+        if self.reach:
+            with self.station.lock:
+                for arm in list(trajectories):
+                    trajectories[arm], tilts[arm] = fit_reach(self.station.cell, arm, trajectories[arm])
+        rp = RepeatPlan(plan, taught, warped, trajectories, obs, tilts)
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
@@ -579,3 +590,102 @@ def tool_down(arm: str) -> np.ndarray:
     """A tool rotation pointing straight down, the fingers across the arm's reach (for scripts)."""
     yaw = -np.pi / 2 if arm == "left" else np.pi / 2
     return (Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)).as_matrix()
+
+
+# --------------------------------------------------------------------------------------------
+# Reach: tilting the tool where the arm cannot hold it straight down
+
+TILTS = np.deg2rad([10.0, 20.0, 30.0, 40.0])
+"""Tool tilts tried at a pose the arm cannot reach as warped, radians (towards and away from
+the arm's base)."""
+TILT_RATE = np.deg2rad(1.0) / 0.01
+"""How fast the tilt is brought in and taken out again along the path's horizontal length,
+radians per metre (1 degree per cm: a 30 degree tilt over 30 cm)."""
+JOINT_MARGIN = 0.1
+"""A pose counts as comfortably reachable when IK solves it with every joint at least this far
+from its limits, radians (a joint at its limit leaves no room for the path to it)."""
+
+
+def tilted(rotation: np.ndarray, position: np.ndarray, base: np.ndarray, angle: float) -> np.ndarray:
+    """``rotation`` (3, 3) turned by ``angle`` about the horizontal axis across the line from the
+    arm's ``base`` (3,) to ``position`` (3,): positive tips the tool's tip back towards the base
+    (the wrist moves outwards: reach near the base), negative away from it (far reach)."""
+    d = np.asarray(position, float)[:2] - np.asarray(base, float)[:2]
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    axis = np.array([-d[1], d[0], 0.0])
+    return Rotation.from_rotvec(axis * angle).as_matrix() @ rotation
+
+
+def _needed_tilt(kin: object, position: np.ndarray, rotation: np.ndarray, base: np.ndarray,
+                 q0: np.ndarray | None, side: float = 1.0) -> tuple[float, np.ndarray | None]:
+    """The smallest tilt (0 first, then ``TILTS`` either way, the sign of ``side`` first) at which
+    the pose is comfortably reachable, and its joint angles; (0, None) when none is."""
+    lower, upper = kin.lower + JOINT_MARGIN, kin.upper - JOINT_MARGIN  # type: ignore[attr-defined]
+    first = 1.0 if side >= 0 else -1.0
+    for angle in (0.0, *[s * a for a in TILTS for s in (first, -first)]):
+        R = tilted(rotation, position, base, angle) if angle else rotation
+        sol = kin.ik(position, R, q0=q0, restarts=2)  # type: ignore[attr-defined]
+        if sol.success and np.all(sol.q >= lower) and np.all(sol.q <= upper):
+            return angle, sol.q
+    return 0.0, None
+
+
+def fit_reach(cell: Cell, arm: str, waypoints: list[CellWaypoint]) -> tuple[list[CellWaypoint], float]:
+    """The waypoints as the cell will run them: unchanged when the cell accepts them from where
+    the arm is; otherwise with the tool tilted where the arm cannot hold it as warped.
+
+    A trajectory carried onto a new rope can come down on the rope close to an arm's base (the
+    elbow then folds against its limit, and the path to the pose needs joint speeds beyond the
+    limits) or at the edge of its reach. A gripper grasping a rope needs its tip at the rope and
+    its fingers across it, not to point straight down, so the tool is tipped about the horizontal
+    axis across the line from the base: back towards the base near it, away from it far out.
+    Each waypoint gets the smallest tilt in ``TILTS`` at which IK solves it with every joint
+    ``JOINT_MARGIN`` from its limits; the tilts are then spread along the path's horizontal length
+    at ``TILT_RATE`` (so they come and go smoothly, and a grasp's way down and up keep the
+    grasp's tilt), and the cell checks the result; if it still refuses, every tilt grows by one
+    step; then the whole trajectory is tilted alike, by each of ``TILTS`` either way, until the
+    cell accepts one. Returns the waypoints and the largest tilt, radians (0: unchanged, also
+    when nothing helps: the cell then refuses the trajectory as warped).
+
+    Needs a cell that checks a trajectory beforehand (``check``) and has kinematics
+    (``kinematics``), as ``app.sim.SimCell``; any other cell gets the waypoints back unchanged.
+    """
+    check = getattr(cell, "check", None)
+    kinematics = getattr(cell, "kinematics", None)
+    if check is None or kinematics is None or not waypoints:
+        return waypoints, 0.0
+    bad, _ = check(arm, waypoints)
+    if bad is None:
+        return waypoints, 0.0
+    kin = kinematics(arm)
+    base = np.asarray(kin.base, float)[:3, 3]
+    need = np.zeros(len(waypoints))
+    q: np.ndarray | None = np.asarray(cell.joints(arm).positions, float)
+    side = 1.0
+    for k, w in enumerate(waypoints):  # keep to one side along the path where either side works
+        need[k], sol = _needed_tilt(kin, w.position, w.rotation, base, q, side)
+        if sol is not None:
+            q = sol
+        if need[k]:
+            side = float(np.sign(need[k]))
+    xy = np.array([w.position[:2] for w in waypoints])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    gap = np.abs(s[:, None] - s[None, :])
+    step = float(TILTS[1] - TILTS[0])
+    profiles = []
+    if np.any(need):
+        for extra in (0.0, step):
+            grown = np.where(need > 0, need + extra, np.where(need < 0, need - extra, 0.0))
+            up = np.max(np.clip(grown, 0.0, None)[None, :] - TILT_RATE * gap, axis=1).clip(0.0, None)
+            down = np.max(np.clip(-grown, 0.0, None)[None, :] - TILT_RATE * gap, axis=1).clip(0.0, None)
+            profiles.append(np.where(up >= down, up, -down))  # the stronger side wins where both reach
+    # then the whole trajectory tilted alike, the smaller tilts first
+    profiles += [np.full(len(waypoints), sign * a) for a in TILTS for sign in (1.0, -1.0)]
+    for angles in profiles:
+        out = [
+            CellWaypoint(w.position, tilted(w.rotation, w.position, base, a) if a else w.rotation, w.gripper)
+            for w, a in zip(waypoints, angles, strict=True)
+        ]
+        if check(arm, out)[0] is None:
+            return out, float(np.max(np.abs(angles)))
+    return waypoints, 0.0

@@ -178,3 +178,32 @@ def test_stop_before_a_step_moves_nothing(cell: SimCell, tmp_path: Path) -> None
     report = repeat.execute(plan)
     assert report.status == "stopped"
     assert np.allclose(cell.joints("left").positions, q)
+
+
+def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell: SimCell) -> None:
+    from app.cell import Waypoint
+    from app.teaching import fit_reach
+
+    cell.reset(seed=2, shape="bent")
+    R = tool_down("right")
+    base = cell.kinematics("right").base[:3, 3]
+
+    def grasp(x: float, y: float) -> list[Waypoint]:
+        p = np.array([x, y, 0.013])
+        up, lift = p + [0, 0, 0.08], p + [0, 0, 0.05]
+        return [Waypoint(up, R), Waypoint(p, R, "closed"), Waypoint(lift, R, "closed")]
+
+    easy = grasp(0.0, -0.05)  # half a metre from the right arm's base: straight down is fine
+    assert cell.check("right", easy)[0] is None
+    same, tilt = fit_reach(cell, "right", easy)
+    assert same is easy and tilt == 0.0
+    near = grasp(-0.02, -0.27)  # 23 cm from the base: the elbow cannot fold that far
+    assert cell.check("right", near)[0] is not None
+    fitted, tilt = fit_reach(cell, "right", near)
+    assert tilt > 0.0 and cell.check("right", fitted)[0] is None
+    for a, b in zip(near, fitted, strict=True):
+        np.testing.assert_array_equal(a.position, b.position)  # the tool tip goes where it was sent
+        assert a.gripper == b.gripper
+        down = b.rotation[:, 2]  # the tool's approach direction (its z axis)
+        assert down[2] < -0.5 and np.dot(down[:2], base[:2] - b.position[:2]) > 0.0  # tipped back
+    assert cell.execute({"right": fitted}).ok

@@ -742,6 +742,18 @@ class SimCell:
         return list(joint_path)
 
     @_locked
+    def check(self, arm: Arm, waypoints: list[Waypoint]) -> tuple[int | None, str]:
+        """Would ``execute`` accept this waypoint list for ``arm`` from where the arm is now?
+        Plans it exactly as ``execute`` does (IK at every physics step, joint speeds within
+        limits) without moving anything. Returns (None, "") or (the first refused waypoint, why)."""
+        self._arm(arm)
+        wps = list(waypoints)
+        if not wps:
+            return None, ""
+        _, _, bad, error = self._plan_arm(arm, wps)
+        return bad, error
+
+    @_locked
     def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
