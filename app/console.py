@@ -70,6 +70,9 @@ COLOURS = {
 }
 DEFAULT_TASK = "demo"
 RATE_LOG_SECONDS = 5.0
+STATUS_SECONDS = 1.0
+GIZMO_SCALE = 0.2
+"""Length of a waypoint gizmo's arrows, metres."""
 CAMERA = CameraModel(width=680, height=510)
 """The console's simulated camera: about 5,000 rope points per cloud (the cell's default 320 x 240
 gives about 1,200)."""
@@ -474,12 +477,13 @@ class Console:
         self.grid_handle.visible = bool(grid)
 
     def _draw_draft(self) -> None:
-        """Transform controls and a taught-path line for the draft's waypoints."""
+        """Transform controls and a taught-path line for the draft's waypoints (the controls are
+        rebuilt: call when the list changes, not while one is dragged)."""
         with self._ui_lock:
+            for lab in self._controls.labels:  # children first: removing a gizmo removes them too
+                lab.remove()
             for h in self._controls.handles:
                 h.remove()
-            for lab in self._controls.labels:
-                lab.remove()
             self._controls = _Controls([], [])
             draft = self.teach.draft
             if draft is None:
@@ -488,7 +492,12 @@ class Console:
                 return
             for i, w in enumerate(draft.waypoints):
                 h = self.server.scene.add_transform_controls(
-                    f"/waypoints/{i}", scale=0.12, position=w.position, wxyz=_wxyz(w.rotation), line_width=3.0
+                    f"/waypoints/{i}",
+                    scale=GIZMO_SCALE,
+                    position=w.position,
+                    wxyz=_wxyz(w.rotation),
+                    line_width=4.0,
+                    depth_test=False,  # drawn over the arm it sits in
                 )
                 lab = self.server.scene.add_label(
                     f"/waypoints/{i}/label", f"{i} {w.arm} {w.gripper}", position=(0, 0, 0.03)
@@ -496,28 +505,41 @@ class Console:
                 h.on_update(self._drag_callback(i))
                 self._controls.handles.append(h)
                 self._controls.labels.append(lab)
-            lines = [
-                np.array([w.position for w in draft.waypoints if w.arm == arm]).reshape(-1, 3) for arm in ARMS
-            ]
-            lines = [x for x in lines if len(x)]
-            self.taught_handle.points = _segments(lines)
-            self.taught_handle.visible = bool(lines)
+            self._draw_path()
             self._refresh_teach()
+
+    def _draw_path(self) -> None:
+        """The taught-path line through the draft's waypoints, per arm."""
+        draft = self.teach.draft
+        if draft is None:
+            self.taught_handle.visible = False
+            return
+        lines = [
+            np.array([w.position for w in draft.waypoints if w.arm == arm]).reshape(-1, 3) for arm in ARMS
+        ]
+        lines = [x for x in lines if len(x)]
+        self.taught_handle.points = _segments(lines)
+        self.taught_handle.visible = bool(lines)
 
     def _drag_callback(self, i: int) -> Callable[[Any], None]:
         def on_drag(event: Any) -> None:
+            # callbacks run in a thread pool, perhaps out of order: each reads the gizmo's pose
+            # as it is now (the latest the browser sent), so the last to run applies the last pose
             if not self._allowed(event.client):
                 return
-            self.drag_waypoint(
-                i, np.asarray(event.target.position), np.asarray(event.target.wxyz), event.phase
-            )
+            try:
+                self.drag_waypoint(
+                    i, np.asarray(event.target.position), np.asarray(event.target.wxyz), event.phase
+                )
+            except Exception as exc:  # noqa: BLE001 - shown to the operator
+                self._error("Could not move the waypoint", exc)
 
         return on_drag
 
     # ================================================================ loop
 
     def _run_loop(self) -> None:
-        last_log = time.monotonic()
+        last_log = last_status = time.monotonic()
         last = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
@@ -534,7 +556,9 @@ class Console:
                 finally:
                     self.station.lock.release()
                 self.draw_observation(obs)
-                self.status_rate.content = self._status_text(obs)
+                if now - last_status >= STATUS_SECONDS:  # for people: a steady line, not a flicker
+                    self.status_rate.content = self._status_text(obs)
+                    last_status = now
             except Exception as exc:  # noqa: BLE001 - the loop must live on
                 self._error("Scene update failed", exc)
                 time.sleep(0.5)
@@ -812,10 +836,14 @@ class Console:
         return int(v) if v.isdigit() else len(self.teach.draft.waypoints) - 1
 
     def drag_waypoint(self, i: int, position: np.ndarray, wxyz: np.ndarray, phase: str = "end") -> bool:
-        """The path of a gizmo drag: the arm follows; an unreachable pose is refused visibly and
-        the gizmo snaps back to the last reachable pose. Returns whether it was accepted."""
+        """The path of a gizmo drag (phase 'start', 'update', 'end'): the arm follows; an
+        unreachable pose is refused visibly and the gizmo snaps back to the last reachable pose.
+        Returns whether the pose was accepted. The gizmos are not rebuilt here (a rebuilt gizmo
+        would end the operator's drag): the path line and the list follow."""
         if self.teach.draft is None or i >= len(self.teach.draft.waypoints):
             return False
+        if phase == "start":  # grabbed: nothing has moved yet
+            return True
         r = self.teach.move_waypoint(i, position, _matrix(wxyz))
         w = self.teach.draft.waypoints[i]
         if not r.ok:
@@ -826,8 +854,13 @@ class Console:
                 self._error("Out of reach", r.detail)
             self.waypoint_list.content = self._waypoint_text(refused=r.detail)
             return False
+        with self._ui_lock:
+            if i < len(self._controls.handles):  # a move from the panel: the gizmo goes there too
+                h = self._controls.handles[i]
+                h.position, h.wxyz = w.position, _wxyz(w.rotation)
+            self._draw_path()
         if phase != "update":
-            self._draw_draft()
+            self._refresh_teach()
         return True
 
     def nudge_waypoint(self) -> None:

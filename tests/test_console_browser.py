@@ -1,8 +1,9 @@
 """The operator console in a real browser: Playwright driving Debian's Chromium.
 
-Opens the console, finds the scene and the panels, teaches a waypoint through the GUI and sees
-the arm's joints change in the cell, repeats on a rope the step does not match and sees the
-recovery modal, and saves the README's screenshot (docs/console.png).
+Opens the console, finds the scene and the panels, teaches a waypoint by dragging its gizmo with
+the mouse (the gizmo's arrow found on screen from the browser's camera) and sees the arm's joints
+change in the cell, repeats on a rope the step does not match and sees the recovery modal, and
+saves the README's screenshot (docs/console.png).
 """
 
 from __future__ import annotations
@@ -82,6 +83,42 @@ def page(console: object) -> Iterator[object]:
         browser.close()
 
 
+def _screen_point(console: object, box: dict, point: np.ndarray) -> np.ndarray:
+    """Where a world point appears in the page: the browser's camera (pose and vertical field of
+    view as its client reports them, OpenCV axes: x right, y down, z forward) over the canvas."""
+    from viser import transforms as tf
+
+    client = next(iter(console.server.get_clients().values()))
+    cam = client.camera
+    R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()  # world from camera
+    c = R.T @ (np.asarray(point, float) - np.asarray(cam.position))
+    f = 0.5 * box["height"] / np.tan(0.5 * cam.fov)
+    return np.array(
+        [box["x"] + 0.5 * box["width"] + f * c[0] / c[2], box["y"] + 0.5 * box["height"] + f * c[1] / c[2]]
+    )
+
+
+def _drag_gizmo(console: object, page: object, i: int, pixels: float = 40.0) -> np.ndarray:
+    """Drag waypoint i's gizmo with the mouse by its arrow along the tool axis (the local axis
+    nearest the vertical): press near the arrow's tip, move along it on screen, release. Returns
+    the arrow's world direction."""
+    from app.console import GIZMO_SCALE
+
+    w = console.teach.draft.waypoints[i]
+    k = int(np.argmax(np.abs(w.rotation[2, :])))  # the local axis nearest the vertical
+    axis = w.rotation[:, k]
+    box = page.locator("canvas").first.bounding_box()
+    a = _screen_point(console, box, w.position + 0.9 * GIZMO_SCALE * axis)  # clear of the rings
+    b = _screen_point(console, box, w.position + GIZMO_SCALE * axis)
+    d = (b - a) / np.linalg.norm(b - a)
+    page.mouse.move(*a)
+    page.mouse.down()
+    for step in range(1, 21):
+        page.mouse.move(*(a + d * pixels * step / 20))
+    page.mouse.up()
+    return axis
+
+
 def _save_screenshot(png: bytes, folder: Path) -> Path:
     from PIL import Image
 
@@ -107,13 +144,31 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     page.get_by_role("button", name="Add left waypoint").click()
     _until("a waypoint", lambda: console.teach.draft and len(console.teach.draft.waypoints) == 1)
     page.get_by_text("left · (").first.wait_for(timeout=15_000)  # listed in the panel
+    # the browser's camera is where the console put it (_screen_point reads it back)
+    client = next(iter(console.server.get_clients().values()))
+    _until("the browser's camera", lambda: np.allclose(client.camera.position, (1.3, -0.9, 1.05), atol=1e-3))
+    console.teach.wait_arms()  # the arm is at its waypoint: what moves next is the drag's doing
     q0 = console.station.cell.joints("left").positions.copy()
     p0 = console.teach.draft.waypoints[0].position.copy()
-    page.get_by_role("button", name="Move by offset").click()  # the same path as a gizmo drag
-    _until("the waypoint to move", lambda: console.teach.draft.waypoints[0].position[2] < p0[2] - 0.04)
+
+    def dragged() -> bool:  # one mouse drag of the gizmo (again if the gizmo was not drawn yet)
+        axis = _drag_gizmo(console, page, 0)
+        moved = console.teach.draft.waypoints[0].position - p0
+        return float(moved @ axis) > 0.03  # along the dragged arrow, metres
+
+    _until("the gizmo drag to move the waypoint", dragged, timeout=20.0)
     _until(
         "the arm's joints to follow",
         lambda: np.abs(console.station.cell.joints("left").positions - q0).max() > 0.02,
+    )
+    _until(
+        "the arm's tool at the dragged waypoint",
+        lambda: (
+            np.linalg.norm(
+                console.station.cell.pose("left").position - console.teach.draft.waypoints[0].position
+            )
+            < 0.01
+        ),
     )
     page.get_by_role("button", name="Save step").click()
     _until(
