@@ -575,6 +575,73 @@ class Library:
             planner.add(_scenario(step))  # joins planning at once
             return step
 
+    def recovery(self, task_name: str, name: str) -> Step:
+        """The recovery ``name`` of a task (404 if the task has none of that name)."""
+        task = self.task(task_name)
+        with task.lock:
+            step = next((r for r in task.recoveries if r.name == name), None)
+            if step is None:
+                raise LibraryError(404, f"task {task_name!r} has no recovery {name!r}")
+            return step
+
+    def delete_recovery(self, task_name: str, name: str) -> Step:
+        """Remove a recovery from planning and from the task's file; its failure stays, without a
+        recovery (one can be taught for it again). Saved before returning; returns the step."""
+        task = self.task(task_name)
+        with task.lock:
+            step = self.recovery(task_name, name)
+            at = task.recoveries.index(step)
+            failure = task.failures.get(step.failure or "")
+            old_planner = task._planner
+            task.recoveries.remove(step)
+            for k, r in enumerate(task.recoveries):
+                r.index = k
+            if failure is not None:
+                failure.recovery = None
+            task._planner = None  # rebuilt without it on the next plan
+
+            def undo() -> None:
+                task.recoveries.insert(at, step)
+                for k, r in enumerate(task.recoveries):
+                    r.index = k
+                if failure is not None:
+                    failure.recovery = step.name
+                task._planner = old_planner
+
+            self._save(task, undo)
+            return step
+
+    def rename_recovery(self, task_name: str, name: str, new_name: str) -> Step:
+        """Give a recovery a new name (its failure points to it by the new name, and planning
+        names it so). Saved before returning; returns the step."""
+        check_name(new_name, "recovery name")
+        task = self.task(task_name)
+        with task.lock:
+            step = self.recovery(task_name, name)
+            if new_name == name:
+                return step
+            if task.find(new_name) is not None:
+                raise LibraryError(
+                    409, f"task {task_name!r} has a step or recovery named {new_name!r} already"
+                )
+            failure = task.failures.get(step.failure or "")
+            old_planner = task._planner
+
+            def rename(to: str) -> None:
+                step.name = to
+                if failure is not None:
+                    failure.recovery = to
+
+            rename(new_name)
+            task._planner = None  # the planner's scenario carries the name: rebuilt on the next plan
+
+            def undo() -> None:
+                rename(name)
+                task._planner = old_planner
+
+            self._save(task, undo)
+            return step
+
 
 MAX_GRID_POINTS = 50_000
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter, Depends, Path, Response
+from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from .. import messages
@@ -15,12 +16,14 @@ from ..models import (
     ErrorOut,
     FailureOut,
     GoalIn,
+    Name,
     PlanIn,
     PlanOut,
     RecoveryIn,
     StepIn,
     StepOut,
     StepSummary,
+    Strict,
     TaskOut,
 )
 from ..security import NAME_PATTERN
@@ -188,3 +191,32 @@ def teach_recovery(
     wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
     step = service.library.teach_recovery(task, failure, wps, name=body.name, state=state)
     return _step_out(step)
+
+
+class RecoveryRename(Strict):
+    name: Name = Field(description="the recovery's new name")
+
+
+RecoveryName = Annotated[str, Path(description="recovery name", max_length=100)]
+
+
+@router.get("/{task}/recoveries/{recovery}", response_model=StepOut, responses=ERRORS)
+def get_recovery(task: TaskName, recovery: RecoveryName, service: ServiceDep) -> StepOut:
+    """A recovery, whole (its state, waypoints and the failure it answers)."""
+    return _step_out(service.library.recovery(task, recovery))
+
+
+@router.patch("/{task}/recoveries/{recovery}", response_model=StepOut, responses=ERRORS)
+def rename_recovery(
+    task: TaskName, recovery: RecoveryName, body: RecoveryRename, service: ServiceDep
+) -> StepOut:
+    """Rename a recovery; its failure and the planner use the new name. Saved before answering."""
+    return _step_out(service.library.rename_recovery(task, recovery, body.name))
+
+
+@router.delete("/{task}/recoveries/{recovery}", status_code=204, responses=ERRORS)
+def delete_recovery(task: TaskName, recovery: RecoveryName, service: ServiceDep) -> Response:
+    """Remove a recovery from planning and from the task; its failure stays, open again (a new
+    recovery can be taught for it). Saved before answering."""
+    service.library.delete_recovery(task, recovery)
+    return Response(status_code=204)
