@@ -60,8 +60,10 @@ RECOVERY_LIFT = 0.05
 """The scripted recovery lifts the rope this far while carrying it, metres."""
 RECOVERY_MOVES = 4
 """Most grasp-and-place moves in a scripted recovery."""
-RECOVERED = 0.9
-"""The scripted operator stops once the rope is this similar to the state it restores."""
+RECOVERED = 0.97
+"""The scripted operator stops once the rope is this similar to the state it restores (a
+recovery repeated on another rope lands less precisely than its demonstration, and the step
+after it starts from there)."""
 
 
 @dataclass(frozen=True)
@@ -181,14 +183,20 @@ def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVER
     """Demonstrate the recovery of the draft in ``teach`` (its X_s is the failure): up to
     ``moves`` grasp-and-place moves of one arm, each chosen on the rope as the camera sees it
     after the previous one, until the rope is ``RECOVERED`` similar to ``target``. One arm, so
-    that the moves run one after another when the recovery is repeated."""
+    that the moves run one after another when the recovery is repeated. The demonstration keeps
+    the moves up to the one after which the rope was most similar to ``target`` (a later move
+    that made it worse is deleted from the draft)."""
     station = teach.station
     kin = getattr(station.cell, "kinematics", None)
+    draft = teach.draft
+    assert draft is not None
     arm: str | None = None
+    # (similarity after each prefix of the moves, waypoints in that prefix)
+    seen = [(ropecpd.similarity(target, station.state()), len(draft.waypoints))]
     for _ in range(moves):
-        now = station.state()
-        if ropecpd.similarity(target, now) >= RECOVERED:
+        if seen[-1][0] >= RECOVERED:
             break
+        now = station.latest.nodes if station.latest is not None else station.state()
         first, _ = recovery_move(now, target, arm)
         candidates = [first] if arm is not None else [first, "right" if first == "left" else "left"]
         for a in candidates:
@@ -200,6 +208,12 @@ def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVER
                 break
         else:
             break  # no arm can make this move: the operator stops here
+        seen.append((ropecpd.similarity(target, station.state()), len(draft.waypoints)))
+    # keep the moves up to the best the rope got: a move after which the rope looked less like the
+    # target is not part of the demonstration (the operator takes it back from the draft)
+    best = max(range(len(seen)), key=lambda i: seen[i][0])
+    for i in reversed(range(seen[best][1], len(draft.waypoints))):
+        teach.delete_waypoint(i)
 
 
 def _demonstrate_or_undo(teach: TeachSession, arm: str, wps: list) -> bool:
