@@ -15,8 +15,9 @@ The first time a kind is flagged, a scripted operator teaches a recovery through
 teaching path (``TeachSession.start_recovery``: the failure's tracked state becomes X_s): up to
 four grasp-and-place moves of one arm that bring the rope back to the state the failed step
 should have reached (slip) or to the start of the step about to run (knock); each grasps the node
-farthest from where that state, placed rigidly on the rope, has it, and lays it there. The
-recovery joins the planner at once. Later failures of the same kind must be recognised (the
+farthest from where that state, placed rigidly on the rope, has it, and lays it there, until
+the rope is ``RECOVERED`` similar to that state; moves after the best one are taken back from the
+draft. The recovery joins the planner at once. Later failures of the same kind must be recognised (the
 recovery is the most similar scenario) and recovered with no help; no second recovery is ever
 taught for a kind.
 
