@@ -128,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         row("repeats recovered without help", f"{c['recovered_rate']:.0%} "
             f"({c['recovered_automatically']}/{c['repeats_after_recovery']})", f">= {RECOVERED_TARGET:.0%}",
             c["recovered_rate"] >= RECOVERED_TARGET)
+        t = s["seconds_per_trial"]
+        secs = f"{t['mean']:.1f} / {t['max']:.1f} s"
+        row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
         for kind, k in c["by_kind"].items():
             print(f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, "
                   f"repeats {k['repeats']}, recovered {k['recovered']}")
