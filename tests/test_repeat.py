@@ -142,3 +142,40 @@ def test_injected_failures_are_flagged_and_a_taught_recovery_is_picked_next_time
     assert c["repeats_after_recovery"] == 1
     # the recoveries went into the run's working library, linked to their failures
     assert not read_task(shipped / "z_shape.mcap").recoveries
+
+
+def test_scripted_recovery_keeps_the_moves_up_to_the_best_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The scripted operator takes back the moves after the one that left the rope most like the
+    state it restores (here the rope is seen 20, 6, 10, 8 and 15 cm off after moves 0 to 4)."""
+    from types import SimpleNamespace
+
+    from app.teaching import Draft, DraftWaypoint, Observation, TeachSession
+
+    target = np.c_[training_rope(), np.full(50, 0.008)]
+    bump = np.exp(-0.5 * ((np.arange(50) - 25) / 5.0) ** 2)
+    seen = iter([0.2, 0.06, 0.1, 0.08, 0.15])
+
+    class Seen:
+        cell = SimpleNamespace()  # no kinematics: every move is tried
+        latest: Observation | None = None
+
+        def state(self) -> np.ndarray:
+            X = target.copy()
+            X[:, 1] += next(seen) * bump
+            self.latest = Observation(None, X, 0.0)  # type: ignore[arg-type]
+            return X
+
+    teach = TeachSession(Seen(), None)  # type: ignore[arg-type]
+    teach.draft = Draft("t", "recover", "recovery", target)
+    moves: list[int] = []
+
+    def demonstrate(teach: TeachSession, arm: str, wps: list) -> bool:
+        for p, R, g in wps:
+            teach.draft.waypoints.append(DraftWaypoint(arm, p, R, g))
+        moves.append(len(wps))
+        return True
+
+    monkeypatch.setattr(failures, "_demonstrate_or_undo", demonstrate)
+    failures.teach_recovery(teach, target, moves=4)
+    assert len(moves) == 4  # never 97 % similar: all four moves were made
+    assert len(teach.draft.waypoints) == moves[0]  # only the first one is kept
