@@ -13,6 +13,11 @@ CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
   the local shape of the previous frame:
   (diag(P1) G + lam sigma2 I + gamma sigma2 M G) W = P Y - diag(P1) X - gamma sigma2 M X,
   M = (I - L)^T (I - L).
+* **Rest length, ends from the cloud.** After EM the chain is laid out at its rest length along
+  the fitted polyline, both ends moved equally, unless the cloud shows rope beyond an end: a rope
+  sliding along itself (5-10 cm a frame at 10 Hz) moves only its end nodes' data, which EM at a
+  small sigma^2 does not follow; the chain is then shifted along itself to cover the cloud's
+  ends (:func:`cloud_span`).
 * **Inextensibility.** After EM the chain is projected onto |x_{i+1} - x_i| = l_i (the rest
   spacing), by Gauss-Newton on the constraints with weights 1 / (P1_n + p0): nodes that saw points
   move least, occluded ones take up the correction.
@@ -61,6 +66,9 @@ class TrackerConfig:
     keep_length: after EM, move the two ends along their tangents by the same amount so that the
         chain has its rest length, then space the nodes evenly (removes the inward pull of CPD's
         end nodes, which see points on one side only); respace is then implied.
+    cover_cloud: with keep_length, where the cloud shows rope beyond an end of the fitted chain
+        (the rope slid along itself faster than EM's end nodes followed), shift the rest-length
+        chain along itself until it covers the cloud's ends (:func:`cloud_span`).
     sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
     respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
         sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
@@ -75,7 +83,7 @@ class TrackerConfig:
     min_explained: a fit explaining less than this share of the points is poor.
     max_sigma: a final sigma above this is poor (default: the node spacing).
     max_jump: a cloud whose median distance to the prediction exceeds this is not the rope
-        (default: a fifth of the rope length).
+        (default: half the rope length; a rope whipped at 10 Hz moves a quarter of its length).
     lost_after: poor frames in a row after which the track is lost.
     reinitialize: when lost, find the rope again in the next usable cloud.
     """
@@ -93,6 +101,7 @@ class TrackerConfig:
     anneal: float = 0.3
     respace: bool = True
     keep_length: bool = True
+    cover_cloud: bool = True
     inextensible: bool = False
     max_stretch: float | None = 1.02
     predict: float = 0.0
@@ -244,6 +253,16 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     the same amount so that the chain is ``length`` long (extended, or trimmed when longer).
     """
     d = X[1:] - X[:-1]
+    Lf = float(np.sqrt(np.einsum("sd,sd->s", d, d)).sum())
+    ext = max(0.5 * (length - Lf), -0.25 * Lf)
+    return resample_span(X, n, -ext, Lf + 2.0 * ext)
+
+
+def resample_span(X: np.ndarray, n: int, start: float, length: float) -> np.ndarray:
+    """(n, D) nodes at arclength start, ..., start + length (evenly) along the polyline X (K, D),
+    measured from X[0]; before X[0] and past X[-1] the polyline goes on along its end tangents.
+    """
+    d = X[1:] - X[:-1]
     seg = np.sqrt(np.einsum("sd,sd->s", d, d))
     s = np.empty(len(X))
     s[0] = 0.0
@@ -251,8 +270,7 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     Lf = float(s[-1])
     if Lf <= 0:
         return np.repeat(X[:1], n, axis=0)
-    ext = max(0.5 * (length - Lf), -0.25 * Lf)
-    q = np.linspace(-ext, Lf + ext, n)
+    q = np.linspace(start, start + length, n)
     k = min(2, len(X) - 1)
     t0 = X[0] - X[k]
     t0 /= max(math.sqrt(float(t0 @ t0)), 1e-12)
@@ -266,6 +284,50 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     out[lo] = X[0] + (-q[lo])[:, None] * t0
     out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
     return out
+
+
+def cloud_span(X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: float | None = None):
+    """Arclength interval (a, b) along the polyline X (N, D), from X[0], that the points Y (M, D)
+    show rope on, or None when no piece of rope is seen.
+
+    Each point takes the arclength of its projection on the tangent at its nearest node (past the
+    ends: on the end tangents, so a cloud that reaches beyond the chain gives a < 0 or
+    b > length). Points further than ``tube`` from that tangent line (plus a third of their
+    distance past an end, where a bending rope leaves the tangent) are not on the rope. Sorted by
+    arclength, the points split into pieces wherever two neighbours lie more than ``gap`` apart;
+    (a, b) runs from the first to the last piece at least ``piece`` long (default 3 gaps), so
+    outliers beyond an end count only if they line up with the rope, and occlusion gaps inside
+    it do not matter.
+    """
+    piece = 3.0 * gap if piece is None else piece
+    d = X[1:] - X[:-1]
+    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
+    s = np.empty(len(X))
+    s[0] = 0.0
+    np.cumsum(seg, out=s[1:])
+    T = np.empty_like(X)
+    T[1:-1] = X[2:] - X[:-2]
+    T[0] = d[0]
+    T[-1] = d[-1]
+    T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-15)[:, None]
+    D = Y @ (-2.0 * X.T)
+    D += np.einsum("nd,nd->n", X, X)
+    j = D.argmin(axis=1)
+    V = Y - X[j]
+    t = np.einsum("md,md->m", V, T[j])
+    lat2 = np.einsum("md,md->m", V, V) - t * t
+    past = np.where(j == 0, np.maximum(-t, 0.0), 0.0) + np.where(j == len(X) - 1, np.maximum(t, 0.0), 0.0)
+    lim = tube + past / 3.0
+    u = np.sort((s[j] + t)[lat2 <= lim * lim])
+    if len(u) < 2:
+        return None
+    cut = np.flatnonzero(np.diff(u) > gap)
+    starts = np.concatenate([[0], cut + 1])
+    ends = np.concatenate([cut, [len(u) - 1]])
+    good = np.flatnonzero(u[ends] - u[starts] >= piece)
+    if not len(good):
+        return None
+    return float(u[starts[good[0]]]), float(u[ends[good[-1]]])
 
 
 def walk_polyline(X: np.ndarray, n: int, step: float) -> np.ndarray:
@@ -545,7 +607,7 @@ class Tracker:
         x2 = np.einsum("nd,nd->n", X, X)
         D2 = (x2[:, None] - 2.0 * (X @ Yw.T)).min(axis=0) + y2
         np.maximum(D2, 0.0, out=D2)
-        max_jump = 0.2 * L if cfg.max_jump is None else cfg.max_jump
+        max_jump = 0.5 * L if cfg.max_jump is None else cfg.max_jump
         med = math.sqrt(float(np.median(D2))) * L
         if med > max_jump:
             q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
@@ -582,7 +644,7 @@ class Tracker:
         if anchors:
             out = anchored_resample(out, anchors, spacing)
         elif cfg.keep_length:
-            out = resample_to_length(out, N, L)
+            out = resample_span(out, N, self._span_start(Xbar, Yw, out, sig2, L, spacing), L)
         elif cfg.respace:
             out = resample_chain(out, N)
         if cfg.inextensible:
@@ -602,6 +664,38 @@ class Tracker:
         why = "; ".join(reasons)
         q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
         return out, q
+
+    def _span_start(self, Xw, Yw, out, sig2, L, spacing) -> float:
+        """Arclength (metres, from out[0], negative before it) where the rest-length chain along the
+        fitted polyline ``out`` (N, 3) starts: both ends moved equally (CPD pulls both ends in),
+        unless that leaves points the cloud shows on the rope beyond an end (the rope slid along
+        itself faster than EM's end nodes followed): then the chain covers the cloud's ends. Xw, Yw:
+        the fitted chain and the cloud in working units (as EM saw them, camera shift included).
+        """
+        d = out[1:] - out[:-1]
+        s_un = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("sd,sd->s", d, d)))])
+        Lf = float(s_un[-1])
+        start = -max(0.5 * (L - Lf), -0.25 * Lf)
+        if not self.config.cover_cloud:
+            return start
+        r = self.config.radius or 0.0
+        tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
+        span = cloud_span(Xw, Yw, tube, spacing / L)
+        if span is None:
+            return start
+        # working arclength along the shifted chain -> metres along the unshifted one
+        dw = Xw[1:] - Xw[:-1]
+        s_sh = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("sd,sd->s", dw, dw)))])
+        ab = []
+        for u in span:
+            if u <= 0.0:
+                ab.append(u * L)
+            elif u >= s_sh[-1]:
+                ab.append(Lf + (u - s_sh[-1]) * L)
+            else:
+                ab.append(float(np.interp(u, s_sh, s_un)))
+        lo, hi = ab[1] - L, ab[0]
+        return min(max(start, lo), hi) if lo <= hi else 0.5 * (lo + hi)
 
     def _downsample(self, Y: np.ndarray, spacing: float) -> np.ndarray:
         """Voxel centroids, about ``target_points`` of them; the voxel size adapts frame to frame."""
@@ -624,19 +718,44 @@ class Tracker:
 def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
 
-    Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the
-    result afterwards, so slow sliding along the rope, which dominates the last iterations, does
-    not matter and a loose tol costs little accuracy.
+    Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the result
+    afterwards, so slow sliding along the rope, which dominates the last iterations, does not
+    matter and a loose tol costs little accuracy.
+
+    The M-step is solved in its symmetric form: with S = diag(sqrt(P1)), W = S Z and
+    (S G S + lam sigma2 I) Z = S^-1 (P Y - diag(P1) X), which is the stable form of
+    DESIGN.md multiplied by S^-1 (P1 is floored at 1e-12 for that), so a Cholesky solve does.
+    The local-structure term is not symmetric; with gamma > 0 the general solver is used.
     """
     N = len(X)
     M = len(y2)
+    mu = cfg.mu
+    lam = cfg.lam
+    tol = cfg.tol
     Xbar = X
     it = 0
     P1 = np.zeros(N)
     Np = 0.0
-    lam = cfg.lam
+    sum_y2 = float(y2.sum())
+    y2f = y2.astype(np.float32)
+    ones = np.ones(N, dtype=np.float32)
+    Xa = np.empty((N, 5), dtype=np.float32)
+    cst = (2.0 * math.pi) ** 1.5 * mu / (1.0 - mu) * N / M
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
-        P1, Pt1, PY = _estep(Xbar, Ya, Y1, sig2, cfg.mu)
+        # E-step (see _estep): one float32 product for all exponents, one for P1 and P Y
+        inv = 1.0 / sig2
+        Xa[:, :3] = Xbar * inv
+        Xa[:, 3] = np.einsum("nd,nd->n", Xbar, Xbar) * (-0.5 * inv)
+        Xa[:, 4] = inv
+        K = Xa @ Ya
+        np.exp(K, out=K)
+        c = max(cst * sig2**1.5, 1e-30)
+        r = ones @ K
+        r += c
+        np.reciprocal(r, out=r)
+        R = K @ (Y1 * r[:, None])
+        P1 = R[:, 3].astype(np.float64)
+        PY = R[:, :3].astype(np.float64)
         Np = float(P1.sum())
         if Np <= 1e-9 * M:
             break
@@ -648,20 +767,33 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
             PYm[ai] += w * ap
         else:
             P1m, PYm = P1, PY
-        A = G * P1m[:, None]
-        np.einsum("ii->i", A)[:] += lam * sig2
         F = PYm - P1m[:, None] * X
-        if lle is not None:
+        if lle is None:
+            sq = np.sqrt(P1m + 1e-12)
+            A = sq[:, None] * G
+            A *= sq
+            diag = np.einsum("ii->i", A)
+            diag += lam * sig2
+            F /= sq[:, None]
+            _, Z, info = scipy.linalg.lapack.dposv(A, F, overwrite_a=True, overwrite_b=True)
+            W = Z * sq[:, None]
+        else:
+            A = G * P1m[:, None]
+            np.einsum("ii->i", A)[:] += lam * sig2
             A += (cfg.gamma * sig2) * lle[0]
             F -= (cfg.gamma * sig2) * lle[1]
-        _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
+            _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
         if info != 0:
             break
-        Xnew = X + G @ W
+        Xnew = G @ W
+        Xnew += X
         moved = float(np.abs(Xnew - Xbar).max())
         Xbar = Xnew
-        wsum = float(Pt1 @ y2 - 2.0 * np.sum(PY * Xbar) + P1 @ np.einsum("nd,nd->n", Xbar, Xbar))
-        sig2 = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
-        if moved <= cfg.tol:
+        x2 = np.einsum("nd,nd->n", Xbar, Xbar)
+        Pty2 = sum_y2 - c * float(r @ y2f)
+        wsum = Pty2 - 2.0 * float(np.einsum("nd,nd->", PY, Xbar)) + float(P1 @ x2)
+        new = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
+        sig2 = new
+        if moved <= tol:
             break
     return Xbar, P1, Np, sig2, it

@@ -284,3 +284,42 @@ def test_bad_anchors_raise_clear_errors():
         tr.update(cloud, anchors={40: [0.0, 0.0, 0.0]})
     with pytest.raises(ValueError, match="finite"):
         tr.update(cloud, anchors={3: [np.nan, 0.0, 0.0]})
+
+
+def test_a_rope_sliding_along_itself_is_followed_from_its_ends():
+    # 8 cm a frame along its own length (a 10 Hz camera on a rope pulled at 0.8 m/s): the curve
+    # looks the same except at the ends, which EM at a small sigma^2 does not follow alone
+    rng = np.random.default_rng(11)
+    s = np.linspace(0.0, 2.0, 1000)
+    line = np.column_stack([s, 0.08 * np.sin(3 * s), np.full(len(s), 0.02)])
+    errs = {}
+    for cover in (True, False):
+        tr = make(cover_cloud=cover)
+        tr.reset(resample_chain(line[:400], 40))
+        for k in range(1, 6):
+            part = line[40 * k : 40 * k + 400]
+            nodes = tr.update(seen_cloud(part, rng))
+            assert tr.quality.ok, tr.quality.reason
+        errs[cover] = chain_error(nodes, part)
+    assert errs[True] < 0.01 and errs[True] < 0.5 * errs[False]
+
+
+def test_cloud_span_ignores_outliers_beyond_an_end():
+    from ropecpd.tracker import cloud_span
+
+    rng = np.random.default_rng(12)
+    curve = rope(0.3)
+    X = resample_chain(curve, 40)
+    Y = curve[::2] + rng.normal(0, 0.002, (200, 3))
+    L = np.linalg.norm(np.diff(X, axis=0), axis=1).sum()
+    a, b = cloud_span(X, Y, 0.01, 0.02)
+    assert abs(a) < 0.01 and abs(b - L) < 0.01
+    # a few stray points 10-12 cm past the last node, along its tangent
+    t = (X[-1] - X[-2]) / np.linalg.norm(X[-1] - X[-2])
+    stray = X[-1] + np.outer([0.10, 0.11, 0.12], t)
+    a2, b2 = cloud_span(X, np.vstack([Y, stray]), 0.01, 0.02)
+    assert abs(b2 - b) < 1e-9
+    # the rope itself reaching 10 cm past the chain's end does count
+    more = X[-1] + np.outer(np.linspace(0.0, 0.10, 30), t)
+    _, b3 = cloud_span(X, np.vstack([Y, more]), 0.01, 0.02)
+    assert abs(b3 - (L + 0.10)) < 0.01
