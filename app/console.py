@@ -39,6 +39,7 @@ import numpy as np
 import viser
 from scipy.spatial.transform import Rotation
 
+import ropecpd
 from app.cell import ARMS, Cloud
 from app.sim.camera import CameraModel, MirrorCamera
 from app.sim.cell import SimCell, SimConfig, coarse_panda_urdf
@@ -51,8 +52,6 @@ from app.teaching import (
     Station,
     StepReport,
     TeachSession,
-    delete_recovery,
-    relabel_recovery,
 )
 from server.settings import TOKEN_ENV, Settings, is_loopback
 
@@ -122,6 +121,79 @@ def similarity_html(similarities: dict[str, float], threshold: float, chosen: st
         f"<div class='ropecpd-similarities' style='padding:0 12px'>{''.join(rows)}"
         f"<div style='font-size:0.7em'>line: {t:.0f} % threshold</div></div>"
     )
+
+
+REPLAY_SPEED = 0.25
+"""Tool speed of a replayed recovery, m/s (the simulated cell's ``move_speed``)."""
+REPLAY_FPS = 20.0
+FINGER_OPEN = 0.04
+"""Finger joint of an open Panda gripper, metres (each finger; closed: 0)."""
+
+
+@dataclass(frozen=True)
+class ReplayFrames:
+    """A taught scenario's trajectories as the arms move along them, frame by frame.
+
+    times: (T,) seconds from the start. joints: {arm: (T, 8)} the URDF configuration (7 joints,
+    then the finger) of each frame. tools: {arm: (T, 3)} the tool position each frame aims at,
+    metres. missed: {arm: frames where IK found no solution (the arm holds its last pose)}.
+    Arms without waypoints are not in the dicts.
+    """
+
+    times: np.ndarray
+    joints: dict[str, np.ndarray]
+    tools: dict[str, np.ndarray]
+    missed: dict[str, int]
+
+
+def replay_frames(
+    waypoints: dict[str, tuple[np.ndarray, np.ndarray, list[str]]],
+    kinematics: Callable[[str], Any],
+    start: dict[str, np.ndarray],
+    *,
+    speed: float = REPLAY_SPEED,
+    fps: float = REPLAY_FPS,
+    spacing: float = 0.005,
+) -> ReplayFrames:
+    """Frames of both arms moving along their waypoints at once, as the cell runs a scenario:
+    positions interpolated linearly and rotations slerped between waypoints
+    (``ropecpd.Trajectory.sample``), the tool at ``speed`` m/s, gripper commands from the
+    waypoint on; joint angles by inverse kinematics from ``start`` {arm: (7,)} on.
+
+    kinematics(arm) must have ``ik(position, rotation, q0=...)`` returning ``.q`` and
+    ``.success`` (``app.sim.kinematics.PandaKinematics``)."""
+    arms = {arm: w for arm, w in waypoints.items() if len(w[0])}
+    if not arms:
+        raise ValueError("the scenario has no waypoints to replay")
+    samples, lengths = {}, {}
+    for arm, (P, R, grippers) in arms.items():
+        s = ropecpd.Trajectory.from_poses(arm, P, R, grippers).sample(spacing=spacing)
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(s.positions, axis=0), axis=1))])
+        samples[arm], lengths[arm] = s, along
+    duration = max(max(a[-1] for a in lengths.values()) / speed, 0.5)
+    times = np.arange(0.0, duration + 0.5 / fps, 1.0 / fps)
+    joints, tools, missed = {}, {}, {}
+    for arm, s in samples.items():
+        kin, along = kinematics(arm), lengths[arm]
+        q = np.asarray(start[arm], float)
+        qs, ps, miss = [], [], 0
+        for t in times:
+            k = int(np.clip(np.searchsorted(along, speed * t, side="right") - 1, 0, len(along) - 1))
+            nxt = min(k + 1, len(along) - 1)
+            gap = along[nxt] - along[k]
+            u = 0.0 if gap <= 0 else float(np.clip((speed * t - along[k]) / gap, 0.0, 1.0))
+            p = (1 - u) * s.positions[k] + u * s.positions[nxt]
+            R = s.rotations[nxt] if u > 0.5 else s.rotations[k]
+            sol = kin.ik(p, R, q0=q)
+            if sol.success:
+                q = np.asarray(sol.q, float)
+            else:
+                miss += 1
+            finger = FINGER_OPEN if s.grippers[k] == "open" else 0.0
+            qs.append(np.concatenate([q, [finger]]))
+            ps.append(p)
+        joints[arm], tools[arm], missed[arm] = np.array(qs), np.array(ps), miss
+    return ReplayFrames(times, joints, tools, missed)
 
 
 class _Note:
@@ -267,7 +339,8 @@ class Console:
         self.repeater = Repeater(station, self.library, on_frame=self._on_frame, on_plan=self._on_plan)
         self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="console-action")
-        self._busy = threading.Event()
+        self._busy = threading.Event()  # the scene loop pauses: an action drives the cell
+        self._acting = threading.Event()  # an action runs (one at a time)
         self._stop = threading.Event()
         self._draw_lock = threading.Lock()
         self._ui_lock = threading.RLock()
@@ -277,6 +350,8 @@ class Console:
         self._last_q: dict[str, np.ndarray] = {}
         self._last_plan: RepeatPlan | None = None
         self._failure_view: str | None = None
+        self.replaying: ReplayFrames | None = None  # the last replay's frames (Review)
+        self.replay_frame = -1  # and the last frame of it drawn
         self.last_error: str = ""
         self.finished: list[str] = []  # titles of the long actions that have ended, in order
         self.recovery_modal: viser.GuiModalHandle | None = None
@@ -378,12 +453,29 @@ class Console:
         urdf = yourdfpy.URDF.load(coarse_panda_urdf(), filename_handler=meshes, load_meshes=True)
         self.urdf: dict[str, ViserUrdf] = {}
         self._arm_drawing: dict[str, _ArmDrawing] = {}
+        self._ghost: dict[str, _ArmDrawing] = {}
+        self._ghost_root: dict[str, viser.FrameHandle] = {}
         kinematics = getattr(self.station.cell, "kinematics", None)
         for arm in ARMS:
             base = kinematics(arm).base if kinematics is not None else np.eye(4)
             scene.add_frame(f"/{arm}", position=base[:3, 3], wxyz=_wxyz(base[:3, :3]), show_axes=False)
             self.urdf[arm] = ViserUrdf(self.server, urdf, root_node_name=f"/{arm}")
             self._arm_drawing[arm] = _ArmDrawing(self.urdf[arm])
+            # the arm as a replayed recovery moves it, drawn over the real one (Review)
+            self._ghost_root[arm] = scene.add_frame(
+                f"/review/ghost_{arm}",
+                position=base[:3, 3],
+                wxyz=_wxyz(base[:3, :3]),
+                show_axes=False,
+                visible=False,
+            )
+            ghost = ViserUrdf(
+                self.server,
+                urdf,
+                root_node_name=f"/review/ghost_{arm}",
+                mesh_color_override=(0.67, 0.24, 0.86, 0.45),
+            )
+            self._ghost[arm] = _ArmDrawing(ghost)
         self._draw_arms(force=True)
         empty = np.zeros((1, 3), np.float32)
         self.cloud_handle = scene.add_point_cloud(
@@ -418,9 +510,12 @@ class Console:
             precision="float32",
             visible=False,
         )
-        self.replay_marker = scene.add_icosphere(
-            "/review/marker", radius=0.02, color=COLOURS["failure"], visible=False
-        )
+        self.replay_markers = {
+            arm: scene.add_icosphere(
+                f"/review/tool_{arm}", radius=0.015, color=COLOURS["failure"], visible=False
+            )
+            for arm in ARMS
+        }
         self._draw_goal()
 
     def _draw_arms(self, force: bool = False) -> None:
@@ -752,12 +847,16 @@ class Console:
 
     # ---- long actions
 
-    def action(self, title: str, fn: Callable[[], str | None]) -> Any:
-        """Run ``fn`` on the worker thread with a progress notification; returns the future."""
-        if self._busy.is_set():
+    def action(self, title: str, fn: Callable[[], str | None], *, drives_cell: bool = True) -> Any:
+        """Run ``fn`` on the worker thread with a progress notification; returns the future.
+        drives_cell: the action steps the cell and draws its own frames, so the scene loop
+        pauses meanwhile (False: the loop goes on, e.g. while a recovery is replayed)."""
+        if self._busy.is_set() or self._acting.is_set():
             self.notify("Busy", "Another action is running: wait, or press Stop.", color="yellow")
             return None
-        self._busy.set()
+        self._acting.set()
+        if drives_cell:
+            self._busy.set()
         note = self.notify(title, "working…", loading=True, seconds=None)
         self.progress.visible = True
         self.progress.value = 100.0
@@ -785,6 +884,7 @@ class Console:
             finally:
                 self.progress.visible = False
                 self._busy.clear()
+                self._acting.clear()
                 self.finished.append(title)
 
         return self._worker.submit(run)
@@ -1052,7 +1152,7 @@ class Console:
     def show_failure(self, failure_id: str | None = None) -> None:
         fid = failure_id or self.failure_pick.value
         if fid == "-":
-            for h in (self.failure_rope, self.failure_cloud, self.replay_marker):
+            for h in (self.failure_rope, self.failure_cloud, *self.replay_markers.values()):
                 h.visible = False
             return
         f = self.library.failure(self.task, fid)
@@ -1072,26 +1172,52 @@ class Console:
         elif what == "teach recovery":
             self.start_recovery(fid)
         elif what == "replay":
-            self.action("Replaying the recovery", lambda: self.replay(fid))
+            self.action("Replaying the recovery", lambda: self.replay(fid), drives_cell=False)
 
-    def replay(self, failure_id: str, seconds: float = 3.0) -> str:
-        """Show the failure and move a marker along the recovery taught for it."""
+    def replay(self, failure_id: str, speed: float = REPLAY_SPEED) -> str:
+        """Show the failure (its rope and cloud) and replay the recovery taught for it: the arms,
+        drawn translucent over the real ones, move along its trajectories at ``speed`` m/s and
+        act their grippers, the tools marked; the cell itself does not move."""
         f = self.library.failure(self.task, failure_id)
         if f.recovery is None:
-            raise ValueError(f"no recovery was taught for {failure_id}")
-        step = self.library.task(self.task).find(f.recovery)
+            raise ValueError(f"no recovery was taught for {failure_id}: teach one first")
+        step = self.library.recovery(self.task, f.recovery)
+        kinematics = getattr(self.station.cell, "kinematics", None)
+        if kinematics is None:
+            raise ValueError("this cell has no kinematics to pose the arms of a replay")
+        with self.station.lock:
+            start = {arm: self.station.cell.joints(arm).positions.copy() for arm in ARMS}
+        frames = replay_frames(step.waypoints, kinematics, start, speed=speed)
         self.show_failure(failure_id)
         lines = [P for P, _, _ in step.waypoints.values() if len(P)]
         self.taught_handle.points = _segments(lines)
         self.taught_handle.visible = True
-        path = np.concatenate(lines)
-        self.replay_marker.visible = True
-        for k in range(len(path) - 1):
-            for u in np.linspace(0, 1, 10):
-                self.replay_marker.position = path[k] + u * (path[k + 1] - path[k])
-                time.sleep(seconds / (10 * max(1, len(path) - 1)))
-        self.replay_marker.visible = False
-        return f"recovery {f.recovery!r}: {len(path)} waypoint(s)"
+        self.replaying = frames
+        shown = list(frames.joints)
+        try:
+            for arm in shown:
+                self._ghost[arm].update(frames.joints[arm][0])
+                self._ghost_root[arm].visible = True
+                self.replay_markers[arm].visible = True
+            began = time.monotonic()
+            for k, t in enumerate(frames.times):
+                if self._stop.is_set():
+                    break
+                for arm in shown:
+                    self._ghost[arm].update(frames.joints[arm][k])
+                    self.replay_markers[arm].position = frames.tools[arm][k]
+                self.replay_frame = k
+                self.progress.value = 100.0 * (k + 1) / len(frames.times)
+                time.sleep(max(0.0, began + t - time.monotonic()))
+            time.sleep(0.5)  # the last pose, a moment
+        finally:
+            for arm in shown:
+                self._ghost_root[arm].visible = False
+                self.replay_markers[arm].visible = False
+        missed = sum(frames.missed.values())
+        arms = ", ".join(f"{arm} {len(step.waypoints[arm][0])}" for arm in shown)
+        note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
+        return f"recovery {f.recovery!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}"
 
     def _recovery_edit(self, what: str) -> None:
         fid = self.failure_pick.value
@@ -1099,11 +1225,15 @@ class Console:
         if f is None or f.recovery is None:
             raise ValueError("select a failure that has a recovery")
         if what == "delete":
-            delete_recovery(self.library, self.task, f.recovery)
-            self.notify("Deleted", f"recovery of {fid}")
+            self.library.delete_recovery(self.task, f.recovery)
+            self.notify("Deleted", f"recovery {f.recovery!r} of {fid}: the failure is open again")
         else:
-            relabel_recovery(self.library, self.task, f.recovery, self.relabel.value.strip())
-            self.notify("Renamed", f"recovery of {fid} is now {self.relabel.value.strip()!r}")
+            name = self.relabel.value.strip()
+            if not name:
+                raise ValueError("type the recovery's new name in 'Recovery name' first")
+            old = f.recovery
+            self.library.rename_recovery(self.task, old, name)
+            self.notify("Renamed", f"recovery {old!r} of {fid} is now {name!r}")
         self._refresh_review()
 
 
