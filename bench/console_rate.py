@@ -18,7 +18,10 @@ being set).
    arm's joints; each update tracks one and draws it and the arm as it stood (the console's own
    cost, as with a real camera's frames; nothing simulated or rendered).
 
-With no browser connected viser serialises but sends nothing. Wall-clock figures depend on the
+With no browser connected viser serialises but sends nothing; the row "Chromium connected" has a
+headless Chromium (software WebGL, on the same 2 cores) showing the console while it is measured
+(skipped without Chromium, or with --no-browser). "renders/s": frames the mirror renderer drew
+(a frame whose poses are all unchanged is not drawn again). Wall-clock figures depend on the
 machine and its load (this one has 2 cores, shared): the load average is printed with them.
 Nothing here gates CI.
 """
@@ -40,6 +43,15 @@ from app.console import CAMERA, Console
 from app.sim.cell import SimCell, SimConfig
 from app.teaching import Observation, tool_down
 
+CHROMIUM_ARGS = [  # as tests/test_console_browser.py: software WebGL, no background traffic
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 SWEEP = 0.2  # metres either way
 SWEEP_PERIOD = 4.0  # seconds
 
@@ -84,10 +96,48 @@ def _counted(updates: list, t0: float, t1: float) -> list:
     return out
 
 
-def live(seconds: float, mirror: bool) -> dict[str, float]:
+def _browser(url: str):  # -> a context manager holding a headless Chromium on the console
+    """Headless Chromium (Debian's, through Playwright) showing the console, so that viser
+    really sends every update over its websocket; None when there is none."""
+    import contextlib
+
+    chromium = os.environ.get("ROPECPD_CHROMIUM", "/usr/bin/chromium")
+    if not os.path.exists(chromium):
+        return None
+
+    @contextlib.contextmanager
+    def run():
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS, headless=True)
+            page = browser.new_page(viewport={"width": 1100, "height": 680})
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            try:
+                yield page
+            finally:
+                browser.close()
+
+    return run()
+
+
+def live(seconds: float, mirror: bool, browser: bool = False) -> dict[str, float]:
+    import contextlib
+
     cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
     console = _start(cell, mirror)
+    viewer = _browser(console.url) if browser else None
+    if browser and viewer is None:
+        console.close()
+        return {}
     try:
+        stack = contextlib.ExitStack()
+        if viewer is not None:
+            stack.enter_context(viewer)
+            end = time.monotonic() + 60
+            while not console.server.get_clients() and time.monotonic() < end:
+                time.sleep(0.1)
         console._busy.set()  # hold the loop while the arm grasps the rope
         time.sleep(0.3)
         end = _grasp_end(console)
@@ -105,13 +155,17 @@ def live(seconds: float, mirror: bool) -> dict[str, float]:
         driver = threading.Thread(target=sweep, daemon=True)
         driver.start()
         time.sleep(1.0)
+        camera = getattr(console.station.cell, "camera", None)
+        rendered0 = camera.renderer.rendered if camera is not None else 0
         load0 = os.getloadavg()[0]
         t0 = time.monotonic()
         time.sleep(seconds)
         t1 = time.monotonic()
         load1 = os.getloadavg()[0]
+        rendered = (camera.renderer.rendered - rendered0) if camera is not None else float("nan")
         stop.set()
         driver.join()
+        stack.close()
         ups = _counted(list(console.updates), t0, t1)
         ages = np.array([u.age for u in ups if u.age is not None])
         pts = np.array([u.points for u in ups])
@@ -122,6 +176,7 @@ def live(seconds: float, mirror: bool) -> dict[str, float]:
             "age_median": float(np.median(ages)) if len(ages) else float("nan"),
             "age_p90": float(np.percentile(ages, 90)) if len(ages) else float("nan"),
             "load": 0.5 * (load0 + load1),
+            "rendered": rendered / (t1 - t0),
         }
     finally:
         console.close()
@@ -168,6 +223,7 @@ def track_and_draw(seconds: float) -> dict[str, float]:
             "age_median": float("nan"),
             "age_p90": float("nan"),
             "load": 0.5 * (load0 + os.getloadavg()[0]),
+            "rendered": float("nan"),
         }
     finally:
         console.close()
@@ -176,6 +232,9 @@ def track_and_draw(seconds: float) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument(
+        "--no-browser", action="store_true", help="skip the row with a headless Chromium connected"
+    )
     args = ap.parse_args()
     print("console scene updates per second (target: >= 10 with 5,000-point clouds while tracking)")
     print(
@@ -186,14 +245,19 @@ def main() -> None:
         ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
         ("track + draw, recorded clouds", track_and_draw(args.seconds)),
     ]
+    if not args.no_browser:
+        row = live(args.seconds, mirror=True, browser=True)
+        if row:
+            rows.insert(1, ("live, console camera, Chromium connected", row))
     print(
         f"  {'':<38} {'updates/s':>9} {'points (median, min)':>21}"
-        f" {'cloud age ms (median, p90)':>27} {'load':>5}"
+        f" {'cloud age ms (median, p90)':>27} {'renders/s':>9} {'load':>5}"
     )
     for name, r in rows:
         age = "-" if np.isnan(r["age_median"]) else f"{1000 * r['age_median']:.0f}, {1000 * r['age_p90']:.0f}"
         pts = f"{r['points_median']:.0f}, {r['points_min']:.0f}"
-        print(f"  {name:<38} {r['rate']:9.1f} {pts:>21} {age:>27} {r['load']:5.2f}")
+        renders = "-" if np.isnan(r["rendered"]) else f"{r['rendered']:.1f}"
+        print(f"  {name:<40} {r['rate']:9.1f} {pts:>21} {age:>27} {renders:>9} {r['load']:5.2f}")
 
 
 if __name__ == "__main__":
