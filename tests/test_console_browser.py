@@ -2,8 +2,8 @@
 
 Opens the console, finds the scene and the panels, teaches a waypoint by dragging its gizmo with
 the mouse (the gizmo's arrow found on screen from the browser's camera) and sees the arm's joints
-change in the cell, repeats on a rope the step does not match and sees the recovery modal, and
-saves the README's screenshot (docs/console.png).
+change in the cell, repeats on a rope the step does not match and sees the recovery modal, teaches the
+recovery, replays and renames it in Review, and saves the README's screenshot (docs/console.png).
 """
 
 from __future__ import annotations
@@ -119,6 +119,13 @@ def _drag_gizmo(console: object, page: object, i: int, pixels: float = 40.0) -> 
     return axis
 
 
+def _text_input(page: object, label: str) -> object:
+    """The text box of a viser GUI row (its label's ``for`` does not name the input, so
+    get_by_label finds nothing): the input in the innermost row that holds the label."""
+    row = page.locator("div.mantine-Flex-root", has=page.get_by_text(label, exact=True)).last
+    return row.locator("input").first
+
+
 def _save_screenshot(png: bytes, folder: Path) -> Path:
     from PIL import Image
 
@@ -199,4 +206,20 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until(
         "a recovery draft", lambda: console.teach.draft is not None and console.teach.draft.kind == "recovery"
     )
+    fid = console.teach.draft.failure
+
+    # teach it (one waypoint), then Review: replay it in the scene and rename it
+    page.get_by_role("tab", name="Teach").click()
+    page.get_by_role("button", name="Add left waypoint").click()
+    _until("the recovery's waypoint", lambda: len(console.teach.draft.waypoints) == 1)
+    page.get_by_role("button", name="Save step").click()
+    _until("the recovery in the library", lambda: console.library.failure("demo", fid).recovery is not None)
+    page.get_by_role("tab", name="Review").click()
+    page.get_by_role("button", name="replay").click()
+    _until("the replay to end", lambda: "Replaying the recovery" in console.finished)
+    assert console.replaying is not None and console.replay_frame == len(console.replaying.times) - 1
+    _text_input(page, "Recovery name").fill("loosen")
+    _until("the name typed", lambda: console.relabel.value == "loosen")
+    page.get_by_role("button", name="relabel").click()
+    _until("the recovery renamed", lambda: console.library.failure("demo", fid).recovery == "loosen")
     assert SCREENSHOT.stat().st_size < 300_000
