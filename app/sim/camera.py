@@ -208,7 +208,8 @@ class _Part:
 
 class MirrorRenderer:
     """The image ``pb.getCameraImage(..., renderer=ER_TINY_RENDERER)`` gives for a client, in
-    less time, pixel for pixel the same.
+    less time: the same up to float rounding of the copied poses (a handful of silhouette pixels
+    per frame; depth within 0.1 mm elsewhere; ``tests/test_camera_mirror.py``).
 
     The tiny renderer is a software rasteriser whose time goes into pixels: each triangle's
     screen bounding box is scanned and shaded, so the table top, two triangles over the whole
@@ -243,7 +244,8 @@ class MirrorRenderer:
         self._last_key: object = None
         self._last: tuple[npt.NDArray[np.uint8], FloatArray] | None = None
         self.window: tuple[int, int, int, int] | None = None
-        """The last frame's rendered window (u0, v0, width, height), pixels; None: nothing moving."""
+        """The last frame's rendered window (u0, v0, width, height), pixels; None: no visual of the
+        focus colour in view (only the static layer)."""
         self.rendered = 0
         """Frames rendered (a frame equal to the last one is not counted)."""
 
@@ -366,23 +368,23 @@ class MirrorRenderer:
     def _focus_visuals(self, focus: RopeColour) -> tuple[list[int], FloatArray, FloatArray] | None:
         """The moving visuals that may show in the focus colour: their parts' indices, offsets
         (K, 3) in the part's frame and bounding radii (K,). None: one has no known bound."""
-        cached = self._focus_cache.get(focus)
-        if cached is None:
-            index, offsets, radii = [], [], []
-            for i, part in enumerate(self._parts):
-                if part.client != self._mirrors[0]:  # type: ignore[index]
-                    continue
-                for offset, radius, rgba in part.visuals:
-                    if focus.may_show(rgba):
-                        if radius is None:
-                            self._focus_cache[focus] = None
-                            return None
-                        index.append(i)
-                        offsets.append(offset)
-                        radii.append(radius)
-            cached = (index, np.asarray(offsets, float).reshape(-1, 3), np.asarray(radii, float))
-            self._focus_cache[focus] = cached
-        return cached  # type: ignore[return-value]
+        if focus in self._focus_cache:
+            return self._focus_cache[focus]
+        index, offsets, radii = [], [], []
+        for i, part in enumerate(self._parts):
+            if part.client != self._mirrors[0]:  # type: ignore[index]
+                continue
+            for offset, radius, rgba in part.visuals:
+                if focus.may_show(rgba):
+                    if radius is None:
+                        self._focus_cache[focus] = None
+                        return None
+                    index.append(i)
+                    offsets.append(offset)
+                    radii.append(radius)
+        found = (index, np.asarray(offsets, float).reshape(-1, 3), np.asarray(radii, float))
+        self._focus_cache[focus] = found
+        return found
 
     def _window(
         self,
@@ -408,9 +410,12 @@ class MirrorRenderer:
             return (0, 0, W, H)
         u = camera.cx + camera.fx * c[:, 0] / c[:, 2]
         v = camera.cy + camera.fy * c[:, 1] / c[:, 2]
-        r = camera.fy * radii / z + _WINDOW_MARGIN  # the bounding sphere's image, and a margin
-        u0, v0 = max(0, int(np.floor((u - r).min()))), max(0, int(np.floor((v - r).min())))
-        u1, v1 = min(W, int(np.ceil((u + r).max())) + 1), min(H, int(np.ceil((v + r).max())) + 1)
+        # a point (x + a, z + b) of the sphere, a^2 + b^2 <= r^2, projects within
+        # f r sqrt(x^2 + z^2) / (z (z - r)) of the centre's image; then a margin
+        ru = camera.fx * radii * np.hypot(c[:, 0], c[:, 2]) / (c[:, 2] * z) + _WINDOW_MARGIN
+        rv = camera.fy * radii * np.hypot(c[:, 1], c[:, 2]) / (c[:, 2] * z) + _WINDOW_MARGIN
+        u0, v0 = max(0, int(np.floor((u - ru).min()))), max(0, int(np.floor((v - rv).min())))
+        u1, v1 = min(W, int(np.ceil((u + ru).max())) + 1), min(H, int(np.ceil((v + rv).max())) + 1)
         if u1 <= u0 or v1 <= v0:
             return None
         return (u0, v0, u1 - u0, v1 - v0)
