@@ -4,6 +4,8 @@ renderer's pixels."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pybullet as pb
 import pytest
@@ -107,3 +109,35 @@ def test_pinhole_model_matches_the_renderers_pixels() -> None:
             assert abs(v.mean() - (cam.cy + cam.fy * c[1] / c[2])) < 0.15
     finally:
         pb.disconnect(client)
+
+
+def test_the_pipeline_returns_the_previous_calls_frame_rendered_in_a_child(cell: SimCell) -> None:
+    cell.reset(3, "bent")
+    camera = MirrorCamera(cell.client, cell.config.camera, lambda: cell.time, None, seed=None)
+    try:
+        end = time.monotonic() + 60.0  # the child starts (imports) meanwhile: frames come from here
+        while camera.streamed < 3:
+            assert time.monotonic() < end and not camera.broken, camera.broken
+            before = cell.time
+            cell.step(0.05)
+            got = camera.stream(None)
+            assert got.time in (before, cell.time)  # the previous call's poses, or now (no child yet)
+        # the cell holds still: the frame in flight is this state, the same cloud as rendered here
+        streamed = camera.streamed
+        piped = camera.stream(None)
+        assert camera.streamed == streamed + 1
+        fresh = camera.cloud(None)  # renders now; the frame sent meanwhile is no longer the latest
+        gap, match = cKDTree(fresh.points).query(piped.points)
+        assert len(piped.points) == len(fresh.points) and gap.max() < 1e-9
+        cell.step(0.05)
+        after = camera.stream(None)
+        assert camera.streamed == streamed + 1 and after.time == cell.time  # rendered afresh
+        # the child dies: the camera renders in this process from then on
+        camera._worker[0].kill()
+        camera._worker[0].wait()
+        cell.step(0.05)
+        last = camera.stream(None)
+        assert camera.broken and len(last.points) > 100
+        assert camera.stream(None).time == cell.time
+    finally:
+        camera.close()

@@ -7,9 +7,16 @@ frame in a pybullet client and turns it into a world-frame rope cloud through
 
 from __future__ import annotations
 
+import os
+import pickle
+import select
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import astuple, dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -190,6 +197,30 @@ def _bounding_radius(geom: int, dims: tuple[float, ...]) -> float | None:
     return None
 
 
+def _part_keys(signature: tuple[object, ...]) -> list[tuple[int, int, bool, list[tuple]]]:
+    """(body, link, static, visible visuals) of every link with something to draw, in order:
+    static when the body has no joints and no mass (the table)."""
+    keys = []
+    for b, joints, mass, visuals in signature:  # type: ignore[misc]
+        links: dict[int, list[tuple]] = {}
+        for v in visuals:
+            if v[7][3] != 0.0:  # alpha 0: invisible
+                links.setdefault(v[1], []).append(v)
+        for link, vs in links.items():
+            keys.append((b, link, joints == 0 and mass == 0.0, vs))
+    return keys
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What a client's camera would see at one moment: its scene (bodies and visual shapes, as
+    ``MirrorRenderer`` reads them) and the world pose (position, xyzw quaternion) of each link
+    frame that carries visuals. Plain data: it pickles, so another process can render it."""
+
+    signature: tuple[object, ...]
+    poses: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...]
+
+
 class _Unmirrorable(Exception):
     """The scene holds something the mirror cannot copy: render the source client directly."""
 
@@ -200,9 +231,6 @@ class _Part:
 
     client: int  # the mirror client holding the copy
     body: int  # the copy's id there
-    source: int  # body id in the source client
-    link: int  # -1: the base
-    inertial: tuple[list[float], list[float]] | None  # base only: link frame in the inertial frame
     visuals: list[tuple[FloatArray, float | None, tuple[float, ...]]]  # (offset, radius, rgba)
 
 
@@ -231,9 +259,11 @@ class MirrorRenderer:
     cell's bodies have none); colours are.
     """
 
-    def __init__(self, client: int):
-        self.source = client
+    def __init__(self, client: int | None):
+        self.source = client  # None: render snapshots taken elsewhere (another process)
         self._lock = threading.Lock()
+        self._read_signature: object = None  # source side: the scene last read
+        self._read_keys: list[tuple[int, int, tuple[list[float], list[float]] | None]] = []
         self._mirrors: tuple[int, int] | None = None  # (dynamic, static) clients
         self._signature: object = None
         self._parts: list[_Part] = []
@@ -277,6 +307,7 @@ class MirrorRenderer:
 
     def _scene_signature(self) -> tuple[object, ...]:
         src, out = self.source, []
+        assert src is not None
         for i in range(pb.getNumBodies(physicsClientId=src)):
             b = pb.getBodyUniqueId(i, physicsClientId=src)
             out.append(
@@ -295,28 +326,19 @@ class MirrorRenderer:
         dynamic, static = pb.connect(pb.DIRECT), pb.connect(pb.DIRECT)
         self._mirrors = (dynamic, static)
         try:
-            for b, joints, mass, visuals in signature:  # type: ignore[misc]
-                links: dict[int, list[tuple]] = {}
-                for v in visuals:
-                    links.setdefault(v[1], []).append(v)
-                for link, vs in links.items():
-                    client = static if joints == 0 and mass == 0.0 else dynamic
-                    self._add_part(client, b, link, vs)
+            for _, _, is_static, visuals in _part_keys(signature):
+                self._add_part(static if is_static else dynamic, visuals)
         except _Unmirrorable:
             self._drop_mirrors()
             self._direct = True
         self._signature = signature
 
-    def _add_part(self, client: int, b: int, link: int, visuals: list[tuple]) -> None:
+    def _add_part(self, client: int, visuals: list[tuple]) -> None:
         shapes, kept = [], []
         for v in visuals:
             geom, dims, mesh, pos, orn, rgba = v[2], v[3], v[4], v[5], v[6], v[7]
-            if rgba[3] == 0.0:  # invisible
-                continue
             shapes.append((geom, _shape_arguments(geom, dims, mesh), pos, orn, rgba))
             kept.append((np.asarray(pos, float), _bounding_radius(geom, dims), tuple(rgba)))
-        if not shapes:
-            return
         ids = [
             pb.createVisualShape(
                 geom,
@@ -344,26 +366,36 @@ class MirrorRenderer:
                 )
             ]
         body = pb.createMultiBody(0.0, -1, ids[0], physicsClientId=client)
-        inertial = None
-        if link < 0:  # getBasePositionAndOrientation gives the inertial frame; visuals hang on the link frame
-            info = pb.getDynamicsInfo(b, -1, physicsClientId=self.source)
-            inertial = pb.invertTransform(info[3], info[4])
-        self._parts.append(_Part(client, body, b, link, inertial, kept))
+        self._parts.append(_Part(client, body, kept))
 
     # ---- rendering
 
-    def _poses(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-        src, out = self.source, []
-        for part in self._parts:
-            if part.link < 0:
-                p, q = pb.getBasePositionAndOrientation(part.source, physicsClientId=src)
-                assert part.inertial is not None
-                p, q = pb.multiplyTransforms(p, q, *part.inertial)
-            else:
-                s = pb.getLinkState(part.source, part.link, computeForwardKinematics=1, physicsClientId=src)
-                p, q = s[4], s[5]
-            out.append((tuple(p), tuple(q)))
-        return out
+    def snapshot(self) -> Snapshot:
+        """Read the source client's scene and link poses now (about 1 ms; nothing rendered)."""
+        if self.source is None:
+            raise RuntimeError("this renderer has no client to read: it renders snapshots only")
+        src = self.source
+        with self._lock:
+            signature = self._scene_signature()
+            if signature != self._read_signature:
+                keys = []
+                for b, link, _, _ in _part_keys(signature):
+                    inertial = None
+                    if link < 0:  # getBasePositionAndOrientation gives the inertial frame
+                        info = pb.getDynamicsInfo(b, -1, physicsClientId=src)
+                        inertial = pb.invertTransform(info[3], info[4])
+                    keys.append((b, link, inertial))
+                self._read_signature, self._read_keys = signature, keys
+            poses = []
+            for b, link, inertial in self._read_keys:
+                if inertial is not None:  # the base: visuals hang on the link frame
+                    p, q = pb.getBasePositionAndOrientation(b, physicsClientId=src)
+                    p, q = pb.multiplyTransforms(p, q, *inertial)
+                else:
+                    s = pb.getLinkState(b, link, computeForwardKinematics=1, physicsClientId=src)
+                    p, q = s[4], s[5]
+                poses.append((tuple(p), tuple(q)))
+            return Snapshot(signature, tuple(poses))
 
     def _focus_visuals(self, focus: RopeColour) -> tuple[list[int], FloatArray, FloatArray] | None:
         """The moving visuals that may show in the focus colour: their parts' indices, offsets
@@ -423,17 +455,30 @@ class MirrorRenderer:
     def render(
         self, camera: CameraModel, focus: RopeColour | None = None
     ) -> tuple[npt.NDArray[np.uint8], FloatArray]:
-        """(H, W, 3) uint8 RGB and (H, W) metric depth, metres, noise-free: as :func:`render`.
-
-        focus: render only where visuals of this colour may show (see the class docstring)."""
+        """(H, W, 3) uint8 RGB and (H, W) metric depth, metres, noise-free, of the source client
+        now: as :func:`render`. focus: render only where visuals of this colour may show (see
+        the class docstring)."""
+        snap = self.snapshot()
         with self._lock:
-            signature = self._scene_signature()
-            if signature != self._signature:
-                self._build(signature)
+            if snap.signature != self._signature:
+                self._build(snap.signature)
             if self._direct:
-                return render(camera, self.source)
-            poses = self._poses()
-            key = (camera, focus, poses)
+                return render(camera, self.source)  # type: ignore[arg-type]
+        return self.render_snapshot(snap, camera, focus)
+
+    def render_snapshot(
+        self, snap: Snapshot, camera: CameraModel, focus: RopeColour | None = None
+    ) -> tuple[npt.NDArray[np.uint8], FloatArray]:
+        """The image of a snapshot (taken by this renderer or another one, in any process).
+        Raises ``ValueError`` for a scene the mirror cannot copy (only :meth:`render` can then
+        fall back to the source client)."""
+        with self._lock:
+            if snap.signature != self._signature:
+                self._build(snap.signature)
+            if self._direct:
+                raise ValueError("the mirror cannot copy this scene: render the client directly")
+            poses = list(snap.poses)
+            key = (camera, focus, snap.poses)
             if key == self._last_key and self._last is not None:
                 return self._last
             dynamic, static = self._mirrors  # type: ignore[misc]
@@ -499,6 +544,94 @@ def _window_projection(camera: CameraModel, u0: int, v0: int, w: int, h: int) ->
     return list(pb.computeProjectionMatrix(left2, right2, bottom2, top2, n, camera.far))
 
 
+class _Segmenter:
+    """A rendered frame -> the rope cloud, looking only where the renderer drew moving bodies
+    (its window) unless the static layer itself holds the rope's colour."""
+
+    def __init__(self, camera: CameraModel, colour: RopeColour, rng: np.random.Generator | None):
+        self.camera, self.colour, self.rng = camera, colour, rng
+        self._static_mask: tuple[object, npt.NDArray[np.bool_]] | None = None
+
+    def cloud(
+        self, r: MirrorRenderer, rgb: npt.NDArray[np.uint8], depth: FloatArray, target: int | None
+    ) -> tuple[FloatArray, npt.NDArray[np.uint8] | None]:
+        cam = self.camera
+        layer = r.static_layer
+        if layer is None:  # rendered directly: segment the whole image
+            return rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
+        if self._static_mask is None or self._static_mask[0] is not layer[0]:
+            self._static_mask = (layer[0], perception.hsv_mask(layer[0], *astuple(self.colour)))
+        mask = self._static_mask[1]
+        win = r.window
+        if win is not None:
+            u0, v0, w, h = win
+            outside = mask.copy()
+            outside[v0 : v0 + h, u0 : u0 + w] = False
+        else:
+            outside = mask
+        if outside.any():  # a static body of the rope's colour: segment the whole image
+            return rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
+        if win is None:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        u0, v0, w, h = win
+        return rope_cloud(
+            cam,
+            rgb[v0 : v0 + h, u0 : u0 + w],
+            depth[v0 : v0 + h, u0 : u0 + w],
+            self.rng,
+            colour=self.colour,
+            target=target,
+            window=(u0, v0),
+        )
+
+
+def _worker_main(read_fd: int, write_fd: int) -> None:
+    """The child process of a pipelined :class:`MirrorCamera` (``python -c``, so that nothing of
+    the parent's main module runs again): pickles in, pickles out over two pipes.
+
+    In: (camera, colour, seed) once, then (snapshot, target) per frame, None to stop.
+    Out: ("ready",) once, then ("ok", points, colours) or ("error", why) per frame."""
+    try:
+        _serve(os.fdopen(read_fd, "rb"), os.fdopen(write_fd, "wb"))
+    except (BrokenPipeError, EOFError):  # the parent stopped listening: nothing more to do
+        pass
+
+
+def _serve(inp: Any, out: Any) -> None:
+    with inp, out:
+        camera, colour, seed = pickle.load(inp)
+        renderer = MirrorRenderer(None)
+        segment = _Segmenter(camera, colour, None if seed is None else np.random.default_rng(seed))
+        pickle.dump(("ready",), out)
+        out.flush()
+        while True:
+            try:
+                msg = pickle.load(inp)
+            except EOFError:  # the parent is gone
+                return
+            if msg is None:
+                return
+            snap, target = msg
+            try:
+                rgb, depth = renderer.render_snapshot(snap, camera, colour)
+                reply: tuple[object, ...] = ("ok", *segment.cloud(renderer, rgb, depth, target))
+            except Exception as exc:  # noqa: BLE001 - reported to the parent, which renders itself
+                reply = ("error", f"{type(exc).__name__}: {exc}")
+            pickle.dump(reply, out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+
+
+RENDER_TIMEOUT = 10.0
+"""Seconds the pipeline waits for a frame from its render process before giving it up."""
+
+
+@dataclass
+class _Pending:
+    time: float  # the cell clock of the snapshot
+    captured: float  # time.monotonic() when it was read
+    generation: int
+
+
 class MirrorCamera:
     """A simulated cell's camera rendered through a :class:`MirrorRenderer` focused on the rope:
     the clouds :func:`render` and :func:`rope_cloud` give, from a fraction of the work.
@@ -509,6 +642,14 @@ class MirrorCamera:
     Only the window of the image that can hold rope pixels is rendered and segmented; outside it
     the image is the static layer (table), which holds no rope pixels unless a static body has
     the rope's colour (then the whole image is segmented, as before).
+
+    :meth:`cloud` renders the cell as it is now. :meth:`stream` is a pipeline for a loop that
+    draws what the camera sees: the cell's poses are read at once (about 1 ms) and rendered and
+    segmented in a child process while the caller tracks, draws and steps the cell; each call
+    returns the cloud of the previous call's poses (``captured`` says when they were read). A
+    :meth:`cloud` in between, or a frame older than ``max_age`` seconds, makes the next
+    :meth:`stream` render afresh rather than return what no longer is. ``seed``: the child's
+    depth noise (None: noise-free).
     """
 
     def __init__(
@@ -518,51 +659,157 @@ class MirrorCamera:
         clock: Callable[[], float],
         rng: np.random.Generator | None,
         colour: RopeColour = RopeColour(),
+        *,
+        seed: int | None = 1,
+        max_age: float = 0.5,
     ):
         self.camera = camera
         self.clock = clock
         self.rng = rng
         self.colour = colour
         self.renderer = MirrorRenderer(client)
-        self._static_mask: tuple[object, npt.NDArray[np.bool_]] | None = None
+        self.seed = seed
+        self.max_age = max_age
+        self.captured: float | None = None
+        """time.monotonic() when the poses of the last returned cloud were read."""
+        self.streamed = 0
+        """Clouds :meth:`stream` returned from the child process."""
+        self._segment = _Segmenter(camera, colour, rng)
+        self._lock = threading.RLock()
+        self._generation = 0
+        self._worker: tuple[subprocess.Popen, Any, Any] | None = None  # process, its in, its out
+        self._ready = False
+        self._broken = ""
+        self._pending: _Pending | None = None
 
     def close(self) -> None:
-        self.renderer.close()
+        with self._lock:
+            self._stop_worker()
+            self.renderer.close()
+
+    def _stop_worker(self) -> None:
+        if self._worker is None:
+            return
+        proc, out, inp = self._worker
+        self._worker, self._pending, self._ready = None, None, False
+        try:
+            pickle.dump(None, out)
+            out.flush()
+        except (OSError, ValueError):
+            pass
+        for f in (out, inp):
+            try:
+                f.close()
+            except OSError:
+                pass
+        try:
+            proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=2.0)
 
     def cloud(self, target: int | None = 200) -> Cloud:
-        """World points of the rope, downsampled to about ``target`` (None: every rope pixel);
-        the time is the clock's when the frame was rendered."""
-        cam, r = self.camera, self.renderer
-        t = self.clock()
-        rgb, depth = r.render(cam, focus=self.colour)
-        layer = r.static_layer
-        if layer is None:  # rendered directly: segment the whole image
-            points, colours = rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
+        """World points of the rope as the cell is now, downsampled to about ``target`` (None:
+        every rope pixel); the time is the cell clock's when its poses were read."""
+        with self._lock:
+            self._generation += 1  # a frame in flight is no longer the latest
+            t, captured = self.clock(), time.monotonic()
+            rgb, depth = self.renderer.render(self.camera, focus=self.colour)
+            points, colours = self._segment.cloud(self.renderer, rgb, depth, target)
+            self.captured = captured
             return Cloud(points, colours, t)
-        if self._static_mask is None or self._static_mask[0] is not layer[0]:
-            mask = perception.hsv_mask(layer[0], *astuple(self.colour))
-            self._static_mask = (layer[0], mask)
-        mask = self._static_mask[1]
-        win = r.window
-        if win is not None:
-            u0, v0, w, h = win
-            outside = mask.copy()
-            outside[v0 : v0 + h, u0 : u0 + w] = False
-        else:
-            outside = mask
-        if outside.any():  # a static body of the rope's colour: segment the whole image
-            points, colours = rope_cloud(cam, rgb, depth, self.rng, colour=self.colour, target=target)
-        elif win is None:
-            points, colours = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        else:
-            u0, v0, w, h = win
-            points, colours = rope_cloud(
-                cam,
-                rgb[v0 : v0 + h, u0 : u0 + w],
-                depth[v0 : v0 + h, u0 : u0 + w],
-                self.rng,
-                colour=self.colour,
-                target=target,
-                window=(u0, v0),
+
+    def stream(self, target: int | None = 200) -> Cloud:
+        """The newest frame of the pipeline (see the class docstring); renders in this process
+        until the child is ready, or for good if it fails (``broken`` says why)."""
+        with self._lock:
+            if self._worker is None and not self._broken:
+                self._start_worker()
+            if self._worker is not None and not self._ready:
+                self._ready = self._poll_ready()
+            if self._worker is None or not self._ready:
+                return self.cloud(target)
+            out = None if self._pending is None else self._receive(self._pending, target)
+            if out is None:  # nothing in flight, or it no longer is the latest: render now
+                out = self.cloud(target)
+            if self._worker is None:  # it failed meanwhile
+                return out
+            pending = _Pending(self.clock(), time.monotonic(), self._generation)
+            try:
+                out_pipe = self._worker[1]
+                pickle.dump((self.renderer.snapshot(), target), out_pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                out_pipe.flush()  # type: ignore[attr-defined]
+                self._pending = pending
+            except (OSError, ValueError) as exc:
+                self._fail(f"the render process is gone: {exc}")
+            return out
+
+    @property
+    def broken(self) -> str:
+        """Why the pipeline's child process is not used ('' while it is)."""
+        return self._broken
+
+    def _start_worker(self) -> None:
+        to_child, from_parent = os.pipe()
+        from_child, to_parent = os.pipe()
+        code = f"from app.sim.camera import _worker_main; _worker_main({to_child}, {to_parent})"
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-c", code],
+                pass_fds=(to_child, to_parent),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,  # pybullet prints its build time there
             )
-        return Cloud(points, colours, t)
+        except OSError as exc:
+            for fd in (to_child, from_parent, from_child, to_parent):
+                os.close(fd)
+            self._fail(f"could not start the render process: {exc}")
+            return
+        os.close(to_child)
+        os.close(to_parent)
+        out, inp = os.fdopen(from_parent, "wb"), os.fdopen(from_child, "rb")
+        self._worker = (proc, out, inp)
+        try:
+            pickle.dump((self.camera, self.colour, self.seed), out)
+            out.flush()
+        except OSError as exc:
+            self._fail(f"the render process is gone: {exc}")
+
+    def _readable(self, timeout: float) -> bool:
+        return bool(select.select([self._worker[2]], [], [], timeout)[0])  # type: ignore[index]
+
+    def _poll_ready(self) -> bool:
+        try:
+            if self._readable(0.0):
+                return pickle.load(self._worker[2]) == ("ready",)  # type: ignore[index]
+        except (EOFError, OSError, pickle.UnpicklingError) as exc:
+            self._fail(f"the render process ended: {exc}")
+        return False
+
+    def _receive(self, pending: _Pending, target: int | None) -> Cloud | None:
+        """The pending frame's cloud, or None when it is stale (or the child failed)."""
+        self._pending = None
+        try:
+            if not self._readable(RENDER_TIMEOUT):
+                self._fail(f"the render process gave no frame in {RENDER_TIMEOUT:.0f} s")
+                return None
+            msg = pickle.load(self._worker[2])  # type: ignore[index]
+        except (EOFError, OSError, pickle.UnpicklingError) as exc:
+            self._fail(f"the render process ended: {exc}")
+            return None
+        if msg[0] != "ok":
+            self._fail(str(msg[1]))
+            return None
+        stale = pending.generation != self._generation or time.monotonic() - pending.captured > self.max_age
+        if stale:
+            return None
+        self.captured = pending.captured
+        self.streamed += 1
+        return Cloud(msg[1], msg[2], pending.time)
+
+    def _fail(self, why: str) -> None:
+        import logging
+
+        logging.getLogger(__name__).warning("camera pipeline off, rendering in process: %s", why)
+        self._broken = why
+        self._stop_worker()
