@@ -20,6 +20,7 @@ Like the service, the console binds 127.0.0.1 unless told otherwise; another hos
 from __future__ import annotations
 
 import argparse
+import contextlib
 import html
 import logging
 import os
@@ -28,7 +29,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
@@ -233,23 +234,42 @@ class CameraCell:
     (the same clouds as ``SimCell.cloud``, in a fraction of the time: only the window around the
     rope is rendered, the table once); every other attribute is the cell's own.
 
-    ``captured(cell_time)`` gives the wall-clock time (``time.monotonic()``) at which the cloud
-    of that cell time was taken, for the last few hundred clouds."""
+    Inside ``with cell.streaming():`` (the console's scene loop) a cloud comes from the camera's
+    pipeline: the cell's poses are read at once and rendered in a child process while the loop
+    tracks, draws and steps, so each call returns the frame read at the previous one. Everywhere
+    else (teaching, planning, repeating) a cloud shows the cell as it is at the call.
 
-    def __init__(self, cell: SimCell, rng: np.random.Generator | None = None):
+    ``captured(cell_time)`` gives the wall-clock time (``time.monotonic()``) at which the poses
+    of the cloud of that cell time were read, for the last few hundred clouds."""
+
+    def __init__(self, cell: SimCell, rng: np.random.Generator | None = None, *, pipeline: bool = True):
         self.cell = cell
         self.camera = MirrorCamera(
             cell.client, cell.config.camera, lambda: cell.time, rng or np.random.default_rng(0)
         )
+        self.pipeline = pipeline
         self._captured: dict[float, float] = {}
+        self._local = threading.local()
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.cell, name)
 
+    @contextlib.contextmanager
+    def streaming(self) -> Iterator[None]:
+        """Clouds taken in this block, on this thread, come from the camera's pipeline."""
+        self._local.streaming = True
+        try:
+            yield
+        finally:
+            self._local.streaming = False
+
     def cloud(self, target: int | None = 200) -> Cloud:
-        started = time.monotonic()
-        cloud = self.camera.cloud(target)
-        self._captured[cloud.time] = started
+        if self.pipeline and getattr(self._local, "streaming", False):
+            cloud = self.camera.stream(target)
+        else:
+            cloud = self.camera.cloud(target)
+        if self.camera.captured is not None:
+            self._captured[cloud.time] = self.camera.captured
         if len(self._captured) > 512:
             for k in list(self._captured)[:256]:
                 del self._captured[k]
@@ -376,12 +396,14 @@ class Console:
         seed: int = 0,
         shape: str = "bent",
         mirror_camera: bool = True,
+        camera_pipeline: bool = True,
     ) -> Console:
         """Start the cell, the service (uvicorn thread) and the viser server; raises
         ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``.
 
         cell: default a ``SimCell`` with the console's camera (``CAMERA``). mirror_camera: take a
-        simulated cell's clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself)."""
+        simulated cell's clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself);
+        camera_pipeline: the scene loop's clouds rendered in a child process meanwhile."""
         import uvicorn
 
         from server.app import create_app
@@ -406,7 +428,7 @@ class Console:
         threading.Thread(target=api.run, name="service", daemon=True).start()
         cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
         if mirror_camera and isinstance(cell, SimCell):
-            cell = CameraCell(cell)
+            cell = CameraCell(cell, pipeline=camera_pipeline)
         station = Station(cell)
         station.observe()
         server = viser.ViserServer(host=host, port=port, label="RopeCPD", verbose=False)
@@ -647,7 +669,9 @@ class Console:
                     continue
                 try:
                     self.station.cell.step(dt)
-                    obs = self.station.observe()
+                    streaming = getattr(self.station.cell, "streaming", None)
+                    with streaming() if streaming is not None else contextlib.nullcontext():
+                        obs = self.station.observe()
                 finally:
                     self.station.lock.release()
                 self.draw_observation(obs)

@@ -9,9 +9,12 @@ tracker, service). An update counts only when it carries a cloud newer than the 
 how old they were when drawn (from reading the cell's state for the render to the scene handles
 being set).
 
-1. **live, console camera**: the console's own loop (step the cell by the wall-clock time,
-   render the camera at 680 x 510 through ``app.sim.camera.MirrorCamera``, segment, track, draw)
-   while the left arm, holding the rope's end, sweeps it 20 cm back and forth by lead-through.
+1. **live, console camera (pipelined)**: the console's own loop (step the cell by the wall-clock
+   time, take a cloud of the camera at 680 x 510 through ``app.sim.camera.MirrorCamera``, track,
+   draw) while the left arm, holding the rope's end, sweeps it 20 cm back and forth by
+   lead-through. The loop reads the cell's poses and a child process renders and segments them
+   while the loop tracks, draws and steps; a cloud's age counts from the reading of its poses.
+   **in the loop**: the same camera rendered in the loop itself, one frame after the other.
 2. **live, SimCell.cloud**: the same with the cell's own ``cloud`` (pybullet's tiny renderer on
    the whole image, table included): what the console did before.
 3. **track + draw**: clouds of the same camera recorded beforehand while dragging, with the
@@ -62,13 +65,14 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _start(cell: SimCell, mirror: bool = True) -> Console:
+def _start(cell: SimCell, mirror: bool = True, pipeline: bool = True) -> Console:
     return Console.start(
         port=_port(),
         service_port=_port(),
         recordings=Path(tempfile.mkdtemp()),
         cell=cell,
         mirror_camera=mirror,
+        camera_pipeline=pipeline,
     )
 
 
@@ -122,11 +126,11 @@ def _browser(url: str):  # -> a context manager holding a headless Chromium on t
     return run()
 
 
-def live(seconds: float, mirror: bool, browser: bool = False) -> dict[str, float]:
+def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = True) -> dict[str, float]:
     import contextlib
 
     cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
-    console = _start(cell, mirror)
+    console = _start(cell, mirror, pipeline)
     viewer = _browser(console.url) if browser else None
     if browser and viewer is None:
         console.close()
@@ -156,13 +160,19 @@ def live(seconds: float, mirror: bool, browser: bool = False) -> dict[str, float
         driver.start()
         time.sleep(1.0)
         camera = getattr(console.station.cell, "camera", None)
-        rendered0 = camera.renderer.rendered if camera is not None else 0
+
+        def frames() -> int:  # rendered here, and delivered by the render process
+            return camera.renderer.rendered + camera.streamed
+
+        rendered0 = frames() if camera is not None else 0
         load0 = os.getloadavg()[0]
         t0 = time.monotonic()
         time.sleep(seconds)
         t1 = time.monotonic()
         load1 = os.getloadavg()[0]
-        rendered = (camera.renderer.rendered - rendered0) if camera is not None else float("nan")
+        rendered = (frames() - rendered0) if camera is not None else float("nan")
+        if camera is not None and camera.broken:
+            print(f"  (the camera pipeline was off: {camera.broken})")
         stop.set()
         driver.join()
         stack.close()
@@ -241,7 +251,8 @@ def main() -> None:
         f"camera {CAMERA.width} x {CAMERA.height}; the left arm sweeps the rope's end +-{SWEEP * 100:.0f} cm"
     )
     rows = [
-        ("live, console camera (MirrorCamera)", live(args.seconds, mirror=True)),
+        ("live, console camera (pipelined)", live(args.seconds, mirror=True)),
+        ("live, console camera, in the loop", live(args.seconds, mirror=True, pipeline=False)),
         ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
         ("track + draw, recorded clouds", track_and_draw(args.seconds)),
     ]
