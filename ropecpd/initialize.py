@@ -226,7 +226,9 @@ def find_chain(
     thick = 2.0 * float(np.median(dpath))
     ks = max(4.0 * step, 3.0 * thick) if knot_spacing is None else positive("knot_spacing", knot_spacing)
     n_knots = int(min(max(4, math.ceil(t_max / ks) + 1), max(4, len(P) // 3)))
-    spline = _pspline(t, P, t_max, n_knots, smooth=1e-3 * len(P) / n_knots)
+    # a penalty strong enough that the curve does not follow the points' scatter across the rope's
+    # width (a depth camera's half tube): that zigzag made the chain 2-4 % longer than the rope
+    spline = _pspline(t, P, t_max, n_knots, smooth=3e-2 * len(P) / n_knots)
     curve = spline(np.linspace(0.0, t_max, max(20 * n_nodes, 200)))
     nodes = resample_chain(curve, n_nodes)
     length = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).sum())  # the dense curve carries noise
