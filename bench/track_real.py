@@ -180,9 +180,9 @@ def make_tracker(camera: np.ndarray, radius: float) -> ropecpd.Tracker:
 def run_clip(est, clouds: list[np.ndarray]) -> tuple[list[np.ndarray], list[float], int]:
     out, times, flagged = [], [], 0
     for Y in clouds:
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: the machine is shared, wall time counts other jobs
         nodes = est.update(Y)
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
         q = getattr(est, "quality", None)
         flagged += int(q is not None and not q.ok)
         out.append(nodes)
@@ -393,13 +393,16 @@ def main() -> None:
     if not (DATA / "deform").is_dir():
         sys.exit(f"no data at {DATA}: this benchmark reads ../shared/data")
     t_start = time.perf_counter()
+    print("times: median CPU time of this process per frame (one BLAS thread), both estimators in this run; "
+          f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(HEADER)
     res = deform(args)
     if res.get("trace") and args.plot:
         plot(res["trace"], Path(args.plot))
     if not args.no_realsense:
         realsense()
-    print(f"\nbenchmark time {time.perf_counter() - t_start:.0f} s")
+    print(f"\nbenchmark time {time.perf_counter() - t_start:.0f} s; load average "
+          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":
