@@ -60,7 +60,8 @@ class TrackerConfig:
     gamma: weight of the local-structure (LLE) term; 0 is plain CPD. lle_k: chain neighbours on
         each side used by LLE.
     max_iter, tol: EM iterations per frame; stop once no node moved by more than tol rope lengths
-        in an iteration.
+        in an iteration. floor_iter: or after this many iterations at sigma2_min (what is left
+        then is sliding along the rope, which the layout at the rest length undoes).
     sigma2_scale: sigma0^2 = sigma2_scale * (trimmed mean squared cloud-to-node distance) / 3.
     anneal: each EM iteration may lower sigma^2 to at most this share of its value (1: plain EM).
     keep_length: after EM, move the two ends along their tangents by the same amount so that the
@@ -96,9 +97,10 @@ class TrackerConfig:
     lle_k: int = 2
     max_iter: int = 15
     tol: float = 1e-3
-    sigma2_scale: float = 20.0
+    sigma2_scale: float = 6.0
     sigma2_min: float | None = None
     anneal: float = 0.3
+    floor_iter: int = 2
     respace: bool = True
     keep_length: bool = True
     cover_cloud: bool = True
@@ -286,7 +288,9 @@ def resample_span(X: np.ndarray, n: int, start: float, length: float) -> np.ndar
     return out
 
 
-def cloud_span(X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: float | None = None):
+def cloud_span(
+    X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: float | None = None, lo: float = -math.inf
+):
     """Arclength interval (a, b) along the polyline X (N, D), from X[0], that the points Y (M, D)
     show rope on, or None when no piece of rope is seen.
 
@@ -297,7 +301,7 @@ def cloud_span(X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: flo
     arclength, the points split into pieces wherever two neighbours lie more than ``gap`` apart;
     (a, b) runs from the first to the last piece at least ``piece`` long (default 3 gaps), so
     outliers beyond an end count only if they line up with the rope, and occlusion gaps inside
-    it do not matter.
+    it do not matter. Points before arclength ``lo`` are left out.
     """
     piece = 3.0 * gap if piece is None else piece
     d = X[1:] - X[:-1]
@@ -318,7 +322,8 @@ def cloud_span(X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: flo
     lat2 = np.einsum("md,md->m", V, V) - t * t
     past = np.where(j == 0, np.maximum(-t, 0.0), 0.0) + np.where(j == len(X) - 1, np.maximum(t, 0.0), 0.0)
     lim = tube + past / 3.0
-    u = np.sort((s[j] + t)[lat2 <= lim * lim])
+    u = (s[j] + t)[lat2 <= lim * lim]
+    u = np.sort(u[u >= lo] if lo > -math.inf else u)
     if len(u) < 2:
         return None
     cut = np.flatnonzero(np.diff(u) > gap)
@@ -344,12 +349,21 @@ def walk_polyline(X: np.ndarray, n: int, step: float) -> np.ndarray:
     return X[j] + u[:, None] * d[j]
 
 
-def anchored_resample(X: np.ndarray, anchors: dict[int, np.ndarray], spacing: float) -> np.ndarray:
+def anchored_resample(
+    X: np.ndarray,
+    anchors: dict[int, np.ndarray],
+    spacing: float,
+    cloud: np.ndarray | None = None,
+    tube: float | None = None,
+) -> np.ndarray:
     """Nodes along the fitted chain X (N, D) with the anchored nodes at their known positions.
 
     Between two anchors the nodes are spaced evenly along X; beyond the first and the last anchor
-    they are walked out from it along X at the rest ``spacing``, so the free ends keep the rope's
-    length and node i stays at arclength i * spacing from the held node.
+    they are laid out from it along X at the rest ``spacing`` (:func:`_free_side`), so the free
+    ends keep the rope's length and node i stays at arclength |i - anchor| * spacing from the held
+    node. With the ``cloud`` (and the ``tube`` of :func:`cloud_span`), a free side whose visible
+    rope ends short of that length along X is taken to have its hidden part, next to the hand,
+    cut short by X, and is laid out from the rope's visible end instead.
     """
     N = len(X)
     idx = sorted(anchors)
@@ -359,15 +373,49 @@ def anchored_resample(X: np.ndarray, anchors: dict[int, np.ndarray], spacing: fl
     first, last = idx[0], idx[-1]
     if first > 0:
         poly = np.vstack([anchors[first], X[first - 1 :: -1]])
-        out[first::-1] = walk_polyline(poly, first + 1, spacing)
+        out[first::-1] = _free_side(poly, first + 1, spacing, cloud, tube)
     if last < N - 1:
         poly = np.vstack([anchors[last], X[last + 1 :]])
-        out[last:] = walk_polyline(poly, N - last, spacing)
+        out[last:] = _free_side(poly, N - last, spacing, cloud, tube)
     for a, b in zip(idx[:-1], idx[1:], strict=True):
         if b - a > 1:
             poly = np.vstack([anchors[a], X[a + 1 : b], anchors[b]])
             out[a : b + 1] = resample_chain(poly, b - a + 1)
     return out
+
+
+def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | None, tube: float | None):
+    """(n, D) nodes along ``poly`` (K, D), which runs from a held node to a free end of the rope.
+
+    Node k lies at arclength k * spacing from poly[0] (:func:`walk_polyline`), unless the cloud
+    shows the rope ending at arclength b < (n - 1) * spacing along poly, with its first visible
+    point at h > 0 from the held node and a shortfall that a hidden arc could hold (at most
+    2 h + 2 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
+    and the fit cuts across that part. Then the visible nodes keep the rest spacing counted from
+    the rope's end at b, and the hidden ones share the stretch from poly[0] to h evenly.
+    """
+    length = (n - 1) * spacing
+    if cloud is not None and tube is not None and len(cloud) and n > 2:
+        span = cloud_span(poly, cloud, tube, spacing, lo=0.0)
+        if span is not None:
+            h, b = span
+            hidden = length - (b - h)  # rope between the held node and the first visible point
+            if b < length - 0.5 * spacing and h > 0.0 and h <= hidden <= 2.0 * h + 2.0 * spacing:
+                r = spacing * np.arange(n)
+                u = np.where(r >= hidden, b - (length - r), h * r / max(hidden, 1e-12))
+                return _at_arclength(poly, u)
+    return walk_polyline(poly, n, spacing)
+
+
+def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Points of the polyline X (K, D) at arclengths q >= 0 from X[0]; past its end, along the last
+    segment's direction."""
+    d = X[1:] - X[:-1]
+    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
+    u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, None)
+    return X[j] + u[:, None] * d[j]
 
 
 def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
@@ -419,6 +467,8 @@ def _finite_rows(cloud: object) -> tuple[np.ndarray, int]:
         raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
     if Y.ndim != 2 or Y.shape[1] != 3:
         raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
+    if np.isfinite(Y).all():
+        return np.ascontiguousarray(Y), 0
     good = np.isfinite(Y).all(axis=1)
     return np.ascontiguousarray(Y[good]), int(len(Y) - good.sum())
 
@@ -582,7 +632,7 @@ class Tracker:
         L = float(st.rest.sum())
         spacing = L / (N - 1)
 
-        Xc = st.nodes + cfg.predict * (st.nodes - st.previous)
+        Xc = st.nodes + cfg.predict * (st.nodes - st.previous) if cfg.predict else st.nodes
         Y = self._downsample(Y, spacing)
         M = len(Y)
         shift = None
@@ -604,18 +654,20 @@ class Tracker:
         Ya[4] = -0.5 * y2
 
         # squared distance of every point to its nearest node (one product, as the E-step does)
-        x2 = np.einsum("nd,nd->n", X, X)
-        D2 = (x2[:, None] - 2.0 * (X @ Yw.T)).min(axis=0) + y2
+        D2 = X @ (-2.0 * Yw.T)
+        D2 += np.einsum("nd,nd->n", X, X)[:, None]
+        D2 = D2.min(axis=0)
+        D2 += y2
         np.maximum(D2, 0.0, out=D2)
         max_jump = 0.5 * L if cfg.max_jump is None else cfg.max_jump
-        med = math.sqrt(float(np.median(D2))) * L
+        keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
+        D2 = np.partition(D2, sorted({(M - 1) // 2, keep - 1}))
+        med = math.sqrt(float(D2[(M - 1) // 2])) * L
         if med > max_jump:
             q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
                            f"cloud is far from the rope (median distance {med:.3f} m)")
             return st.nodes.copy(), q
-        keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
-        d2 = np.partition(D2, keep - 1)[:keep] if keep < M else D2
-        sig2 = cfg.sigma2_scale * float(d2.mean()) / 3.0
+        sig2 = cfg.sigma2_scale * float(D2[:keep].mean()) / 3.0
         floor = (cfg.sigma2_min if cfg.sigma2_min is not None
                  else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)) / L**2
         sig2 = max(sig2, floor)
@@ -636,13 +688,15 @@ class Tracker:
             pins = (ai, (ap - off) / L, 10.0 * max(1.0, M / N))
         Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins)
 
-        out = Xbar * L + off
+        out = Xbar * L
+        out += off
         if shift is not None:
-            out = out - shift
-        seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
-        stretch = float(seg.sum() / L)
+            out -= shift
+        d = out[1:] - out[:-1]
+        stretch = float(np.sqrt(np.einsum("sd,sd->s", d, d)).sum() / L)
         if anchors:
-            out = anchored_resample(out, anchors, spacing)
+            tube = 3.0 * math.sqrt(sig2 * L**2) + max(cfg.radius or 0.0, 0.25 * spacing)
+            out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube)
         elif cfg.keep_length:
             out = resample_span(out, N, self._span_start(Xbar, Yw, out, sig2, L, spacing), L)
         elif cfg.respace:
@@ -718,9 +772,10 @@ class Tracker:
 def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
 
-    Stops once no node moved by more than ``tol`` in an iteration. Nodes are resampled along the result
-    afterwards, so slow sliding along the rope, which dominates the last iterations, does not
-    matter and a loose tol costs little accuracy.
+    Stops once no node moved by more than ``tol`` in an iteration, or after ``floor_iter``
+    iterations at the sigma2 floor. Nodes are laid out along the result afterwards, so slow
+    sliding along the rope, which dominates the last iterations, does not matter and a loose tol
+    costs little accuracy.
 
     The M-step is solved in its symmetric form: with S = diag(sqrt(P1)), W = S Z and
     (S G S + lam sigma2 I) Z = S^-1 (P Y - diag(P1) X), which is the stable form of
@@ -729,10 +784,10 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     """
     N = len(X)
     M = len(y2)
-    mu = cfg.mu
     lam = cfg.lam
     tol = cfg.tol
     Xbar = X
+    x2 = np.einsum("nd,nd->n", X, X)
     it = 0
     P1 = np.zeros(N)
     Np = 0.0
@@ -740,12 +795,15 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     y2f = y2.astype(np.float32)
     ones = np.ones(N, dtype=np.float32)
     Xa = np.empty((N, 5), dtype=np.float32)
-    cst = (2.0 * math.pi) ** 1.5 * mu / (1.0 - mu) * N / M
+    A = np.empty((N, N))
+    diag = A.ravel()[:: N + 1]  # a view: the diagonal of A
+    cst = (2.0 * math.pi) ** 1.5 * cfg.mu / (1.0 - cfg.mu) * N / M
+    at_floor = 0
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
         # E-step (see _estep): one float32 product for all exponents, one for P1 and P Y
         inv = 1.0 / sig2
         Xa[:, :3] = Xbar * inv
-        Xa[:, 3] = np.einsum("nd,nd->n", Xbar, Xbar) * (-0.5 * inv)
+        Xa[:, 3] = x2 * (-0.5 * inv)
         Xa[:, 4] = inv
         K = Xa @ Ya
         np.exp(K, out=K)
@@ -753,9 +811,9 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
         r = ones @ K
         r += c
         np.reciprocal(r, out=r)
-        R = K @ (Y1 * r[:, None])
-        P1 = R[:, 3].astype(np.float64)
-        PY = R[:, :3].astype(np.float64)
+        R = (K @ (Y1 * r[:, None])).astype(np.float64)
+        P1 = R[:, 3]
+        PY = R[:, :3]
         Np = float(P1.sum())
         if Np <= 1e-9 * M:
             break
@@ -767,33 +825,37 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
             PYm[ai] += w * ap
         else:
             P1m, PYm = P1, PY
-        F = PYm - P1m[:, None] * X
+        F = P1m[:, None] * X
+        np.subtract(PYm, F, out=F)
         if lle is None:
             sq = np.sqrt(P1m + 1e-12)
-            A = sq[:, None] * G
+            np.multiply(sq[:, None], G, out=A)
             A *= sq
-            diag = np.einsum("ii->i", A)
             diag += lam * sig2
             F /= sq[:, None]
-            _, Z, info = scipy.linalg.lapack.dposv(A, F, overwrite_a=True, overwrite_b=True)
-            W = Z * sq[:, None]
+            # A is symmetric: its transpose is the Fortran-ordered array LAPACK takes as is
+            _, Z, info = scipy.linalg.lapack.dposv(A.T, F, overwrite_a=True, overwrite_b=True)
+            Z *= sq[:, None]
+            W = Z
         else:
-            A = G * P1m[:, None]
-            np.einsum("ii->i", A)[:] += lam * sig2
-            A += (cfg.gamma * sig2) * lle[0]
+            B = G * P1m[:, None]
+            np.einsum("ii->i", B)[:] += lam * sig2
+            B += (cfg.gamma * sig2) * lle[0]
             F -= (cfg.gamma * sig2) * lle[1]
-            _, _, W, info = scipy.linalg.lapack.dgesv(A, F)
+            _, _, W, info = scipy.linalg.lapack.dgesv(B, F)
         if info != 0:
             break
         Xnew = G @ W
         Xnew += X
-        moved = float(np.abs(Xnew - Xbar).max())
+        D = Xnew - Xbar
+        moved = max(float(D.max()), -float(D.min()))
         Xbar = Xnew
         x2 = np.einsum("nd,nd->n", Xbar, Xbar)
         Pty2 = sum_y2 - c * float(r @ y2f)
-        wsum = Pty2 - 2.0 * float(np.einsum("nd,nd->", PY, Xbar)) + float(P1 @ x2)
-        new = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
-        sig2 = new
-        if moved <= tol:
+        wsum = Pty2 - 2.0 * float(np.vdot(PY, Xbar)) + float(P1 @ x2)
+        sig2 = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
+        if sig2 <= floor:
+            at_floor += 1
+        if moved <= tol or at_floor > cfg.floor_iter:
             break
     return Xbar, P1, Np, sig2, it

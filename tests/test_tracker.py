@@ -323,3 +323,32 @@ def test_cloud_span_ignores_outliers_beyond_an_end():
     more = X[-1] + np.outer(np.linspace(0.0, 0.10, 30), t)
     _, b3 = cloud_span(X, np.vstack([Y, more]), 0.01, 0.02)
     assert abs(b3 - (L + 0.10)) < 0.01
+
+
+def test_nodes_beyond_a_held_node_keep_their_place_when_the_hand_hides_the_rope_beside_it():
+    # the rope is lifted 8 cm at node 20 by a hand that hides it (and an S-bend) 8 cm each side: the fit cuts
+    # across the hidden arc, and walking the rest spacing along the fit from the held node would
+    # shift every visible node beyond it; laid out from the visible end, they keep their place
+    from ropecpd.tracker import anchored_resample
+
+    rng = np.random.default_rng(13)
+    s = np.linspace(0.0, 0.8, 1601)
+    bump = np.exp(-(((s - 0.4) / 0.04) ** 2))
+    wiggle = 0.03 * np.sin(2 * np.pi * (s - 0.4) / 0.08) * (np.abs(s - 0.4) < 0.08)  # an S under the hand
+    curve = np.column_stack([s, 0.05 * np.sin(5 * s) + wiggle, 0.02 + 0.08 * bump])
+    truth = resample_chain(curve, 41)
+    spacing = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum() / 40
+    seen = np.abs(s - 0.4) > 0.08
+    cloud = curve[seen][::4] + rng.normal(0, 0.002, (int(seen.sum() + 3) // 4, 3))
+    # what EM leaves: the visible nodes on the cloud, the hidden ones on chords from the hand
+    fit = truth.copy()
+    w = np.linspace(0.0, 1.0, 6)[:, None]
+    fit[20:26] = (1 - w) * truth[20] + w * truth[25]
+    fit[15:21] = (1 - w) * truth[15] + w * truth[20]
+    anchors = {20: truth[20]}
+    plain = anchored_resample(fit, anchors, spacing)
+    aware = anchored_resample(fit, anchors, spacing, cloud, 0.01)
+    far = np.abs(np.arange(41) - 20) >= 8
+    err_plain = np.linalg.norm(plain - truth, axis=1)[far].mean()
+    err_aware = np.linalg.norm(aware - truth, axis=1)[far].mean()
+    assert err_aware < 0.004 and err_aware < 0.5 * err_plain
