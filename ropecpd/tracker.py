@@ -99,7 +99,7 @@ class TrackerConfig:
     tol: float = 1e-3
     sigma2_scale: float = 6.0
     sigma2_min: float | None = None
-    anneal: float = 0.3
+    anneal: float = 0.2
     floor_iter: int = 2
     respace: bool = True
     keep_length: bool = True
