@@ -246,6 +246,22 @@ def estep_dense(
     return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0, 0)
 
 
+def _cell_keys(Y: np.ndarray, h: float) -> np.ndarray:
+    """An int64 key per point, equal for points in the same cubic cell of side h.
+
+    Cell coordinates are exact while fewer than 2^52 cells span an axis (h is floored there); where
+    the grid has more than 2^62 cells in all, the keys are the ranks of the coordinate rows.
+    """
+    lo = Y.min(axis=0)
+    span = float((Y.max(axis=0) - lo).max())
+    h = max(h, span * 2.0**-52, 1e-300)
+    cells = np.floor((Y - lo) / h).astype(np.int64)
+    dims = [int(c) + 1 for c in cells.max(axis=0)]
+    if math.prod(dims) < 2**62:
+        return np.ravel_multi_index(cells.T, dims)
+    return np.unique(cells, axis=0, return_inverse=True)[1].ravel().astype(np.int64)
+
+
 class _Cells:
     """Target points sorted into cubic cells of side h, each cell one contiguous block.
 
@@ -256,8 +272,7 @@ class _Cells:
 
     def __init__(self, Y: np.ndarray, h: float):
         M, D = Y.shape
-        cells = np.floor((Y - Y.min(axis=0)) / h).astype(np.int64)
-        keys = np.ravel_multi_index(cells.T, tuple(int(c) + 1 for c in cells.max(axis=0)))
+        keys = _cell_keys(Y, h)
         order = np.argsort(keys, kind="stable")
         sk = keys[order]
         starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
@@ -378,8 +393,7 @@ class _Grid:
     """Target points pooled into cubic cells of side h: counts, centroids, sums of |y|^2."""
 
     def __init__(self, Y: np.ndarray, h: float):
-        cells = np.floor((Y - Y.min(axis=0)) / h).astype(np.int64)
-        keys = np.ravel_multi_index(cells.T, tuple(int(c) + 1 for c in cells.max(axis=0)))
+        keys = _cell_keys(Y, h)
         _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
         self.h = h

@@ -205,6 +205,19 @@ def test_degenerate_but_finite_inputs_give_finite_results(case):
         assert np.isfinite(res.jacobian(X[:3])).all()
 
 
+@pytest.mark.parametrize("scale", [1e-9, 1e9])
+def test_exact_copies_at_any_scale_run_the_fast_paths_to_a_finite_result(scale):
+    # sigma2 collapses towards its floor: the grid and cell E-steps meet cells far finer than the
+    # set (regression: their cell keys overflowed int64)
+    X = curve(200)
+    Y = X[np.random.default_rng(9).integers(0, 200, 5000)]
+    unit = ropecpd.register(X, Y, method="fast")
+    res = ropecpd.register(X * scale, Y * scale, method="fast")
+    assert np.isfinite(res.points).all() and res.sigma2 > 0
+    # normalize=True: the same registration in other units
+    assert np.abs(res.points / scale - unit.points).max() < 1e-6
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     n=st.integers(1, 25),
