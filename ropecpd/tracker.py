@@ -390,7 +390,7 @@ def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | Non
     Node k lies at arclength k * spacing from poly[0] (:func:`walk_polyline`), unless the cloud
     shows the rope ending at arclength b < (n - 1) * spacing along poly, with its first visible
     point at h > 0 from the held node and a shortfall that a hidden arc could hold (at most
-    2 h + 2 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
+    4 h + 4 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
     and the fit cuts across that part. Then the visible nodes keep the rest spacing counted from
     the rope's end at b, and the hidden ones share the stretch from poly[0] to h evenly.
     """
@@ -400,7 +400,7 @@ def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | Non
         if span is not None:
             h, b = span
             hidden = length - (b - h)  # rope between the held node and the first visible point
-            if b < length - 0.5 * spacing and h > 0.0 and h <= hidden <= 2.0 * h + 2.0 * spacing:
+            if b < length - 0.5 * spacing and h > 0.0 and h <= hidden <= 4.0 * h + 4.0 * spacing:
                 r = spacing * np.arange(n)
                 u = np.where(r >= hidden, b - (length - r), h * r / max(hidden, 1e-12))
                 return _at_arclength(poly, u)
