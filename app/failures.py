@@ -16,10 +16,10 @@ teaching path (``TeachSession.start_recovery``: the failure's tracked state beco
 four grasp-and-place moves of one arm that bring the rope back to the state the failed step
 should have reached (slip) or to the start of the step about to run (knock); each grasps the node
 farthest from where that state, placed rigidly on the rope, has it, and lays it there, until
-the rope is ``RECOVERED`` similar to that state; moves after the one that left the rope's shape
-nearest that state are taken back from the draft. The recovery joins the planner at once.
-Later failures of the same kind must be recognised (the recovery is the most similar scenario)
-and recovered with no help; no second recovery is ever taught for a kind.
+the rope is ``RECOVERED`` similar to that state; moves after the best one are taken back from the
+draft. The recovery joins the planner at once. Later failures of the same kind must be recognised (the
+recovery is the most similar scenario) and recovered with no help; no second recovery is ever
+taught for a kind.
 
 ``repeat_with_failures`` (``ropecpd repeat --inject-failures``) runs trials with one failure each,
 alternating kinds, and reports failures injected, flagged, detected, recovered automatically and
@@ -185,23 +185,15 @@ def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVER
     ``moves`` grasp-and-place moves of one arm, each chosen on the rope as the camera sees it
     after the previous one, until the rope is ``RECOVERED`` similar to ``target``. One arm, so
     that the moves run one after another when the recovery is repeated. The demonstration keeps
-    the moves up to the one after which the rope's shape was nearest ``target``'s
-    (``tasks.shape_distance``, the measure a repeat is judged by; later moves are deleted from the
-    draft): the planner's similarity tolerates bends that the final shape does not."""
+    the moves up to the one after which the rope was most similar to ``target`` (a later move
+    that made it worse is deleted from the draft)."""
     station = teach.station
     kin = getattr(station.cell, "kinematics", None)
     draft = teach.draft
     assert draft is not None
     arm: str | None = None
-    # (similarity, shape distance) after each prefix of the moves, and the waypoints in it
-    seen: list[tuple[float, float, int]] = []
-
-    def look() -> None:
-        now = station.state()
-        eta, shape = ropecpd.similarity(target, now), tasks.shape_distance(target, now)
-        seen.append((eta, shape, len(draft.waypoints)))
-
-    look()
+    # (similarity after each prefix of the moves, waypoints in that prefix)
+    seen = [(ropecpd.similarity(target, station.state()), len(draft.waypoints))]
     for _ in range(moves):
         if seen[-1][0] >= RECOVERED:
             break
@@ -217,12 +209,11 @@ def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVER
                 break
         else:
             break  # no arm can make this move: the operator stops here
-        look()
-    # keep the moves up to the one after which the rope's shape was nearest the target's (by the
-    # shape distance a repeat is judged by, on the tracked rope): later moves that left it farther
-    # are not part of the demonstration (the operator takes them back from the draft)
-    best = min(range(len(seen)), key=lambda i: seen[i][1])
-    for i in reversed(range(seen[best][2], len(draft.waypoints))):
+        seen.append((ropecpd.similarity(target, station.state()), len(draft.waypoints)))
+    # keep the moves up to the best the rope got: a move after which the rope looked less like the
+    # target is not part of the demonstration (the operator takes it back from the draft)
+    best = max(range(len(seen)), key=lambda i: seen[i][0])
+    for i in reversed(range(seen[best][1], len(draft.waypoints))):
         teach.delete_waypoint(i)
 
 
