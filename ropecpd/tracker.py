@@ -407,6 +407,22 @@ def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | Non
     return walk_polyline(poly, n, spacing)
 
 
+def _past_ends(X: np.ndarray, Y: np.ndarray, ext: float, tube: float) -> bool:
+    """Whether any point of Y (M, D) lies more than ``ext`` past either end of the chain X (N, D),
+    along its end tangent (as :func:`cloud_span` measures), within the tube that
+    :func:`cloud_span` allows there. A quick test over a superset of the points :func:`cloud_span`
+    would place past the ends: when it is False, no cover constraint can be active.
+    """
+    E = X[[0, -1]]
+    U = np.stack([X[0] - X[1], X[-1] - X[-2]])
+    U /= np.maximum(np.sqrt(np.einsum("kd,kd->k", U, U)), 1e-15)[:, None]
+    V = Y[:, None, :] - E[None]
+    t = np.einsum("mkd,kd->mk", V, U)
+    lat2 = np.einsum("mkd,mkd->mk", V, V) - t * t
+    lim = tube + t / 3.0
+    return bool(((t > ext) & (lat2 <= lim * lim)).any())
+
+
 def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Points of the polyline X (K, D) at arclengths q >= 0 from X[0]; past its end, along the last
     segment's direction."""
@@ -734,6 +750,8 @@ class Tracker:
             return start
         r = self.config.radius or 0.0
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
+        if start <= 0.0 and not _past_ends(Xw, Yw, -start / L, tube):
+            return start  # no point lies past an end by more than the extension: nothing to cover
         span = cloud_span(Xw, Yw, tube, spacing / L)
         if span is None:
             return start
