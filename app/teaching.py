@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 import ropecpd
 from app.cell import ARMS, Cell, Cloud, Outcome
 from app.cell import Waypoint as CellWaypoint
-from server.library import Library, LibraryError, PerArm, Step, Task, _write_task
+from server.library import Library, LibraryError, PerArm, Step
 from server.security import check_name
 
 AT_WAYPOINT = 0.01
@@ -363,57 +363,6 @@ class TeachSession:
                 raise ValueError(exc.detail) from None
             self.draft = None
             return scenario_of(step)
-
-
-def delete_recovery(library: Library, task_name: str, name: str) -> None:
-    """Remove a recovery from a task (its failure stays, without a recovery); saved at once."""
-    task = library.task(task_name)
-    with task.lock:
-        step = next((r for r in task.recoveries if r.name == name), None)
-        if step is None:
-            raise ValueError(f"task {task_name!r} has no recovery {name!r}")
-        index = task.recoveries.index(step)
-        task.recoveries.remove(step)
-        failure = task.failures.get(step.failure or "")
-        if failure is not None:
-            failure.recovery = None
-        _save_or_undo(task, lambda: _undo_delete(task, index, step, failure))
-
-
-def _undo_delete(task: Task, index: int, step: Step, failure: object) -> None:
-    task.recoveries.insert(index, step)
-    if failure is not None:
-        failure.recovery = step.name
-
-
-def relabel_recovery(library: Library, task_name: str, name: str, new_name: str) -> None:
-    """Rename a recovery; saved at once."""
-    check_name(new_name, "recovery name")
-    task = library.task(task_name)
-    with task.lock:
-        step = next((r for r in task.recoveries if r.name == name), None)
-        if step is None:
-            raise ValueError(f"task {task_name!r} has no recovery {name!r}")
-        if new_name != name and task.find(new_name) is not None:
-            raise ValueError(f"task {task_name!r} has a step or recovery named {new_name!r} already")
-        failure = task.failures.get(step.failure or "")
-
-        def rename(to: str) -> None:
-            step.name = to
-            if failure is not None:
-                failure.recovery = to
-
-        rename(new_name)
-        _save_or_undo(task, lambda: rename(name))
-
-
-def _save_or_undo(task: Task, undo: Callable[[], None]) -> None:
-    task._planner = None  # rebuilt from the records on the next plan
-    try:
-        _write_task(task)
-    except BaseException:
-        undo()
-        raise
 
 
 # --------------------------------------------------------------------------------------------

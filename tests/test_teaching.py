@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app.sim import SimCell
-from app.teaching import Repeater, Station, TeachSession, delete_recovery, relabel_recovery, tool_down
+from app.teaching import Repeater, Station, TeachSession, tool_down
 from server.library import Library, read_task
 
 
@@ -159,10 +159,10 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     assert again.plan.step == recovery.name and not again.plan.needs_recovery
     assert library.failure("demo", failure).recovery == recovery.name
 
-    relabel_recovery(library, "demo", recovery.name, "lift-right")
+    library.rename_recovery("demo", recovery.name, "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries[0].name == "lift-right"
     assert repeat.plan("demo").plan.step == "lift-right"
-    delete_recovery(library, "demo", "lift-right")
+    library.delete_recovery("demo", "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries == []
     assert library.failure("demo", failure).recovery is None
 
