@@ -64,14 +64,14 @@ KERNEL_TOL = 1e-10
 MAX_RANK = 400
 """Largest rank the low-rank kernel may use before the dense solve is preferred."""
 ESTEP_TOL = 1e-8
-"""Truncated E-step: bound on each posterior's error relative to its column normaliser."""
+"""Cell E-step: bound on each posterior's error relative to its column normaliser."""
 GRID_RATIO = 10.0
 """Grid E-step: cell side at most sigma / GRID_RATIO."""
 _EPS = {"d": float(np.finfo(np.float64).eps), "f": float(np.finfo(np.float32).eps)}
 _BLOCK = 1 << 18  # elements of one dense E-step block (2 MB of float64: stays in cache)
 _GRID_MIN_M = 2000
 _AUTO_LOWRANK_N = 300
-_AUTO_TRUNCATE_NM = 1_000_000
+_AUTO_FAST_NM = 1_000_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,7 +87,6 @@ class Posterior:
     PY: np.ndarray  # (N, D) P @ Y
     log_norm: float  # sum over m of log(sum_n K[n, m] + c)
     max_error: float  # bound on each posterior's relative error (0 for the exact E-step)
-    truncated_k: int  # neighbours per point used by the truncated E-step (0 when exact)
 
     @property
     def Np(self) -> float:
@@ -243,7 +242,7 @@ def estep_dense(
             lognorm = lognorm * wc
         stats += A @ (Y1 * f[:, None].astype(dtype, copy=False))
         log_norm += float(lognorm.sum())
-    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0, 0)
+    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0)
 
 
 def _cell_keys(Y: np.ndarray, h: float) -> np.ndarray:
@@ -386,7 +385,7 @@ def estep_cells(
         log_norm += exact.log_norm
     Pt1 = np.empty(M)
     Pt1[cells.order] = Pt1s
-    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, max_error, -1)
+    return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, max_error)
 
 
 class _Grid:
@@ -429,7 +428,7 @@ class _EStep:
         M = Y.shape[0]
         self.N = N
         self.targets: dict[type, DenseTarget] = {}
-        self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_TRUNCATE_NM)
+        self.enabled = method == "fast" or (method == "auto" and N >= 32 and N * M >= _AUTO_FAST_NM)
         self.grid_ok = self.enabled and M >= _GRID_MIN_M
         self.grid: _Grid | None = None
         self.used = {"dense": 0, "dense32": 0, "cells": 0, "cells32": 0, "grid": 0}
@@ -532,7 +531,7 @@ class _EStep:
         if g.dense is None:
             g.dense = DenseTarget(g.centroids, self.N, g.counts, M)
         post = estep_dense(Xbar, g.dense, sigma2, mu)
-        return Posterior(post.P1, post.Pt1[g.inverse], post.PY, post.log_norm, post.max_error, 0)
+        return Posterior(post.P1, post.Pt1[g.inverse], post.PY, post.log_norm, post.max_error)
 
     def describe(self) -> list[str]:
         if not self.enabled:
@@ -714,8 +713,8 @@ class Registration:
     beta: float
     lam: float
     mu: float
-    method: str  # which paths ran, e.g. "dense" or "lowrank(K=38)+truncated(31/45 iterations)"
-    estep_error: float  # largest bound of the truncated E-step (0 when exact)
+    method: str  # which paths ran, e.g. "dense" or "lowrank(K=11)+cells(5 E-steps)+grid(3 E-steps)"
+    estep_error: float  # largest bound of the cell E-step (0 when exact)
     prealign: RigidRegistration | None = None  # the rigid / similarity stage, world units
     _frame: _Frame = field(default=None, repr=False)  # type: ignore[assignment]
     _centers: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
@@ -933,7 +932,7 @@ def register(
         implicit scaling between them); False works in world units.
     sigma2: initial sigma^2 in world units squared; default sum_nm |y_m - x_n|^2 / (D N M) of the
         working sets.
-    method: "dense" is the exact reference; "fast" uses the low-rank kernel and the truncated
+    method: "dense" is the exact reference; "fast" uses the low-rank kernel and the cell
         E-step; "auto" uses them only where their error bound holds (see the module docstring).
     prealign: "rigid" or "similarity" runs rigid CPD first and starts the nonrigid stage from the
         sigma^2 it ends at; transform and jacobian are of the composed map.
