@@ -74,6 +74,15 @@ STATUS_SECONDS = 1.0
 GIZMO_SCALE = 0.2
 """Length of a waypoint gizmo's arrows, metres."""
 CAMERA = CameraModel(width=680, height=510)
+HEADLESS_CHROMIUM_ARGS = [  # a headless Chromium showing the console: software WebGL, no background traffic
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 """The console's simulated camera: about 5,000 rope points per cloud (the cell's default 320 x 240
 gives about 1,200)."""
 

@@ -42,19 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from app.cell import Waypoint
-from app.console import CAMERA, Console
+from app.console import CAMERA, HEADLESS_CHROMIUM_ARGS, Console
 from app.sim.cell import SimCell, SimConfig
 from app.teaching import Observation, tool_down
 
-CHROMIUM_ARGS = [  # as tests/test_console_browser.py: software WebGL, no background traffic
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 SWEEP = 0.2  # metres either way
 SWEEP_PERIOD = 4.0  # seconds
 
@@ -114,7 +105,7 @@ def _browser(url: str):  # -> a context manager holding a headless Chromium on t
         from playwright.sync_api import sync_playwright
 
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS, headless=True)
+            browser = p.chromium.launch(executable_path=chromium, args=HEADLESS_CHROMIUM_ARGS, headless=True)
             page = browser.new_page(viewport={"width": 1100, "height": 680})
             page.goto(url)
             page.wait_for_selector("canvas", timeout=60_000)

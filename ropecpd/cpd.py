@@ -116,14 +116,13 @@ class DenseTarget:
         weights: np.ndarray | None = None,
         n_target: int | None = None,
         dtype: type = np.float64,
-        step: int | None = None,
     ):
         M, D = Y.shape
         self.M = M
         self.n_target = M if n_target is None else n_target
         self.dtype = dtype
         self.y2max = float(np.einsum("md,md->m", Y, Y).max()) if M else 0.0
-        step = max(1, _BLOCK // max(N, 1)) if step is None else step
+        step = max(1, _BLOCK // max(N, 1))
         self.blocks = []
         for lo in range(0, M, step):
             Yc = Y[lo : lo + step]
@@ -134,8 +133,8 @@ class DenseTarget:
 def _block_layout(Yc: np.ndarray, dtype: type) -> tuple[np.ndarray, np.ndarray]:
     """[y, 1, |y|^2]^T (D + 2, m) in Fortran order and [y, 1] (m, D + 1) for one block of points.
 
-    Fortran order for both factors of the distance product and for the product itself: OpenBLAS
-    runs this inner-dimension-5 product two to three times faster in that layout than in C order.
+    Fortran order, so that the columns of any run of points (a cell of :class:`_Cells`) are a
+    contiguous slice that the distance product takes without a copy.
     """
     m, D = Yc.shape
     Ya = np.empty((D + 2, m), dtype=dtype, order="F")

@@ -18,16 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.console import HEADLESS_CHROMIUM_ARGS
+
 CHROMIUM = os.environ.get("ROPECPD_CHROMIUM", "/usr/bin/chromium")
-ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "console.png"
 # the screenshot goes to the README only when asked (ROPECPD_UPDATE_SCREENSHOT=1); otherwise to a
 # temporary folder, so that a test run leaves the checkout as it found it
@@ -76,7 +69,7 @@ def page(console: object) -> Iterator[object]:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=HEADLESS_CHROMIUM_ARGS, headless=True)
         pg = browser.new_page(viewport={"width": 1100, "height": 680})
         pg.goto(console.url)
         yield pg
