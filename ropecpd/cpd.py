@@ -7,7 +7,9 @@ weight mu (eqs. 2-4). EM maximises Q~ of eq. (9):
 * E-step: P[n, m] = p(n | y_m) = K[n, m] / (sum_k K[k, m] + c),
   K = exp(-|y_m - x_bar_n|^2 / (2 sigma2)), c = (2 pi sigma2)^(D/2) mu / (1 - mu) N / M.
   Evaluated in the log domain, so a node far from every point, a far outlier or a tiny sigma2
-  underflows to an exact 0 posterior, never to 0 / 0.
+  underflows to an exact 0 posterior, never to 0 / 0. Kernel values below e^-40 c / N (all of
+  them together under 1e-17 of any normaliser) are taken as 0, and once they are most of the
+  block (sigma small against the set), exp runs only on the others.
 * M-step (stable form): (diag(P1) G + lam sigma2 I) W = P Y - diag(P1) X, then
   sigma2 = (Pt1 . |y|^2 - 2 tr((P Y)^T X_bar) + P1 . |x_bar|^2) / (Np D).
 
@@ -45,7 +47,9 @@ O(N D + M D + 32 MB) whatever M is; there is no (M, N, D) temporary anywhere.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -180,20 +184,32 @@ def _node_factor(Xbar: np.ndarray, x2: np.ndarray, inv: float, dtype: type) -> n
     return Xa
 
 
-def _normalise(A: np.ndarray, sc: _Scale) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exponentiate a block of exponents A (k, m) in place and normalise its columns.
+_SPARSE_EXP = 0.6  # below this share of entries above the clip, exp runs on those entries only
 
-    Returns (f, lognorm, pt1) per column: the posteriors are A * f, lognorm = log(sum_k K + c) and
-    pt1 the column's inlier share. Direct where ``sc.direct``; otherwise in the log domain with
-    the column max taken out, so nothing underflows to 0 / 0.
+
+def _normalise(A: np.ndarray, sc: _Scale) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exponentiate a block of exponents A (k, m) and normalise its columns.
+
+    Returns (K, f, lognorm, pt1): K holds the kernel values (A itself, overwritten, or a new
+    array), the posteriors are K * f per column, lognorm = log(sum_k K + c) and pt1 the column's
+    inlier share. Direct where ``sc.direct``: entries below the clip (each under e^-40 c / N, so
+    all of them together under 1e-17 of any normaliser) are raised to it, or, where they are most
+    of the block, taken as 0 and skipped by exp. Otherwise in the log domain with the column max
+    taken out, so nothing underflows to 0 / 0.
     """
     if sc.direct:
-        np.maximum(A, sc.lo_clip, out=A)
-        np.exp(A, out=A)
-        den = A.sum(axis=0, dtype=np.float64)
+        keep = np.greater(A, sc.lo_clip)
+        if np.count_nonzero(keep) < _SPARSE_EXP * keep.size:
+            K = np.zeros(A.shape, dtype=A.dtype, order="F")
+            np.exp(A, out=K, where=keep)
+        else:
+            K = A
+            np.maximum(A, sc.lo_clip, out=A)  # keeps exp off its slow path near underflow
+            np.exp(A, out=A)
+        den = K.sum(axis=0, dtype=np.float64)
         den += sc.c
         f = 1.0 / den
-        return f, np.log(den), 1.0 - sc.c * f
+        return K, f, np.log(den), 1.0 - sc.c * f
     amax = A.max(axis=0)
     A -= amax
     np.maximum(A, sc.lo_clip, out=A)  # < 1e-260 of the column's largest; keeps exp fast
@@ -201,7 +217,7 @@ def _normalise(A: np.ndarray, sc: _Scale) -> tuple[np.ndarray, np.ndarray, np.nd
     s = A.sum(axis=0, dtype=np.float64)  # >= 1: the largest term is exp(0)
     lognorm = np.logaddexp(amax + np.log(s), sc.logc)
     f = np.exp(amax - lognorm)
-    return f, lognorm, s * f
+    return A, f, lognorm, s * f
 
 
 def estep_dense(
@@ -229,18 +245,24 @@ def estep_dense(
     x2 = np.einsum("nd,nd->n", Xbar, Xbar)
     sc = _Scale.of(float(x2.max()), T.y2max, sigma2, mu, N, T.n_target, D, dtype)
     Xa = _node_factor(Xbar, x2, sc.inv, dtype)
-    stats = np.zeros((N, D + 1))
-    Pt1 = np.empty(T.M)
+    one = len(T.blocks) == 1
+    stats = None if one else np.zeros((N, D + 1))
+    Pt1 = None if one else np.empty(T.M)
     log_norm = 0.0
     for lo, Ya, Y1, wc in T.blocks:
         A = np.matmul(Xa, Ya, out=np.empty((N, Ya.shape[1]), dtype=dtype, order="F"))
-        f, lognorm, pt1 = _normalise(A, sc)  # A (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
-        Pt1[lo : lo + len(f)] = pt1
+        # A (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
+        K, f, lognorm, pt1 = _normalise(A, sc)
         if wc is not None:
             f = f * wc
             lognorm = lognorm * wc
-        stats += A @ (Y1 * f[:, None].astype(dtype, copy=False))
+        part = K @ (Y1 * f[:, None].astype(dtype, copy=False))
         log_norm += float(lognorm.sum())
+        if one:
+            stats, Pt1 = part.astype(np.float64, copy=False), pt1
+        else:
+            Pt1[lo : lo + len(f)] = pt1
+            stats += part
     return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0)
 
 
@@ -357,7 +379,7 @@ def estep_cells(
             continue
         Xs = XaT[:, idx].T  # (k, D + 2), Fortran order
         A = np.matmul(Xs, Ya, out=np.empty((k, hi - lo), dtype=dtype, order="F"))
-        f, lognorm, pt1 = _normalise(A, sc)
+        A, f, lognorm, pt1 = _normalise(A, sc)
         Pt1s[lo:hi] = pt1
         if k < N:
             # log of the bound: (N - k) exp(log_drop) / normaliser, per point
@@ -690,6 +712,16 @@ class RigidRegistration:
         return np.broadcast_to(self.s * self.R, (Z.shape[0], *self.R.shape)).copy()
 
 
+@dataclass(frozen=True)
+class _FinalStats:
+    log_likelihood: float
+    objective: float
+    explained: float
+    P1: np.ndarray
+    Pt1: np.ndarray
+    estep_error: float
+
+
 @dataclass(frozen=True, eq=False)
 class Registration:
     """Result of nonrigid CPD; ``transform`` and ``jacobian`` evaluate z -> z + v(z) anywhere.
@@ -704,20 +736,52 @@ class Registration:
     sigma2: float  # final sigma^2, world units squared
     iterations: int
     converged: bool
-    log_likelihood: float  # Q of eq. (5) at the final parameters (working coordinates)
-    objective: float  # Q~ of eq. (9)
-    explained: float  # Np / M: the share of target points not taken as outliers
-    P1: np.ndarray  # (N,) posterior mass per node at the final parameters
-    Pt1: np.ndarray  # (M,) posterior inlier share per target point
     beta: float
     lam: float
     mu: float
-    method: str  # which paths ran, e.g. "dense" or "lowrank(K=11)+cells(5 E-steps)+grid(3 E-steps)"
-    estep_error: float  # largest bound of the cell E-step (0 when exact)
+    method: str  # which paths the iterations ran, e.g. "lowrank(K=11)+cells(5 E-steps)+grid(3 E-steps)"
     prealign: RigidRegistration | None = None  # the rigid / similarity stage, world units
     _frame: _Frame = field(default=None, repr=False)  # type: ignore[assignment]
     _centers: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     _pre: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _final: Callable[[], _FinalStats] | None = field(default=None, repr=False)
+
+    # The statistics at the final parameters take one more E-step, run on first access of any of
+    # them (most callers want only the points, the transform and sigma^2).
+    @cached_property
+    def _stats(self) -> _FinalStats:
+        assert self._final is not None
+        return self._final()
+
+    @property
+    def log_likelihood(self) -> float:
+        """Q of eq. (5) at the final parameters (working coordinates)."""
+        return self._stats.log_likelihood
+
+    @property
+    def objective(self) -> float:
+        """Q~ of eq. (9) at the final parameters."""
+        return self._stats.objective
+
+    @property
+    def explained(self) -> float:
+        """Np / M: the share of target points not taken as outliers."""
+        return self._stats.explained
+
+    @property
+    def P1(self) -> np.ndarray:
+        """(N,) posterior mass per node at the final parameters."""
+        return self._stats.P1
+
+    @property
+    def Pt1(self) -> np.ndarray:
+        """(M,) posterior inlier share per target point."""
+        return self._stats.Pt1
+
+    @property
+    def estep_error(self) -> float:
+        """Largest bound of the cell E-step over the run and the final statistics (0 when exact)."""
+        return self._stats.estep_error
 
     @property
     def dim(self) -> int:
@@ -1007,28 +1071,27 @@ def register(
             break
         L_old, sig2_old = L, sig2
 
-    post = estep(Xbar, sig2, mu, final=True)
-    q = _log_likelihood(post, sig2, mu, N, M, D, _weighted_sq(post, y2, Xbar))
-    objective = q - 0.5 * lam * float(W.ravel() @ GW.ravel())  # tr(W^T G W)
     parts = ["dense" if kernel.Q is None else f"lowrank(K={kernel.rank})", *estep.describe()]
+
+    def final() -> _FinalStats:
+        post = estep(Xbar, sig2, mu, final=True)
+        q = _log_likelihood(post, sig2, mu, N, M, D, _weighted_sq(post, y2, Xbar))
+        objective = q - 0.5 * lam * float(W.ravel() @ GW.ravel())  # tr(W^T G W)
+        return _FinalStats(q, objective, post.Np / M, post.P1, post.Pt1, estep.max_error)
+
     return Registration(
         points=Xbar * frame.dst_scale + frame.dst_offset,
         W=W,
         sigma2=sig2 * frame.dst_scale**2,
         iterations=it,
         converged=converged,
-        log_likelihood=q,
-        objective=objective,
-        explained=post.Np / M,
-        P1=post.P1,
-        Pt1=post.Pt1,
         beta=beta,
         lam=lam,
         mu=mu,
         method="+".join(parts),
-        estep_error=estep.max_error,
         prealign=pre_result,
         _frame=frame,
         _centers=Xw,
         _pre=pre,
+        _final=final,
     )

@@ -22,6 +22,13 @@ from ropecpd.cpd import (
 # A dense reference written straight from eqs. (1)-(10) of the paper (and Myronenko's M-step).
 
 
+def reference_posterior(TX, Y, sigma2, mu):
+    N, D = TX.shape
+    d2 = ((Y[None, :, :] - TX[:, None, :]) ** 2).sum(-1)
+    num = np.exp(-d2 / (2 * sigma2)) * (1 - mu) / N / (2 * np.pi * sigma2) ** (D / 2)
+    return num / (num.sum(0) + mu / len(Y))  # eqs. (2)-(4): p(n | y_m)
+
+
 def reference_cpd(X, Y, beta, lam, mu, iters, sigma2=None):
     N, D = X.shape
     M = Y.shape[0]
@@ -30,10 +37,7 @@ def reference_cpd(X, Y, beta, lam, mu, iters, sigma2=None):
         sigma2 = ((Y[None, :, :] - X[:, None, :]) ** 2).sum() / (D * N * M)
     W = np.zeros((N, D))
     for _ in range(iters):
-        TX = X + G @ W
-        d2 = ((Y[None, :, :] - TX[:, None, :]) ** 2).sum(-1)  # (N, M)
-        num = np.exp(-d2 / (2 * sigma2)) * (1 - mu) / N / (2 * np.pi * sigma2) ** (D / 2)
-        P = num / (num.sum(0) + mu / M)  # eqs. (2)-(4): p(n | y_m)
+        P = reference_posterior(X + G @ W, Y, sigma2, mu)
         P1 = P.sum(1)
         Np = P.sum()
         W = np.linalg.solve(np.diag(P1) @ G + lam * sigma2 * np.eye(N), P @ Y - np.diag(P1) @ X)
@@ -80,6 +84,30 @@ def test_matches_paper_reference_for_fixed_iterations(D, outliers):
     assert res.iterations == 25
     assert rel(res.points, ref_points) < 1e-8
     assert abs(res.sigma2 - ref_sigma2) / ref_sigma2 < 1e-8
+
+
+@pytest.mark.parametrize("sigma2", [1e-1, 1e-3, 1e-5])
+def test_dense_estep_matches_the_paper_whether_exp_runs_on_all_entries_or_few(sigma2):
+    # at small sigma2 most kernel values are below e^-40 of the uniform term and are skipped;
+    # the bound is the round-off of the expanded square, about eps |y|^2 / sigma2
+    X = curve(40)
+    Y = deformed(150, outliers=20)
+    P = reference_posterior(X, Y, sigma2, 0.1)
+    post = estep_dense(X, Y, sigma2, 0.1)
+    assert rel(post.P1, P.sum(1)) < 1e-9
+    assert rel(post.Pt1, P.sum(0)) < 1e-9
+    assert rel(post.PY, P @ Y) < 1e-9
+
+
+def test_final_statistics_are_those_of_the_final_parameters():
+    X = curve(40)
+    Y = deformed(150, outliers=10)
+    res = ropecpd.register(X, Y, max_iter=15, tol=0, normalize=False)
+    P = reference_posterior(res.points, Y, res.sigma2, 0.1)
+    assert rel(res.P1, P.sum(1)) < 1e-10
+    assert rel(res.Pt1, P.sum(0)) < 1e-10
+    assert res.explained == pytest.approx(P.sum() / len(Y), rel=1e-10)
+    assert res.estep_error == 0.0 and np.isfinite(res.objective)
 
 
 @pytest.mark.parametrize("D", [2, 3])
