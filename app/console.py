@@ -54,6 +54,8 @@ from app.teaching import (
     StepReport,
     TeachSession,
 )
+from server.library import LibraryError, Step
+from server.security import check_name
 from server.settings import TOKEN_ENV, Settings, is_loopback
 
 log = logging.getLogger("ropecpd.console")
@@ -939,8 +941,6 @@ class Console:
         name = self.new_task.value.strip()
         if not name:
             return
-        from server.security import check_name
-
         check_name(name, "task name")
         options = list(self.task_dropdown.options)
         if name not in options:
@@ -1135,7 +1135,9 @@ class Console:
             gui.add_html(similarity_html(p.similarities, p.threshold, p.step))
             gui.add_markdown(
                 "Teach a recovery: add waypoints in **Teach** that bring the rope back to a taught shape, "
-                "then **Save step**. It is planned with at once."
+                "then **Save step**. It is planned with at once. A recovery of several moves is taught "
+                "a move at a time (Review, *teach recovery* again): each starts from the rope as the "
+                "previous one left it, and repeating re-plans after every move."
             )
             teach = gui.add_button("Teach recovery now", color="green")
             later = gui.add_button("Later")
@@ -1155,10 +1157,16 @@ class Console:
     def start_recovery(self, failure_id: str | None) -> None:
         if failure_id is None:
             raise ValueError("this decision recorded no failure")
-        self.teach.start_recovery(self.task, failure_id)
+        draft = self.teach.start_recovery(self.task, failure_id)
         self.show_failure(failure_id)
         self._draw_draft()
-        self.notify("Teaching a recovery", f"for {failure_id}: add waypoints, then Save step.")
+        moves = len(self.library.failure(self.task, failure_id).recoveries)
+        where = "from the failure's rope" if not moves else f"move {moves + 1}, from the rope as it lies now"
+        self.notify(
+            "Teaching a recovery",
+            f"{draft.name} for {failure_id} ({where}): add waypoints, then Save step. Teach one "
+            "grasp-and-place per recovery move; the next move is taught from where it leaves the rope.",
+        )
 
     # ================================================================ review
 
@@ -1179,7 +1187,8 @@ class Console:
         rows = ["| time | step | best | recovery |", "|---|---|---|---|"]
         for f in reversed(failures[-12:]):
             when = datetime.fromtimestamp(f.time).strftime("%H:%M:%S")
-            rows.append(f"| {when} | {f.best_step} | {f.best_similarity:.0%} | {f.recovery or '—'} |")
+            moves = ", ".join(f.recoveries) or "—"
+            rows.append(f"| {when} | {f.best_step} | {f.best_similarity:.0%} | {moves} |")
         return f"**{len(failures)} failure(s)** of `{self.task}`\n\n" + "\n".join(rows)
 
     def show_failure(self, failure_id: str | None = None) -> None:
@@ -1208,20 +1217,33 @@ class Console:
             self.action("Replaying the recovery", lambda: self.replay(fid), drives_cell=False)
 
     def replay(self, failure_id: str, speed: float = REPLAY_SPEED) -> str:
-        """Show the failure (its rope and cloud) and replay the recovery taught for it: the arms,
-        drawn translucent over the real ones, move along its trajectories at ``speed`` m/s and
-        act their grippers, the tools marked; the cell itself does not move."""
-        f = self.library.failure(self.task, failure_id)
-        if f.recovery is None:
+        """Show the failure (its rope and cloud) and replay the recovery taught for it, move after
+        move: the arms, drawn translucent over the real ones, move along each move's trajectories
+        at ``speed`` m/s and act their grippers, the tools marked; the cell itself does not move."""
+        moves = self.library.recovery_moves(self.task, failure_id)
+        if not moves:
             raise ValueError(f"no recovery was taught for {failure_id}: teach one first")
-        step = self.library.recovery(self.task, f.recovery)
         kinematics = getattr(self.station.cell, "kinematics", None)
         if kinematics is None:
             raise ValueError("this cell has no kinematics to pose the arms of a replay")
         with self.station.lock:
             start = {arm: self.station.cell.joints(arm).positions.copy() for arm in ARMS}
-        frames = replay_frames(step.waypoints, kinematics, start, speed=speed)
         self.show_failure(failure_id)
+        said = []
+        for step in moves:
+            if self._stop.is_set():
+                break
+            frames = replay_frames(step.waypoints, kinematics, start, speed=speed)
+            self._play(step, frames)
+            start.update({arm: q[-1][:7] for arm, q in frames.joints.items()})
+            missed = sum(frames.missed.values())
+            arms = ", ".join(f"{arm} {len(step.waypoints[arm][0])}" for arm in frames.joints)
+            note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
+            said.append(f"{step.name!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}")
+        return "recovery " + "; then ".join(said)
+
+    def _play(self, step: Step, frames: ReplayFrames) -> None:
+        """Draw one move of a replayed recovery: its taught trajectory, the ghost arms along it."""
         lines = [P for P, _, _ in step.waypoints.values() if len(P)]
         self.taught_handle.points = _segments(lines)
         self.taught_handle.visible = True
@@ -1247,26 +1269,30 @@ class Console:
             for arm in shown:
                 self._ghost_root[arm].visible = False
                 self.replay_markers[arm].visible = False
-        missed = sum(frames.missed.values())
-        arms = ", ".join(f"{arm} {len(step.waypoints[arm][0])}" for arm in shown)
-        note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
-        return f"recovery {f.recovery!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}"
 
     def _recovery_edit(self, what: str) -> None:
         fid = self.failure_pick.value
         f = self.library.failure(self.task, fid) if fid != "-" else None
         if f is None or f.recovery is None:
             raise ValueError("select a failure that has a recovery")
-        if what == "delete":
-            self.library.delete_recovery(self.task, f.recovery)
-            self.notify("Deleted", f"recovery {f.recovery!r} of {fid}: the failure is open again")
-        else:
+        moves = list(f.recoveries)
+        if what == "delete":  # the whole recovery, last move first
+            for name in reversed(moves):
+                self.library.delete_recovery(self.task, name)
+            self.notify("Deleted", f"recovery {', '.join(moves)} of {fid}: the failure is open again")
+        else:  # the first move takes the name, move k the name with -k
             name = self.relabel.value.strip()
             if not name:
                 raise ValueError("type the recovery's new name in 'Recovery name' first")
-            old = f.recovery
-            self.library.rename_recovery(self.task, old, name)
-            self.notify("Renamed", f"recovery {old!r} of {fid} is now {name!r}")
+            new = [name] + [f"{name}-{k}" for k in range(2, len(moves) + 1)]
+            task = self.library.task(self.task)
+            for old, n in zip(moves, new, strict=True):  # refused before any move is renamed
+                check_name(n, "recovery name")
+                if n != old and task.find(n) is not None:
+                    raise LibraryError(409, f"task {self.task!r} has a step or recovery named {n!r} already")
+            for old, n in zip(moves, new, strict=True):
+                self.library.rename_recovery(self.task, old, n)
+            self.notify("Renamed", f"recovery {', '.join(moves)} of {fid} is now {', '.join(new)}")
         self._refresh_review()
 
 

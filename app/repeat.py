@@ -6,9 +6,10 @@ console's own repeat path (``app.teaching.Repeater``): camera cloud -> tracker (
 truth) -> planner (the most similar taught step or recovery, eq. 12) -> its trajectory warped onto
 the tracked rope (eqs. 13-14) -> IK and execution in the cell, tracking between chunks. It stops
 when the task's last step has run, when the planner asks for a recovery (best similarity below
-80 %), or when the cell refuses a trajectory. The trial is then judged against the task's goal
-shape (``app.tasks.judge``: shape distance after the paper's normalisation, and a closed loop for
-``loop``).
+80 %), when the cell refuses a trajectory, or when the planner picks a recovery move after
+``app.teaching.MAX_RECOVERY_MOVES`` of them have run (the rope is not recovering). The trial is
+then judged against the task's goal shape (``app.tasks.judge``: shape distance after the paper's
+normalisation, and a closed loop for ``loop``).
 
 Every trial is recorded as a session MCAP (``server.session``: clouds, tracked rope, decisions
 with their warped waypoints, grasp events, failures; the simulator's rope at the end on tracker
@@ -39,7 +40,7 @@ from tqdm import tqdm
 from app import tasks
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
-from app.teaching import Observation, Repeater, RepeatPlan, Station
+from app.teaching import MAX_RECOVERY_MOVES, Observation, Repeater, RepeatPlan, Station, too_many_recoveries
 from server import messages
 from server.convert import quaternions
 from server.library import Library, Task
@@ -194,8 +195,9 @@ def run_trial(
         tasks.settle(station, on_frame=rec.frame)
         steps = trial.task.steps
         last = steps[-1].name
-        limit = 2 * len(steps) + 2
+        limit = 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
         done = False
+        moves = 0  # recovery moves run so far
         for k in range(limit):
             if before_plan is not None:
                 before_plan(trial, k)
@@ -216,6 +218,13 @@ def run_trial(
                 step.seconds = time.perf_counter() - t0
                 result.reason = f"the planner asked for a recovery: {step.detail}"
                 break
+            capped = too_many_recoveries(rp, moves)
+            if capped:
+                step.status, step.detail = "failed", capped
+                step.seconds = time.perf_counter() - t0
+                result.reason = capped
+                break
+            moves += plan.kind == "recovery"
             report = repeater.execute(rp)
             rec.grasps(report)
             tasks.clear_view(station, rest, on_frame=rec.frame)

@@ -195,13 +195,21 @@ class TeachSession:
             return self.draft
 
     def start_recovery(self, task: str, failure_id: str, name: str | None = None) -> Draft:
-        """Begin teaching the recovery for a failure: the failure's rope state becomes X_s."""
+        """Begin teaching a recovery move for a failure. The first move's X_s is the failure's
+        rope state; a further move (the failure has a recovery already) starts from the rope as
+        the camera sees it now, where the previous moves left it. Each move is saved as a
+        recovery scenario of its own, so that repeating re-plans on the rope after every move.
+        name: default ``recovery-<failure id>`` (``-<k>`` added for move k >= 2)."""
         failure = self.library.failure(task, failure_id)
-        if failure.recovery is not None:
-            raise ValueError(f"failure {failure_id!r} has a recovery already: {failure.recovery!r}")
-        name = check_name(name or f"recovery-{failure_id}", "recovery name")
+        moves = len(failure.recoveries)
+        default = f"recovery-{failure_id}" + (f"-{moves + 1}" if moves else "")
+        name = check_name(name or default, "recovery name")
+        existing = self.library.task(task).find(name)
+        if existing is not None:
+            raise ValueError(f"task {task!r} has a step or recovery named {name!r} already")
+        state = self.station.state() if moves else failure.state.copy()
         with self._lock:
-            self.draft = Draft(task, name, "recovery", failure.state.copy(), failure=failure_id)
+            self.draft = Draft(task, name, "recovery", state, failure=failure_id)
             return self.draft
 
     def cancel(self) -> None:
@@ -399,6 +407,24 @@ class StepReport:
     detail: str = ""
 
 
+MAX_RECOVERY_MOVES = 8
+"""Most recovery moves one run of a task makes (twice the moves a scripted recovery teaches): the
+planner re-plans after every move, so a rope that a move leaves in its own start state, or two
+moves that undo each other, would otherwise be recovered forever. Planning one more is refused
+before anything moves and reported as a failure (``too_many_recoveries``)."""
+
+
+def too_many_recoveries(rp: RepeatPlan, made: int, cap: int = MAX_RECOVERY_MOVES) -> str | None:
+    """Why ``rp`` must not run when ``made`` recovery moves ran already in this run (None: it may)."""
+    p = rp.plan
+    if p.kind != "recovery" or made < cap:
+        return None
+    return (
+        f"the planner chose recovery {p.step!r} after {made} recovery moves in this run "
+        f"(at most {cap}): stopped, the rope is not recovering"
+    )
+
+
 GRID_BOUNDS = (np.array([-0.6, -0.42, 0.0]), np.array([0.6, 0.42, 0.0]))
 GRID_SPACING = 0.06
 
@@ -507,16 +533,22 @@ class Repeater:
 
     def run_task(self, task: str, max_steps: int | None = None) -> list[StepReport]:
         """Step after step until the task's last taught step has run; stops early at a failure,
-        a needed recovery or ``stop``. max_steps: decisions at most (default 2 x steps + 2)."""
+        a needed recovery, ``stop``, or a recovery move beyond ``MAX_RECOVERY_MOVES`` (reported
+        'failed', nothing moved). max_steps: decisions at most (default 2 x steps + 2, plus the
+        recovery moves allowed)."""
         self._stop.clear()
         steps = self.library.task(task).steps
         last = steps[-1].name if steps else None
-        limit = max_steps if max_steps is not None else 2 * len(steps) + 2
+        limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
         reports: list[StepReport] = []
+        moves = 0
         for _ in range(limit):
             if self._stop.is_set():
                 break
-            report = self.execute(self.plan(task))
+            rp = self.plan(task)
+            capped = too_many_recoveries(rp, moves)
+            report = StepReport("failed", rp, None, capped) if capped else self.execute(rp)
+            moves += rp.plan.kind == "recovery"
             reports.append(report)
             if report.status != "done" or report.plan.plan.step == last:
                 break

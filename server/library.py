@@ -1,5 +1,11 @@
 """The task library: taught steps, failures and recoveries per task, one MCAP file per task.
 
+A failure's recovery is one or more recovery scenarios, its moves, in the order they were taught
+(``Failure.recoveries``). Each move is a scenario of its own (kind ``recovery``, linked to the
+failure): its X_s is the rope as it lay just before that move (the failure's state for the
+first), so that the planner, re-planning on the tracked rope after every move, picks the move that
+fits the rope in front of it rather than replaying a whole demonstration warped from the failure.
+
 A task lives in ``recordings/<task>.mcap`` (see ``recordings/README.md`` for its topics). The
 library loads every such file at start and rewrites a task's file atomically (temporary file,
 fsync, rename) on every change, before the change is acknowledged. Planning is
@@ -89,7 +95,12 @@ class Failure:
     similarities: dict[str, float]
     best_step: str
     best_similarity: float
-    recovery: str | None = None
+    recoveries: list[str] = field(default_factory=list)  # its recovery moves' names, in order
+
+    @property
+    def recovery(self) -> str | None:
+        """The first move of the failure's recovery (None: no recovery taught yet)."""
+        return self.recoveries[0] if self.recoveries else None
 
     def record(self, task: str) -> messages.FailureRecord:
         return messages.FailureRecord(
@@ -281,9 +292,9 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
     if missing:
         raise BadRecording(f"the task lists steps with no record: {missing}")
     task.steps.sort(key=lambda s: s.index)
-    for r in task.recoveries:
+    for r in task.recoveries:  # the file keeps the moves in the order they were taught
         if r.failure in task.failures:
-            task.failures[r.failure].recovery = r.name
+            task.failures[r.failure].recoveries.append(r.name)
     n_nodes = {len(s.state) for s in task.scenarios()}
     if len(n_nodes) > 1:
         raise BadRecording(f"the task's steps have different node counts: {sorted(n_nodes)}")
@@ -513,7 +524,7 @@ class Library:
         dropped: list[tuple[str, Failure]] = []
         task.failures[fid] = failure
         while len(task.failures) > MAX_FAILURES:  # drop the oldest failures that have no recovery
-            old = next((k for k, f in task.failures.items() if f.recovery is None and k != fid), None)
+            old = next((k for k, f in task.failures.items() if not f.recoveries and k != fid), None)
             if old is None:
                 break
             dropped.append((old, task.failures.pop(old)))
@@ -547,15 +558,22 @@ class Library:
         name: str | None = None,
         state: np.ndarray | None = None,
     ) -> Step:
-        """Add a recovery for a failure: it joins the planner at once and is saved before returning."""
+        """Add a recovery move for a failure: it joins the planner at once and is saved before
+        returning. The first move starts from ``state`` (default: the failure's state); a further
+        move (the failure has a recovery already) needs the ``state`` it starts from, the rope as
+        the previous moves left it: from the failure's own state it would only repeat the first
+        move's X_s (409). name: default ``recovery-<failure id>``, ``-<k>`` added for move k >= 2."""
         task = self.task(task_name)
         with task.lock:
             failure = self.failure(task_name, failure_id)
-            if failure.recovery is not None:
+            if failure.recoveries and state is None:
                 raise LibraryError(
-                    409, f"failure {failure_id!r} has a recovery already: {failure.recovery!r}"
+                    409,
+                    f"failure {failure_id!r} has a recovery already: {failure.recovery!r}; a further "
+                    "move of it needs the state it starts from",
                 )
-            name = name or f"recovery-{failure_id}"
+            move = len(failure.recoveries) + 1
+            name = name or (f"recovery-{failure_id}" + (f"-{move}" if move > 1 else ""))
             check_name(name, "recovery name")
             if task.find(name) is not None:
                 raise LibraryError(409, f"task {task_name!r} has a step or recovery named {name!r} already")
@@ -564,16 +582,23 @@ class Library:
             step = Step(name, len(task.recoveries), "recovery", state, waypoints, time.time(), failure_id)
             planner = _planner(task)
             task.recoveries.append(step)
-            failure.recovery = name
+            failure.recoveries.append(name)
 
             def undo() -> None:
                 task.recoveries.remove(step)
-                failure.recovery = None
+                failure.recoveries.remove(name)
                 task._planner = None  # rebuilt without it on the next plan
 
             self._save(task, undo)
             planner.add(_scenario(step))  # joins planning at once
             return step
+
+    def recovery_moves(self, task_name: str, failure_id: str) -> list[Step]:
+        """The moves of a failure's recovery, in the order they were taught (empty: none yet)."""
+        task = self.task(task_name)
+        with task.lock:
+            failure = self.failure(task_name, failure_id)
+            return [self.recovery(task_name, n) for n in failure.recoveries]
 
     def recovery(self, task_name: str, name: str) -> Step:
         """The recovery ``name`` of a task (404 if the task has none of that name)."""
@@ -585,34 +610,36 @@ class Library:
             return step
 
     def delete_recovery(self, task_name: str, name: str) -> Step:
-        """Remove a recovery from planning and from the task's file; its failure stays, without a
-        recovery (one can be taught for it again). Saved before returning; returns the step."""
+        """Remove a recovery move from planning and from the task's file; its failure stays, with
+        its other moves (without a recovery when it was the only one: one can be taught for it
+        again). Saved before returning; returns the step."""
         task = self.task(task_name)
         with task.lock:
             step = self.recovery(task_name, name)
             at = task.recoveries.index(step)
             failure = task.failures.get(step.failure or "")
+            moves = None if failure is None else list(failure.recoveries)
             old_planner = task._planner
             task.recoveries.remove(step)
             for k, r in enumerate(task.recoveries):
                 r.index = k
             if failure is not None:
-                failure.recovery = None
+                failure.recoveries.remove(step.name)
             task._planner = None  # rebuilt without it on the next plan
 
             def undo() -> None:
                 task.recoveries.insert(at, step)
                 for k, r in enumerate(task.recoveries):
                     r.index = k
-                if failure is not None:
-                    failure.recovery = step.name
+                if failure is not None and moves is not None:
+                    failure.recoveries[:] = moves
                 task._planner = old_planner
 
             self._save(task, undo)
             return step
 
     def rename_recovery(self, task_name: str, name: str, new_name: str) -> Step:
-        """Give a recovery a new name (its failure points to it by the new name, and planning
+        """Give a recovery move a new name (its failure points to it by the new name, and planning
         names it so). Saved before returning; returns the step."""
         check_name(new_name, "recovery name")
         task = self.task(task_name)
@@ -628,9 +655,9 @@ class Library:
             old_planner = task._planner
 
             def rename(to: str) -> None:
-                step.name = to
                 if failure is not None:
-                    failure.recovery = to
+                    failure.recoveries[failure.recoveries.index(step.name)] = to
+                step.name = to
 
             rename(new_name)
             task._planner = None  # the planner's scenario carries the name: rebuilt on the next plan

@@ -276,13 +276,20 @@ class FailureOut(BaseModel):
     similarities: dict[str, float]
     best_step: str
     best_similarity: float
-    recovery: str | None = Field(None, description="name of the recovery taught for it")
+    recovery: str | None = Field(None, description="name of the first move of the recovery taught for it")
+    recoveries: list[str] = Field(
+        default_factory=list, description="every move of its recovery, each a recovery scenario, in order"
+    )
 
 
 class RecoveryIn(Strict):
-    name: Name | None = Field(None, description="default: recovery-<failure id>")
+    name: Name | None = Field(None, description="default: recovery-<failure id>, -<k> added for move k >= 2")
     waypoints: ArmWaypoints
-    state: Points | None = Field(None, description="default: the failure's state")
+    state: Points | None = Field(
+        None,
+        description="the rope when the move starts, its X_s; default: the failure's state. Needed for a "
+        "further move of a failure that has a recovery already (the rope as the previous moves left it)",
+    )
 
 
 # --------------------------------------------------------------------------------------------

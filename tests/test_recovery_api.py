@@ -78,3 +78,40 @@ def test_library_methods_refuse_with_the_status_that_fits(tmp_path):
     assert e.value.status == 404
     with pytest.raises(ValueError, match="not allowed"):
         lib.rename_recovery("t", "nope", "a/b")
+
+
+def _halfway() -> np.ndarray:
+    """A rope between the tangle and the straight step: where a first recovery move left it."""
+    return 0.5 * (_tangle() + rope())
+
+
+def test_a_recovery_of_several_moves_plans_each_from_its_own_start_and_survives_a_reload(tmp_path):
+    with make_client(tmp_path) as client:
+        fid = _with_recovery(client)
+        wps = step_body("x", _halfway())["waypoints"]
+        # a further move needs the state it starts from: from the failure's it would repeat move 1
+        r = client.post(f"/tasks/t/failures/{fid}/recovery", json={"name": "smooth", "waypoints": wps})
+        assert r.status_code == 409 and "state it starts from" in r.json()["detail"]
+        r = client.post(
+            f"/tasks/t/failures/{fid}/recovery", json={"waypoints": wps, "state": _halfway().tolist()}
+        )
+        assert r.status_code == 201, r.text
+        second = r.json()["name"]
+        assert second == f"recovery-{fid}-2" and r.json()["failure"] == fid
+        failure = client.get(f"/tasks/t/failures/{fid}").json()
+        assert failure["recovery"] == "untangle" and failure["recoveries"] == ["untangle", second]
+        # the planner picks the move whose start fits the rope in front of it
+        assert client.post("/tasks/t/plan", json={"state": _tangle().tolist()}).json()["step"] == "untangle"
+        assert client.post("/tasks/t/plan", json={"state": _halfway().tolist()}).json()["step"] == second
+        assert client.patch(f"/tasks/t/recoveries/{second}", json={"name": "smooth"}).status_code == 200
+    with make_client(tmp_path) as client:  # saved, in order, with the new name
+        assert client.get(f"/tasks/t/failures/{fid}").json()["recoveries"] == ["untangle", "smooth"]
+        assert [s["name"] for s in client.get("/tasks/t").json()["recoveries"]] == ["untangle", "smooth"]
+        assert client.get("/tasks/t/recoveries/smooth").json()["state"] == _halfway().tolist()
+        # deleting the first move leaves the second; the failure is open only when none is left
+        assert client.delete("/tasks/t/recoveries/untangle").status_code == 204
+        task = client.get("/tasks/t").json()
+        assert [s["name"] for s in task["recoveries"]] == ["smooth"] and task["open_failures"] == 0
+        assert client.get(f"/tasks/t/failures/{fid}").json()["recovery"] == "smooth"
+        assert client.delete("/tasks/t/recoveries/smooth").status_code == 204
+        assert client.get("/tasks/t").json()["open_failures"] == 1

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app.sim import SimCell
-from app.teaching import Repeater, Station, TeachSession, tool_down
+from app.teaching import MAX_RECOVERY_MOVES, Repeater, Station, TeachSession, tool_down
 from server.library import Library, read_task
 
 
@@ -178,6 +178,30 @@ def test_stop_before_a_step_moves_nothing(cell: SimCell, tmp_path: Path) -> None
     report = repeat.execute(plan)
     assert report.status == "stopped"
     assert np.allclose(cell.joints("left").positions, q)
+
+
+def test_a_run_that_keeps_choosing_recoveries_stops_at_the_cap_as_a_failure(
+    fresh: tuple[Station, Library],
+) -> None:
+    """A recovery move that leaves the rope where it was (the arm moves above it) would be chosen
+    again and again: the run stops after MAX_RECOVERY_MOVES of them, refusing the next before it
+    moves, and says why."""
+    station, library = fresh
+    rope = station.state()
+    far = rope.copy()
+    far[:, :2] = far[::-1, :2] * [1.0, -1.0] + [0.0, 0.3]  # a shape unlike the rope on the table
+    far[25:, 1] += np.linspace(0.0, 0.3, 25)
+    library.teach_step("demo", "elsewhere", far, {}, None)
+    plan = library.plan("demo", rope)
+    assert plan.needs_recovery and plan.failure is not None
+    here = station.cell.pose("left").position
+    wps = {"left": (np.array([here + [0.02, 0.0, 0.0]]), tool_down("left")[None], ["open"])}
+    library.teach_recovery("demo", plan.failure, wps, name="hover")
+    reports = Repeater(station, library).run_task("demo")
+    assert [r.plan.plan.step for r in reports] == ["hover"] * (MAX_RECOVERY_MOVES + 1)
+    assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["failed"]
+    assert reports[-1].outcome is None  # refused before anything moved
+    assert f"after {MAX_RECOVERY_MOVES} recovery moves" in reports[-1].detail
 
 
 def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell: SimCell) -> None:

@@ -59,7 +59,7 @@ def _task_out(service: Service, task: Task) -> TaskOut:
             steps=[_summary(s) for s in task.steps],
             recoveries=[_summary(s) for s in task.recoveries],
             failures=len(task.failures),
-            open_failures=sum(f.recovery is None for f in task.failures.values()),
+            open_failures=sum(not f.recoveries for f in task.failures.values()),
             goal=None if task.goal is None else task.goal.tolist(),
             recording=task.path.relative_to(service.root).as_posix(),
         )
@@ -78,7 +78,7 @@ def _step_out(step: Step) -> StepOut:
 
 
 def _failure_out(task: str, f: Failure) -> FailureOut:
-    return FailureOut(**f.record(task).model_dump(), recovery=f.recovery)
+    return FailureOut(**f.record(task).model_dump(), recovery=f.recovery, recoveries=list(f.recoveries))
 
 
 def _state(service: Service, name: str, value: Any) -> np.ndarray:
@@ -185,8 +185,9 @@ def get_failure(
 def teach_recovery(
     task: TaskName, failure: Annotated[str, Path(max_length=100)], body: RecoveryIn, service: ServiceDep
 ) -> StepOut:
-    """Teach a recovery for a failure (by default from the failure's state): it joins planning
-    at once and is saved before answering."""
+    """Teach a recovery move for a failure (the first by default from the failure's state; a
+    further one from the ``state`` the previous moves left the rope in, which it then needs): it
+    joins planning at once, as a scenario of its own, and is saved before answering."""
     state = None if body.state is None else _state(service, "state", body.state)
     wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
     step = service.library.teach_recovery(task, failure, wps, name=body.name, state=state)
