@@ -194,9 +194,16 @@ def lead_through(cell: SimCell, arm: str, path: list[np.ndarray], r: np.ndarray,
 
 
 def bench_tracker(
-    cell: SimCell, seed: int, rate: float = 30.0, speed: float = 0.15, anchored: bool = True
+    cell: SimCell,
+    seed: int,
+    rate: float = 30.0,
+    speed: float = 0.15,
+    anchored: bool = True,
+    depth: bool = False,
 ) -> None:
     how = "the held nodes anchored to the hand (forward kinematics)" if anchored else "clouds only"
+    if depth:
+        how += ", and the depth image (nodes the arm hides get no points)"
     print(
         f"ropecpd.Tracker on camera clouds ({rate:.0f} Hz) while the left arm grasps the rope and drags it "
         f"along the table ({100 * speed:.0f} cm/s); {how}"
@@ -229,9 +236,10 @@ def bench_tracker(
             ),
         ]
         held: dict[int, np.ndarray] | None = None
+        grasped = False
         for path, grasp in phases:
-            if grasp:
-                cell.close_gripper("left")
+            if grasp and cell.close_gripper("left"):
+                grasped = True
                 # what the robot knows of what it holds: the tracked node nearest the hand at the
                 # grasp, and its offset in the hand's frame (no ground truth)
                 pose = cell.pose("left")
@@ -239,17 +247,21 @@ def bench_tracker(
                 j = int(np.argmin(np.linalg.norm(est - pose.position, axis=1)))
                 # the fixed grasp holds the capsule's position and direction: its node and the
                 # two beside it keep their offsets in the hand's frame
-                held = {i: pose.rotation.T @ (est[i] - pose.position) for i in (j - 1, j, j + 1)
-                        if 0 <= i < len(est)}
+                held = {
+                    i: pose.rotation.T @ (est[i] - pose.position)
+                    for i in (j - 1, j, j + 1)
+                    if 0 <= i < len(est)
+                }
             for _ in lead_through(cell, "left", path, r, speed, rate):
-                cloud = cell.cloud()
+                cloud, image = cell.cloud_and_depth()
+                visible = cell.config.camera.depth_view(image) if depth else None
                 anchors = None
                 if held is not None and anchored:
                     pose = cell.pose("left")
                     anchors = {i: pose.position + pose.rotation @ off for i, off in held.items()}
-                t = time.perf_counter()
-                nodes = tracker.update(cloud.points, anchors=anchors)
-                times.append(time.perf_counter() - t)
+                t = time.process_time()
+                nodes = tracker.update(cloud.points, anchors=anchors, visible=visible)
+                times.append(time.process_time() - t)
                 truth = cell.ground_truth()
                 errors.append(float(np.mean(np.linalg.norm(nodes - truth, axis=1))))
                 shape_errors.append(float(np.mean(distance_to_polyline(nodes, truth))))
@@ -263,13 +275,15 @@ def bench_tracker(
                 np.median(times),
                 moved,
                 len(errors),
+                grasped,
             )
         )
-    for shape, mean, worst, along, med, moved, frames in results:
+    for shape, mean, worst, along, med, moved, frames, grasped in results:
         print(
-            f"  {shape:<8} {frames} frames, rope moved up to {100 * moved:.0f} cm: node error mean "
+            f"  {shape:<8} {frames} frames, {'grasped' if grasped else 'GRASP MISSED (no anchors)'}, "
+            f"rope moved up to {100 * moved:.0f} cm: node error mean "
             f"{100 * mean:.2f} cm (worst frame {100 * worst:.2f} cm); node to true centreline "
-            f"{100 * along:.2f} cm; update {1e3 * med:.2f} ms median"
+            f"{100 * along:.2f} cm; update {1e3 * med:.2f} ms CPU median"
         )
     overall = float(np.mean([res[1] for res in results]))
     shape_only = float(np.mean([res[3] for res in results]))
@@ -289,6 +303,7 @@ def main() -> None:
             bench_camera(cell, args.seed)
             bench_ik(args.ik, args.seed)
             bench_stretch(cell, args.seed)
+        bench_tracker(cell, args.seed, anchored=True, depth=True)
         bench_tracker(cell, args.seed, anchored=True)
         bench_tracker(cell, args.seed, anchored=False)
 

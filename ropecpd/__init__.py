@@ -24,7 +24,7 @@ from .similarity import (
     similarity,
 )
 from .task import Scenario, Trajectory, TrajectorySamples, Waypoint
-from .tracker import FitQuality, Tracker, TrackerConfig
+from .tracker import DepthImage, FitQuality, Tracker, TrackerConfig
 from .warp import orth, warp_poses, warp_trajectory, warped_grid
 
 __all__ = [
@@ -41,6 +41,7 @@ __all__ = [
     "register_rigid",
     "ChainFit",
     "find_chain",
+    "DepthImage",
     "FitQuality",
     "Tracker",
     "TrackerConfig",

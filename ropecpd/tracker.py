@@ -26,6 +26,12 @@ CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
   for a depth camera, whose samples are uniform across the rope's projected width). With
   ``camera`` and ``radius`` given, the mixture is centred on nodes shifted towards the camera by
   that much (perpendicular to the rope), and the estimate is the unshifted centreline.
+* **What the camera cannot see (optional).** Given the depth image the cloud came from
+  (:class:`DepthImage`) or per-node weights, nodes of the prediction with something in front of
+  them (an arm) get no share of the mixture, as CDCPD's visibility prior does: they take no
+  points of the seen rope and follow their neighbours through the kernel. A hidden end stays
+  where it was unless the seen rope drags it (:func:`follow_hidden_ends`), and a held node's
+  free side whose end is seen is counted from that end (:func:`anchored_resample`).
 * **Fit quality and loss of track.** Each frame reports sigma^2, the share of points explained
   (Np / M), the share of nodes that saw points, and a flag with its reason when the fit is poor;
   after ``lost_after`` poor frames in a row the tracker is lost and, with ``reinitialize``, finds
@@ -48,7 +54,15 @@ import scipy.linalg.lapack
 from .cpd import gaussian_kernel
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 
-__all__ = ["FitQuality", "Tracker", "TrackerConfig", "project_inextensible", "lle_weights"]
+__all__ = [
+    "DepthImage",
+    "FitQuality",
+    "Tracker",
+    "TrackerConfig",
+    "project_inextensible",
+    "lle_weights",
+    "follow_hidden_ends",
+]
 
 
 @dataclass(frozen=True)
@@ -78,6 +92,9 @@ class TrackerConfig:
     predict: constant-velocity prediction, X_pred = X_t + predict * (X_t - X_{t-1}); 0 is off.
     radius: rope radius; camera: (3,) camera centre in the cloud's frame; with both, the seen-half
         bias is removed (``view_offset`` * radius). view_offset: pi / 4 for depth cameras.
+    occlusion_margin: with a :class:`DepthImage` given to ``update``, a predicted node with a
+        surface more than this in front of it (metres along the optical axis) starts to count as
+        hidden, and with twice this as hidden (default: 3 radius, or 2 cm without a radius).
     target_points: clouds larger than 1.25 times this are voxel-downsampled to about this many
         points (the voxel size adapts from frame to frame); 0 keeps every point.
     min_points: fewer finite points than this make a frame unusable (the estimate is held).
@@ -110,6 +127,7 @@ class TrackerConfig:
     radius: float | None = None
     camera: tuple[float, float, float] | None = None
     view_offset: float = math.pi / 4
+    occlusion_margin: float | None = None
     target_points: int = 600
     min_points: int = 10
     min_explained: float = 0.5
@@ -131,6 +149,10 @@ class TrackerConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if not 0.0 <= self.mu < 1.0:
             raise ValueError(f"mu must lie in [0, 1), got {self.mu!r}")
+        if self.occlusion_margin is not None and not (
+            np.isfinite(self.occlusion_margin) and self.occlusion_margin > 0
+        ):
+            raise ValueError(f"occlusion_margin must be a finite number > 0, got {self.occlusion_margin!r}")
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"radius must be a finite number > 0, got {self.radius!r}")
         if self.camera is not None:
@@ -167,6 +189,71 @@ class FitQuality:
     ok: bool
     lost: bool
     reason: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class DepthImage:
+    """A depth camera's frame, to tell which nodes something hides from the camera.
+
+    depth: (H, W) metric depth along the optical axis, metres; NaN, inf and values <= 0 are
+        pixels without a return. fx, fy, cx, cy: pinhole intrinsics, pixels (cx a column, cy a
+        row), as :func:`ropecpd.perception.depth_to_points` takes them. camera_to_world: (4, 4)
+        pose of the optical frame (x right, y down, z forward) in the frame of the clouds.
+    """
+
+    depth: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    camera_to_world: np.ndarray
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.depth, dtype=np.float64)
+        if d.ndim != 2 or d.size == 0:
+            raise ValueError(f"depth must be a non-empty (H, W) array, got shape {d.shape}")
+        for name in ("fx", "fy"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if not (np.isfinite(float(self.cx)) and np.isfinite(float(self.cy))):
+            raise ValueError("cx and cy must be finite")
+        T = np.asarray(self.camera_to_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"camera_to_world must be a finite (4, 4) matrix, got shape {T.shape}")
+        R = T[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
+            raise ValueError("camera_to_world must be a rigid transform (orthonormal rotation)")
+        object.__setattr__(self, "depth", d)
+        object.__setattr__(self, "camera_to_world", T)
+
+    def occlusion(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For points (K, 3) in the clouds' frame: how far (metres, along the optical axis) the
+        depth image shows a surface in front of each, 0 where it shows none (the pixel is deeper
+        or has no return), and whether each projects into the image in front of the camera."""
+        P = np.asarray(points, dtype=np.float64)
+        T = self.camera_to_world
+        C = (P - T[:3, 3]) @ T[:3, :3]  # world -> optical frame
+        z = C[:, 2]
+        H, W = self.depth.shape
+        ok = z > 1e-9
+        zs = np.where(ok, z, 1.0)
+        u = np.rint(C[:, 0] / zs * self.fx + self.cx)
+        v = np.rint(C[:, 1] / zs * self.fy + self.cy)
+        ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        d = self.depth[np.where(ok, v, 0).astype(np.intp), np.where(ok, u, 0).astype(np.intp)]
+        front = np.where(ok & np.isfinite(d) & (d > 0), z - d, 0.0)
+        return np.maximum(front, 0.0), ok
+
+    def visibility(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """(K,) in [0, 1]: 1 for points with nothing more than ``margin`` in front of them, 0 for
+        points with a surface 2 ``margin`` or more in front, or outside the image; linear between.
+        The margin takes in the rope's own near surface (its radius), depth noise and the error
+        of the points themselves."""
+        if not (np.isfinite(margin) and margin > 0):
+            raise ValueError(f"margin must be a finite number > 0, got {margin!r}")
+        front, inside = self.occlusion(points)
+        return np.where(inside, np.clip(2.0 - front / margin, 0.0, 1.0), 0.0)
 
 
 @dataclass
@@ -355,6 +442,7 @@ def anchored_resample(
     spacing: float,
     cloud: np.ndarray | None = None,
     tube: float | None = None,
+    hidden: np.ndarray | None = None,
 ) -> np.ndarray:
     """Nodes along the fitted chain X (N, D) with the anchored nodes at their known positions.
 
@@ -363,7 +451,9 @@ def anchored_resample(
     ends keep the rope's length and node i stays at arclength |i - anchor| * spacing from the held
     node. With the ``cloud`` (and the ``tube`` of :func:`cloud_span`), a free side whose visible
     rope ends short of that length along X is taken to have its hidden part, next to the hand,
-    cut short by X, and is laid out from the rope's visible end instead.
+    cut short by X, and is laid out from the rope's visible end instead. ``hidden`` (N,) bool,
+    where known, marks the nodes something hides from the camera: a free side whose end node is
+    seen is laid out from the rope's visible end whenever that end falls short of X's.
     """
     N = len(X)
     idx = sorted(anchors)
@@ -371,12 +461,22 @@ def anchored_resample(
     for i in idx:
         out[i] = anchors[i]
     first, last = idx[0], idx[-1]
+    near = None
+    if cloud is not None and len(cloud):
+        # each free side looks only at the points nearest to its own nodes, not at rope beside it
+        D = cloud @ (-2.0 * X.T)
+        D += np.einsum("nd,nd->n", X, X)
+        near = D.argmin(axis=1)
     if first > 0:
         poly = np.vstack([anchors[first], X[first - 1 :: -1]])
-        out[first::-1] = _free_side(poly, first + 1, spacing, cloud, tube)
+        seen = hidden is not None and not hidden[0]
+        side = None if near is None else cloud[near <= first]
+        out[first::-1] = _free_side(poly, first + 1, spacing, side, tube, seen)
     if last < N - 1:
         poly = np.vstack([anchors[last], X[last + 1 :]])
-        out[last:] = _free_side(poly, N - last, spacing, cloud, tube)
+        seen = hidden is not None and not hidden[-1]
+        side = None if near is None else cloud[near >= last]
+        out[last:] = _free_side(poly, N - last, spacing, side, tube, seen)
     for a, b in zip(idx[:-1], idx[1:], strict=True):
         if b - a > 1:
             poly = np.vstack([anchors[a], X[a + 1 : b], anchors[b]])
@@ -384,15 +484,25 @@ def anchored_resample(
     return out
 
 
-def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | None, tube: float | None):
+def _free_side(
+    poly: np.ndarray,
+    n: int,
+    spacing: float,
+    cloud: np.ndarray | None,
+    tube: float | None,
+    end_seen: bool = False,
+):
     """(n, D) nodes along ``poly`` (K, D), which runs from a held node to a free end of the rope.
 
     Node k lies at arclength k * spacing from poly[0] (:func:`walk_polyline`), unless the cloud
     shows the rope ending at arclength b < (n - 1) * spacing along poly, with its first visible
     point at h > 0 from the held node and a shortfall that a hidden arc could hold (at most
     4 h + 4 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
-    and the fit cuts across that part. Then the visible nodes keep the rest spacing counted from
-    the rope's end at b, and the hidden ones share the stretch from poly[0] to h evenly.
+    and the fit cuts across that part; or the end node is known to be seen (``end_seen``) and
+    the visible rope is shorter than the rope (X may then be too long or too short where it is
+    hidden). Then the visible nodes keep the rest spacing
+    counted from the rope's end at b, and the hidden ones share the stretch from poly[0] to h
+    evenly.
     """
     length = (n - 1) * spacing
     if cloud is not None and tube is not None and len(cloud) and n > 2:
@@ -400,11 +510,50 @@ def _free_side(poly: np.ndarray, n: int, spacing: float, cloud: np.ndarray | Non
         if span is not None:
             h, b = span
             hidden = length - (b - h)  # rope between the held node and the first visible point
-            if b < length - 0.5 * spacing and h > 0.0 and h <= hidden <= 4.0 * h + 4.0 * spacing:
+            short = b < length - 0.5 * spacing and h <= hidden <= 4.0 * h + 4.0 * spacing
+            if h > 0.0 and hidden > 0.0 and (short or end_seen):
                 r = spacing * np.arange(n)
                 u = np.where(r >= hidden, b - (length - r), h * r / max(hidden, 1e-12))
                 return _at_arclength(poly, u)
     return walk_polyline(poly, n, spacing)
+
+
+def follow_hidden_ends(
+    X: np.ndarray,
+    previous: np.ndarray,
+    hidden: np.ndarray,
+    spacing: float,
+    fixed: Mapping[int, np.ndarray] | None = None,
+) -> np.ndarray:
+    """X (N, D) with each hidden end of the rope where the rope leaves it: the run of ``hidden``
+    nodes that reaches an end of the chain (stopping at nodes in ``fixed``) keeps its
+    ``previous`` positions, except where the node before it pulls it along (follow the leader):
+    node k moves onto the segment towards its new neighbour k -/+ 1 just far enough to stay
+    within ``spacing`` of it. This is a rope lying on a support with friction: what nobody sees
+    moves only as far as the seen rope drags it. Nodes that are seen keep their fitted position.
+    """
+    out = np.array(X, dtype=float)
+    N = len(out)
+    fixed = fixed or {}
+    for order in (range(N), range(N - 1, -1, -1)):
+        tail = []
+        for k in order:
+            if not hidden[k] or k in fixed:
+                break
+            tail.append(k)
+        if not tail or len(tail) == N:
+            continue
+        step = -1 if tail[0] == 0 else 1  # from the seen rope outwards
+        p = out[tail[-1] - step]
+        for k in reversed(tail):
+            q = np.array(previous[k], dtype=float)
+            d = q - p
+            n = math.sqrt(float(d @ d))
+            if n > spacing:
+                q = p + d * (spacing / n)
+            out[k] = q
+            p = q
+    return out
 
 
 def _past_ends(X: np.ndarray, Y: np.ndarray, ext: float, tube: float) -> bool:
@@ -566,7 +715,12 @@ class Tracker:
 
     # ---- per frame
 
-    def update(self, cloud: np.ndarray, anchors: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+    def update(
+        self,
+        cloud: np.ndarray,
+        anchors: Mapping[int, np.ndarray] | None = None,
+        visible: DepthImage | np.ndarray | None = None,
+    ) -> np.ndarray:
         """Register the estimate to ``cloud`` (M, 3), metres; returns the new (n_nodes, 3) estimate.
 
         anchors: {node index: (3,) position, metres} of nodes whose position is known, such as a
@@ -574,10 +728,19 @@ class Tracker:
             a strongly weighted observation of that node, and the chain is laid out from it, so
             the nodes hidden around a gripper, and the rope's correspondence along its length,
             follow the hand instead of sliding (as CDCPD does with gripper constraints).
+        visible: what the camera can see of the rope this frame, as the depth image the cloud
+            came from (:class:`DepthImage`: a predicted node with something in front of it,
+            such as an arm, is hidden; see ``occlusion_margin``), or as (n_nodes,) weights in
+            [0, 1] per node of the prediction (1 seen, 0 hidden). Hidden nodes get no share of
+            the mixture (the prior of eq. (3) is spread over the seen ones, as CDCPD's
+            visibility prior does), so they take no points that belong to the seen rope and
+            follow their neighbours through the kernel instead. None: every node is seen.
         A poor or unusable frame returns a flagged estimate (see ``quality``), never NaN.
         Raises ValueError for a cloud that is not an (M, 3) numeric array, or bad anchors.
         """
         anchors = self._check_anchors(anchors)
+        if visible is not None and not isinstance(visible, DepthImage):
+            visible = self._check_weights(visible)
         if self._state is None:
             raise RuntimeError("the tracker has no estimate yet: call initialize(cloud) or reset(nodes)")
         Y, dropped = _finite_rows(cloud)
@@ -598,8 +761,20 @@ class Tracker:
                 st.extras["reinitialized"] = True
         if len(Y) < cfg.min_points:
             return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
-        nodes, q = self._register(Y, dropped, anchors)
+        nodes, q = self._register(Y, dropped, anchors, visible)
         return self._accept(nodes, q)
+
+    def _check_weights(self, visible: object) -> np.ndarray:
+        N = self.config.n_nodes
+        try:
+            w = np.asarray(visible, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"visible must be a DepthImage or ({N},) weights in [0, 1]: {exc}") from None
+        if w.shape != (N,):
+            raise ValueError(f"visible weights must have shape ({N},), got {w.shape}")
+        if not (np.isfinite(w).all() and (w >= 0).all() and (w <= 1).all()):
+            raise ValueError("visible weights must lie in [0, 1]")
+        return w
 
     def _check_anchors(self, anchors: Mapping[int, np.ndarray] | None) -> dict[int, np.ndarray]:
         out: dict[int, np.ndarray] = {}
@@ -640,7 +815,11 @@ class Tracker:
         return nodes.copy()
 
     def _register(
-        self, Y: np.ndarray, dropped: int, anchors: dict[int, np.ndarray] | None = None
+        self,
+        Y: np.ndarray,
+        dropped: int,
+        anchors: dict[int, np.ndarray] | None = None,
+        visible: DepthImage | np.ndarray | None = None,
     ) -> tuple[np.ndarray, FitQuality]:
         cfg = self.config
         st = self._state
@@ -649,6 +828,13 @@ class Tracker:
         spacing = L / (N - 1)
 
         Xc = st.nodes + cfg.predict * (st.nodes - st.previous) if cfg.predict else st.nodes
+        prior = None
+        if isinstance(visible, DepthImage):
+            margin = cfg.occlusion_margin or (3.0 * cfg.radius if cfg.radius else 0.02)
+            visible = visible.visibility(Xc, margin)
+        if visible is not None and float(visible.sum()) > 0 and float(visible.min()) < 1:
+            # mixture weights relative to the uniform 1 / N, spread over the seen nodes
+            prior = visible * (N / float(visible.sum()))
         Y = self._downsample(Y, spacing)
         M = len(Y)
         shift = None
@@ -680,12 +866,25 @@ class Tracker:
         D2 = np.partition(D2, sorted({(M - 1) // 2, keep - 1}))
         med = math.sqrt(float(D2[(M - 1) // 2])) * L
         if med > max_jump:
-            q = FitQuality(math.nan, 0.0, 0.0, 0, M, dropped, 1.0, False, False,
-                           f"cloud is far from the rope (median distance {med:.3f} m)")
+            q = FitQuality(
+                math.nan,
+                0.0,
+                0.0,
+                0,
+                M,
+                dropped,
+                1.0,
+                False,
+                False,
+                f"cloud is far from the rope (median distance {med:.3f} m)",
+            )
             return st.nodes.copy(), q
         sig2 = cfg.sigma2_scale * float(D2[:keep].mean()) / 3.0
-        floor = (cfg.sigma2_min if cfg.sigma2_min is not None
-                 else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)) / L**2
+        floor = (
+            cfg.sigma2_min
+            if cfg.sigma2_min is not None
+            else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)
+        ) / L**2
         sig2 = max(sig2, floor)
 
         G = gaussian_kernel(X, X, cfg.beta)
@@ -702,7 +901,7 @@ class Tracker:
                 ap = ap + shift[ai]
             # each anchor weighs as much as the points of ten nodes' worth of rope
             pins = (ai, (ap - off) / L, 10.0 * max(1.0, M / N))
-        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins)
+        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins, prior)
 
         out = Xbar * L
         out += off
@@ -712,11 +911,14 @@ class Tracker:
         stretch = float(np.sqrt(np.einsum("sd,sd->s", d, d)).sum() / L)
         if anchors:
             tube = 3.0 * math.sqrt(sig2 * L**2) + max(cfg.radius or 0.0, 0.25 * spacing)
-            out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube)
+            hid = None if visible is None else visible < 0.5
+            out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid)
         elif cfg.keep_length:
             out = resample_span(out, N, self._span_start(Xbar, Yw, out, sig2, L, spacing), L)
         elif cfg.respace:
             out = resample_chain(out, N)
+        if visible is not None:
+            out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
 
@@ -787,8 +989,11 @@ class Tracker:
         return V
 
 
-def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
+def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
+
+    prior: (N,) mixture weights of the nodes relative to the uniform 1 / N of eq. (3) (they sum
+    to N; 0: the node takes no points); None is uniform.
 
     Stops once no node moved by more than ``tol`` in an iteration, or after ``floor_iter``
     iterations at the sigma2 floor. Nodes are laid out along the result afterwards, so slow
@@ -816,12 +1021,16 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None):
     A = np.empty((N, N))
     diag = A.ravel()[:: N + 1]  # a view: the diagonal of A
     cst = (2.0 * math.pi) ** 1.5 * cfg.mu / (1.0 - cfg.mu) * N / M
+    # log prior, added to every exponent of its row; exp(-69) is 1e-30: no share of any point
+    logp = None if prior is None else np.log(np.maximum(prior, 1e-30))
     at_floor = 0
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
         # E-step (see _estep): one float32 product for all exponents, one for P1 and P Y
         inv = 1.0 / sig2
         Xa[:, :3] = Xbar * inv
         Xa[:, 3] = x2 * (-0.5 * inv)
+        if logp is not None:
+            Xa[:, 3] += logp
         Xa[:, 4] = inv
         K = Xa @ Ya
         np.exp(K, out=K)

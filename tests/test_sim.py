@@ -205,6 +205,13 @@ def test_an_arm_between_camera_and_rope_removes_points_there(cell: SimCell) -> N
     after = points_near(hidden)
     assert after.sum() < 0.2 * before.sum()
     assert np.mean(points_near(np.nonzero(shown)[0]) > 0) > 0.9  # elsewhere the rope is still seen
+    # the depth image the cloud came from tells a tracker the same: the nodes in the arm's
+    # shadow are hidden, those far from it seen
+    cloud, depth = cell.cloud_and_depth(None)
+    assert len(cloud.points) > 0
+    vis = cell.config.camera.depth_view(depth).visibility(gt, 3.0 * cell.config.rope_radius)
+    assert vis[hidden].max() < 0.5
+    assert np.mean(vis[shown] == 1.0) > 0.9
 
 
 # --------------------------------------------------------------------------- motion

@@ -26,8 +26,12 @@ def rope(t: float, n: int = 400) -> np.ndarray:
     return np.column_stack([xy, np.full(n, 0.02)])
 
 
-def seen_cloud(curve: np.ndarray, rng: np.random.Generator, hide: tuple[float, float] | None = None,
-               outliers: float = 0.05) -> np.ndarray:
+def seen_cloud(
+    curve: np.ndarray,
+    rng: np.random.Generator,
+    hide: tuple[float, float] | None = None,
+    outliers: float = 0.05,
+) -> np.ndarray:
     """Half tube facing CAMERA (samples uniform across the projected width), 2 mm noise, outliers."""
     T = np.gradient(curve, axis=0)
     T /= np.linalg.norm(T, axis=1, keepdims=True)
@@ -349,6 +353,144 @@ def test_nodes_beyond_a_held_node_keep_their_place_when_the_hand_hides_the_rope_
     plain = anchored_resample(fit, anchors, spacing)
     aware = anchored_resample(fit, anchors, spacing, cloud, 0.01)
     far = np.abs(np.arange(41) - 20) >= 8
+    err_plain = np.linalg.norm(plain - truth, axis=1)[far].mean()
+    err_aware = np.linalg.norm(aware - truth, axis=1)[far].mean()
+    assert err_aware < 0.004 and err_aware < 0.5 * err_plain
+
+
+def _table_camera(occluder: tuple[slice, slice] | None = None):
+    """A 160 x 120 camera 1 m above a table at z = 0, looking straight down, and its depth image
+    (the table; with ``occluder``, a slab 40 cm above the table over those rows and columns)."""
+    from ropecpd.tracker import DepthImage
+
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # optical z down, x along world x, y along -y
+    T[:3, 3] = [0.0, 0.0, 1.0]
+    depth = np.ones((120, 160))
+    if occluder is not None:
+        depth[occluder] = 0.6
+    return DepthImage(depth, 100.0, 100.0, 79.5, 59.5, T)
+
+
+def test_depth_image_tells_hidden_seen_and_out_of_view_points():
+    view = _table_camera((slice(0, 120), slice(100, 160)))  # a slab over the image's right side
+    pts = np.array([[-0.3, 0.0, 0.0], [0.4, 0.1, 0.0], [0.0, 0.0, 0.02], [3.0, 0.0, 0.0], [0.0, 0.0, 1.5]])
+    front, inside = view.occlusion(pts)
+    assert inside.tolist() == [True, True, True, False, False]
+    assert front[0] == 0.0 and abs(front[1] - 0.4) < 1e-9 and front[2] == 0.0
+    vis = view.visibility(pts, 0.02)
+    assert vis.tolist() == [1.0, 0.0, 1.0, 0.0, 0.0]
+    # the ramp: 1 up to the margin, 0 from twice the margin
+    assert abs(view.visibility(np.array([[0.4, 0.1, 0.0]]), 0.3)[0] - (2.0 - 0.4 / 0.3)) < 1e-9
+    # a pixel back-projected by perception lies on the image's own surface: seen
+    from ropecpd.perception import depth_to_points
+
+    cam_pts, _ = depth_to_points(view.depth, view.fx, view.fy, view.cx, view.cy)
+    world = cam_pts @ view.camera_to_world[:3, :3].T + view.camera_to_world[:3, 3]
+    assert np.abs(view.occlusion(world[::97])[0]).max() < 1e-9
+
+
+def test_depth_image_and_visible_weights_reject_bad_input():
+    from ropecpd.tracker import DepthImage
+
+    with pytest.raises(ValueError, match="depth"):
+        DepthImage(np.ones(5), 100.0, 100.0, 0.0, 0.0, np.eye(4))
+    with pytest.raises(ValueError, match="fx"):
+        DepthImage(np.ones((4, 4)), 0.0, 100.0, 0.0, 0.0, np.eye(4))
+    with pytest.raises(ValueError, match="rigid"):
+        DepthImage(np.ones((4, 4)), 100.0, 100.0, 0.0, 0.0, 2.0 * np.eye(4))
+    with pytest.raises(ValueError, match="margin"):
+        _table_camera().visibility(np.zeros((1, 3)), 0.0)
+    tr = make()
+    tr.reset(resample_chain(rope(0.0), 40))
+    cloud = seen_cloud(rope(0.0), np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"shape \(40,\)"):
+        tr.update(cloud, visible=np.ones(39))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        tr.update(cloud, visible=np.full(40, 2.0))
+
+
+def test_all_seen_is_the_same_as_no_visibility():
+    rng = np.random.default_rng(21)
+    a, b = make(), make()
+    start = resample_chain(rope(0.0), 40)
+    a.reset(start)
+    b.reset(start)
+    for t in np.linspace(0.0, 0.3, 5):
+        cloud = seen_cloud(rope(t), rng)
+        assert np.array_equal(a.update(cloud), b.update(cloud, visible=np.ones(40)))
+
+
+def test_hidden_nodes_take_no_points_from_the_seen_rope():
+    # the rope's last quarter lies in a hand's shadow, folded back beside the seen rope (what the
+    # camera cannot tell); told which nodes are hidden, the tracker leaves the seen points to the
+    # seen nodes, and the seen part stays put
+    rng = np.random.default_rng(22)
+    curve = rope(0.0)
+    truth = resample_chain(curve, 40)
+    hidden = np.arange(40) >= 30
+    start = truth.copy()
+    # the prediction of the hidden nodes: 3 cm beside the seen rope (where the hand dragged them)
+    start[hidden] = truth[20:30][::-1] + [0.0, 0.03, 0.0]
+    cloud = seen_cloud(curve, rng, hide=(0.75, 1.0), outliers=0.0)
+    plain, aware = make(), make()
+    plain.reset(start, 0.8)
+    aware.reset(start, 0.8)
+    p = plain.update(cloud)
+    a = aware.update(cloud, visible=(~hidden).astype(float))
+    err_p = np.linalg.norm(p - truth, axis=1)[:28].mean()
+    err_a = np.linalg.norm(a - truth, axis=1)[:28].mean()
+    assert err_a < 0.005 and err_a < 0.5 * err_p
+
+
+def test_a_hidden_end_stays_put_unless_the_seen_rope_drags_it():
+    from ropecpd.tracker import follow_hidden_ends
+
+    spacing = 0.02
+    previous = np.column_stack([spacing * np.arange(20), np.zeros(20), np.zeros(20)])
+    hidden = np.arange(20) >= 12
+    # the seen part moved 1 cm sideways: within the slack of nothing (a straight rope), so the
+    # first hidden node is pulled onto the circle around its new neighbour, the rest follow
+    fit = previous + [0.0, 0.01, 0.0]
+    out = follow_hidden_ends(fit, previous, hidden, spacing)
+    assert np.array_equal(out[:12], fit[:12])
+    gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert np.all(gaps <= spacing + 1e-12)
+    assert abs(gaps[11] - spacing) < 1e-12  # taut where it is pulled
+    assert np.all(np.linalg.norm(out[12:] - previous[12:], axis=1) < 0.01)
+    assert out[-1, 1] < out[12, 1]  # the pull fades along the hidden end
+    # a seen part that moved towards the hidden end leaves it where it was (slack)
+    back = previous.copy()
+    back[:12] += [0.005, 0.0, 0.0]
+    out2 = follow_hidden_ends(back, previous, hidden, spacing)
+    assert np.array_equal(out2[12:], previous[12:])
+    # a fixed (held) node ends the hidden run; a rope hidden end to end is left to the fit
+    out3 = follow_hidden_ends(fit, previous, hidden, spacing, fixed={15: fit[15]})
+    assert np.array_equal(out3[12:16], fit[12:16]) and not np.array_equal(out3[16:], fit[16:])
+    assert np.array_equal(follow_hidden_ends(fit, previous, np.ones(20, bool), spacing), fit)
+
+
+def test_a_free_side_whose_end_is_seen_is_laid_out_from_that_end():
+    # the fit zigzags where the hand hides the rope beside the held node, so it is longer there
+    # than the rope: walking the rest spacing from the held node leaves every visible node short
+    # of its place; knowing that the end is seen, the layout counts from the rope's visible end
+    from ropecpd.tracker import anchored_resample
+
+    rng = np.random.default_rng(23)
+    s = np.linspace(0.0, 0.8, 1601)
+    curve = np.column_stack([s, 0.05 * np.sin(5 * s), np.full(len(s), 0.02)])
+    truth = resample_chain(curve, 41)
+    spacing = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum() / 40
+    seen = s > 0.5
+    cloud = curve[seen][::4] + rng.normal(0, 0.002, (int(seen.sum() + 3) // 4, 3))
+    fit = truth.copy()
+    fit[21:25, 1] += 0.04 * np.array([1, -1, 1, -1])  # the hidden arc beside the hand, zigzagging
+    anchors = {20: truth[20]}
+    hidden = np.zeros(41, bool)
+    hidden[21:25] = True
+    plain = anchored_resample(fit, anchors, spacing, cloud, 0.01)
+    aware = anchored_resample(fit, anchors, spacing, cloud, 0.01, hidden)
+    far = np.arange(41) >= 27
     err_plain = np.linalg.norm(plain - truth, axis=1)[far].mean()
     err_aware = np.linalg.norm(aware - truth, axis=1)[far].mean()
     assert err_aware < 0.004 and err_aware < 0.5 * err_plain

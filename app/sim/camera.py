@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from app.cell import Cloud
 from ropecpd import perception
+from ropecpd.tracker import DepthImage
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -85,6 +86,14 @@ class CameraModel:
         gl_to_world = np.linalg.inv(view)
         optical_to_gl = np.diag([1.0, -1.0, -1.0, 1.0])
         return gl_to_world @ optical_to_gl
+
+    def depth_view(self, depth: npt.ArrayLike) -> DepthImage:
+        """A (H, W) metric depth image of this camera, with its intrinsics and extrinsics, as
+        ``ropecpd.Tracker.update(..., visible=...)`` takes it."""
+        d = np.asarray(depth, dtype=np.float64)
+        if d.shape != (self.height, self.width):
+            raise ValueError(f"depth must have shape ({self.height}, {self.width}), got {d.shape}")
+        return DepthImage(d, self.fx, self.fy, self.cx, self.cy, self.camera_to_world())
 
 
 @dataclass(frozen=True)

@@ -854,10 +854,18 @@ class SimCell:
     def cloud(self, target: int | None = 200) -> Cloud:
         """Render the camera, segment the red rope, add depth noise, and return world points
         downsampled by a voxel grid to about ``target`` points (None: all rope pixels)."""
+        return self.cloud_and_depth(target)[0]
+
+    @_locked
+    def cloud_and_depth(self, target: int | None = 200) -> tuple[Cloud, FloatArray]:
+        """:meth:`cloud` and the (H, W) metric depth image, metres, it was made from (one render;
+        the depth is noise-free, the cloud's points carry the camera's depth noise). With
+        ``config.camera`` (:meth:`CameraModel.depth_view`) the depth tells a tracker which of its
+        nodes something hides from the camera."""
         rgb, depth = render(self.config.camera, self._client)
         self._frames += 1
         points, colours = rope_cloud(self.config.camera, rgb, depth, self._noise_rng, target=target)
-        return Cloud(points, colours, self.time)
+        return Cloud(points, colours, self.time), depth
 
     @_locked
     def camera_image(self) -> tuple[npt.NDArray[np.uint8], FloatArray]:
