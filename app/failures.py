@@ -12,14 +12,21 @@ the same moment), on whatever trial rope the trial started from:
 
 The planner must flag either (best similarity to every taught step below 80 %) instead of acting.
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
-teaching path (``TeachSession.start_recovery``: the failure's tracked state becomes X_s): up to
-four grasp-and-place moves of one arm that bring the rope back to the state the failed step
-should have reached (slip) or to the start of the step about to run (knock); each grasps the node
-farthest from where that state, placed rigidly on the rope, has it, and lays it there, until
-the rope is ``RECOVERED`` similar to that state; moves after the best one are taken back from the
-draft. The recovery joins the planner at once. Later failures of the same kind must be recognised (the
-recovery is the most similar scenario) and recovered with no help; no second recovery is ever
-taught for a kind.
+teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state the failed step
+should have reached (slip) or the start of the step about to run (knock); each grasps the node
+farthest from where that state, placed rigidly on the rope, has it, and lays it there, until the
+rope is ``RECOVERED`` similar to that state (acting again as soon as the planner would, at 80 %,
+leaves the fold-right of a slipped rope 0.35-0.41 from the goal; the finer moves matter). Each
+move is taught as a recovery scenario of its own (``TeachSession.start_recovery``: X_s is the
+failure's tracked state for the first move, the rope as tracked just before it for each later
+one) and joins the planner at once; a move that left the rope less like that state than it found
+it is not kept. Repeating, the planner re-plans on the tracked rope after every move: the first
+move is the scenario most like the failure, and after move k it picks move k + 1 or a taught
+step, whichever fits the rope better (``app.teaching.Repeater``), so each move is warped from the
+rope in front of it rather than from the failure the demonstration began at (at most
+``app.teaching.MAX_RECOVERY_MOVES`` recovery moves a trial). Later failures of the same kind
+must be recognised (a recovery move is the most similar scenario) and recovered with no help; no
+second recovery is ever taught for a kind.
 
 ``repeat_with_failures`` (``ropecpd repeat --inject-failures``) runs trials with one failure each,
 alternating kinds, and reports failures injected, flagged, detected, recovered automatically and
@@ -43,7 +50,8 @@ from app import repeat as rp_hooks
 from app import tasks
 from app.repeat import Trial, TrialRecorder, TrialResult, new_trial, run_trial, summary
 from app.sim import SimCell
-from app.teaching import Observation, RepeatPlan, TeachSession, tool_down
+from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
+from server.library import Library
 
 KINDS = ("slip", "knock")
 SLIP_DISTANCE = 0.25
@@ -180,41 +188,47 @@ def recovery_move(
     return arm, wps
 
 
-def teach_recovery(teach: TeachSession, target: np.ndarray, moves: int = RECOVERY_MOVES) -> None:
-    """Demonstrate the recovery of the draft in ``teach`` (its X_s is the failure): up to
-    ``moves`` grasp-and-place moves of one arm, each chosen on the rope as the camera sees it
-    after the previous one, until the rope is ``RECOVERED`` similar to ``target``. One arm, so
-    that the moves run one after another when the recovery is repeated. The demonstration keeps
-    the moves up to the one after which the rope was most similar to ``target`` (a later move
-    that made it worse is deleted from the draft)."""
-    station = teach.station
+def teach_recovery(
+    station: Station,
+    library: Library,
+    task: str,
+    failure_id: str,
+    target: np.ndarray,
+    name: str,
+    moves: int = RECOVERY_MOVES,
+) -> list[str]:
+    """The scripted operator's recovery for a failure, taught one move at a time: up to ``moves``
+    grasp-and-place moves towards ``target`` (``recovery_move``, chosen on the move's own X_s: the
+    failure's tracked state for the first, the rope as the camera sees it after the previous one
+    for each later one), until the rope is ``RECOVERED`` similar to ``target``. Each move is saved
+    as a recovery scenario of its own (``name``, then ``name-2``, ...). A move after which the rope is less
+    similar to ``target`` than before is taken back from its draft and not saved (the rope stays
+    where it left it; the next move starts from there); when the first move does not help, the
+    operator stops. Returns the names of the moves saved, in the order they were taught."""
     kin = getattr(station.cell, "kinematics", None)
-    draft = teach.draft
-    assert draft is not None
-    arm: str | None = None
-    # (similarity after each prefix of the moves, waypoints in that prefix)
-    seen = [(ropecpd.similarity(target, station.state()), len(draft.waypoints))]
+    saved: list[str] = []
+    before = ropecpd.similarity(target, station.state())
     for _ in range(moves):
-        if seen[-1][0] >= RECOVERED:
+        if before >= RECOVERED:
             break
-        now = station.latest.nodes if station.latest is not None else station.state()
-        first, _ = recovery_move(now, target, arm)
-        candidates = [first] if arm is not None else [first, "right" if first == "left" else "left"]
-        for a in candidates:
-            a, wps = recovery_move(now, target, a)
-            if kin is not None and not all(kin(a).ik(p, R).success for p, R, _ in wps):
+        teach = TeachSession(station, library)
+        draft = teach.start_recovery(task, failure_id, name=f"{name}-{len(saved) + 1}" if saved else name)
+        first, _ = recovery_move(draft.state, target)
+        for arm in (first, "right" if first == "left" else "left"):
+            arm, wps = recovery_move(draft.state, target, arm)
+            if kin is not None and not all(kin(arm).ik(p, R).success for p, R, _ in wps):
                 continue  # that arm cannot reach this move
-            if _demonstrate_or_undo(teach, a, wps):
-                arm = a
+            if _demonstrate_or_undo(teach, arm, wps):
+                break
+        after = ropecpd.similarity(target, station.state()) if draft.waypoints else before
+        if after <= before:  # no arm could make it, or it did not help: not part of the recovery
+            teach.cancel()
+            if not saved:
                 break
         else:
-            break  # no arm can make this move: the operator stops here
-        seen.append((ropecpd.similarity(target, station.state()), len(draft.waypoints)))
-    # keep the moves up to the best the rope got: a move after which the rope looked less like the
-    # target is not part of the demonstration (the operator takes it back from the draft)
-    best = max(range(len(seen)), key=lambda i: seen[i][0])
-    for i in reversed(range(seen[best][1], len(draft.waypoints))):
-        teach.delete_waypoint(i)
+            saved.append(teach.save().name)
+        before = after
+    return saved
 
 
 def _demonstrate_or_undo(teach: TeachSession, arm: str, wps: list) -> bool:
@@ -253,17 +267,16 @@ def make_on_failure(injector: Injector, recoveries: Recoveries) -> rp_hooks.Fail
         # the state the rope should be in: after the slipped step, or before the knocked one
         k = inj.decision + 1 if inj.kind == "slip" else inj.decision
         target = steps[k].state if k < len(steps) else trial.task.goal
-        teach = TeachSession(trial.station, trial.library)
-        name = f"recover-{inj.kind}"
-        draft = teach.start_recovery(trial.spec.name, plan.failure, name=name)
-        teach_recovery(teach, target)
-        if not draft.waypoints:  # the operator found no move that helps
-            teach.cancel()
+        taught = teach_recovery(
+            trial.station, trial.library, trial.spec.name, plan.failure, target, f"recover-{inj.kind}"
+        )
+        if not taught:  # the operator found no move that helps
             return False
-        scenario = teach.save()
-        rec.session.event("/events/recovery", _recovery_record(trial, scenario.name))
-        recoveries.taught[inj.kind] = scenario.name
-        injector.outcome["taught"] = scenario.name
+        for name in taught:
+            rec.session.event("/events/recovery", _recovery_record(trial, name))
+        recoveries.taught[inj.kind] = taught[0]
+        injector.outcome["taught"] = taught[0]
+        injector.outcome["moves"] = len(taught)
         return True
 
     return on_failure

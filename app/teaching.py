@@ -437,6 +437,12 @@ class Repeater:
     so a console redraws). chunk None runs each step in one ``cell.execute`` call.
     reach: where the cell would refuse a warped trajectory, tilt the tool so that the arm can
     follow it (``fit_reach``; cells that cannot check a trajectory beforehand are left alone).
+
+    A recovery taught as several moves is followed in its order: after move k of a failure's
+    recovery has run, the next decision chooses between move k + 1 and the taught steps, each
+    registered onto the rope as it lies now (the moves are taught one from where the previous
+    left the rope, and their starts can look alike to the similarity); when none of them reaches
+    the threshold, it chooses among every scenario as usual (``following``).
     """
 
     def __init__(
@@ -458,6 +464,7 @@ class Repeater:
         self.on_frame = on_frame
         self.on_plan = on_plan
         self._stop = threading.Event()
+        self.after: str | None = None  # the recovery move that ran last (None: no recovery under way)
 
     def stop(self) -> None:
         """Ask a running step or task to stop (between chunks; the arms stop where they are)."""
@@ -471,10 +478,14 @@ class Repeater:
         """The decision for the rope as the camera sees it now; a failure is recorded when it
         needs a recovery. Raises ``ValueError`` (the library's reason) e.g. for a task without steps."""
         obs = self.station.observe()
+        kw = {"cloud": obs.cloud.points, "grid": (*GRID_BOUNDS, GRID_SPACING)}
         try:
-            plan = self.library.plan(
-                task, obs.nodes, cloud=obs.cloud.points, grid=(*GRID_BOUNDS, GRID_SPACING)
-            )
+            plan = None
+            among = self.following(task)
+            if among is not None:
+                plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
+            if plan is None or plan.needs_recovery:
+                plan = self.library.plan(task, obs.nodes, **kw)
         except LibraryError as exc:
             raise ValueError(exc.detail) from None
         chosen = self.library.task(task).find(plan.step)
@@ -497,6 +508,19 @@ class Repeater:
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
+
+    def following(self, task: str) -> list[str] | None:
+        """The scenarios the next decision chooses from while a recovery is under way: the
+        task's taught steps and the move after the one that ran last, if it has one (None: no
+        recovery under way, every scenario)."""
+        t = self.library.task(task)
+        last = t.find(self.after) if self.after is not None else None
+        if last is None or last.kind != "recovery":
+            return None
+        failure = t.failures.get(last.failure or "")
+        moves = failure.recoveries if failure is not None else []
+        after = moves[moves.index(last.name) + 1 :][:1] if last.name in moves else []
+        return [s.name for s in t.steps] + after
 
     def execute(self, rp: RepeatPlan, timeout: float = 60.0) -> StepReport:
         """Run the plan's warped trajectories (refused when the plan needs a recovery)."""
@@ -524,6 +548,7 @@ class Repeater:
             if not outcome.ok:
                 return StepReport("failed", rp, outcome, outcome.detail)
         took = time.monotonic() - started
+        self.after = rp.plan.step if rp.plan.kind == "recovery" else None
         return StepReport("done", rp, outcome, f"{rp.plan.step} done in {took:.1f} s")
 
     def run_step(self, task: str) -> StepReport:
@@ -537,6 +562,7 @@ class Repeater:
         'failed', nothing moved). max_steps: decisions at most (default 2 x steps + 2, plus the
         recovery moves allowed)."""
         self._stop.clear()
+        self.after = None
         steps = self.library.task(task).steps
         last = steps[-1].name if steps else None
         limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES

@@ -9,7 +9,7 @@ the pool at once.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
@@ -156,13 +156,24 @@ class Planner:
             raise ValueError(f"current has {Y.shape[0]} nodes, the scenarios have {self.n_nodes}")
         return Y
 
-    def plan(self, current: np.ndarray) -> Decision:
-        """Decision for the current rope state (N, 3) metres: eq. (12) plus the failure test."""
+    def plan(self, current: np.ndarray, among: Collection[str] | None = None) -> Decision:
+        """Decision for the current rope state (N, 3) metres: eq. (12) plus the failure test.
+
+        among: choose only from the scenarios of these names (None: from all); the similarities
+        are still given for every scenario. ``ValueError`` for a name the pool does not hold or
+        an empty ``among``."""
         Y = self._current(current)
         pool, templates = self._state
+        allowed = np.ones(len(pool), dtype=bool)
+        if among is not None:
+            names = [s.name for s in pool]
+            unknown = sorted(set(among) - set(names))
+            if unknown or not among:
+                raise ValueError(f"among: no scenario named {unknown}" if unknown else "among is empty")
+            allowed = np.isin(names, list(among))
         als = templates.compare(Y, sigma_fraction=self.sigma_fraction, mu=self.mu)
         etas = np.array([a.eta for a in als])
-        best = int(np.argmax(etas))
+        best = int(np.argmax(np.where(allowed, etas, -np.inf)))
         chosen = pool[best]
         def register() -> TableRegistration:
             kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}

@@ -458,9 +458,11 @@ class Library:
         cloud: np.ndarray | None = None,
         grid: tuple[np.ndarray, np.ndarray, float] | None = None,
         record_failure: bool = True,
+        among: list[str] | None = None,
     ) -> Plan:
         """Choose a scenario for ``state`` (N, 3), warp its waypoints (and the grid's lines, for
-        ``grid`` = (lower, upper, spacing)); a decision below the threshold is kept as a failure."""
+        ``grid`` = (lower, upper, spacing)); a decision below the threshold is kept as a failure.
+        among: choose only from these scenarios (``ropecpd.Planner.plan``; None: from all)."""
         task = self.task(task_name)
         with task.lock:
             if not task.scenarios():
@@ -474,7 +476,7 @@ class Library:
             except ValueError as exc:
                 raise LibraryError(409, f"task {task_name!r} cannot be planned: {exc}") from None
             try:
-                decision = planner.plan(state)
+                decision = planner.plan(state, among)
             except ValueError as exc:
                 raise LibraryError(422, f"the planner refused the state: {exc}") from None
             chosen = task.find(decision.step)

@@ -91,3 +91,19 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="beta"):
         Planner(steps(), beta=0.0)
     assert len(planner) == 4  # failed add left the pool unchanged
+
+
+def test_among_restricts_the_choice_but_not_the_similarities():
+    planner = Planner(steps())
+    Y = moved(HOOK, 5, [0.02, 0.0, 0.0])
+    free = planner.plan(Y)
+    assert free.step == "bend"
+    d = planner.plan(Y, among=["straight", "loop"])
+    assert d.step in ("straight", "loop") and d.similarities == free.similarities
+    assert d.eta == max(d.similarities["straight"], d.similarities["loop"])
+    assert d.needs_recovery == (d.eta < planner.threshold)
+    assert planner.plan(Y, among=["bend"]).step == "bend"
+    with pytest.raises(ValueError, match="no scenario named"):
+        planner.plan(Y, among=["bend", "nope"])
+    with pytest.raises(ValueError, match="empty"):
+        planner.plan(Y, among=[])

@@ -144,38 +144,82 @@ def test_injected_failures_are_flagged_and_a_taught_recovery_is_picked_next_time
     assert not read_task(shipped / "z_shape.mcap").recoveries
 
 
-def test_scripted_recovery_keeps_the_moves_up_to_the_best_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The scripted operator takes back the moves after the one that left the rope most like the
-    state it restores (here the rope is seen 20, 6, 10, 8 and 15 cm off after moves 0 to 4)."""
-    from types import SimpleNamespace
-
-    from app.teaching import Draft, DraftWaypoint, Observation, TeachSession
-
+def _bumped(offsets: list[float]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The straight training rope and that rope with its middle pushed sideways by each offset (m)."""
     target = np.c_[training_rope(), np.full(50, 0.008)]
     bump = np.exp(-0.5 * ((np.arange(50) - 25) / 5.0) ** 2)
-    seen = iter([0.2, 0.06, 0.1, 0.08, 0.15])
+    ropes = []
+    for off in offsets:
+        X = target.copy()
+        X[:, 1] += off * bump
+        ropes.append(X)
+    return target, ropes
 
-    class Seen:
+
+@pytest.mark.parametrize(
+    ("offsets", "made", "kept"),
+    [
+        # 20 cm off at the failure, then 6, 10, 8, 15 cm after moves 1-4: moves 1 and 3 helped
+        ([0.2, 0.06, 0.1, 0.08, 0.15], 4, [0, 2]),
+        # the first move brings the rope within RECOVERED: the operator stops there
+        ([0.2, 0.005, 0.1], 1, [0]),
+        # the first move makes it worse: no recovery at all
+        ([0.2, 0.3, 0.01], 1, []),
+    ],
+)
+def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, offsets: list[float], made: int, kept: list[int]
+) -> None:
+    """Each move the scripted operator keeps is a recovery scenario of its own in the library,
+    its X_s the rope as it lay just before that move; a move that made the rope less like the
+    target is taken back, and the next one starts from where it left the rope."""
+    from types import SimpleNamespace
+
+    from app.teaching import DraftWaypoint, Observation, TeachSession
+    from server.library import Library
+
+    target, ropes = _bumped(offsets)
+    library = Library(tmp_path)
+    wps = {
+        "left": (np.zeros((1, 3)), np.eye(3)[None], ["open"]),
+        "right": (np.zeros((0, 3)), np.zeros((0, 3, 3)), []),
+    }
+    library.teach_step("t", "s", target, wps, None)
+    plan = library.plan("t", ropes[0])
+    assert plan.needs_recovery and plan.failure is not None
+
+    class Rope:
+        """The rope as the camera sees it: it changes only when a move is made."""
+
         cell = SimpleNamespace()  # no kinematics: every move is tried
         latest: Observation | None = None
+        made = 0
 
         def state(self) -> np.ndarray:
-            X = target.copy()
-            X[:, 1] += next(seen) * bump
-            self.latest = Observation(None, X, 0.0)  # type: ignore[arg-type]
-            return X
+            self.latest = Observation(None, ropes[self.made], 0.0)  # type: ignore[arg-type]
+            return ropes[self.made]
 
-    teach = TeachSession(Seen(), None)  # type: ignore[arg-type]
-    teach.draft = Draft("t", "recover", "recovery", target)
-    moves: list[int] = []
+    station = Rope()
+    starts: list[np.ndarray] = []
 
-    def demonstrate(teach: TeachSession, arm: str, wps: list) -> bool:
-        for p, R, g in wps:
+    def demonstrate(teach: TeachSession, arm: str, moves: list) -> bool:
+        starts.append(teach.draft.state.copy())
+        for p, R, g in moves:
             teach.draft.waypoints.append(DraftWaypoint(arm, p, R, g))
-        moves.append(len(wps))
+        station.made += 1
         return True
 
     monkeypatch.setattr(failures, "_demonstrate_or_undo", demonstrate)
-    failures.teach_recovery(teach, target, moves=4)
-    assert len(moves) == 4  # never 97 % similar: all four moves were made
-    assert len(teach.draft.waypoints) == moves[0]  # only the first one is kept
+    names = failures.teach_recovery(station, library, "t", plan.failure, target, "recover")  # type: ignore[arg-type]
+    assert len(starts) == made
+    # each move was demonstrated from the rope as it lay before it (the failure's for the first)
+    for k, X in enumerate(starts):
+        np.testing.assert_allclose(X, ropes[k])
+    assert names == ["recover", *[f"recover-{i}" for i in range(2, len(kept) + 1)]][: len(kept)]
+    for name, k in zip(names, kept, strict=True):
+        np.testing.assert_allclose(library.recovery("t", name).state, ropes[k])
+    assert library.failure("t", plan.failure).recoveries == names
+    # saved: the moves come back from the file in order, linked to their failure
+    again = Library(tmp_path).load()
+    assert again.failure("t", plan.failure).recoveries == names
+    assert [r.failure for r in again.task("t").recoveries] == [plan.failure] * len(names)

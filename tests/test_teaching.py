@@ -204,6 +204,36 @@ def test_a_run_that_keeps_choosing_recoveries_stops_at_the_cap_as_a_failure(
     assert f"after {MAX_RECOVERY_MOVES} recovery moves" in reports[-1].detail
 
 
+def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Station, Library]) -> None:
+    """After move k of a recovery has run, the repeat chooses between move k + 1 and the taught
+    steps, even where the rope looks more like move k's own start; with no move left and no step
+    at the threshold, it chooses among every scenario again."""
+    station, library = fresh
+    rope = station.state()
+    far = rope.copy()
+    far[:, :2] = far[::-1, :2] * [1.0, -1.0] + [0.0, 0.3]
+    far[25:, 1] += np.linspace(0.0, 0.3, 25)
+    library.teach_step("demo", "elsewhere", far, {}, None)
+    fid = library.plan("demo", rope).failure
+    assert fid is not None
+    bent = rope.copy()
+    bent[:, 1] += 0.03 * np.exp(-0.5 * ((np.arange(len(rope)) - 25) / 5.0) ** 2)
+    wps = {"left": (np.array([[0.3, 0.2, 0.2]]), tool_down("left")[None], ["open"])}
+    library.teach_recovery("demo", fid, wps, name="first")
+    library.teach_recovery("demo", fid, wps, name="second", state=bent)
+    repeat = Repeater(station, library)
+    assert repeat.following("demo") is None
+    assert repeat.plan("demo").plan.step == "first"  # the rope is the first move's start
+    repeat.after = "first"
+    assert repeat.following("demo") == ["elsewhere", "second"]
+    plan = repeat.plan("demo").plan
+    assert plan.step == "second" and not plan.needs_recovery
+    assert plan.similarities["first"] > plan.similarities["second"]
+    repeat.after = "second"  # the last move: only the step is next, and it does not fit
+    assert repeat.following("demo") == ["elsewhere"]
+    assert repeat.plan("demo").plan.step == "first"
+
+
 def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell: SimCell) -> None:
     from app.cell import Waypoint
     from app.teaching import fit_reach
