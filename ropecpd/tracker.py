@@ -50,8 +50,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
+import scipy.spatial.distance
 
-from .cpd import gaussian_kernel
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 
 __all__ = [
@@ -347,36 +347,65 @@ def resample_to_length(X: np.ndarray, n: int, length: float) -> np.ndarray:
     return resample_span(X, n, -ext, Lf + 2.0 * ext)
 
 
-def resample_span(X: np.ndarray, n: int, start: float, length: float) -> np.ndarray:
+def resample_span(X: np.ndarray, n: int, start: float, length: float, arc: tuple | None = None) -> np.ndarray:
     """(n, D) nodes at arclength start, ..., start + length (evenly) along the polyline X (K, D),
     measured from X[0]; before X[0] and past X[-1] the polyline goes on along its end tangents.
+    arc: X's :func:`_arclength`, when the caller has it.
     """
+    d, seg, s = _arclength(X) if arc is None else arc
+    K = len(X)
+    Lf = float(s[-1])
+    if Lf <= 0:
+        return np.repeat(X[:1], n, axis=0)
+    q = np.arange(n, dtype=np.float64)
+    q *= length / (n - 1) if n > 1 else 0.0
+    q += start
+    # linear interpolation inside, one searchsorted for all coordinates
+    j = np.searchsorted(s, q, side="right")
+    j -= 1
+    np.clip(j, 0, K - 2, out=j)
+    u = q - s[j]
+    u /= np.maximum(seg[j], 1e-15)
+    np.clip(u, 0.0, 1.0, out=u)
+    out = d[j]
+    out *= u[:, None]
+    out += X[j]
+    k = min(2, K - 1)
+    if length >= 0:  # q increases: the nodes before X[0] and past X[-1] are runs at the ends
+        lo = slice(0, int(np.searchsorted(q, 0.0, side="left")))
+        hi = slice(int(np.searchsorted(q, Lf, side="right")), n)
+    else:
+        lo, hi = q < 0, q > Lf
+    if q[lo].size:
+        t0 = X[0] - X[k]
+        t0 /= max(math.sqrt(float(t0 @ t0)), 1e-12)
+        out[lo] = X[0] + (-q[lo])[:, None] * t0
+    if q[hi].size:
+        t1 = X[-1] - X[-1 - k]
+        t1 /= max(math.sqrt(float(t1 @ t1)), 1e-12)
+        out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
+    return out
+
+
+def _arclength(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments d (K - 1, D), their lengths (K - 1,) and the arclength s (K,) at each vertex of
+    the polyline X (K, D), from X[0]."""
     d = X[1:] - X[:-1]
     seg = np.sqrt(np.einsum("sd,sd->s", d, d))
     s = np.empty(len(X))
     s[0] = 0.0
     np.cumsum(seg, out=s[1:])
-    Lf = float(s[-1])
-    if Lf <= 0:
-        return np.repeat(X[:1], n, axis=0)
-    q = np.linspace(start, start + length, n)
-    k = min(2, len(X) - 1)
-    t0 = X[0] - X[k]
-    t0 /= max(math.sqrt(float(t0 @ t0)), 1e-12)
-    t1 = X[-1] - X[-1 - k]
-    t1 /= max(math.sqrt(float(t1 @ t1)), 1e-12)
-    # linear interpolation inside, one searchsorted for all coordinates
-    j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
-    u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, 1.0)
-    out = X[j] + u[:, None] * d[j]
-    lo, hi = q < 0, q > Lf
-    out[lo] = X[0] + (-q[lo])[:, None] * t0
-    out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
-    return out
+    return d, seg, s
 
 
 def cloud_span(
-    X: np.ndarray, Y: np.ndarray, tube: float, gap: float, piece: float | None = None, lo: float = -math.inf
+    X: np.ndarray,
+    Y: np.ndarray,
+    tube: float,
+    gap: float,
+    piece: float | None = None,
+    lo: float = -math.inf,
+    Ya: np.ndarray | None = None,
 ):
     """Arclength interval (a, b) along the polyline X (N, D), from X[0], that the points Y (M, D)
     show rope on, or None when no piece of rope is seen.
@@ -388,27 +417,27 @@ def cloud_span(
     arclength, the points split into pieces wherever two neighbours lie more than ``gap`` apart;
     (a, b) runs from the first to the last piece at least ``piece`` long (default 3 gaps), so
     outliers beyond an end count only if they line up with the rope, and occlusion gaps inside
-    it do not matter. Points before arclength ``lo`` are left out.
+    it do not matter. Points before arclength ``lo`` are left out. Ya: Y's :func:`_augmented`,
+    when the caller has it.
     """
     piece = 3.0 * gap if piece is None else piece
-    d = X[1:] - X[:-1]
-    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
-    s = np.empty(len(X))
-    s[0] = 0.0
-    np.cumsum(seg, out=s[1:])
+    N = len(X)
+    d, _, s = _arclength(X)
     T = np.empty_like(X)
-    T[1:-1] = X[2:] - X[:-2]
+    np.subtract(X[2:], X[:-2], out=T[1:-1])
     T[0] = d[0]
     T[-1] = d[-1]
     T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-15)[:, None]
-    D = Y @ (-2.0 * X.T)
-    D += np.einsum("nd,nd->n", X, X)
-    j = D.argmin(axis=1)
+    j = _half_sq_distances(X, Y, Ya).argmax(axis=0)  # nearest node of each point
     V = Y - X[j]
     t = np.einsum("md,md->m", V, T[j])
     lat2 = np.einsum("md,md->m", V, V) - t * t
-    past = np.where(j == 0, np.maximum(-t, 0.0), 0.0) + np.where(j == len(X) - 1, np.maximum(t, 0.0), 0.0)
-    lim = tube + past / 3.0
+    # distance past an end: -t beside node 0, t beside node N - 1, else 0
+    side = np.zeros(N)
+    side[0], side[-1] = -1.0, 1.0
+    lim = np.maximum(side[j] * t, 0.0)
+    lim *= 1.0 / 3.0
+    lim += tube
     u = (s[j] + t)[lat2 <= lim * lim]
     u = np.sort(u[u >= lo] if lo > -math.inf else u)
     if len(u) < 2:
@@ -420,6 +449,30 @@ def cloud_span(
     if not len(good):
         return None
     return float(u[starts[good[0]]]), float(u[ends[good[-1]]])
+
+
+def _augmented(Y: np.ndarray, y2: np.ndarray | None = None) -> np.ndarray:
+    """(D + 2, M) float32 [y, 1, -|y|^2 / 2]^T of points Y (M, D): one product with
+    :func:`_half_sq_distances`' node rows gives -|y - x|^2 / 2 for all pairs."""
+    M, D = Y.shape
+    Ya = np.empty((D + 2, M), dtype=np.float32)
+    Ya[:D] = Y.T
+    Ya[D] = 1.0
+    Ya[D + 1] = -0.5 * (np.einsum("md,md->m", Y, Y) if y2 is None else y2)
+    return Ya
+
+
+def _half_sq_distances(X: np.ndarray, Y: np.ndarray, Ya: np.ndarray | None = None) -> np.ndarray:
+    """(N, M) float32 -|y_m - x_n|^2 / 2 for nodes X (N, D) and points Y (M, D) (Ya: Y's
+    :func:`_augmented`, when the caller has it). One float32 product of augmented sets: its
+    round-off, about 1e-7 (|x|^2 + |y|^2), is far below the node spacing squared in the centred
+    working units the tracker uses, so the nearest node and its distance are those of float64."""
+    N, D = X.shape
+    Xa = np.empty((N, D + 2), dtype=np.float32)
+    Xa[:, :D] = X
+    Xa[:, D] = -0.5 * np.einsum("nd,nd->n", X, X)
+    Xa[:, D + 1] = 1.0
+    return Xa @ (_augmented(Y) if Ya is None else Ya)
 
 
 def walk_polyline(X: np.ndarray, n: int, step: float) -> np.ndarray:
@@ -565,11 +618,17 @@ def _past_ends(X: np.ndarray, Y: np.ndarray, ext: float, tube: float) -> bool:
     E = X[[0, -1]]
     U = np.stack([X[0] - X[1], X[-1] - X[-2]])
     U /= np.maximum(np.sqrt(np.einsum("kd,kd->k", U, U)), 1e-15)[:, None]
-    V = Y[:, None, :] - E[None]
-    t = np.einsum("mkd,kd->mk", V, U)
-    lat2 = np.einsum("mkd,mkd->mk", V, V) - t * t
+    # coordinates along both end tangents, from the ends: most points lie before both ends
+    t = Y @ U.T
+    t -= np.einsum("kd,kd->k", E, U)
+    m, k = np.nonzero(t > ext)
+    if not len(m):
+        return False
+    t = t[m, k]
+    V = Y[m] - E[k]
+    lat2 = np.einsum("md,md->m", V, V) - t * t
     lim = tube + t / 3.0
-    return bool(((t > ext) & (lat2 <= lim * lim)).any())
+    return bool((lat2 <= lim * lim).any())
 
 
 def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -586,14 +645,23 @@ def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
 def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
     """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent."""
     T = np.empty_like(X)
-    T[1:-1] = X[2:] - X[:-2]
-    T[0] = X[1] - X[0]
-    T[-1] = X[-1] - X[-2]
-    T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-12)[:, None]
-    V = camera[None, :] - X
-    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    np.subtract(X[2:], X[:-2], out=T[1:-1])
+    np.subtract(X[1], X[0], out=T[0])
+    np.subtract(X[-1], X[-2], out=T[-1])
+    V = camera - X
+    # V minus its component along T (T unnormalised: divide by |T|^2)
+    V -= (np.einsum("nd,nd->n", V, T) / np.maximum(np.einsum("nd,nd->n", T, T), 1e-24))[:, None] * T
     nv = np.sqrt(np.einsum("nd,nd->n", V, V))
-    return V * (np.where(nv > 1e-9, amount / np.maximum(nv, 1e-12), 0.0))[:, None]
+    V *= np.where(nv > 1e-9, amount / np.maximum(nv, 1e-12), 0.0)[:, None]
+    return V
+
+
+def _self_kernel(X: np.ndarray, beta: float) -> np.ndarray:
+    """:func:`ropecpd.cpd.gaussian_kernel` (X, X, beta), the (N, N) kernel of the chain with itself
+    (agrees to round-off; scipy's pairwise distances take a third of its time at N = 50)."""
+    G = scipy.spatial.distance.cdist(X, X, "sqeuclidean")
+    G *= -1.0 / (2.0 * beta * beta)
+    return np.exp(G, out=G)
 
 
 def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y1: np.ndarray, sigma2: float, mu: float):
@@ -850,16 +918,11 @@ class Tracker:
         Y1[:, :3] = Yw
         Y1[:, 3] = 1.0
         y2 = np.einsum("md,md->m", Yw, Yw)
-        Ya = np.empty((5, M), dtype=np.float32)
-        Ya[:3] = Yw.T
-        Ya[3] = 1.0
-        Ya[4] = -0.5 * y2
+        Ya = _augmented(Yw, y2)
 
         # squared distance of every point to its nearest node (one product, as the E-step does)
-        D2 = X @ (-2.0 * Yw.T)
-        D2 += np.einsum("nd,nd->n", X, X)[:, None]
-        D2 = D2.min(axis=0)
-        D2 += y2
+        D2 = _half_sq_distances(X, Yw, Ya).max(axis=0).astype(np.float64)
+        D2 *= -2.0
         np.maximum(D2, 0.0, out=D2)
         max_jump = 0.5 * L if cfg.max_jump is None else cfg.max_jump
         keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
@@ -887,7 +950,7 @@ class Tracker:
         ) / L**2
         sig2 = max(sig2, floor)
 
-        G = gaussian_kernel(X, X, cfg.beta)
+        G = _self_kernel(X, cfg.beta)
         lle = None
         if cfg.gamma > 0:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
@@ -907,14 +970,15 @@ class Tracker:
         out += off
         if shift is not None:
             out -= shift
-        d = out[1:] - out[:-1]
-        stretch = float(np.sqrt(np.einsum("sd,sd->s", d, d)).sum() / L)
+        arc = _arclength(out)
+        stretch = float(arc[2][-1] / L)
         if anchors:
             tube = 3.0 * math.sqrt(sig2 * L**2) + max(cfg.radius or 0.0, 0.25 * spacing)
             hid = None if visible is None else visible < 0.5
             out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid)
         elif cfg.keep_length:
-            out = resample_span(out, N, self._span_start(Xbar, Yw, out, sig2, L, spacing), L)
+            start = self._span_start(Xbar, Yw, y2, Ya, arc, sig2, L, spacing)
+            out = resample_span(out, N, start, L, arc)
         elif cfg.respace:
             out = resample_chain(out, N)
         if visible is not None:
@@ -937,15 +1001,15 @@ class Tracker:
         q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
         return out, q
 
-    def _span_start(self, Xw, Yw, out, sig2, L, spacing) -> float:
+    def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing) -> float:
         """Arclength (metres, from out[0], negative before it) where the rest-length chain along the
-        fitted polyline ``out`` (N, 3) starts: both ends moved equally (CPD pulls both ends in),
-        unless that leaves points the cloud shows on the rope beyond an end (the rope slid along
-        itself faster than EM's end nodes followed): then the chain covers the cloud's ends. Xw, Yw:
-        the fitted chain and the cloud in working units (as EM saw them, camera shift included).
+        fitted polyline ``out`` (N, 3), of :func:`_arclength` ``arc``, starts: both ends moved
+        equally (CPD pulls both ends in), unless that leaves points the cloud shows on the rope
+        beyond an end (the rope slid along itself faster than EM's end nodes followed): then the
+        chain covers the cloud's ends. Xw, Yw: the fitted chain and the cloud in working units (as
+        EM saw them, camera shift included); y2: |Yw|^2 per point, Ya: Yw's :func:`_augmented`.
         """
-        d = out[1:] - out[:-1]
-        s_un = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("sd,sd->s", d, d)))])
+        s_un = arc[2]
         Lf = float(s_un[-1])
         start = -max(0.5 * (L - Lf), -0.25 * Lf)
         if not self.config.cover_cloud:
@@ -954,12 +1018,11 @@ class Tracker:
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
         if start <= 0.0 and not _past_ends(Xw, Yw, -start / L, tube):
             return start  # no point lies past an end by more than the extension: nothing to cover
-        span = cloud_span(Xw, Yw, tube, spacing / L)
+        span = cloud_span(Xw, Yw, tube, spacing / L, Ya=Ya)
         if span is None:
             return start
         # working arclength along the shifted chain -> metres along the unshifted one
-        dw = Xw[1:] - Xw[:-1]
-        s_sh = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("sd,sd->s", dw, dw)))])
+        s_sh = _arclength(Xw)[2]
         ab = []
         for u in span:
             if u <= 0.0:
