@@ -309,6 +309,7 @@ def assess(injector: Injector, result: TrialResult, step_names: set[str], recove
     out["had_recovery"] = had_recovery
     out["taught"] = injector.outcome.get("taught")
     out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
+    out["capped"] = any(s.status == "capped" for s in result.steps)
     return out
 
 
@@ -353,7 +354,8 @@ def repeat_with_failures(
 def count(results: list[TrialResult]) -> dict[str, Any]:
     """Failure counts over trials: injected, flagged (below 80 % against every taught step),
     detected (flagged, or answered by its recovery), missed, recoveries taught, repeats after a
-    recovery was taught and how many of those were recovered with no help."""
+    recovery was taught and how many of those were recovered with no help, and trials stopped at
+    the cap on recovery moves (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
     repeats = [x for x in inj if x["had_recovery"]]
     out: dict[str, Any] = {
@@ -364,6 +366,7 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "recoveries_taught": sum(1 for x in inj if x.get("taught")),
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),
+        "capped": sum(x["capped"] for x in inj),
     }
     out["flagged_rate"] = out["flagged"] / len(inj) if inj else 0.0
     out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0

@@ -62,8 +62,9 @@ class StepRecord:
     """One planner decision of a trial and what became of it.
 
     step / kind: the chosen scenario; eta: its similarity; similarities: {scenario: eta};
-    status: 'done', 'needs_recovery', 'failed' (the cell refused or timed out) or 'recovered'
-    (a recovery was taught for this failure and demonstrated); seconds: wall time of the step.
+    status: 'done', 'needs_recovery', 'failed' (the cell refused or timed out), 'recovered'
+    (a recovery was taught for this failure and demonstrated) or 'capped' (a recovery move
+    refused after ``MAX_RECOVERY_MOVES`` of them had run); seconds: wall time of the step.
     """
 
     step: str
@@ -220,7 +221,7 @@ def run_trial(
                 break
             capped = too_many_recoveries(rp, moves)
             if capped:
-                step.status, step.detail = "failed", capped
+                step.status, step.detail = "capped", capped
                 step.seconds = time.perf_counter() - t0
                 result.reason = capped
                 break
@@ -379,7 +380,8 @@ def print_summary(s: dict[str, Any]) -> None:
         print(
             f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['detected']} detected, "
             f"{c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
-            f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered automatically"
+            f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered "
+            f"automatically; {c['capped']} stopped at the cap on recovery moves"
         )
     print(f"  recordings: {s.get('recordings', '')}")
 

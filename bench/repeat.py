@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             c["flagged_rate"] >= FLAGGED_TARGET)
         row("missed (acted as if nothing happened)", f"{c['missed']}", "0", c["missed"] == 0)
         row("recoveries taught (scripted)", f"{c['recoveries_taught']}", "", None)
+        row("stopped at the cap on recovery moves", f"{c['capped']}", "", None)
         row("repeats recovered without help", f"{c['recovered_rate']:.0%} "
             f"({c['recovered_automatically']}/{c['repeats_after_recovery']})", f">= {RECOVERED_TARGET:.0%}",
             c["recovered_rate"] >= RECOVERED_TARGET)

@@ -223,3 +223,22 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     again = Library(tmp_path).load()
     assert again.failure("t", plan.failure).recoveries == names
     assert [r.failure for r in again.task("t").recoveries] == [plan.failure] * len(names)
+
+
+def test_a_trial_stopped_at_the_cap_on_recovery_moves_is_counted_as_not_recovered() -> None:
+    from app.repeat import StepRecord, TrialResult
+
+    def trial(capped: bool) -> TrialResult:
+        last = StepRecord("recover-knock", "recovery", 0.95, {}, "capped" if capped else "done")
+        steps = [
+            StepRecord("fold-left", "step", 0.99, {"fold-left": 0.99}, "done"),
+            StepRecord("recover-knock", "recovery", 0.97, {"fold-left": 0.1, "fold-right": 0.7}, "done"),
+            last,
+        ]
+        r = TrialResult(0, 0, success=not capped, reason="", steps=steps)
+        inj = failures.Injector(failures.Injection("knock", 1), fired=True)
+        r.injected = failures.assess(inj, r, {"fold-left", "fold-right"}, {"recover-knock"}, True)
+        return r
+
+    c = failures.count([trial(True), trial(False)])
+    assert c["capped"] == 1 and c["repeats_after_recovery"] == 2 and c["recovered_automatically"] == 1
