@@ -73,9 +73,11 @@ class TrackerConfig:
     lam: smoothness weight lambda of eqs. (7), (9). mu: uniform (outlier) weight of eq. (3).
     gamma: weight of the local-structure (LLE) term; 0 is plain CPD. lle_k: chain neighbours on
         each side used by LLE.
-    max_iter, tol: EM iterations per frame; stop once no node moved by more than tol rope lengths
-        in an iteration. floor_iter: or after this many iterations at sigma2_min (what is left
-        then is sliding along the rope, which the layout at the rest length undoes).
+    max_iter, tol: EM iterations per frame; stop once no node moved across the rope (the part of
+        its step normal to the chain's tangent) by more than tol rope lengths in an iteration:
+        sliding along the rope is undone by the layout afterwards. floor_iter: or after this many
+        iterations at sigma2_min (what is left then is sliding along the rope, which the layout
+        at the rest length undoes).
     sigma2_scale: sigma0^2 = sigma2_scale * (trimmed mean squared cloud-to-node distance) / 3.
     anneal: each EM iteration may lower sigma^2 to at most this share of its value (1: plain EM).
     keep_length: after EM, move the two ends along their tangents by the same amount so that the
@@ -352,39 +354,27 @@ def resample_span(X: np.ndarray, n: int, start: float, length: float, arc: tuple
     measured from X[0]; before X[0] and past X[-1] the polyline goes on along its end tangents.
     arc: X's :func:`_arclength`, when the caller has it.
     """
-    d, seg, s = _arclength(X) if arc is None else arc
-    K = len(X)
+    s = (_arclength(X) if arc is None else arc)[2]
     Lf = float(s[-1])
     if Lf <= 0:
         return np.repeat(X[:1], n, axis=0)
     q = np.arange(n, dtype=np.float64)
     q *= length / (n - 1) if n > 1 else 0.0
     q += start
-    # linear interpolation inside, one searchsorted for all coordinates
-    j = np.searchsorted(s, q, side="right")
-    j -= 1
-    np.clip(j, 0, K - 2, out=j)
-    u = q - s[j]
-    u /= np.maximum(seg[j], 1e-15)
-    np.clip(u, 0.0, 1.0, out=u)
-    out = d[j]
-    out *= u[:, None]
-    out += X[j]
-    k = min(2, K - 1)
-    if length >= 0:  # q increases: the nodes before X[0] and past X[-1] are runs at the ends
-        lo = slice(0, int(np.searchsorted(q, 0.0, side="left")))
-        hi = slice(int(np.searchsorted(q, Lf, side="right")), n)
-    else:
-        lo, hi = q < 0, q > Lf
-    if q[lo].size:
-        t0 = X[0] - X[k]
-        t0 /= max(math.sqrt(float(t0 @ t0)), 1e-12)
-        out[lo] = X[0] + (-q[lo])[:, None] * t0
-    if q[hi].size:
-        t1 = X[-1] - X[-1 - k]
-        t1 /= max(math.sqrt(float(t1 @ t1)), 1e-12)
-        out[hi] = X[-1] + (q[hi] - Lf)[:, None] * t1
-    return out
+    # the polyline with its end tangents drawn out past every q: then all is interpolation
+    k = min(2, len(X) - 1)
+    a, b, c, e = X[[0, k, -1 - k, -1]]
+    t0, t1 = a - b, e - c
+    far = abs(start) + abs(length) + Lf + 1.0
+    Xe = np.vstack(
+        [
+            a + t0 * (far / max(math.sqrt(float(t0 @ t0)), 1e-12)),
+            X,
+            e + t1 * (far / max(math.sqrt(float(t1 @ t1)), 1e-12)),
+        ]
+    )
+    se = np.concatenate([[-far], s, [Lf + far]])
+    return np.column_stack([np.interp(q, se, Xe[:, i]) for i in range(X.shape[1])])
 
 
 def _arclength(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -406,6 +396,7 @@ def cloud_span(
     piece: float | None = None,
     lo: float = -math.inf,
     Ya: np.ndarray | None = None,
+    arc: tuple | None = None,
 ):
     """Arclength interval (a, b) along the polyline X (N, D), from X[0], that the points Y (M, D)
     show rope on, or None when no piece of rope is seen.
@@ -418,23 +409,23 @@ def cloud_span(
     (a, b) runs from the first to the last piece at least ``piece`` long (default 3 gaps), so
     outliers beyond an end count only if they line up with the rope, and occlusion gaps inside
     it do not matter. Points before arclength ``lo`` are left out. Ya: Y's :func:`_augmented`,
-    when the caller has it.
+    and arc: X's :func:`_arclength`, when the caller has them.
     """
     piece = 3.0 * gap if piece is None else piece
     N = len(X)
-    d, _, s = _arclength(X)
+    d, _, s = _arclength(X) if arc is None else arc
     T = np.empty_like(X)
-    np.subtract(X[2:], X[:-2], out=T[1:-1])
-    T[0] = d[0]
-    T[-1] = d[-1]
+    np.add(d[1:], d[:-1], out=T[1:-1])
+    T[[0, -1]] = d[[0, -1]]
     T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-15)[:, None]
-    j = _half_sq_distances(X, Y, Ya).argmax(axis=0)  # nearest node of each point
+    K = _half_sq_distances(X, Y, Ya)  # -|y - x|^2 / 2
+    j = K.argmax(axis=0)  # nearest node of each point
     V = Y - X[j]
     t = np.einsum("md,md->m", V, T[j])
     lat2 = np.einsum("md,md->m", V, V) - t * t
-    # distance past an end: -t beside node 0, t beside node N - 1, else 0
+    # within the tube, plus a third of the distance past an end (-t at node 0, t at node N - 1)
     side = np.zeros(N)
-    side[0], side[-1] = -1.0, 1.0
+    side[[0, -1]] = -1.0, 1.0
     lim = np.maximum(side[j] * t, 0.0)
     lim *= 1.0 / 3.0
     lim += tube
@@ -642,15 +633,23 @@ def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
     return X[j] + u[:, None] * d[j]
 
 
-def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float) -> np.ndarray:
-    """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent."""
+def _tangents(X: np.ndarray) -> np.ndarray:
+    """(N, D) unit tangents of the chain X (N, D): central differences, the end segments at the ends."""
     T = np.empty_like(X)
     np.subtract(X[2:], X[:-2], out=T[1:-1])
     np.subtract(X[1], X[0], out=T[0])
     np.subtract(X[-1], X[-2], out=T[-1])
+    T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-12)[:, None]
+    return T
+
+
+def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float, T: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) offsets of length ``amount`` towards the camera, perpendicular to the chain's tangent
+    (T: X's :func:`_tangents`, when the caller has them)."""
+    if T is None:
+        T = _tangents(X)
     V = camera - X
-    # V minus its component along T (T unnormalised: divide by |T|^2)
-    V -= (np.einsum("nd,nd->n", V, T) / np.maximum(np.einsum("nd,nd->n", T, T), 1e-24))[:, None] * T
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
     nv = np.sqrt(np.einsum("nd,nd->n", V, V))
     V *= np.where(nv > 1e-9, amount / np.maximum(nv, 1e-12), 0.0)[:, None]
     return V
@@ -906,8 +905,9 @@ class Tracker:
         Y = self._downsample(Y, spacing)
         M = len(Y)
         shift = None
+        tangent = _tangents(Xc)
         if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
-            shift = _view_shift(Xc, self._camera, cfg.view_offset * cfg.radius)
+            shift = _view_shift(Xc, self._camera, cfg.view_offset * cfg.radius, tangent)
             Xc = Xc + shift
 
         # working coordinates: centred on the prediction, in rope lengths
@@ -964,7 +964,7 @@ class Tracker:
                 ap = ap + shift[ai]
             # each anchor weighs as much as the points of ten nodes' worth of rope
             pins = (ai, (ap - off) / L, 10.0 * max(1.0, M / N))
-        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins, prior)
+        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins, prior, tangent)
 
         out = Xbar * L
         out += off
@@ -1016,13 +1016,23 @@ class Tracker:
             return start
         r = self.config.radius or 0.0
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
-        if start <= 0.0 and not _past_ends(Xw, Yw, -start / L, tube):
-            return start  # no point lies past an end by more than the extension: nothing to cover
-        span = cloud_span(Xw, Yw, tube, spacing / L, Ya=Ya)
+        # the quick test spares cloud_span where no point lies past an end by more than the
+        # extension (nothing to cover); where outliers lie there every frame it spares nothing,
+        # so after it failed to in 8 frames running it is tried only every 8th frame (the result
+        # is the same either way)
+        ex = self._state.extras
+        misses = ex.get("past_ends_misses", 0)
+        if start <= 0.0 and (misses < 8 or misses % 8 == 0):
+            if not _past_ends(Xw, Yw, -start / L, tube):
+                ex["past_ends_misses"] = 0
+                return start
+        ex["past_ends_misses"] = misses + 1
+        arc_w = _arclength(Xw)
+        span = cloud_span(Xw, Yw, tube, spacing / L, Ya=Ya, arc=arc_w)
         if span is None:
             return start
         # working arclength along the shifted chain -> metres along the unshifted one
-        s_sh = _arclength(Xw)[2]
+        s_sh = arc_w[2]
         ab = []
         for u in span:
             if u <= 0.0:
@@ -1052,13 +1062,14 @@ class Tracker:
         return V
 
 
-def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None):
+def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None, tangent=None):
     """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
 
     prior: (N,) mixture weights of the nodes relative to the uniform 1 / N of eq. (3) (they sum
     to N; 0: the node takes no points); None is uniform.
 
-    Stops once no node moved by more than ``tol`` in an iteration, or after ``floor_iter``
+    Stops once no node moved across the rope by more than ``tol`` in an iteration (the step's
+    component along the unit ``tangent`` at that node removed), or after ``floor_iter``
     iterations at the sigma2 floor. Nodes are laid out along the result afterwards, so slow
     sliding along the rope, which dominates the last iterations, does not matter and a loose tol
     costs little accuracy.
@@ -1086,6 +1097,10 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None):
     cst = (2.0 * math.pi) ** 1.5 * cfg.mu / (1.0 - cfg.mu) * N / M
     # log prior, added to every exponent of its row; exp(-69) is 1e-30: no share of any point
     logp = None if prior is None else np.log(np.maximum(prior, 1e-30))
+    # convergence is judged on motion across the rope (sliding along it is undone by the layout
+    # afterwards); the start's unit tangents (``tangent``, default from X) stand in for the fit's
+    if tangent is None:
+        tangent = _tangents(X)
     at_floor = 0
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
         # E-step (see _estep): one float32 product for all exponents, one for P1 and P Y
@@ -1138,7 +1153,8 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None):
         Xnew = G @ W
         Xnew += X
         D = Xnew - Xbar
-        moved = max(float(D.max()), -float(D.min()))
+        D -= np.einsum("nd,nd->n", D, tangent)[:, None] * tangent  # the part across the rope
+        moved = float(np.abs(D).max())
         Xbar = Xnew
         x2 = np.einsum("nd,nd->n", Xbar, Xbar)
         Pty2 = sum_y2 - c * float(r @ y2f)

@@ -494,3 +494,23 @@ def test_a_free_side_whose_end_is_seen_is_laid_out_from_that_end():
     err_plain = np.linalg.norm(plain - truth, axis=1)[far].mean()
     err_aware = np.linalg.norm(aware - truth, axis=1)[far].mean()
     assert err_aware < 0.004 and err_aware < 0.5 * err_plain
+
+
+def test_fast_building_blocks_agree_with_their_references():
+    from ropecpd.cpd import gaussian_kernel
+    from ropecpd.tracker import _half_sq_distances, _self_kernel, resample_span
+
+    rng = np.random.default_rng(24)
+    X = resample_chain(rope(0.5), 40) - 0.4
+    Y = X[rng.integers(0, 40, 300)] + rng.normal(0, 0.01, (300, 3))
+    assert np.abs(_self_kernel(X, 0.3) - gaussian_kernel(X, X, 0.3)).max() < 1e-12
+    ref = ((Y[None] - X[:, None]) ** 2).sum(-1)
+    half = _half_sq_distances(X, Y)
+    assert np.abs(-2.0 * half - ref).max() < 1e-6
+    assert np.array_equal(half.argmax(axis=0), ref.argmin(axis=0))
+    # resampled past both ends: on the end tangents, evenly spaced
+    L = np.linalg.norm(np.diff(X, axis=0), axis=1).sum()
+    out = resample_span(X, 41, -0.05, L + 0.1)
+    assert np.allclose(np.linalg.norm(np.diff(out, axis=0), axis=1)[[0, -1]], (L + 0.1) / 40)
+    t0 = (X[0] - X[2]) / np.linalg.norm(X[0] - X[2])
+    assert np.allclose(out[0], X[0] + 0.05 * t0)
