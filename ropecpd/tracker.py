@@ -366,15 +366,18 @@ def resample_span(X: np.ndarray, n: int, start: float, length: float, arc: tuple
     a, b, c, e = X[[0, k, -1 - k, -1]]
     t0, t1 = a - b, e - c
     far = abs(start) + abs(length) + Lf + 1.0
-    Xe = np.vstack(
+    Xe = np.concatenate(
         [
-            a + t0 * (far / max(math.sqrt(float(t0 @ t0)), 1e-12)),
+            (a + t0 * (far / max(math.sqrt(float(t0 @ t0)), 1e-12)))[None],
             X,
-            e + t1 * (far / max(math.sqrt(float(t1 @ t1)), 1e-12)),
+            (e + t1 * (far / max(math.sqrt(float(t1 @ t1)), 1e-12)))[None],
         ]
     )
     se = np.concatenate([[-far], s, [Lf + far]])
-    return np.column_stack([np.interp(q, se, Xe[:, i]) for i in range(X.shape[1])])
+    out = np.empty((n, X.shape[1]))
+    for i in range(X.shape[1]):
+        out[:, i] = np.interp(q, se, Xe[:, i])
+    return out
 
 
 def _arclength(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -414,32 +417,35 @@ def cloud_span(
     piece = 3.0 * gap if piece is None else piece
     N = len(X)
     d, _, s = _arclength(X) if arc is None else arc
-    T = np.empty_like(X)
-    np.add(d[1:], d[:-1], out=T[1:-1])
-    T[[0, -1]] = d[[0, -1]]
+    T = np.concatenate([d[:1], d[1:] + d[:-1], d[-1:]])  # central differences, end segments
     T /= np.maximum(np.sqrt(np.einsum("nd,nd->n", T, T)), 1e-15)[:, None]
-    K = _half_sq_distances(X, Y, Ya)  # -|y - x|^2 / 2
-    j = K.argmax(axis=0)  # nearest node of each point
+    j = _half_sq_distances(X, Y, Ya).argmax(axis=0)  # nearest node of each point
     V = Y - X[j]
     t = np.einsum("md,md->m", V, T[j])
-    lat2 = np.einsum("md,md->m", V, V) - t * t
     # within the tube, plus a third of the distance past an end (-t at node 0, t at node N - 1)
-    side = np.zeros(N)
-    side[[0, -1]] = -1.0, 1.0
-    lim = np.maximum(side[j] * t, 0.0)
+    lim = np.maximum(t * _END_SIGN[np.minimum(j, 1) + (j == N - 1)], 0.0)
     lim *= 1.0 / 3.0
     lim += tube
-    u = (s[j] + t)[lat2 <= lim * lim]
-    u = np.sort(u[u >= lo] if lo > -math.inf else u)
+    lim *= lim
+    lim += t * t
+    u = s[j] + t
+    u = u[np.einsum("md,md->m", V, V) <= lim]  # lateral^2 = |V|^2 - t^2 <= lim^2
+    if lo > -math.inf:
+        u = u[u >= lo]
     if len(u) < 2:
         return None
-    cut = np.flatnonzero(np.diff(u) > gap)
-    starts = np.concatenate([[0], cut + 1])
-    ends = np.concatenate([cut, [len(u) - 1]])
-    good = np.flatnonzero(u[ends] - u[starts] >= piece)
+    u.sort()
+    # pieces between gaps: bounds[k] is the first point of piece k
+    bounds = np.concatenate([[0], ((u[1:] - u[:-1]) > gap).nonzero()[0] + 1, [len(u)]])
+    good = ((u[bounds[1:] - 1] - u[bounds[:-1]]) >= piece).nonzero()[0]
     if not len(good):
         return None
-    return float(u[starts[good[0]]]), float(u[ends[good[-1]]])
+    return float(u[bounds[good[0]]]), float(u[bounds[good[-1] + 1] - 1])
+
+
+# sign of "past the end" along a node's tangent: -1 at the first node, 0 inside, +1 at the last
+# (indexed by min(j, 1) + (j == N - 1): 0 for the first node, 1 inside, 2 for the last)
+_END_SIGN = np.array([-1.0, 0.0, 1.0])
 
 
 def _augmented(Y: np.ndarray, y2: np.ndarray | None = None) -> np.ndarray:
@@ -911,7 +917,7 @@ class Tracker:
             Xc = Xc + shift
 
         # working coordinates: centred on the prediction, in rope lengths
-        off = Xc.mean(axis=0)
+        off = Xc.sum(axis=0) / N
         X = (Xc - off) / L
         Yw = (Y - off) / L
         Y1 = np.empty((M, 4), dtype=np.float32)
@@ -926,7 +932,7 @@ class Tracker:
         np.maximum(D2, 0.0, out=D2)
         max_jump = 0.5 * L if cfg.max_jump is None else cfg.max_jump
         keep = max(1, int(math.ceil((1.0 - cfg.mu) * M)))
-        D2 = np.partition(D2, sorted({(M - 1) // 2, keep - 1}))
+        D2.partition(sorted({(M - 1) // 2, keep - 1}))
         med = math.sqrt(float(D2[(M - 1) // 2])) * L
         if med > max_jump:
             q = FitQuality(
@@ -942,7 +948,7 @@ class Tracker:
                 f"cloud is far from the rope (median distance {med:.3f} m)",
             )
             return st.nodes.copy(), q
-        sig2 = cfg.sigma2_scale * float(D2[:keep].mean()) / 3.0
+        sig2 = cfg.sigma2_scale * float(D2[:keep].sum()) / (3.0 * keep)
         floor = (
             cfg.sigma2_min
             if cfg.sigma2_min is not None
@@ -988,7 +994,7 @@ class Tracker:
 
         sigma2 = sig2 * L**2
         explained = Np / M
-        visible = float(np.mean(P1 >= 0.5))
+        visible = float(np.count_nonzero(P1 >= 0.5)) / N
         max_sigma = spacing if cfg.max_sigma is None else cfg.max_sigma
         reasons = []
         if explained < cfg.min_explained:
