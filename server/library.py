@@ -409,6 +409,26 @@ class Library:
 
     # ---- changes (each saved before it returns)
 
+    def import_task(self, name: str, source: Path, *, overwrite: bool = False) -> Task:
+        """Join the task library file ``source`` (an upload, a file from another cell) to the
+        library as task ``name``: read strictly, saved as ``root/<name>.mcap``, planning at once.
+        An existing task of that name is replaced only with ``overwrite`` (409 otherwise)."""
+        check_name(name, "task name")
+        try:
+            task = read_task(source, source)
+        except BadRecording as exc:
+            raise LibraryError(422, f"{source.name} is not a task library: {exc}") from None
+        task.name = name
+        task.path = self.root / f"{name}.mcap"
+        task.threshold = self.threshold
+        with self._lock:
+            old = self.tasks.get(name)
+            if old is not None and not overwrite:
+                raise LibraryError(409, f"a task named {name!r} exists: pass overwrite=true to replace it")
+            _write_task(task)  # atomic: the old file stays whole until the new one is complete
+            self.tasks[name] = task
+        return task
+
     def teach_step(
         self, task_name: str, name: str, state: np.ndarray, waypoints: PerArm, index: int | None
     ) -> Step:

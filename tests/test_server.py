@@ -292,6 +292,39 @@ def test_a_broken_task_file_is_reported_at_start_and_the_rest_is_served(tmp_path
         assert client.post("/tasks/good/steps", json=step_body("b", rope(bend=0.1))).status_code == 201
 
 
+@needs_planner
+def test_an_uploaded_task_library_joins_the_library_and_plans_at_once(tmp_path):
+    with make_client(tmp_path) as client:
+        assert client.post("/tasks/cable/steps", json=step_body("straight", rope())).status_code == 201
+        data = (tmp_path / "recordings" / "cable.mcap").read_bytes()
+        assert client.post("/recordings/other.mcap", content=data).status_code == 201
+        r = client.post("/tasks/hose/import", params={"recording": "uploads/other.mcap"})
+        assert r.status_code == 201, r.text
+        assert r.json()["recording"] == "hose.mcap" and [s["name"] for s in r.json()["steps"]] == ["straight"]
+        plan = client.post("/tasks/hose/plan", json={"state": rope(shift=(0.02, 0.0, 0.0)).tolist()})
+        assert plan.status_code == 200 and plan.json()["step"] == "straight"
+        # a second import under a taken name needs overwrite; the task in the library is untouched
+        again = client.post("/tasks/hose/import", params={"recording": "uploads/other.mcap"})
+        assert again.status_code == 409 and "overwrite" in again.json()["detail"]
+        ok = client.post("/tasks/hose/import", params={"recording": "uploads/other.mcap", "overwrite": True})
+        assert ok.status_code == 201
+        for recording, status in [
+            ("uploads/none.mcap", 404),
+            ("../outside.mcap", 400),
+            ("uploads/other.txt", 404),
+        ]:
+            r = client.post("/tasks/hose/import", params={"recording": recording})
+            assert r.status_code == status, (recording, r.text)
+        # a recording that is not a task library is refused by name
+        session = tmp_path / "recordings" / "uploads" / "plain.mcap"
+        with McapFile(session) as f:
+            f.cloud("/cloud", rope(), 0)
+        bad = client.post("/tasks/hose/import", params={"recording": "uploads/plain.mcap"})
+        assert bad.status_code == 422 and "not a task library" in bad.json()["detail"]
+    with make_client(tmp_path) as client:  # saved: a new service loads it at start
+        assert {t["name"] for t in client.get("/tasks").json()} == {"cable", "hose"}
+
+
 def test_bad_steps_are_refused_by_name(client):
     assert client.post("/tasks/t/steps", json=step_body("a", rope())).status_code == 201
     bad_rotation = step_body("b", rope())

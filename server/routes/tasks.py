@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Path, Response
+from fastapi import APIRouter, Depends, Path, Query, Response
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
@@ -26,7 +26,7 @@ from ..models import (
     Strict,
     TaskOut,
 )
-from ..security import NAME_PATTERN
+from ..security import NAME_PATTERN, NameError_, resolve_inside
 from ..service import Service, get_service
 
 router = APIRouter(prefix="/tasks", tags=["tasks"])
@@ -121,6 +121,27 @@ def get_step(task: TaskName, step: Annotated[str, Path(max_length=100)], service
     if found is None:
         raise ApiError(404, f"task {task!r} has no step or recovery {step!r}")
     return _step_out(found)
+
+
+@router.post("/{task}/import", status_code=201, response_model=TaskOut, responses=ERRORS)
+def import_task(
+    task: TaskName,
+    service: ServiceDep,
+    recording: Annotated[
+        str,
+        Query(description="a task library file under recordings/, e.g. uploads/cable.mcap", max_length=200),
+    ],
+    overwrite: Annotated[bool, Query(description="replace a task of the same name")] = False,
+) -> TaskOut:
+    """Join an uploaded (or copied-in) task library file to the library as task ``task``: it is
+    read strictly, saved as recordings/<task>.mcap and planned with at once."""
+    try:
+        path = resolve_inside(service.root, recording, "recording name")
+    except NameError_ as exc:
+        raise ApiError(400, str(exc)) from None
+    if path.suffix != ".mcap" or not path.is_file():
+        raise ApiError(404, f"no recording {recording!r}")
+    return _task_out(service, service.library.import_task(task, path, overwrite=overwrite))
 
 
 @router.put("/{task}/goal", response_model=TaskOut, responses=ERRORS)
