@@ -1080,9 +1080,10 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None, tangent=
     sliding along the rope, which dominates the last iterations, does not matter and a loose tol
     costs little accuracy.
 
-    The M-step is solved in its symmetric form: with S = diag(sqrt(P1)), W = S Z and
-    (S G S + lam sigma2 I) Z = S^-1 (P Y - diag(P1) X), which is the stable form of
-    DESIGN.md multiplied by S^-1 (P1 is floored at 1e-12 for that), so a Cholesky solve does.
+    The M-step is solved in a symmetric form: (G + lam sigma2 diag(1 / P1)) W =
+    diag(1 / P1) (P Y - diag(P1) X), the stable form of DESIGN.md multiplied by diag(1 / P1)
+    (P1 floored at 1e-12 for that: a node that sees no points gets a huge diagonal and W = 0
+    there, as in the stable form), so one Cholesky solve does and no rescaling is needed.
     The local-structure term is not symmetric; with gamma > 0 the general solver is used.
     """
     N = len(X)
@@ -1139,15 +1140,13 @@ def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None, tangent=
         F = P1m[:, None] * X
         np.subtract(PYm, F, out=F)
         if lle is None:
-            sq = np.sqrt(P1m + 1e-12)
-            np.multiply(sq[:, None], G, out=A)
-            A *= sq
-            diag += lam * sig2
-            F /= sq[:, None]
+            # (G + lam sigma2 diag(1 / P1)) W = diag(1 / P1) F: symmetric positive definite
+            p = P1m + 1e-12
+            np.copyto(A, G)
+            diag += (lam * sig2) / p
+            F /= p[:, None]
             # A is symmetric: its transpose is the Fortran-ordered array LAPACK takes as is
-            _, Z, info = scipy.linalg.lapack.dposv(A.T, F, overwrite_a=True, overwrite_b=True)
-            Z *= sq[:, None]
-            W = Z
+            _, W, info = scipy.linalg.lapack.dposv(A.T, F, overwrite_a=True, overwrite_b=True)
         else:
             B = G * P1m[:, None]
             np.einsum("ii->i", B)[:] += lam * sig2
