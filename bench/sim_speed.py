@@ -200,6 +200,7 @@ def bench_tracker(
     speed: float = 0.15,
     anchored: bool = True,
     depth: bool = False,
+    seeds: int = 1,
 ) -> None:
     how = "the held nodes anchored to the hand (forward kinematics)" if anchored else "clouds only"
     if depth:
@@ -212,7 +213,10 @@ def bench_tracker(
         print("  skipped: no Tracker yet")
         return
     results = []
-    for s, shape in ((seed, "s"), (seed + 1, "bent"), (seed + 2, "random")):
+    runs = [
+        (b + k, shape) for b in range(seed, seed + seeds) for k, shape in enumerate(("s", "bent", "random"))
+    ]
+    for s, shape in runs:
         cell.reset(s, shape)
         gt = cell.ground_truth()
         try:
@@ -268,7 +272,7 @@ def bench_tracker(
         moved = float(np.max(np.linalg.norm(cell.ground_truth() - gt, axis=1)))
         results.append(
             (
-                shape,
+                f"{shape} {s}" if seeds > 1 else shape,
                 np.mean(errors),
                 np.max(errors),
                 np.mean(shape_errors),
@@ -280,14 +284,15 @@ def bench_tracker(
         )
     for shape, mean, worst, along, med, moved, frames, grasped in results:
         print(
-            f"  {shape:<8} {frames} frames, {'grasped' if grasped else 'GRASP MISSED (no anchors)'}, "
+            f"  {shape:<9} {frames} frames, {'grasped' if grasped else 'GRASP MISSED (no anchors)'}, "
             f"rope moved up to {100 * moved:.0f} cm: node error mean "
             f"{100 * mean:.2f} cm (worst frame {100 * worst:.2f} cm); node to true centreline "
             f"{100 * along:.2f} cm; update {1e3 * med:.2f} ms CPU median"
         )
     overall = float(np.mean([res[1] for res in results]))
     shape_only = float(np.mean([res[3] for res in results]))
-    row("mean node error (node i vs capsule i)", f"{100 * overall:.2f} cm", "<= 1 cm", overall <= 0.01)
+    over = f" ({len(results)} runs, reset seeds {seed}-{seed + seeds + 1})" if seeds > 1 else ""
+    row(f"mean node error (node i vs capsule i){over}", f"{100 * overall:.2f} cm", "<= 1 cm", overall <= 0.01)
     row("mean distance of nodes to the true centreline", f"{100 * shape_only:.2f} cm", "", None)
 
 
@@ -296,6 +301,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ik", type=int, default=1000, help="IK targets")
     ap.add_argument("--tracker-only", action="store_true", help="only the tracking-while-dragging part")
+    ap.add_argument(
+        "--seeds", type=int, default=1, help="tracking: the three shapes from each of this many seeds on"
+    )
     args = ap.parse_args()
     with SimCell(seed=args.seed) as cell:
         if not args.tracker_only:
@@ -303,9 +311,9 @@ def main() -> None:
             bench_camera(cell, args.seed)
             bench_ik(args.ik, args.seed)
             bench_stretch(cell, args.seed)
-        bench_tracker(cell, args.seed, anchored=True, depth=True)
-        bench_tracker(cell, args.seed, anchored=True)
-        bench_tracker(cell, args.seed, anchored=False)
+        bench_tracker(cell, args.seed, anchored=True, depth=True, seeds=args.seeds)
+        bench_tracker(cell, args.seed, anchored=True, seeds=args.seeds)
+        bench_tracker(cell, args.seed, anchored=False, seeds=args.seeds)
 
 
 if __name__ == "__main__":
