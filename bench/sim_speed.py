@@ -220,8 +220,13 @@ def bench_tracker(
         cell.reset(s, shape)
         gt = cell.ground_truth()
         try:
+            # the truth is the centres of the rope's equal capsules, one node each: the rope goes
+            # on half a capsule (half a node spacing) past each end node
             tracker = ropecpd.Tracker(
-                n_nodes=50, radius=cell.config.rope_radius, camera=cell.config.camera.eye
+                n_nodes=cell.config.rope_nodes,
+                radius=cell.config.rope_radius,
+                camera=cell.config.camera.eye,
+                end_inset=0.5,
             )
         except TypeError:
             tracker = ropecpd.Tracker(n_nodes=50)

@@ -86,6 +86,14 @@ class TrackerConfig:
     cover_cloud: with keep_length, where the cloud shows rope beyond an end of the fitted chain
         (the rope slid along itself faster than EM's end nodes followed), shift the rest-length
         chain along itself until it covers the cloud's ends (:func:`cloud_span`).
+    end_inset: how far the rope goes on past each end node, as a share of the node spacing (the
+        rest length runs from end node to end node), where the chain is placed against the
+        cloud's ends: ``cover_cloud`` covers them from that far inside, and a held rope's free
+        side laid out from a visible end that falls short of the chain (:func:`_free_side`) puts
+        its end node that far inside it. 0 (default): the end nodes are the rope's ends, as
+        ``initialize`` finds them and as nodes fitted end to end through markers are. 0.5: each
+        node is the centre of one of n_nodes equal pieces of the rope (a chain of n_nodes
+        capsules, nodes at their centres), so the rope goes on half a spacing past its end nodes.
     sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
     respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
         sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
@@ -123,6 +131,7 @@ class TrackerConfig:
     respace: bool = True
     keep_length: bool = True
     cover_cloud: bool = True
+    end_inset: float = 0.0
     inextensible: bool = False
     max_stretch: float | None = 1.02
     predict: float = 0.0
@@ -145,7 +154,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("lam", "gamma", "predict", "view_offset"):
+        for name in ("lam", "gamma", "predict", "view_offset", "end_inset"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -493,6 +502,7 @@ def anchored_resample(
     cloud: np.ndarray | None = None,
     tube: float | None = None,
     hidden: np.ndarray | None = None,
+    inset: float = 0.0,
 ) -> np.ndarray:
     """Nodes along the fitted chain X (N, D) with the anchored nodes at their known positions.
 
@@ -503,7 +513,8 @@ def anchored_resample(
     rope ends short of that length along X is taken to have its hidden part, next to the hand,
     cut short by X, and is laid out from the rope's visible end instead. ``hidden`` (N,) bool,
     where known, marks the nodes something hides from the camera: a free side whose end node is
-    seen is laid out from the rope's visible end whenever that end falls short of X's.
+    seen is laid out from the rope's visible end whenever that end falls short of X's. ``inset``:
+    how far the rope goes on past its end node, metres (``TrackerConfig.end_inset`` spacings).
     """
     N = len(X)
     idx = sorted(anchors)
@@ -521,12 +532,12 @@ def anchored_resample(
         poly = np.vstack([anchors[first], X[first - 1 :: -1]])
         seen = hidden is not None and not hidden[0]
         side = None if near is None else cloud[near <= first]
-        out[first::-1] = _free_side(poly, first + 1, spacing, side, tube, seen)
+        out[first::-1] = _free_side(poly, first + 1, spacing, side, tube, seen, inset)
     if last < N - 1:
         poly = np.vstack([anchors[last], X[last + 1 :]])
         seen = hidden is not None and not hidden[-1]
         side = None if near is None else cloud[near >= last]
-        out[last:] = _free_side(poly, N - last, spacing, side, tube, seen)
+        out[last:] = _free_side(poly, N - last, spacing, side, tube, seen, inset)
     for a, b in zip(idx[:-1], idx[1:], strict=True):
         if b - a > 1:
             poly = np.vstack([anchors[a], X[a + 1 : b], anchors[b]])
@@ -541,6 +552,7 @@ def _free_side(
     cloud: np.ndarray | None,
     tube: float | None,
     end_seen: bool = False,
+    inset: float = 0.0,
 ):
     """(n, D) nodes along ``poly`` (K, D), which runs from a held node to a free end of the rope.
 
@@ -550,9 +562,13 @@ def _free_side(
     4 h + 4 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
     and the fit cuts across that part; or the end node is known to be seen (``end_seen``) and
     the visible rope is shorter than the rope (X may then be too long or too short where it is
-    hidden). Then the visible nodes keep the rest spacing
-    counted from the rope's end at b, and the hidden ones share the stretch from poly[0] to h
-    evenly.
+    hidden). Then the visible nodes keep the rest spacing counted from the rope's end at b, and
+    the hidden ones share the stretch from poly[0] to h evenly. Where the rope is short
+    (b < (n - 1) * spacing - spacing / 2), the end node sits ``inset`` inside b (the rope goes on
+    past its end node by that much); where only ``end_seen`` lays the side out, the end node
+    is put at b, as the chain reaches about as far as the rope there: moving it ``inset`` in
+    every frame walked the free side towards the hand, frame after frame, in the dragging
+    benchmark (bench/sim_speed.py --tracker-only).
     """
     length = (n - 1) * spacing
     if cloud is not None and tube is not None and len(cloud) and n > 2:
@@ -562,6 +578,9 @@ def _free_side(
             hidden = length - (b - h)  # rope between the held node and the first visible point
             short = b < length - 0.5 * spacing and h <= hidden <= 4.0 * h + 4.0 * spacing
             if h > 0.0 and hidden > 0.0 and (short or end_seen):
+                if short:
+                    b -= inset  # the end node, inside the rope's visible end
+                    hidden += inset
                 r = spacing * np.arange(n)
                 u = np.where(r >= hidden, b - (length - r), h * r / max(hidden, 1e-12))
                 return _at_arclength(poly, u)
@@ -981,7 +1000,8 @@ class Tracker:
         if anchors:
             tube = 3.0 * math.sqrt(sig2 * L**2) + max(cfg.radius or 0.0, 0.25 * spacing)
             hid = None if visible is None else visible < 0.5
-            out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid)
+            inset = cfg.end_inset * spacing
+            out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid, inset)
         elif cfg.keep_length:
             start = self._span_start(Xbar, Yw, y2, Ya, arc, sig2, L, spacing)
             out = resample_span(out, N, start, L, arc)
@@ -1047,7 +1067,10 @@ class Tracker:
                 ab.append(Lf + (u - s_sh[-1]) * L)
             else:
                 ab.append(float(np.interp(u, s_sh, s_un)))
-        lo, hi = ab[1] - L, ab[0]
+        # the rope reaches end_inset spacings past each end node: the end nodes cover the cloud's
+        # ends from that far inside them
+        inset = self.config.end_inset * spacing
+        lo, hi = ab[1] - L - inset, ab[0] + inset
         return min(max(start, lo), hi) if lo <= hi else 0.5 * (lo + hi)
 
     def _downsample(self, Y: np.ndarray, spacing: float) -> np.ndarray:

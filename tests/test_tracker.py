@@ -514,3 +514,22 @@ def test_fast_building_blocks_agree_with_their_references():
     assert np.allclose(np.linalg.norm(np.diff(out, axis=0), axis=1)[[0, -1]], (L + 0.1) / 40)
     t0 = (X[0] - X[2]) / np.linalg.norm(X[0] - X[2])
     assert np.allclose(out[0], X[0] + 0.05 * t0)
+
+
+def test_end_inset_covers_the_cloud_from_half_a_spacing_inside():
+    # a straight rope slid 5 cm along itself: the cloud's end lies 1 cm (half a spacing) past
+    # where a rope of equal capsules, nodes at their centres, has its end node
+    X = np.zeros((50, 3))
+    X[:, 0] = np.linspace(0.0, 0.98, 50)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.5, 1.04, 400)
+    Y = np.column_stack([x, rng.normal(0.0, 0.002, 400), rng.normal(0.0, 0.002, 400)])
+    ends = {}
+    for inset in (0.0, 0.5):
+        tr = ropecpd.Tracker(n_nodes=50, end_inset=inset)
+        tr.reset(X)
+        ends[inset] = tr.update(Y)[-1, 0]
+    assert abs(ends[0.0] - 1.04) < 0.003  # end node at the visible end
+    assert abs(ends[0.5] - 1.03) < 0.003  # half a spacing inside it
+    with pytest.raises(ValueError):
+        ropecpd.Tracker(n_nodes=50, end_inset=-0.5)
