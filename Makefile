@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 test: $(STAMP)
 	$(BIN)/ruff check ropecpd server app tests bench
+	$(BIN)/ruff format --check ropecpd server app tests bench
 	$(BIN)/python -m pytest -q
 
 # every benchmark, each printing its figures beside the peers of the same run (about 45 minutes);
@@ -29,6 +30,7 @@ run: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check ropecpd server app tests bench
+	$(BIN)/ruff format --check ropecpd server app tests bench
 
 clean:
 	rm -rf $(VENV)

@@ -83,8 +83,13 @@ class Injection:
     decision: int
 
 
-def knock(cell: SimCell, centre: int = KNOCK_CENTRE, nodes: int = KNOCK_NODES,
-          distance: float = KNOCK_DISTANCE, seconds: float = KNOCK_TIME) -> None:
+def knock(
+    cell: SimCell,
+    centre: int = KNOCK_CENTRE,
+    nodes: int = KNOCK_NODES,
+    distance: float = KNOCK_DISTANCE,
+    seconds: float = KNOCK_TIME,
+) -> None:
     """Sweep ``nodes`` nodes around ``centre`` sideways by about ``distance`` metres: each capsule's
     velocity is held, for ``seconds``, at a bell-shaped share of distance / seconds along the
     rope's left normal there. Simulated cells only (a real cell is knocked by the world)."""
@@ -183,8 +188,14 @@ def recovery_move(
     up = np.array([0.0, 0.0, tasks.APPROACH])
     lift = np.array([0.0, 0.0, RECOVERY_LIFT])
     dest = np.array([place[0], place[1], g[2]])
-    wps = [(g + up, R, "open"), (g, R, "closed"), (g + lift, R, "closed"), (dest + lift, R, "closed"),
-           (dest + [0, 0, 0.004], R, "open"), (dest + up, R, "open")]
+    wps = [
+        (g + up, R, "open"),
+        (g, R, "closed"),
+        (g + lift, R, "closed"),
+        (dest + lift, R, "closed"),
+        (dest + [0, 0, 0.004], R, "open"),
+        (dest + up, R, "open"),
+    ]
     return arm, wps
 
 
@@ -288,8 +299,13 @@ def _recovery_record(trial: Trial, name: str) -> Any:
     return step.record(trial.spec.name)
 
 
-def assess(injector: Injector, result: TrialResult, step_names: set[str], recovery_names: set[str],
-           had_recovery: bool) -> dict[str, Any]:
+def assess(
+    injector: Injector,
+    result: TrialResult,
+    step_names: set[str],
+    recovery_names: set[str],
+    had_recovery: bool,
+) -> dict[str, Any]:
     """What became of the injected failure in a finished trial."""
     inj = injector.injection
     out: dict[str, Any] = {"kind": inj.kind, "decision": inj.decision, "fired": injector.fired}
@@ -328,15 +344,22 @@ def repeat_with_failures(
     recoveries = Recoveries()
     results: list[TrialResult] = []
     started = time.perf_counter()
-    bar = tqdm(total=trials, desc=f"repeat {task} with failures", file=sys.stderr, disable=not progress,
-               unit="trial")
+    bar = tqdm(
+        total=trials, desc=f"repeat {task} with failures", file=sys.stderr, disable=not progress, unit="trial"
+    )
     try:
         for i in range(trials):
             kind = KINDS[i % len(KINDS)]
             injector = Injector(Injection(kind, 0 if kind == "slip" else 1))
             had = kind in recoveries.taught
-            r = run_trial(trial, i, seed + i, on_frame=injector.on_frame, before_plan=injector.before_plan,
-                          on_failure=make_on_failure(injector, recoveries))
+            r = run_trial(
+                trial,
+                i,
+                seed + i,
+                on_frame=injector.on_frame,
+                before_plan=injector.before_plan,
+                on_failure=make_on_failure(injector, recoveries),
+            )
             names = {s.name for s in trial.task.steps}
             rnames = {s.name for s in trial.task.recoveries}
             r.injected = assess(injector, r, names, rnames, had)
@@ -379,4 +402,3 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         k["recovered"] += int(x["recovered_automatically"])
     out["by_kind"] = by_kind
     return out
-

@@ -120,8 +120,9 @@ class TrialRecorder:
     def grasps(self, report: Any) -> None:
         outcome = report.outcome
         for e in () if outcome is None else outcome.events:
-            rec = messages.GraspRecord(arm=e.arm, waypoint=e.waypoint, gripper=e.gripper, grasped=e.grasped,
-                                       time=time.time())
+            rec = messages.GraspRecord(
+                arm=e.arm, waypoint=e.waypoint, gripper=e.gripper, grasped=e.grasped, time=time.time()
+            )
             self.session.event("/events/grasp", rec)
 
     def failure(self, library: Library, task: str, failure_id: str | None) -> None:
@@ -269,9 +270,7 @@ def open_library(task: str, source: Path) -> tuple[Library, Path]:
     into the shipped file); returns it and its folder."""
     path = source / f"{task}.mcap"
     if not path.exists():
-        raise FileNotFoundError(
-            f"no task file {path}; teach it first: python -m app.tasks --task {task}"
-        )
+        raise FileNotFoundError(f"no task file {path}; teach it first: python -m app.tasks --task {task}")
     work = Path(tempfile.mkdtemp(prefix=f"ropecpd-repeat-{task}-"))
     shutil.copy(path, work / path.name)
     library = Library(work).load()

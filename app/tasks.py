@@ -115,10 +115,24 @@ TASKS: dict[str, TaskSpec] = {
         (
             FOLD_LEFT,
             Move("swing-tail", "left", grasp=(0.47, 0.0), via=((0.5, 0.1),), place=(0.38, 0.2), from_end=4),
-            Move("curl", "right", grasp=(0.1, -0.15), via=((0.2, -0.15),), place=(0.28, -0.08), lift=0.015,
-                 from_end=3),
-            Move("cross", "right", grasp=(0.28, -0.08), via=((0.28, -0.02),), place=(0.25, 0.12), lift=0.2,
-                 from_end=3),
+            Move(
+                "curl",
+                "right",
+                grasp=(0.1, -0.15),
+                via=((0.2, -0.15),),
+                place=(0.28, -0.08),
+                lift=0.015,
+                from_end=3,
+            ),
+            Move(
+                "cross",
+                "right",
+                grasp=(0.28, -0.08),
+                via=((0.28, -0.02),),
+                place=(0.25, 0.12),
+                lift=0.2,
+                from_end=3,
+            ),
         ),
         loop=True,
         description="four steps ending with the rope crossing itself in a closed loop (Fig. 10)",
@@ -164,9 +178,7 @@ def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.n
     return out
 
 
-def demonstrate(
-    teach: TeachSession, arm: str, waypoints: list[tuple[np.ndarray, np.ndarray, str]]
-) -> None:
+def demonstrate(teach: TeachSession, arm: str, waypoints: list[tuple[np.ndarray, np.ndarray, str]]) -> None:
     """Drag ``arm`` through the waypoints as an operator would: add each one, let the arm follow
     it by IK while the camera keeps tracking the rope, act the gripper there."""
     station = teach.station

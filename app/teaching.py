@@ -623,8 +623,14 @@ def tilted(rotation: np.ndarray, position: np.ndarray, base: np.ndarray, angle: 
     return Rotation.from_rotvec(axis * angle).as_matrix() @ rotation
 
 
-def _needed_tilt(kin: object, position: np.ndarray, rotation: np.ndarray, base: np.ndarray,
-                 q0: np.ndarray | None, side: float = 1.0) -> tuple[float, np.ndarray | None]:
+def _needed_tilt(
+    kin: object,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    base: np.ndarray,
+    q0: np.ndarray | None,
+    side: float = 1.0,
+) -> tuple[float, np.ndarray | None]:
     """The smallest tilt (0 first, then ``TILTS`` either way, the sign of ``side`` first) at which
     the pose is comfortably reachable, and its joint angles; (0, None) when none is."""
     lower, upper = kin.lower + JOINT_MARGIN, kin.upper - JOINT_MARGIN  # type: ignore[attr-defined]

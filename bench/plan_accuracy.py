@@ -204,8 +204,10 @@ def main() -> None:
 
     taught = taught_states()
     planner = Planner([Scenario(name, X, index=i) for i, (name, X) in enumerate(taught.items())])
-    print(f"RopeCPD plan accuracy: {len(taught)} taught steps, N = {N} nodes, {LENGTH:.0f} m rope, "
-          f"threshold {planner.threshold}, reference sigma = {SIGMA_FRACTION} x rope length")
+    print(
+        f"RopeCPD plan accuracy: {len(taught)} taught steps, N = {N} nodes, {LENGTH:.0f} m rope, "
+        f"threshold {planner.threshold}, reference sigma = {SIGMA_FRACTION} x rope length"
+    )
     print("\nsimilarity between the taught steps (row template, column current):")
     print(" " * 10 + "".join(f"{n:>10}" for n in STEPS))
     for a in STEPS:
@@ -243,10 +245,14 @@ def main() -> None:
         print(f"{t:>10}" + "".join(f"{row[c]:10d}" for c in labels))
     pct = 100 / n_test
     print(f"\nright step (of test states):          {right}/{n_test} = {pct * right:.2f} %   target >= 99 %")
-    print(f"false alarms (test states flagged):   {false_alarms}/{n_test} = {pct * false_alarms:.2f} %"
-          "   target <= 2 %")
-    print(f"failure states flagged:               {flagged}/{args.failures} = "
-          f"{100 * flagged / args.failures:.2f} %   target >= 95 %")
+    print(
+        f"false alarms (test states flagged):   {false_alarms}/{n_test} = {pct * false_alarms:.2f} %"
+        "   target <= 2 %"
+    )
+    print(
+        f"failure states flagged:               {flagged}/{args.failures} = "
+        f"{100 * flagged / args.failures:.2f} %   target >= 95 %"
+    )
     print("  by family: " + ", ".join(f"{k} {sum(v)}/{len(v)}" for k, v in fail_by_kind.items()))
 
     print("\nsimilarity distributions (percentiles 0, 1, 5, 50, 95, 99, 100):")
@@ -275,12 +281,16 @@ def main() -> None:
             w2, c2 = time.perf_counter(), time.process_time()
             rows["test" if i < 20 else "failure"].append((w1 - w0, w2 - w1, c1 - c0, c2 - c1))
     print("\nplan time, 10 scenarios (4 steps + 6 recoveries), medians over 60 plans each   target < 10 ms")
-    print(f"  {'current state':<15}{'wall: plan':>12}{'similarities':>14}{'register':>10}"
-          f"{'cpu: plan':>12}{'similarities':>14}{'register':>10}")
+    print(
+        f"  {'current state':<15}{'wall: plan':>12}{'similarities':>14}{'register':>10}"
+        f"{'cpu: plan':>12}{'similarities':>14}{'register':>10}"
+    )
     for kind, r in rows.items():
         a = 1e3 * np.median(np.asarray(r), axis=0)
-        print(f"  {kind:<15}{a[1]:10.2f}ms{a[0]:12.2f}ms{a[1] - a[0]:8.2f}ms"
-              f"{a[3]:10.2f}ms{a[2]:12.2f}ms{a[3] - a[2]:8.2f}ms")
+        print(
+            f"  {kind:<15}{a[1]:10.2f}ms{a[0]:12.2f}ms{a[1] - a[0]:8.2f}ms"
+            f"{a[3]:10.2f}ms{a[2]:12.2f}ms{a[3] - a[2]:8.2f}ms"
+        )
     print(f"  (os.getloadavg: {', '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs)")
 
     w = warp_errors(taught, rng, 20)
@@ -290,8 +300,10 @@ def main() -> None:
         label, where = key.split("|")
         name = "register_on_table (planner)" if label == "planner" else "plain ropecpd.register"
         mm, deg = e["mm"], e["deg"]
-        print(f"  {name:<28} {where:<11} position {statistics.median(mm):8.3f} / {max(mm):8.3f} mm, "
-              f"rotation {statistics.median(deg):6.3f} / {max(deg):6.3f} deg")
+        print(
+            f"  {name:<28} {where:<11} position {statistics.median(mm):8.3f} / {max(mm):8.3f} mm, "
+            f"rotation {statistics.median(deg):6.3f} / {max(deg):6.3f} deg"
+        )
 
     if not args.no_plot:
         import matplotlib

@@ -104,8 +104,12 @@ def main(argv: list[str] | None = None) -> int:
         out[task] = s
         t = s["seconds_per_trial"]
         print(f"{task} ({s['trials']} trials, seeds {args.seed}-{args.seed + args.trials - 1})")
-        row("success rate", f"{s['success_rate']:.0%} ({s['successes']}/{s['trials']})",
-            f">= {TARGETS[task]:.0%}", s["success_rate"] >= TARGETS[task])
+        row(
+            "success rate",
+            f"{s['success_rate']:.0%} ({s['successes']}/{s['trials']})",
+            f">= {TARGETS[task]:.0%}",
+            s["success_rate"] >= TARGETS[task],
+        )
         secs = f"{t['mean']:.1f} / {t['max']:.1f} s"
         row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
         for name, v in s["similarities"].items():
@@ -118,23 +122,34 @@ def main(argv: list[str] | None = None) -> int:
         s = failures.repeat_with_failures(task, args.failure_trials, args.seed + 5000)
         out[f"{task}+failures"] = s
         c = s["injected"]
-        print(f"{task} with injected failures ({args.failure_trials} trials, kinds alternating: "
-              f"{', '.join(failures.KINDS)})")
+        print(
+            f"{task} with injected failures ({args.failure_trials} trials, kinds alternating: "
+            f"{', '.join(failures.KINDS)})"
+        )
         flagged = f"{c['flagged_rate']:.0%} ({c['flagged']}/{c['injected']})"
-        row("failures flagged (best similarity < 80 %)", flagged, f">= {FLAGGED_TARGET:.0%}",
-            c["flagged_rate"] >= FLAGGED_TARGET)
+        row(
+            "failures flagged (best similarity < 80 %)",
+            flagged,
+            f">= {FLAGGED_TARGET:.0%}",
+            c["flagged_rate"] >= FLAGGED_TARGET,
+        )
         row("missed (acted as if nothing happened)", f"{c['missed']}", "0", c["missed"] == 0)
         row("recoveries taught (scripted)", f"{c['recoveries_taught']}", "", None)
         row("stopped at the cap on recovery moves", f"{c['capped']}", "", None)
-        row("repeats recovered without help", f"{c['recovered_rate']:.0%} "
-            f"({c['recovered_automatically']}/{c['repeats_after_recovery']})", f">= {RECOVERED_TARGET:.0%}",
-            c["recovered_rate"] >= RECOVERED_TARGET)
+        row(
+            "repeats recovered without help",
+            f"{c['recovered_rate']:.0%} ({c['recovered_automatically']}/{c['repeats_after_recovery']})",
+            f">= {RECOVERED_TARGET:.0%}",
+            c["recovered_rate"] >= RECOVERED_TARGET,
+        )
         t = s["seconds_per_trial"]
         secs = f"{t['mean']:.1f} / {t['max']:.1f} s"
         row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
         for kind, k in c["by_kind"].items():
-            print(f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, "
-                  f"repeats {k['repeats']}, recovered {k['recovered']}")
+            print(
+                f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, "
+                f"repeats {k['repeats']}, recovered {k['recovered']}"
+            )
         print(f"    recordings: {s['recordings']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -201,8 +201,13 @@ class Row:
 
     def summary(self) -> tuple[float, float, int, float, int]:
         E = np.concatenate([e[None] for e in self.errors])
-        return (float(E.mean()), float(np.percentile(E, 95)), int((E.max(axis=1) > 0.05).sum()),
-                float(np.median(self.times)), len(E))
+        return (
+            float(E.mean()),
+            float(np.percentile(E, 95)),
+            int((E.max(axis=1) > 0.05).sum()),
+            float(np.median(self.times)),
+            len(E),
+        )
 
 
 def deform(args: argparse.Namespace) -> dict:
@@ -264,8 +269,10 @@ def deform(args: argparse.Namespace) -> dict:
 
 def summary(results: dict) -> None:
     """Targets of issue 3, per rope, rate and occlusion (ropecpd.Tracker started from the markers)."""
-    print("\ntargets: mean <= 0.7 cm (0.9 cm occluded), no frame with a marker > 5 cm off, "
-          ">= 5x faster than pycpd")
+    print(
+        "\ntargets: mean <= 0.7 cm (0.9 cm occluded), no frame with a marker > 5 cm off, "
+        ">= 5x faster than pycpd"
+    )
     for key, rows in results.items():
         if key == "trace" or not rows["ours"].errors:
             continue
@@ -275,12 +282,16 @@ def summary(results: dict) -> None:
         ok_mean = mean <= (0.009 if occl else 0.007)
         sp = peer / t
         verdict = "met" if ok_mean and over == 0 and sp >= 5 else "SHORT"
-        print(f"  {rope} {hz:2d} Hz {'occluded' if occl else 'clear   '}: mean {mean * 100:.2f} cm "
-              f"{'ok' if ok_mean else 'over'}, >5 cm {over}, speed-up {sp:.1f}x -> {verdict}")
+        print(
+            f"  {rope} {hz:2d} Hz {'occluded' if occl else 'clear   '}: mean {mean * 100:.2f} cm "
+            f"{'ok' if ok_mean else 'over'}, >5 cm {over}, speed-up {sp:.1f}x -> {verdict}"
+        )
 
 
-HEADER = (f"{'rope':5} {'Hz':>3} {'occl':>4} | {'estimator':10} {'frames':>6} {'mean cm':>8} {'p95 cm':>7} "
-          f"{'>5cm':>5} {'flag':>5} {'ms/frame':>9} {'speed-up':>8}")
+HEADER = (
+    f"{'rope':5} {'Hz':>3} {'occl':>4} | {'estimator':10} {'frames':>6} {'mean cm':>8} {'p95 cm':>7} "
+    f"{'>5cm':>5} {'flag':>5} {'ms/frame':>9} {'speed-up':>8}"
+)
 
 
 def print_row(rope: str, hz: int, occl: bool, rows: dict) -> None:
@@ -291,8 +302,11 @@ def print_row(rope: str, hz: int, occl: bool, rows: dict) -> None:
         mean, p95, over, t, n = row.summary()
         sp = peer_t / t if name != "pycpd" else 1.0
         occ = "yes" if occl else "no"
-        print(f"{rope:5} {hz:3d} {occ:>4} | {name:10} {n:6d} {mean * 100:8.2f} {p95 * 100:7.2f} "
-              f"{over:5d} {row.flagged:5d} {t * 1e3:9.3f} {sp:7.1f}x", flush=True)
+        print(
+            f"{rope:5} {hz:3d} {occ:>4} | {name:10} {n:6d} {mean * 100:8.2f} {p95 * 100:7.2f} "
+            f"{over:5d} {row.flagged:5d} {t * 1e3:9.3f} {sp:7.1f}x",
+            flush=True,
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -316,10 +330,14 @@ def realsense() -> None:
     t_init = time.perf_counter() - t0
     if np.linalg.norm(init[0] - ref0[0]) > np.linalg.norm(init[-1] - ref0[0]):
         tr.reset(init[::-1].copy(), tr.rest_length)
-    print(f"\nrealsense_rope: initialize on frame 0 ({len(frames[0]['points'])} points): "
-          f"{t_init * 1e3:.1f} ms, rope length {tr.rest_length:.3f} m, {n} nodes")
-    print(f"{'frame':>5} {'points':>6} {'ms':>7} {'node-cloud mm (median)':>23} "
-          f"{'to reference mm (mean)':>23} {'to ref. line mm (med)':>22} {'ref. length m':>13} {'ok':>3}")
+    print(
+        f"\nrealsense_rope: initialize on frame 0 ({len(frames[0]['points'])} points): "
+        f"{t_init * 1e3:.1f} ms, rope length {tr.rest_length:.3f} m, {n} nodes"
+    )
+    print(
+        f"{'frame':>5} {'points':>6} {'ms':>7} {'node-cloud mm (median)':>23} "
+        f"{'to reference mm (mean)':>23} {'to ref. line mm (med)':>22} {'ref. length m':>13} {'ok':>3}"
+    )
     dists, refd = [], []
     for i, f in enumerate(frames):
         P = f["points"].astype(float)
@@ -334,8 +352,12 @@ def realsense() -> None:
             # reference chains differ in count (34 in frame 005): compare at equal arclength fractions
             Rr = resample_chain(R, n)
             # the reference's end order flips between frames: compare with either end first
-            e = float(min(np.mean(np.linalg.norm(nodes - Rr, axis=1)),
-                          np.mean(np.linalg.norm(nodes - Rr[::-1], axis=1))))
+            e = float(
+                min(
+                    np.mean(np.linalg.norm(nodes - Rr, axis=1)),
+                    np.mean(np.linalg.norm(nodes - Rr[::-1], axis=1)),
+                )
+            )
             refd.append(e)
             # distance of the reference nodes to our chain's polyline: fair even where the reference
             # is missing part of the rope (frame 005: 34 nodes, 0.92 m, 667 cloud points > 3 cm away)
@@ -350,8 +372,10 @@ def realsense() -> None:
         q = tr.quality
         ok = "yes" if q.ok else "no"
         print(f"{i:5d} {len(P):6d} {dt * 1e3:7.1f} {d * 1e3:23.1f} {r:>23} {extra} {ok:>3}")
-    print(f"median node-to-cloud distance {np.median(dists) * 1e3:.1f} mm; mean distance to reference "
-          f"{np.mean(refd) * 1e3:.1f} mm over {len(refd)} frames")
+    print(
+        f"median node-to-cloud distance {np.median(dists) * 1e3:.1f} mm; mean distance to reference "
+        f"{np.mean(refd) * 1e3:.1f} mm over {len(refd)} frames"
+    )
 
 
 def plot(trace: dict, path: Path) -> None:
@@ -393,16 +417,20 @@ def main() -> None:
     if not (DATA / "deform").is_dir():
         sys.exit(f"no data at {DATA}: this benchmark reads ../shared/data")
     t_start = time.perf_counter()
-    print("times: median CPU time of this process per frame (one BLAS thread), both estimators in this run; "
-          f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(
+        "times: median CPU time of this process per frame (one BLAS thread), both estimators in this run; "
+        f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
+    )
     print(HEADER)
     res = deform(args)
     if res.get("trace") and args.plot:
         plot(res["trace"], Path(args.plot))
     if not args.no_realsense:
         realsense()
-    print(f"\nbenchmark time {time.perf_counter() - t_start:.0f} s; load average "
-          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(
+        f"\nbenchmark time {time.perf_counter() - t_start:.0f} s; load average "
+        f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}"
+    )
 
 
 if __name__ == "__main__":

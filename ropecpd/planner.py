@@ -175,6 +175,7 @@ class Planner:
         etas = np.array([a.eta for a in als])
         best = int(np.argmax(np.where(allowed, etas, -np.inf)))
         chosen = pool[best]
+
         def register() -> TableRegistration:
             kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}
             return register_on_table(chosen.state, Y, als[best], **kw)

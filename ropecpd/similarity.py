@@ -355,8 +355,16 @@ class TemplateSet:
         eta = np.clip(np.exp(np.minimum(fit_current, fit_template)), 0.0, 1.0)
         t = t + y_mean - np.einsum("bij,bj->bi", R, self._centroids)  # world: y = R x + t
         return [
-            TableAlignment(R[s], t[s], float(eta[s]), float(fit_current[s]), float(fit_template[s]),
-                           float(math.sqrt(sigma2[s])), bool(rev[s]), it)
+            TableAlignment(
+                R[s],
+                t[s],
+                float(eta[s]),
+                float(fit_current[s]),
+                float(fit_template[s]),
+                float(math.sqrt(sigma2[s])),
+                bool(rev[s]),
+                it,
+            )
             for s in range(S)
         ]
 
@@ -437,6 +445,15 @@ def register_on_table(
     if alignment is None:
         alignment = align_on_table(X, Y)
     placed = X @ alignment.R.T + alignment.t
-    reg = register(placed, Y, beta=beta, lam=lam, mu=mu, max_iter=max_iter, tol=tol,
-                   normalize="shared", sigma2=alignment.sigma**2)
+    reg = register(
+        placed,
+        Y,
+        beta=beta,
+        lam=lam,
+        mu=mu,
+        max_iter=max_iter,
+        tol=tol,
+        normalize="shared",
+        sigma2=alignment.sigma**2,
+    )
     return TableRegistration(alignment.R.copy(), alignment.t.copy(), reg)

@@ -371,4 +371,3 @@ class Scenario:
             index=d.get("index"),
             metadata=d.get("metadata", {}),
         )
-

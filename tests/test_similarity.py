@@ -22,9 +22,11 @@ def chain(turning, n=50, length=1.0):
 
 def smooth_turn(total, a, b, length=1.0):
     """Tangent turning by ``total`` radians smoothly between fractions a and b of the length."""
+
     def th(s):
         u = np.clip((s / length - a) / (b - a), 0.0, 1.0)
         return total * (u - np.sin(2 * np.pi * u) / (2 * np.pi))
+
     return th
 
 
@@ -106,6 +108,7 @@ def test_eighty_percent_sits_at_three_percent_rms_of_the_length():
     # a rope bent into an arc: RMS distance from the best-placed straight rope grows with the sagitta
     def arc(turn):
         return chain(lambda s: turn * (s - 0.5))
+
     for turn, expect_above in [(0.3, True), (0.9, False)]:
         Y = arc(turn)
         al = align_on_table(STRAIGHT, Y)

@@ -58,8 +58,14 @@ def test_trajectory_interpolates_linearly_and_slerps():
 
 
 def test_gripper_events_happen_at_their_waypoints():
-    tr = Trajectory([wp([0, 0, 0.2]), wp([0, 0, 0.0], gripper="closed"), wp([0.2, 0, 0.1], gripper="closed"),
-                     wp([0.2, 0, 0.0], gripper="open")])
+    tr = Trajectory(
+        [
+            wp([0, 0, 0.2]),
+            wp([0, 0, 0.0], gripper="closed"),
+            wp([0.2, 0, 0.1], gripper="closed"),
+            wp([0.2, 0, 0.0], gripper="open"),
+        ]
+    )
     s = tr.sample(spacing=0.05)
     changes = [i for i in range(1, len(s)) if s.grippers[i] != s.grippers[i - 1]]
     assert all(s.waypoint[i] >= 0 for i in changes)
