@@ -90,7 +90,10 @@ def test_a_recovery_is_replayed_by_the_arms_in_the_scene(console, failure) -> No
     assert frames.joints["left"][0, 7] > 0 and frames.joints["left"][-1, 7] == 0  # closes at the end
     np.testing.assert_allclose(console._ghost["left"]._last, frames.joints["left"][-1])  # drawn
     assert not console._ghost_root["left"].visible  # hidden again afterwards
-    assert np.abs(cell.joints("left").positions - q_before).max() < 1e-3  # the cell did not move
+    # the cell did not move: the replay's poses are tens of centimetres away, while the live arm,
+    # held under position control as the scene loop steps, settles by about 1e-3 rad
+    assert np.abs(cell.joints("left").positions - q_before).max() < 1e-2
+    assert np.abs(frames.joints["left"][:, :7] - q_before[:7]).max() > 0.1  # which the replay would show
 
 
 def test_review_renames_and_deletes_a_recovery_through_the_library(console, failure) -> None:
