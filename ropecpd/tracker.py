@@ -484,15 +484,7 @@ def _half_sq_distances(X: np.ndarray, Y: np.ndarray, Ya: np.ndarray | None = Non
 def walk_polyline(X: np.ndarray, n: int, step: float) -> np.ndarray:
     """(n, D) points at arclength 0, step, ..., (n - 1) step along the polyline X from X[0];
     past its end the walk goes on along the last segment's direction."""
-    d = X[1:] - X[:-1]
-    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    q = step * np.arange(n)
-    if len(X) < 2 or s[-1] <= 0:
-        return np.repeat(X[:1], n, axis=0)
-    j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
-    u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, None)
-    return X[j] + u[:, None] * d[j]
+    return _at_arclength(X, step * np.arange(n))
 
 
 def anchored_resample(
@@ -649,10 +641,10 @@ def _past_ends(X: np.ndarray, Y: np.ndarray, ext: float, tube: float) -> bool:
 
 def _at_arclength(X: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Points of the polyline X (K, D) at arclengths q >= 0 from X[0]; past its end, along the last
-    segment's direction."""
-    d = X[1:] - X[:-1]
-    seg = np.sqrt(np.einsum("sd,sd->s", d, d))
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    segment's direction (X[0] for all of them when X has no length)."""
+    d, seg, s = _arclength(X)
+    if len(X) < 2 or s[-1] <= 0:
+        return np.repeat(X[:1], len(q), axis=0)
     j = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(X) - 2)
     u = np.clip((q - s[j]) / np.maximum(seg[j], 1e-15), 0.0, None)
     return X[j] + u[:, None] * d[j]
