@@ -245,24 +245,19 @@ def estep_dense(
     x2 = np.einsum("nd,nd->n", Xbar, Xbar)
     sc = _Scale.of(float(x2.max()), T.y2max, sigma2, mu, N, T.n_target, D, dtype)
     Xa = _node_factor(Xbar, x2, sc.inv, dtype)
-    one = len(T.blocks) == 1
-    stats = None if one else np.zeros((N, D + 1))
-    Pt1 = None if one else np.empty(T.M)
+    stats = np.zeros((N, D + 1))
+    Pt1 = np.empty(T.M)
     log_norm = 0.0
     for lo, Ya, Y1, wc in T.blocks:
         A = np.matmul(Xa, Ya, out=np.empty((N, Ya.shape[1]), dtype=dtype, order="F"))
         # A (N, m) = -|y - x|^2 / (2 sigma2), up to round-off
         K, f, lognorm, pt1 = _normalise(A, sc)
+        Pt1[lo : lo + len(f)] = pt1
         if wc is not None:
             f = f * wc
             lognorm = lognorm * wc
-        part = K @ (Y1 * f[:, None].astype(dtype, copy=False))
+        stats += K @ (Y1 * f[:, None].astype(dtype, copy=False))
         log_norm += float(lognorm.sum())
-        if one:
-            stats, Pt1 = part.astype(np.float64, copy=False), pt1
-        else:
-            Pt1[lo : lo + len(f)] = pt1
-            stats += part
     return Posterior(stats[:, D].copy(), Pt1, np.ascontiguousarray(stats[:, :D]), log_norm, 0.0)
 
 
