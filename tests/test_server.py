@@ -311,7 +311,7 @@ def test_an_uploaded_task_library_joins_the_library_and_plans_at_once(tmp_path):
         for recording, status in [
             ("uploads/none.mcap", 404),
             ("../outside.mcap", 400),
-            ("uploads/other.txt", 404),
+            ("uploads/other.txt", 400),
         ]:
             r = client.post("/tasks/hose/import", params={"recording": recording})
             assert r.status_code == status, (recording, r.text)

@@ -61,7 +61,8 @@ def _resolve(service: Service, name: str) -> FsPath:
     return path
 
 
-def _existing(service: Service, name: str) -> FsPath:
+def existing_recording(service: Service, name: str) -> FsPath:
+    """The file of recording ``name`` under recordings/: 400 for a bad name or suffix, 404 when absent."""
     path = _resolve(service, name)
     if not path.is_file():
         raise ApiError(404, f"no recording {name!r}")
@@ -99,7 +100,7 @@ def replay(
 ) -> ReplayOut:
     """A session's frames (estimate, fit, optionally the cloud) and events (decisions, grasp
     events, failures) in recorded order. A recording cut off by a crash replays to its last chunk."""
-    path = _existing(service, name)
+    path = existing_recording(service, name)
     reader = SessionReader(path)
     frames: list[ReplayFrame] = []
     events: list[ReplayEvent] = []
@@ -142,7 +143,7 @@ def replay(
 )
 def download(name: RecordingName, service: ServiceDep) -> FileResponse:
     """The file itself (opens in Foxglove)."""
-    path = _existing(service, name)
+    path = existing_recording(service, name)
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
 

@@ -26,8 +26,9 @@ from ..models import (
     Strict,
     TaskOut,
 )
-from ..security import NAME_PATTERN, NameError_, resolve_inside
+from ..security import NAME_PATTERN
 from ..service import Service, get_service
+from .recordings import existing_recording
 
 router = APIRouter(prefix="/tasks", tags=["tasks"])
 ServiceDep = Annotated[Service, Depends(get_service)]
@@ -135,12 +136,7 @@ def import_task(
 ) -> TaskOut:
     """Join an uploaded (or copied-in) task library file to the library as task ``task``: it is
     read strictly, saved as recordings/<task>.mcap and planned with at once."""
-    try:
-        path = resolve_inside(service.root, recording, "recording name")
-    except NameError_ as exc:
-        raise ApiError(400, str(exc)) from None
-    if path.suffix != ".mcap" or not path.is_file():
-        raise ApiError(404, f"no recording {recording!r}")
+    path = existing_recording(service, recording)
     return _task_out(service, service.library.import_task(task, path, overwrite=overwrite))
 
 
