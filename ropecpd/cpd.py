@@ -549,6 +549,13 @@ class _EStep:
         post = estep_dense(Xbar, g.dense, sigma2, mu)
         return Posterior(post.P1, post.Pt1[g.inverse], post.PY, post.log_norm, post.max_error)
 
+    def drop_approximations(self) -> None:
+        """Forget what only the approximate E-steps use (the grid, float32 layouts): a final E-step
+        is exact, and a result's lazy final statistics keep this object alive until read."""
+        self.grid = None
+        self._cand = None
+        self.targets.pop(np.float32, None)
+
     def describe(self) -> list[str]:
         if not self.enabled:
             return []
@@ -1067,6 +1074,7 @@ def register(
         L_old, sig2_old = L, sig2
 
     parts = ["dense" if kernel.Q is None else f"lowrank(K={kernel.rank})", *estep.describe()]
+    estep.drop_approximations()
 
     def final() -> _FinalStats:
         post = estep(Xbar, sig2, mu, final=True)
