@@ -4,6 +4,12 @@ A cell has two arms (``"left"``, ``"right"``) with parallel grippers, a depth ca
 world-frame point cloud, and a clock. ``app.sim.SimCell`` implements it with pybullet; a driver
 for real robots can implement the same protocol without touching its users.
 
+Beyond :class:`Cell`, a cell may offer what helps track its rope (``app.teaching.Station`` uses
+each where the cell has it, and does without it elsewhere): the depth image each cloud came
+from (:class:`DepthCell`), the tool pose at which a gripper closed on what it holds
+(:class:`GraspCell`), and the rope's and the camera's geometry (:class:`TrackingHints`, from
+``tracking_hints()``).
+
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
 frame is the grasp point between the fingertips, z along the approach direction.
 """
@@ -16,6 +22,8 @@ from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
+
+from ropecpd.tracker import DepthImage
 
 Arm = Literal["left", "right"]
 ARMS: tuple[Arm, Arm] = ("left", "right")
@@ -190,4 +198,64 @@ class Cell(Protocol):
     def ground_truth(self) -> FloatArray | None:
         """(50, 3) rope node positions from the simulator, metres, ordered end to end; None
         where the cell has no ground truth (a real cell)."""
+        ...
+
+
+@dataclass(frozen=True)
+class TrackingHints:
+    """What a cell knows of its rope and camera that a tracker can use.
+
+    nodes: nodes of the rope state (``ground_truth`` where the cell has it). radius: the rope's
+    radius, metres (None: unknown). end_inset: how far the rope goes on past each end node, in
+    node spacings (0: the end nodes are the rope's ends; 0.5: the nodes are the centres of
+    ``nodes`` equal pieces of the rope), as ``ropecpd.TrackerConfig.end_inset``. camera: (3,)
+    the camera's centre, world frame, metres (None: unknown).
+    """
+
+    nodes: int = 50
+    radius: float | None = None
+    end_inset: float = 0.0
+    camera: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.nodes, bool) or int(self.nodes) != self.nodes or self.nodes < 3:
+            raise ValueError(f"nodes must be an integer >= 3, got {self.nodes!r}")
+        if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"radius must be a finite number > 0, got {self.radius!r}")
+        if not (np.isfinite(self.end_inset) and self.end_inset >= 0):
+            raise ValueError(f"end_inset must be a finite number >= 0, got {self.end_inset!r}")
+        if self.camera is not None:
+            c = np.asarray(self.camera, dtype=np.float64)
+            if c.shape != (3,) or not np.isfinite(c).all():
+                raise ValueError(f"camera must be a finite (3,) position, got {self.camera!r}")
+            object.__setattr__(self, "camera", (float(c[0]), float(c[1]), float(c[2])))
+
+    def tracker_config(self) -> dict[str, object]:
+        """These hints as ``ropecpd.Tracker`` keywords (n_nodes, and radius, camera, end_inset
+        where known)."""
+        out: dict[str, object] = {"n_nodes": int(self.nodes), "end_inset": float(self.end_inset)}
+        if self.radius is not None:
+            out["radius"] = float(self.radius)
+        if self.camera is not None:
+            out["camera"] = self.camera
+        return out
+
+
+@runtime_checkable
+class DepthCell(Protocol):
+    """A cell whose camera gives, with each cloud, the depth image it came from."""
+
+    def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
+        """:meth:`Cell.cloud` and the depth image of the same frame (with the camera's
+        intrinsics and extrinsics), which tells a tracker what the arms hide from the camera."""
+        ...
+
+
+@runtime_checkable
+class GraspCell(Protocol):
+    """A cell that remembers where each gripper closed on what it holds."""
+
+    def grasp_pose(self, arm: Arm) -> Pose | None:
+        """The arm's tool pose when its gripper closed on what it holds now; None when it holds
+        nothing."""
         ...

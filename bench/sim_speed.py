@@ -209,9 +209,6 @@ def bench_tracker(
         f"ropecpd.Tracker on camera clouds ({rate:.0f} Hz) while the left arm grasps the rope and drags it "
         f"along the table ({100 * speed:.0f} cm/s); {how}"
     )
-    if not hasattr(ropecpd, "Tracker"):
-        print("  skipped: no Tracker yet")
-        return
     results = []
     runs = [
         (b + k, shape) for b in range(seed, seed + seeds) for k, shape in enumerate(("s", "bent", "random"))
@@ -219,17 +216,9 @@ def bench_tracker(
     for s, shape in runs:
         cell.reset(s, shape)
         gt = cell.ground_truth()
-        try:
-            # the truth is the centres of the rope's equal capsules, one node each: the rope goes
-            # on half a capsule (half a node spacing) past each end node
-            tracker = ropecpd.Tracker(
-                n_nodes=cell.config.rope_nodes,
-                radius=cell.config.rope_radius,
-                camera=cell.config.camera.eye,
-                end_inset=0.5,
-            )
-        except TypeError:
-            tracker = ropecpd.Tracker(n_nodes=50)
+        # the truth is the centres of the rope's equal capsules, one node each: the rope goes on
+        # half a capsule (half a node spacing) past each end node (the cell's tracking hints)
+        tracker = ropecpd.Tracker(**cell.tracking_hints().tracker_config())
         tracker.reset(gt)
         r = down(cell, "left")
         g = gt[nearest_node(gt, (0.0, 0.5), slice(10, 40))]

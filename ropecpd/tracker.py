@@ -90,10 +90,11 @@ class TrackerConfig:
         rest length runs from end node to end node), where the chain is placed against the
         cloud's ends: ``cover_cloud`` covers them from that far inside, and a held rope's free
         side laid out from a visible end that falls short of the chain (:func:`_free_side`) puts
-        its end node that far inside it. 0 (default): the end nodes are the rope's ends, as
-        ``initialize`` finds them and as nodes fitted end to end through markers are. 0.5: each
-        node is the centre of one of n_nodes equal pieces of the rope (a chain of n_nodes
-        capsules, nodes at their centres), so the rope goes on half a spacing past its end nodes.
+        its end node that far inside it; ``initialize`` puts the end nodes that far inside the
+        rope's ends it finds. 0 (default): the end nodes are the rope's ends, as nodes fitted
+        end to end through markers are. 0.5: each node is the centre of one of n_nodes equal
+        pieces of the rope (a chain of n_nodes capsules, nodes at their centres), so the rope
+        goes on half a spacing past its end nodes.
     sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
     respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
         sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
@@ -790,8 +791,17 @@ class Tracker:
         return self.nodes
 
     def _find(self, cloud: np.ndarray) -> ChainFit:
+        """The chain :func:`find_chain` finds in the cloud, with the seen-half bias removed and,
+        with ``end_inset``, its end nodes that far inside the rope's ends it found (the rest
+        length is then the end node to end node length of that rope)."""
         cfg = self.config
         fit = find_chain(cloud, cfg.n_nodes)
+        if cfg.end_inset > 0:
+            N = cfg.n_nodes
+            spacing = fit.length / (N - 1 + 2.0 * cfg.end_inset)
+            length = spacing * (N - 1)
+            nodes = resample_span(fit.nodes, N, cfg.end_inset * spacing, length)
+            fit = replace(fit, nodes=nodes, length=length, spacing=spacing)
         if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
             nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * cfg.radius)
             fit = replace(fit, nodes=nodes)

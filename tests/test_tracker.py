@@ -533,3 +533,23 @@ def test_end_inset_covers_the_cloud_from_half_a_spacing_inside():
     assert abs(ends[0.5] - 1.03) < 0.003  # half a spacing inside it
     with pytest.raises(ValueError):
         ropecpd.Tracker(n_nodes=50, end_inset=-0.5)
+
+
+def test_initialize_with_end_inset_puts_the_end_nodes_inside_the_ropes_ends():
+    # a rope of 40 equal pieces, nodes at their centres: the end nodes lie half a piece inside
+    rng = np.random.default_rng(7)
+    curve = rope(0.3, 2000)
+    plain, inset = make(), make(end_inset=0.5)
+    ends = plain.initialize(seen_cloud(curve, rng, outliers=0.0))
+    nodes = inset.initialize(seen_cloud(curve, rng, outliers=0.0))
+    if np.linalg.norm(nodes[0] - ends[0]) > np.linalg.norm(nodes[0] - ends[-1]):
+        nodes = nodes[::-1]
+    piece = plain.rest_length / 40  # the found rope's length in 40 pieces
+    assert math.isclose(inset.rest_length, 39 * piece, rel_tol=0.01)
+    for k in (0, -1):  # the end node lies half a piece inside the found end, along the rope
+        assert abs(np.linalg.norm(nodes[k] - ends[k]) - 0.5 * piece) < 0.25 * piece
+    # and the chain is the centres of the 40 pieces of the true rope
+    s = np.linspace(0.0, 1.0, len(curve))
+    centres = np.array([np.interp((np.arange(40) + 0.5) / 40, s, curve[:, i]) for i in range(3)]).T
+    err = min(np.linalg.norm(c - centres, axis=1).mean() for c in (nodes, nodes[::-1]))
+    assert err < 0.4 * piece

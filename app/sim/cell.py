@@ -41,10 +41,23 @@ import pybullet as pb
 import pybullet_data
 from scipy.spatial.transform import Rotation, Slerp
 
-from app.cell import ARMS, Arm, Cloud, GraspEvent, Gripper, JointState, Outcome, Pose, Trajectories, Waypoint
+from app.cell import (
+    ARMS,
+    Arm,
+    Cloud,
+    GraspEvent,
+    Gripper,
+    JointState,
+    Outcome,
+    Pose,
+    TrackingHints,
+    Trajectories,
+    Waypoint,
+)
 from app.sim.camera import CameraModel, render, rope_cloud
 from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
 from app.sim.shapes import SHAPES, Shape, rope_centreline
+from ropecpd.tracker import DepthImage
 
 FloatArray = npt.NDArray[np.float64]
 T = TypeVar("T")
@@ -144,6 +157,7 @@ class _ArmState:
     bias: FloatArray = field(default_factory=lambda: np.zeros(7))  # integral action, rad
     grasp: int | None = None  # constraint id
     grasped: int | None = None  # capsule index
+    grasp_pose: Pose | None = None  # the tool pose when the gripper closed on it
 
 
 def coarse_panda_urdf() -> str:
@@ -504,8 +518,14 @@ class SimCell:
             physicsClientId=c,
         )
         pb.changeConstraint(cid, maxForce=100.0, physicsClientId=c)
-        s.grasp, s.grasped = cid, i
+        s.grasp, s.grasped, s.grasp_pose = cid, i, self.pose(arm)
         return True
+
+    @_locked
+    def grasp_pose(self, arm: Arm) -> Pose | None:
+        """The tool pose at which the arm's gripper closed on the capsule it holds (None: it
+        holds nothing); implements ``app.cell.GraspCell``."""
+        return self._arm(arm).grasp_pose
 
     @_locked
     def open_gripper(self, arm: Arm) -> None:
@@ -514,7 +534,7 @@ class SimCell:
         self._command_fingers(arm)
         if s.grasp is not None:
             pb.removeConstraint(s.grasp, physicsClientId=self._client)
-            s.grasp, s.grasped = None, None
+            s.grasp, s.grasped, s.grasp_pose = None, None, None
 
     # ----------------------------------------------------------------- motion
     def _command(self, arm: Arm, dq: FloatArray | None = None) -> None:
@@ -866,6 +886,23 @@ class SimCell:
         self._frames += 1
         points, colours = rope_cloud(self.config.camera, rgb, depth, self._noise_rng, target=target)
         return Cloud(points, colours, self.time), depth
+
+    @_locked
+    def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
+        """:meth:`cloud_and_depth` with the depth as the camera's :class:`ropecpd.DepthImage`
+        (:meth:`CameraModel.depth_view`); implements ``app.cell.DepthCell``."""
+        cloud, depth = self.cloud_and_depth(target)
+        return cloud, self.config.camera.depth_view(depth)
+
+    def tracking_hints(self) -> TrackingHints:
+        """The rope's nodes and radius, the camera's centre, and how far the rope goes on past
+        its end nodes: ``ground_truth`` gives the centres of ``rope_nodes`` capsules of
+        ``rope_length / rope_nodes`` each (``rope_centreline`` places them so), so the rope
+        ends half a capsule past each end node."""
+        cfg = self.config
+        piece = cfg.rope_length / cfg.rope_nodes
+        inset = 0.5 * (cfg.rope_length - (cfg.rope_nodes - 1) * piece) / piece
+        return TrackingHints(cfg.rope_nodes, cfg.rope_radius, inset, cfg.camera.eye)
 
     @_locked
     def camera_image(self) -> tuple[npt.NDArray[np.uint8], FloatArray]:
