@@ -275,16 +275,28 @@ class CameraCell:
             self._local.streaming = False
 
     def cloud(self, target: int | None = 200) -> Cloud:
-        if self.pipeline and getattr(self._local, "streaming", False):
-            cloud = self.camera.stream(target)
-        else:
-            cloud = self.camera.cloud(target)
+        cloud = self.camera.stream(target) if self._streaming else self.camera.cloud(target)
+        self._note(cloud)
+        return cloud
+
+    def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, ropecpd.DepthImage]:
+        """:meth:`cloud` and the depth image of the same frame (``app.cell.DepthCell``: the
+        station's tracker is told what the arms hide from the camera)."""
+        cam = self.camera
+        cloud, view = cam.stream_and_view(target) if self._streaming else cam.cloud_and_view(target)
+        self._note(cloud)
+        return cloud, view
+
+    @property
+    def _streaming(self) -> bool:
+        return self.pipeline and getattr(self._local, "streaming", False)
+
+    def _note(self, cloud: Cloud) -> None:
         if self.camera.captured is not None:
             self._captured[cloud.time] = self.camera.captured
         if len(self._captured) > 512:
             for k in list(self._captured)[:256]:
                 del self._captured[k]
-        return cloud
 
     def captured(self, cell_time: float) -> float | None:
         return self._captured.get(cell_time)

@@ -104,9 +104,10 @@ class Station:
     cell can say:
 
     * what the arms hide from the camera: a cell whose own class implements
-      :class:`app.cell.DepthCell` gives the depth image of each cloud (a wrapper that forwards
-      attributes to a cell but takes its clouds elsewhere, such as the console's camera mirror,
-      does not count: the depth would not be of its cloud);
+      :class:`app.cell.DepthCell` gives the depth image of each cloud (the console's camera
+      mirror, ``app.console.CameraCell``, gives its own; a wrapper that only forwards attributes
+      to a cell but takes its clouds elsewhere does not count: the depth would not be of its
+      cloud);
     * which nodes a gripper holds: once ``cell.holding(arm)`` says an arm holds the rope, the
       tracked node nearest the tool at the grasp (``cell.grasp_pose(arm)`` where the cell has it,
       :class:`app.cell.GraspCell`; else the tool pose when the station first sees the hold) and

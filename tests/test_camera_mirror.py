@@ -141,3 +141,44 @@ def test_the_pipeline_returns_the_previous_calls_frame_rendered_in_a_child(cell:
         assert camera.stream(None).time == cell.time
     finally:
         camera.close()
+
+
+def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(cell: SimCell) -> None:
+    from app.console import CameraCell
+    from app.sim.camera import VIEW_STEP
+    from app.teaching import Station
+
+    cell.reset(3, "bent")
+    node = cell.ground_truth()[25]
+    R = tool_down("left")
+    assert cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]}).ok
+    truth = cell.ground_truth()
+    margin = cell.config.rope_radius + 0.005
+    _, full = cell.cloud_and_view(None)
+    expected = full.visibility(truth, margin) < 0.5
+    assert 2 <= expected.sum() <= 20  # the hand hides the middle of the rope, not all of it
+    wrapped = CameraCell(cell, np.random.default_rng(0))
+    try:
+        cloud, view = wrapped.cloud_and_view(None)
+        H, W = cell.config.camera.height, cell.config.camera.width
+        assert view.depth.shape == (-(-H // VIEW_STEP), -(-W // VIEW_STEP)) and len(cloud.points) > 100
+        hidden = view.visibility(truth, margin) < 0.5
+        assert (hidden != expected).sum() <= 1  # a node at the hand's edge may fall either way
+        # the pipeline's frames carry their view too, and the station asks for them
+        with wrapped.streaming():
+            end = time.monotonic() + 60.0
+            while wrapped.camera.streamed < 2:
+                assert time.monotonic() < end and not wrapped.camera.broken, wrapped.camera.broken
+                cell.step(0.02)
+                _, streamed = wrapped.cloud_and_view(None)
+        assert (streamed.visibility(cell.ground_truth(), margin) < 0.5).sum() >= 2
+        station = Station(wrapped)  # type: ignore[arg-type]
+        calls: list[int] = []
+        original = wrapped.cloud_and_view
+        wrapped.cloud_and_view = lambda target=200: calls.append(1) or original(target)  # type: ignore[method-assign]
+        station.observe()
+        station.observe()
+        assert calls == [1, 1]
+    finally:
+        wrapped.camera.close()
+        cell.reset(3, "bent")

@@ -87,13 +87,21 @@ class CameraModel:
         optical_to_gl = np.diag([1.0, -1.0, -1.0, 1.0])
         return gl_to_world @ optical_to_gl
 
-    def depth_view(self, depth: npt.ArrayLike) -> DepthImage:
+    def depth_view(self, depth: npt.ArrayLike, step: int = 1) -> DepthImage:
         """A (H, W) metric depth image of this camera, with its intrinsics and extrinsics, as
-        ``ropecpd.Tracker.update(..., visible=...)`` takes it."""
+        ``ropecpd.Tracker.update(..., visible=...)`` takes it. step: ``depth`` holds every
+        step-th pixel of every step-th row (``full[::step, ::step]``), intrinsics scaled to match."""
+        if isinstance(step, bool) or int(step) != step or step < 1:
+            raise ValueError(f"step must be an integer >= 1, got {step!r}")
+        step = int(step)
         d = np.asarray(depth, dtype=np.float64)
-        if d.shape != (self.height, self.width):
-            raise ValueError(f"depth must have shape ({self.height}, {self.width}), got {d.shape}")
-        return DepthImage(d, self.fx, self.fy, self.cx, self.cy, self.camera_to_world())
+        shape = (-(-self.height // step), -(-self.width // step))
+        if d.shape != shape:
+            raise ValueError(f"depth must have shape {shape} (every {step}th pixel), got {d.shape}")
+        # pixel (v, u) of the subsampled image is pixel (step v, step u) of the full one
+        return DepthImage(
+            d, self.fx / step, self.fy / step, self.cx / step, self.cy / step, self.camera_to_world()
+        )
 
 
 @dataclass(frozen=True)
@@ -599,7 +607,7 @@ def _worker_main(read_fd: int, write_fd: int) -> None:
     the parent's main module runs again): pickles in, pickles out over two pipes.
 
     In: (camera, colour, seed) once, then (snapshot, target) per frame, None to stop.
-    Out: ("ready",) once, then ("ok", points, colours) or ("error", why) per frame."""
+    Out: ("ready",) once, then ("ok", points, colours, view depth) or ("error", why) per frame."""
     try:
         _serve(os.fdopen(read_fd, "rb"), os.fdopen(write_fd, "wb"))
     except (BrokenPipeError, EOFError):  # the parent stopped listening: nothing more to do
@@ -623,11 +631,23 @@ def _serve(inp: Any, out: Any) -> None:
             snap, target = msg
             try:
                 rgb, depth = renderer.render_snapshot(snap, camera, colour)
-                reply: tuple[object, ...] = ("ok", *segment.cloud(renderer, rgb, depth, target))
+                points, colours = segment.cloud(renderer, rgb, depth, target)
+                reply: tuple[object, ...] = ("ok", points, colours, _view_depth(depth))
             except Exception as exc:  # noqa: BLE001 - reported to the parent, which renders itself
                 reply = ("error", f"{type(exc).__name__}: {exc}")
             pickle.dump(reply, out, protocol=pickle.HIGHEST_PROTOCOL)
             out.flush()
+
+
+VIEW_STEP = 2
+"""The depth images :class:`MirrorCamera` gives with its clouds hold every VIEW_STEP-th pixel of
+every VIEW_STEP-th row (a quarter of the bytes to pass from the render process; a tracker asks
+the depth only where its nodes project)."""
+
+
+def _view_depth(depth: FloatArray) -> npt.NDArray[np.float32]:
+    """The subsampled depth of a frame's view (:data:`VIEW_STEP`), float32 metres."""
+    return np.ascontiguousarray(depth[::VIEW_STEP, ::VIEW_STEP], dtype=np.float32)
 
 
 RENDER_TIMEOUT = 10.0
@@ -720,27 +740,44 @@ class MirrorCamera:
     def cloud(self, target: int | None = 200) -> Cloud:
         """World points of the rope as the cell is now, downsampled to about ``target`` (None:
         every rope pixel); the time is the cell clock's when its poses were read."""
+        return self._render_now(target)[0]
+
+    def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
+        """:meth:`cloud` and the depth image of the same frame (:data:`VIEW_STEP`), which tells a
+        tracker what the arms hide from the camera."""
+        cloud, depth = self._render_now(target)
+        return cloud, self.camera.depth_view(depth, VIEW_STEP)
+
+    def _render_now(self, target: int | None) -> tuple[Cloud, npt.NDArray[np.float32]]:
         with self._lock:
             self._generation += 1  # a frame in flight is no longer the latest
             t, captured = self.clock(), time.monotonic()
             rgb, depth = self.renderer.render(self.camera, focus=self.colour)
             points, colours = self._segment.cloud(self.renderer, rgb, depth, target)
             self.captured = captured
-            return Cloud(points, colours, t)
+            return Cloud(points, colours, t), _view_depth(depth)
 
     def stream(self, target: int | None = 200) -> Cloud:
         """The newest frame of the pipeline (see the class docstring); renders in this process
         until the child is ready, or for good if it fails (``broken`` says why)."""
+        return self._stream(target)[0]
+
+    def stream_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
+        """:meth:`stream` and the depth image of that frame (see :meth:`cloud_and_view`)."""
+        cloud, depth = self._stream(target)
+        return cloud, self.camera.depth_view(depth, VIEW_STEP)
+
+    def _stream(self, target: int | None) -> tuple[Cloud, npt.NDArray[np.float32]]:
         with self._lock:
             if self._worker is None and not self._broken:
                 self._start_worker()
             if self._worker is not None and not self._ready:
                 self._ready = self._poll_ready()
             if self._worker is None or not self._ready:
-                return self.cloud(target)
+                return self._render_now(target)
             out = None if self._pending is None else self._receive(self._pending, target)
             if out is None:  # nothing in flight, or it no longer is the latest: render now
-                out = self.cloud(target)
+                out = self._render_now(target)
             if self._worker is None:  # it failed meanwhile
                 return out
             pending = _Pending(self.clock(), time.monotonic(), self._generation)
@@ -795,8 +832,8 @@ class MirrorCamera:
             self._fail(f"the render process ended: {exc}")
         return False
 
-    def _receive(self, pending: _Pending, target: int | None) -> Cloud | None:
-        """The pending frame's cloud, or None when it is stale (or the child failed)."""
+    def _receive(self, pending: _Pending, target: int | None) -> tuple[Cloud, npt.NDArray[np.float32]] | None:
+        """The pending frame's cloud and view depth, or None when it is stale (or the child failed)."""
         self._pending = None
         try:
             if not self._readable(RENDER_TIMEOUT):
@@ -814,7 +851,7 @@ class MirrorCamera:
             return None
         self.captured = pending.captured
         self.streamed += 1
-        return Cloud(msg[1], msg[2], pending.time)
+        return Cloud(msg[1], msg[2], pending.time), msg[3]
 
     def _fail(self, why: str) -> None:
         import logging
