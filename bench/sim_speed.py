@@ -1,6 +1,7 @@
 """Figures of the simulated cell: speed, camera, IK, rope stretch, and tracking on its clouds.
 
-Run: ``.venv/bin/python bench/sim_speed.py [--seed S] [--ik N]``. Targets (issue 5): the
+Run: ``.venv/bin/python bench/sim_speed.py [--seed S] [--ik N] [--tracker-only [--seeds K]
+[--depth-only]]``. Targets (issue 5): the
 simulation at least 5x real time with both arms and the rope; a camera cloud in at most 40 ms; IK
 median at most 0.5 ms with at least 98 % success on reachable targets over the table; the rope
 stretching by at most 5 % under a grasp-and-pull; ``ropecpd.Tracker`` within 1 cm mean of the
@@ -298,6 +299,9 @@ def main() -> None:
     ap.add_argument(
         "--seeds", type=int, default=1, help="tracking: the three shapes from each of this many seeds on"
     )
+    ap.add_argument(
+        "--depth-only", action="store_true", help="tracking: only the depth-aware row (the full tracker)"
+    )
     args = ap.parse_args()
     with SimCell(seed=args.seed) as cell:
         if not args.tracker_only:
@@ -306,8 +310,9 @@ def main() -> None:
             bench_ik(args.ik, args.seed)
             bench_stretch(cell, args.seed)
         bench_tracker(cell, args.seed, anchored=True, depth=True, seeds=args.seeds)
-        bench_tracker(cell, args.seed, anchored=True, seeds=args.seeds)
-        bench_tracker(cell, args.seed, anchored=False, seeds=args.seeds)
+        if not args.depth_only:
+            bench_tracker(cell, args.seed, anchored=True, seeds=args.seeds)
+            bench_tracker(cell, args.seed, anchored=False, seeds=args.seeds)
 
 
 if __name__ == "__main__":

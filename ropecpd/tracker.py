@@ -523,14 +523,14 @@ def anchored_resample(
         near = D.argmin(axis=1)
     if first > 0:
         poly = np.vstack([anchors[first], X[first - 1 :: -1]])
-        seen = hidden is not None and not hidden[0]
         side = None if near is None else cloud[near <= first]
-        out[first::-1] = _free_side(poly, first + 1, spacing, side, tube, seen, inset)
+        hid = None if hidden is None else hidden[first::-1]
+        out[first::-1] = _free_side(poly, first + 1, spacing, side, tube, hid, inset)
     if last < N - 1:
         poly = np.vstack([anchors[last], X[last + 1 :]])
-        seen = hidden is not None and not hidden[-1]
         side = None if near is None else cloud[near >= last]
-        out[last:] = _free_side(poly, N - last, spacing, side, tube, seen, inset)
+        hid = None if hidden is None else hidden[last:]
+        out[last:] = _free_side(poly, N - last, spacing, side, tube, hid, inset)
     for a, b in zip(idx[:-1], idx[1:], strict=True):
         if b - a > 1:
             poly = np.vstack([anchors[a], X[a + 1 : b], anchors[b]])
@@ -544,40 +544,107 @@ def _free_side(
     spacing: float,
     cloud: np.ndarray | None,
     tube: float | None,
-    end_seen: bool = False,
+    hidden: np.ndarray | None = None,
     inset: float = 0.0,
 ):
-    """(n, D) nodes along ``poly`` (K, D), which runs from a held node to a free end of the rope.
+    """(n, D) nodes along ``poly`` (n, D), which runs from a held node to a free end of the rope
+    (poly[k] the fit of the k-th node from the held one); ``hidden`` (n,) bool in that order,
+    where known, marks the nodes something hides from the camera.
 
     Node k lies at arclength k * spacing from poly[0] (:func:`walk_polyline`), unless the cloud
     shows the rope ending at arclength b < (n - 1) * spacing along poly, with its first visible
     point at h > 0 from the held node and a shortfall that a hidden arc could hold (at most
     4 h + 4 spacing of rope over the h of poly): a hand hides the rope beside the node it holds,
-    and the fit cuts across that part; or the end node is known to be seen (``end_seen``) and
+    and the fit cuts across that part; or the end node is known to be seen (by ``hidden``) and
     the visible rope is shorter than the rope (X may then be too long or too short where it is
     hidden). Then the visible nodes keep the rest spacing counted from the rope's end at b, and
-    the hidden ones share the stretch from poly[0] to h evenly. Where the rope is short
-    (b < (n - 1) * spacing - spacing / 2), the end node sits ``inset`` inside b (the rope goes on
-    past its end node by that much); where only ``end_seen`` lays the side out, the end node
-    is put at b, as the chain reaches about as far as the rope there: moving it ``inset`` in
-    every frame walked the free side towards the hand, frame after frame, in the dragging
-    benchmark (bench/sim_speed.py --tracker-only).
+    the hidden ones share the stretch from poly[0] to h evenly (:func:`_from_seen_end`). Where
+    the rope is short (b < (n - 1) * spacing - spacing / 2), the end node sits ``inset`` inside
+    b (the rope goes on past its end node by that much); where only the seen end lays the side
+    out, the end node is put at b, as the chain reaches about as far as the rope there: moving
+    it ``inset`` in every frame walked the free side towards the hand, frame after frame, in
+    the dragging benchmark (bench/sim_speed.py --tracker-only).
+
+    Where the cloud shows no piece of rope long enough for :func:`cloud_span` but the end node
+    is seen, and poly, shorter than the rope, has hidden nodes between the hand and the seen
+    end (the rope bunched up under the arm, which the fit cuts across), the walk would carry
+    the end node past the rope's seen end along poly's last segment. Then the end node stays at
+    poly's end, the seen nodes before it keep the rest spacing, and the hidden ones share the
+    rest of poly evenly.
     """
     length = (n - 1) * spacing
+    end_seen = hidden is not None and not hidden[-1]
     if cloud is not None and tube is not None and len(cloud) and n > 2:
         span = cloud_span(poly, cloud, tube, spacing, lo=0.0)
         if span is not None:
             h, b = span
-            hidden = length - (b - h)  # rope between the held node and the first visible point
-            short = b < length - 0.5 * spacing and h <= hidden <= 4.0 * h + 4.0 * spacing
-            if h > 0.0 and hidden > 0.0 and (short or end_seen):
+            gone = length - (b - h)  # rope between the held node and the first visible point
+            short = b < length - 0.5 * spacing and h <= gone <= 4.0 * h + 4.0 * spacing
+            if h > 0.0 and gone > 0.0 and (short or end_seen):
                 if short:
                     b -= inset  # the end node, inside the rope's visible end
-                    hidden += inset
-                r = spacing * np.arange(n)
-                u = np.where(r >= hidden, b - (length - r), h * r / max(hidden, 1e-12))
-                return _at_arclength(poly, u)
+                    gone += inset
+                return _from_seen_end(poly, n, spacing, h, b, gone)
+    if end_seen and n > 2:
+        s = _arclength(poly)[2]
+        covered = np.nonzero(hidden[1:-1])[0]
+        if len(covered) and s[-1] < length - 0.5 * spacing:
+            h = float(s[covered[-1] + 2])  # the first seen node after the hidden ones
+            under = length - (float(s[-1]) - h)  # rope between the held node and that node
+            if h > 0.0 and under > 0.0:
+                return _from_seen_end(poly, n, spacing, h, float(s[-1]), under)
     return walk_polyline(poly, n, spacing)
+
+
+def _no_slide_start(
+    previous: np.ndarray, X: np.ndarray, arc: tuple, seen: np.ndarray, spacing: float
+) -> float:
+    """Arclength along the polyline X (N, D), from X[0] (negative before it), at which to start
+    a chain of nodes ``spacing`` apart so that the ``seen`` (N,) bool nodes of the ``previous``
+    estimate (N, D) move least along the rope: the median over them of the arclength of each
+    one's nearest point on X less its place in the chain."""
+    d, seg, s = arc
+    P = previous[seen]
+    A = X[:-1]
+    t = np.einsum("knd,nd->kn", P[:, None, :] - A[None], d) / np.maximum(seg * seg, 1e-24)
+    k = len(seg) - 1
+    # along the end segments the projection goes on past the ends (the rope continues there)
+    lo = np.where(np.arange(k + 1) == 0, -np.inf, 0.0)
+    hi = np.where(np.arange(k + 1) == k, np.inf, 1.0)
+    t = np.clip(t, lo, hi)
+    Q = A[None] + t[..., None] * d[None]
+    j = np.einsum("knd,knd->kn", Q - P[:, None], Q - P[:, None]).argmin(axis=1)
+    u = s[j] + t[np.arange(len(P)), j] * seg[j]
+    return float(np.median(u - spacing * np.nonzero(seen)[0]))
+
+
+def _from_seen_end(poly: np.ndarray, n: int, spacing: float, h: float, b: float, gone: float) -> np.ndarray:
+    """(n, D) nodes of a free side laid out from the rope's seen end at arclength b along
+    ``poly`` (see :func:`_free_side`): the nodes ``gone`` or more from the held node at the rest
+    spacing counted back from b, the ones before them (hidden) spread evenly from poly[0] to the
+    point at h. Where poly is longer there than the rope it holds (h > gone: the fit bulges out
+    where nothing pins it), they are drawn towards the straight line from poly[0] to that point,
+    just far enough that the path through them is no longer than the rope it holds (all the way
+    when even the line is longer)."""
+    length = (n - 1) * spacing
+    r = spacing * np.arange(n)
+    u = np.where(r >= gone, b - (length - r), h * r / max(gone, 1e-12))
+    out = _at_arclength(poly, u)
+    if h > gone:
+        under = r < gone
+        seen = _at_arclength(poly, np.array([h]))  # (1, D) the first seen point
+        path = np.vstack([out[under], seen])
+        line = np.vstack([poly[0] + (r[under] / max(gone, 1e-12))[:, None] * (seen - poly[0]), seen])
+        lo, hi = 0.0, 1.0
+        for _ in range(20):  # the least pull towards the line that brings the path to the rope's length
+            a = 0.5 * (lo + hi)
+            P = (1.0 - a) * path + a * line
+            if float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) > gone:
+                lo = a
+            else:
+                hi = a
+        out[under] = ((1.0 - hi) * path + hi * line)[:-1]
+    return out
 
 
 def follow_hidden_ends(
@@ -1005,7 +1072,8 @@ class Tracker:
             inset = cfg.end_inset * spacing
             out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid, inset)
         elif cfg.keep_length:
-            start = self._span_start(Xbar, Yw, y2, Ya, arc, sig2, L, spacing)
+            hid = None if visible is None else visible < 0.5
+            start = self._span_start(Xbar, Yw, y2, Ya, arc, sig2, L, spacing, out, hid)
             out = resample_span(out, N, start, L, arc)
         elif cfg.respace:
             out = resample_chain(out, N)
@@ -1029,19 +1097,37 @@ class Tracker:
         q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
         return out, q
 
-    def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing) -> float:
+    def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing, out=None, hidden=None) -> float:
         """Arclength (metres, from out[0], negative before it) where the rest-length chain along the
         fitted polyline ``out`` (N, 3), of :func:`_arclength` ``arc``, starts: both ends moved
         equally (CPD pulls both ends in), unless that leaves points the cloud shows on the rope
         beyond an end (the rope slid along itself faster than EM's end nodes followed): then the
         chain covers the cloud's ends. Xw, Yw: the fitted chain and the cloud in working units (as
         EM saw them, camera shift included); y2: |Yw|^2 per point, Ya: Yw's :func:`_augmented`.
+
+        With ``hidden`` (N,) bool, the nodes of the prediction something hides from the camera,
+        and an end of the rope among them, the cloud's end there is where the rope disappears,
+        not the rope's end, and moving both ends equally slides the chain along a rope that may
+        lie still: the chain is placed by what the camera does show. With one end seen, the
+        chain's end node there covers the cloud's end from ``end_inset`` inside it; with both
+        hidden (or no piece of rope found), the seen nodes keep their places along the rope
+        (:func:`_no_slide_start`), within what covering the cloud's ends allows.
         """
         s_un = arc[2]
         Lf = float(s_un[-1])
         start = -max(0.5 * (L - Lf), -0.25 * Lf)
         if not self.config.cover_cloud:
             return start
+        ends_hidden = hidden is not None and out is not None and bool(hidden[0] or hidden[-1])
+        if ends_hidden and not hidden.all():
+            still = _no_slide_start(self._state.nodes, out, arc, ~hidden, spacing)
+            span = self._cloud_ends(Xw, Yw, Ya, arc, sig2, L, spacing)
+            if span is None:
+                return still
+            lo, hi = span
+            if lo > hi:
+                return 0.5 * (lo + hi)
+            return min(max(still, lo), hi)
         r = self.config.radius or 0.0
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
         # the quick test spares cloud_span where no point lies past an end by more than the
@@ -1055,10 +1141,25 @@ class Tracker:
                 ex["past_ends_misses"] = 0
                 return start
         ex["past_ends_misses"] = misses + 1
+        span = self._cloud_ends(Xw, Yw, Ya, arc, sig2, L, spacing)
+        if span is None:
+            return start
+        lo, hi = span
+        return min(max(start, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+
+    def _cloud_ends(self, Xw, Yw, Ya, arc, sig2, L, spacing) -> tuple[float, float] | None:
+        """(lo, hi): the starts (metres along the fitted chain, as :meth:`_span_start`) between
+        which the rest-length chain covers the ends of the rope the cloud shows, each from
+        ``end_inset`` inside it (lo > hi: the cloud shows more rope than the rest length);
+        None when the cloud shows no piece of rope (:func:`cloud_span`)."""
+        s_un = arc[2]
+        Lf = float(s_un[-1])
+        r = self.config.radius or 0.0
+        tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
         arc_w = _arclength(Xw)
         span = cloud_span(Xw, Yw, tube, spacing / L, Ya=Ya, arc=arc_w)
         if span is None:
-            return start
+            return None
         # working arclength along the shifted chain -> metres along the unshifted one
         s_sh = arc_w[2]
         ab = []
@@ -1072,8 +1173,7 @@ class Tracker:
         # the rope reaches end_inset spacings past each end node: the end nodes cover the cloud's
         # ends from that far inside them
         inset = self.config.end_inset * spacing
-        lo, hi = ab[1] - L - inset, ab[0] + inset
-        return min(max(start, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+        return ab[1] - L - inset, ab[0] + inset
 
     def _downsample(self, Y: np.ndarray, spacing: float) -> np.ndarray:
         """Voxel centroids, about ``target_points`` of them; the voxel size adapts frame to frame."""

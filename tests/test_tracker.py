@@ -553,3 +553,72 @@ def test_initialize_with_end_inset_puts_the_end_nodes_inside_the_ropes_ends():
     centres = np.array([np.interp((np.arange(40) + 0.5) / 40, s, curve[:, i]) for i in range(3)]).T
     err = min(np.linalg.norm(c - centres, axis=1).mean() for c in (nodes, nodes[::-1]))
     assert err < 0.4 * piece
+
+
+def test_a_still_rope_with_both_ends_hidden_does_not_slide_along_itself():
+    # an arm hides both ends of a rope lying still (and a stretch of its middle): the cloud says
+    # nothing about where along the rope the seen nodes are, and laying the chain out with both
+    # ends moved equally walked it along the rope a little every frame; the seen nodes keep their
+    # places along the rope instead
+    rng = np.random.default_rng(23)
+    curve = rope(0.3, 2000)
+    start = resample_chain(curve, 40)
+    s = np.linspace(0.0, 1.0, 40)
+    hidden = (s < 0.15) | (s > 0.85) | ((s > 0.45) & (s < 0.6))
+    tr = make()
+    tr.reset(start)
+    for _ in range(40):
+        full = seen_cloud(curve, rng, outliers=0.0)
+        u = np.repeat(np.linspace(0, 1, len(curve)), 2)
+        keep = ((u >= 0.15) & (u <= 0.85)) & ~((u > 0.45) & (u < 0.6))
+        nodes = tr.update(full[keep], visible=(~hidden).astype(float))
+    assert np.linalg.norm(nodes - start, axis=1).mean() < 0.004
+
+
+def _held_side(hidden_poly: np.ndarray, seen: int, spacing: float) -> np.ndarray:
+    """A fitted chain from a held node (node 0, at the origin) through ``hidden_poly`` (K, 3)
+    (what EM left where the hand hides the rope) and then ``seen`` nodes along +x at the rest
+    spacing from the hidden part's last point."""
+    last = hidden_poly[-1]
+    tail = last + spacing * np.arange(1, seen + 1)[:, None] * np.array([1.0, 0.0, 0.0])
+    return np.vstack([np.zeros((1, 3)), hidden_poly, tail])
+
+
+def test_a_seen_end_stays_on_the_rope_when_the_fit_is_short_where_the_hand_hides_the_rope():
+    # the rope is bunched up under the hand: the fit cuts across it, and the free side, shorter
+    # along the fit than the rope, has no piece of cloud long enough to lay it out from; walking
+    # the rest spacing from the held node would carry the seen end node past the rope's end
+    from ropecpd.tracker import anchored_resample
+
+    spacing, n = 0.02, 21
+    w = np.linspace(0.0, 1.0, 9)[1:, None]
+    X = _held_side(w * np.array([0.05, 0.02, 0.0]), n - 9, spacing)  # 8 hidden nodes over 5.4 cm
+    hidden = np.zeros(n, bool)
+    hidden[:9] = True
+    out = anchored_resample(X, {0: X[0]}, spacing, hidden=hidden)
+    assert np.allclose(out[-1], X[-1])  # the end node at the fit's (seen) end
+    gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert np.allclose(gaps[9:], spacing, atol=1e-9)  # the seen nodes at the rest spacing
+    plain = anchored_resample(X, {0: X[0]}, spacing)  # without knowing what is hidden: walked
+    assert np.linalg.norm(plain[-1] - X[-1]) > 5 * spacing
+
+
+def test_hidden_nodes_beside_the_hand_keep_within_the_ropes_reach_where_the_fit_bulges():
+    # where the hand hides the rope, nothing pins the fit, and it can bulge out to be longer
+    # than the rope there; the hidden nodes are then drawn towards the straight line to the
+    # first seen point until their path is as long as the rope
+    from ropecpd.tracker import anchored_resample
+
+    spacing, n = 0.02, 21
+    t = np.linspace(0.0, 1.0, 16)[1:, None]
+    bulge = np.column_stack([0.1 * t[:, 0], 0.2 * np.sin(np.pi * t[:, 0]), 0 * t[:, 0]])
+    X = _held_side(bulge, n - 16, spacing)
+    hidden = np.zeros(n, bool)
+    hidden[:16] = True
+    cloud = np.linspace(X[15], X[-1] + [0.01, 0, 0], 40)  # the seen rope, to its end 1 cm on
+    out = anchored_resample(X, {0: X[0]}, spacing, cloud, 0.01, hidden)
+    gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert gaps.sum() <= (n - 1) * spacing * 1.001  # the side is no longer than the rope
+    assert gaps.max() <= spacing * 1.05
+    assert np.abs(out[1:16, 1]).max() < 0.75 * 0.2  # drawn in from the fit's bulge
+    assert np.linalg.norm(out[-1] - cloud[-1]) < 0.25 * spacing  # the end node at the rope's end
