@@ -2,7 +2,8 @@
 
 Every scenario's template X_s is placed on the current state and scored by
 :mod:`ropecpd.similarity` (eta in [0, 1]). The best one is registered nonrigidly onto the current
-state (table-plane rigid stage, then CPD), and that registration is what warps its trajectories.
+state (table-plane rigid stage, then CPD with a prior that keeps the node order of the two chains,
+``register_chain``), and that registration is what warps its trajectories.
 Below the threshold the decision asks for a recovery demonstration; ``add`` puts the recovery in
 the pool at once.
 """
@@ -17,6 +18,7 @@ from types import MappingProxyType
 import numpy as np
 
 from .checks import as_points, positive, positive_int, unit_interval
+from .cpd import gaussian_kernel
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -38,6 +40,16 @@ lambda sigma^2 no longer regularises W, which grows to hundreds, and waypoints 5
 rope moved by up to 3 cm over trial ropes. At 300 the same registrations fit the nodes within
 4 mm on average and move those waypoints by 1-2 mm at most; a rigid motion is warped exactly at
 any lambda (measured in the repeat runs of issue 8)."""
+ORDER_WEIGHT = 1.0
+"""kappa of the chain-order prior in the planner's nonrigid registration (``register_chain``):
+node n of the placed template is also drawn towards node n of the current state (both are node
+chains of the same rope from one end to the other, spaced evenly along it by the tracker), with
+kappa times the weight of a node's share of the mixture (about 1 - mu for two chains of N nodes).
+At 1 the order counts as much as the nearest-point evidence. Without it (0, plain CPD) the
+template is free to slide along a stretch of rope that is straight in both states: where the
+rest of the rope differs from the template (a fold made by a recovery rather than by the taught
+step), the fit slides the template's end two nodes (4 cm) along the rope, and the warped grasp of
+'4 nodes in from the end' lands 6 nodes in (seen in the repeats of issue 8)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,10 +62,10 @@ class Decision:
     needs_recovery: bool  # max eta < threshold
     alignment: TableAlignment  # its table-plane placement and eta
     threshold: float
-    _register: Callable[[], TableRegistration] = field(repr=False)
+    _register: Callable[[], TableRegistration | ChainRegistration] = field(repr=False)
 
     @cached_property
-    def registration(self) -> TableRegistration:
+    def registration(self) -> TableRegistration | ChainRegistration:
         """The chosen scenario's template registered onto the current state (nonrigid CPD).
 
         Computed on first use: a decision that only asks for a recovery never needs it.
@@ -71,6 +83,123 @@ class Decision:
         return {arm: warp_trajectory(self.registration, tr, spacing) for arm, tr in trs.items()}
 
 
+@dataclass(frozen=True, eq=False)
+class ChainRegistration:
+    """A table-plane rigid stage, then nonrigid CPD with a chain-order prior: z -> v(R z + t).
+
+    Working coordinates are the current state's (centred on its mean, scaled to its RMS radius,
+    as ``register(normalize="shared")``); ``W`` and ``beta`` are in them. ``transform`` and
+    ``jacobian`` are of the whole composed map in world units; a rigid motion of the table plane
+    is carried exactly (the nonrigid stage then stays at the identity).
+    """
+
+    R: np.ndarray  # (3, 3) rotation about z
+    t: np.ndarray  # (3,) metres
+    centers: np.ndarray  # (N, 3) the placed template, working coordinates
+    W: np.ndarray  # (N, 3) kernel weights, working coordinates
+    beta: float
+    offset: np.ndarray  # (3,) the working frame's origin, metres
+    scale: float  # metres per working unit
+    sigma2: float  # final sigma^2, metres squared
+    iterations: int
+    reversed: bool  # template node n was matched with current node N - 1 - n
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) the template carried onto the current state, metres."""
+        X = self.centers + gaussian_kernel(self.centers, self.centers, self.beta) @ self.W
+        return X * self.scale + self.offset
+
+    def _work(self, Z: np.ndarray) -> np.ndarray:
+        Z = as_points("Z", Z, dims=(3,), min_points=0)
+        return (Z @ self.R.T + self.t - self.offset) / self.scale
+
+    def transform(self, Z: np.ndarray) -> np.ndarray:
+        """(K, 3) world points: the composed map at Z (K, 3) world points."""
+        U = self._work(Z)
+        return (U + gaussian_kernel(U, self.centers, self.beta) @ self.W) * self.scale + self.offset
+
+    def jacobian(self, Z: np.ndarray) -> np.ndarray:
+        """(K, 3, 3) Jacobian of the composed map at Z (K, 3)."""
+        U = self._work(Z)
+        g = gaussian_kernel(U, self.centers, self.beta)  # (K, N)
+        diff = U[:, None, :] - self.centers[None, :, :]  # (K, N, 3)
+        # d/du of sum_n g(u - x_n) w_n = -sum_n g_n w_n (u - x_n)^T / beta^2
+        Jv = -np.einsum("kn,ni,knj->kij", g, self.W, diff) / (self.beta**2)
+        return (np.eye(3)[None] + Jv) @ self.R
+
+
+def register_chain(
+    template: np.ndarray,
+    current: np.ndarray,
+    alignment: TableAlignment,
+    *,
+    beta: float = 2.0,
+    lam: float = WARP_LAM,
+    mu: float = 0.1,
+    order_weight: float = ORDER_WEIGHT,
+    max_iter: int = 60,
+    tol: float = 1e-5,
+) -> ChainRegistration:
+    """Register the node chain ``template`` (N, 3) onto the chain ``current`` (N, 3), metres.
+
+    The template is placed by ``alignment`` (table-plane rigid), then nonrigid CPD runs from
+    sigma^2 = the alignment's reference sigma^2 in the current state's working frame (as
+    ``register_on_table``), with one term added to the objective of eq. (9): kappa / (2 sigma^2)
+    sum_n |y_pi(n) - x_bar_n|^2, node n of the template drawn towards its partner pi(n) in the
+    current chain (the same index, or N - 1 - n when the placed template lies along the current
+    chain the other way round). The M-step becomes
+    ``(diag(P1 + kappa) G + lam sigma2 I) W = P Y + kappa Y_pi - diag(P1 + kappa) X``; the
+    E-step and the sigma^2 update are CPD's. kappa = ``order_weight`` (0: plain CPD, which lets
+    the template slide along the rope; see ``ORDER_WEIGHT``). EM stops when sigma^2 changes by
+    at most ``tol`` (working units squared) or after ``max_iter`` iterations.
+    """
+    X0 = as_points("template", template, dims=(3,), min_points=2)
+    Y0 = as_points("current", current, dims=(3,), min_points=2)
+    if X0.shape != Y0.shape:
+        raise ValueError(f"template {X0.shape} and current {Y0.shape} must be chains of equal length")
+    kappa = float(order_weight)
+    if not np.isfinite(kappa) or kappa < 0:
+        raise ValueError(f"order_weight must be >= 0, got {order_weight!r}")
+    placed = X0 @ alignment.R.T + alignment.t
+    offset = Y0.mean(axis=0)
+    scale = max(float(np.sqrt(((Y0 - offset) ** 2).sum(axis=1).mean())), 1e-12)
+    X = (placed - offset) / scale
+    Y = (Y0 - offset) / scale
+    N, D = X.shape
+    rev = float(((X - Y[::-1]) ** 2).sum()) < float(((X - Y) ** 2).sum())
+    Ypi = Y[::-1] if rev else Y
+    G = gaussian_kernel(X, X, beta)
+    W = np.zeros_like(X)
+    sig2 = max(alignment.sigma**2 / scale**2, 1e-12)
+    floor = 1e-12
+    c_unif = (2.0 * np.pi) ** (D / 2) * mu / (1.0 - mu)  # times sigma^D; N / M = 1
+    it = 0
+    while it < max_iter:
+        it += 1
+        T = X + G @ W
+        d2 = ((Y[None, :, :] - T[:, None, :]) ** 2).sum(axis=2)  # (N, M)
+        logK = -d2 / (2.0 * sig2)
+        m = logK.max(axis=0)
+        K = np.exp(logK - m)
+        den = K.sum(axis=0) + c_unif * sig2 ** (D / 2) * np.exp(-m)
+        P = K / den
+        P1, Pt1, PY = P.sum(axis=1), P.sum(axis=0), P @ Y
+        w = P1 + kappa
+        A = w[:, None] * G + lam * sig2 * np.eye(N)
+        W = np.linalg.solve(A, PY + kappa * Ypi - w[:, None] * X)
+        T = X + G @ W
+        Np = float(P1.sum())
+        old = sig2
+        wsum = Pt1 @ (Y**2).sum(axis=1) - 2.0 * (PY * T).sum() + P1 @ (T**2).sum(axis=1)
+        sig2 = max(float(wsum) / max(Np * D, 1e-12), floor)
+        if abs(sig2 - old) <= tol:
+            break
+    return ChainRegistration(
+        alignment.R.copy(), alignment.t.copy(), X, W, float(beta), offset, scale, sig2 * scale**2, it, rev
+    )
+
+
 class Planner:
     """Scenarios (taught steps and recoveries) and the rule that picks one for a current state.
 
@@ -80,7 +209,8 @@ class Planner:
     threshold: eta below which ``needs_recovery`` (the paper's 80 %). sigma_fraction, mu: the
     similarity's reference sigma (fraction of rope length) and uniform weight. beta, lam, cpd_mu,
     max_iter: the nonrigid CPD of the chosen scenario (beta in units of the current state's RMS
-    radius, as ``register(normalize="shared")``).
+    radius, as ``register(normalize="shared")``). order_weight: kappa of its chain-order prior
+    (``ORDER_WEIGHT``; 0 registers with plain CPD, ``register_on_table``).
     """
 
     def __init__(
@@ -94,6 +224,7 @@ class Planner:
         lam: float = WARP_LAM,
         cpd_mu: float = 0.1,
         max_iter: int = 60,
+        order_weight: float = ORDER_WEIGHT,
     ) -> None:
         pool = tuple(scenarios)
         if not pool:
@@ -108,6 +239,9 @@ class Planner:
         self.lam = positive("lam", lam)
         self.cpd_mu = unit_interval("cpd_mu", cpd_mu)
         self.max_iter = positive_int("max_iter", max_iter)
+        self.order_weight = float(order_weight)
+        if not np.isfinite(self.order_weight) or self.order_weight < 0:
+            raise ValueError(f"order_weight must be >= 0, got {order_weight!r}")
         self._check_pool(pool)
         # (scenarios, templates) swapped as one tuple, so a concurrent plan() sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]))
@@ -176,8 +310,10 @@ class Planner:
         best = int(np.argmax(np.where(allowed, etas, -np.inf)))
         chosen = pool[best]
 
-        def register() -> TableRegistration:
+        def register() -> TableRegistration | ChainRegistration:
             kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}
+            if self.order_weight > 0:
+                return register_chain(chosen.state, Y, als[best], order_weight=self.order_weight, **kw)
             return register_on_table(chosen.state, Y, als[best], **kw)
 
         sims = MappingProxyType({s.name: float(e) for s, e in zip(pool, etas, strict=True)})
