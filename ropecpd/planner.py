@@ -18,7 +18,7 @@ from types import MappingProxyType
 import numpy as np
 
 from .checks import as_points, positive, positive_int, unit_interval
-from .cpd import gaussian_kernel
+from .cpd import estep_dense, gaussian_kernel
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -173,25 +173,20 @@ def register_chain(
     W = np.zeros_like(X)
     sig2 = max(alignment.sigma**2 / scale**2, 1e-12)
     floor = 1e-12
-    c_unif = (2.0 * np.pi) ** (D / 2) * mu / (1.0 - mu)  # times sigma^D; N / M = 1
+    y2 = (Y**2).sum(axis=1)
     it = 0
     while it < max_iter:
         it += 1
         T = X + G @ W
-        d2 = ((Y[None, :, :] - T[:, None, :]) ** 2).sum(axis=2)  # (N, M)
-        logK = -d2 / (2.0 * sig2)
-        m = logK.max(axis=0)
-        K = np.exp(logK - m)
-        den = K.sum(axis=0) + c_unif * sig2 ** (D / 2) * np.exp(-m)
-        P = K / den
-        P1, Pt1, PY = P.sum(axis=1), P.sum(axis=0), P @ Y
+        post = estep_dense(T, Y, sig2, mu)  # CPD's exact E-step (eqs. 3-4)
+        P1, Pt1, PY = post.P1, post.Pt1, post.PY
         w = P1 + kappa
         A = w[:, None] * G + lam * sig2 * np.eye(N)
         W = np.linalg.solve(A, PY + kappa * Ypi - w[:, None] * X)
         T = X + G @ W
         Np = float(P1.sum())
         old = sig2
-        wsum = Pt1 @ (Y**2).sum(axis=1) - 2.0 * (PY * T).sum() + P1 @ (T**2).sum(axis=1)
+        wsum = Pt1 @ y2 - 2.0 * (PY * T).sum() + P1 @ (T**2).sum(axis=1)
         sig2 = max(float(wsum) / max(Np * D, 1e-12), floor)
         if abs(sig2 - old) <= tol:
             break
