@@ -40,7 +40,7 @@ from tqdm import tqdm
 from app import tasks
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
-from app.teaching import MAX_RECOVERY_MOVES, Observation, Repeater, RepeatPlan, Station, too_many_recoveries
+from app.teaching import MAX_RECOVERY_MOVES, Observation, Repeater, RepeatPlan, Station
 from server import messages
 from server.convert import quaternions
 from server.library import Library, Task
@@ -199,7 +199,7 @@ def run_trial(
         last = steps[-1].name
         limit = 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
         done = False
-        moves = 0  # recovery moves run so far
+        repeater.begin()
         for k in range(limit):
             if before_plan is not None:
                 before_plan(trial, k)
@@ -220,13 +220,12 @@ def run_trial(
                 step.seconds = time.perf_counter() - t0
                 result.reason = f"the planner asked for a recovery: {step.detail}"
                 break
-            capped = too_many_recoveries(rp, moves)
+            capped = repeater.capped(rp)
             if capped:
                 step.status, step.detail = "capped", capped
                 step.seconds = time.perf_counter() - t0
                 result.reason = capped
                 break
-            moves += plan.kind == "recovery"
             report = repeater.execute(rp)
             rec.grasps(report)
             tasks.clear_view(station, rest, on_frame=rec.frame)

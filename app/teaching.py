@@ -533,6 +533,8 @@ class Repeater:
         self.on_plan = on_plan
         self._stop = threading.Event()
         self.after: str | None = None  # the recovery move that ran last (None: no recovery under way)
+        self.recovery_moves = 0
+        """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
 
     def stop(self) -> None:
         """Ask a running step or task to stop (between chunks; the arms stop where they are)."""
@@ -541,6 +543,17 @@ class Repeater:
     @property
     def stopping(self) -> bool:
         return self._stop.is_set()
+
+    def begin(self) -> None:
+        """Start a new run of a task: no recovery under way, no recovery moves counted."""
+        self._stop.clear()
+        self.after = None
+        self.recovery_moves = 0
+
+    def capped(self, rp: RepeatPlan) -> str | None:
+        """Why ``rp`` must not run: a recovery move after ``MAX_RECOVERY_MOVES`` of them in this
+        run (None: it may run)."""
+        return too_many_recoveries(rp, self.recovery_moves)
 
     def plan(self, task: str) -> RepeatPlan:
         """The decision for the rope as the camera sees it now; a failure is recorded when it
@@ -594,6 +607,7 @@ class Repeater:
         """Run the plan's warped trajectories (refused when the plan needs a recovery)."""
         if rp.plan.needs_recovery:
             return StepReport("needs_recovery", rp, None, _needs(rp))
+        self.recovery_moves += rp.plan.kind == "recovery"
         trs = rp.trajectories
         size = max(len(v) for v in trs.values())
         pieces = 1 if self.chunk is None else max(1, int(np.ceil(size / self.chunk)))
@@ -629,20 +643,17 @@ class Repeater:
         a needed recovery, ``stop``, or a recovery move beyond ``MAX_RECOVERY_MOVES`` (reported
         'failed', nothing moved). max_steps: decisions at most (default 2 x steps + 2, plus the
         recovery moves allowed)."""
-        self._stop.clear()
-        self.after = None
+        self.begin()
         steps = self.library.task(task).steps
         last = steps[-1].name if steps else None
         limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
         reports: list[StepReport] = []
-        moves = 0
         for _ in range(limit):
             if self._stop.is_set():
                 break
             rp = self.plan(task)
-            capped = too_many_recoveries(rp, moves)
+            capped = self.capped(rp)
             report = StepReport("failed", rp, None, capped) if capped else self.execute(rp)
-            moves += rp.plan.kind == "recovery"
             reports.append(report)
             if report.status != "done" or report.plan.plan.step == last:
                 break
