@@ -30,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import ropecpd  # noqa: E402
 from ropecpd import Planner, Scenario, warp_poses  # noqa: E402
-from ropecpd.similarity import SIGMA_FRACTION  # noqa: E402
+from ropecpd.planner import register_chain  # noqa: E402
+from ropecpd.similarity import SIGMA_FRACTION, TemplateSet  # noqa: E402
 
 N = 50
 LENGTH = 1.0
@@ -165,7 +166,8 @@ def percentiles(values: list[float]) -> str:
 def warp_errors(
     taught: dict[str, np.ndarray], rng: np.random.Generator, trials: int
 ) -> dict[str, dict[str, list[float]]]:
-    """Max pose errors for rigid motions of the rope, planner registration vs plain nonrigid CPD.
+    """Max pose errors for rigid motions of the rope: the planner's registration (chain-order
+    prior), the same without the prior, and plain nonrigid CPD.
 
     Two pose sets: 200 poses over a 1 m x 1 m x 0.3 m workspace, and one pose 8 cm above each node.
     """
@@ -178,7 +180,12 @@ def warp_errors(
         G = Rotation.from_euler("z", rng.uniform(5, 15) * rng.choice([-1, 1]), degrees=True)
         shift = np.array([*rng.uniform(-0.05, 0.05, 2), 0.0])
         Y = G.apply(X) + shift
-        regs = {"planner": ropecpd.register_on_table(X, Y), "plain": ropecpd.register(X, Y)}
+        alignment = TemplateSet.from_states([X]).compare(Y)[0]
+        regs = {
+            "planner": register_chain(X, Y, alignment),
+            "table": ropecpd.register_on_table(X, Y),
+            "plain": ropecpd.register(X, Y),
+        }
         for where, P in (("workspace", work), ("8 cm above", X + [0.0, 0.0, 0.08])):
             R = Rotation.random(len(P), random_state=i)
             truth_p, truth_R = G.apply(P) + shift, G * R
@@ -298,7 +305,11 @@ def main() -> None:
     print("per trial the worst pose; median and max over trials:")
     for key, e in w.items():
         label, where = key.split("|")
-        name = "register_on_table (planner)" if label == "planner" else "plain ropecpd.register"
+        name = {
+            "planner": "register_chain (planner)",
+            "table": "register_on_table",
+            "plain": "plain ropecpd.register",
+        }[label]
         mm, deg = e["mm"], e["deg"]
         print(
             f"  {name:<28} {where:<11} position {statistics.median(mm):8.3f} / {max(mm):8.3f} mm, "

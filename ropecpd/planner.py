@@ -16,9 +16,10 @@ from functools import cached_property
 from types import MappingProxyType
 
 import numpy as np
+import scipy.linalg
 
 from .checks import as_points, positive, positive_int, unit_interval
-from .cpd import estep_dense, gaussian_kernel
+from .cpd import DenseTarget, estep_dense, gaussian_kernel
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -174,15 +175,20 @@ def register_chain(
     sig2 = max(alignment.sigma**2 / scale**2, 1e-12)
     floor = 1e-12
     y2 = (Y**2).sum(axis=1)
+    target = DenseTarget(Y, N)  # laid out once for every E-step
+    diag = np.diag_indices(N)
+    T = X.copy()
     it = 0
     while it < max_iter:
         it += 1
-        T = X + G @ W
-        post = estep_dense(T, Y, sig2, mu)  # CPD's exact E-step (eqs. 3-4)
+        post = estep_dense(T, target, sig2, mu)  # CPD's exact E-step (eqs. 3-4)
         P1, Pt1, PY = post.P1, post.Pt1, post.PY
         w = P1 + kappa
-        A = w[:, None] * G + lam * sig2 * np.eye(N)
-        W = np.linalg.solve(A, PY + kappa * Ypi - w[:, None] * X)
+        A = np.multiply(G, w[:, None], order="F")  # LAPACK's layout: no copy in dgesv
+        A[diag] += lam * sig2
+        _, _, W, info = scipy.linalg.lapack.dgesv(A, PY + kappa * Ypi - w[:, None] * X, overwrite_a=True)
+        if info != 0:  # cannot happen for lam sigma2 > 0 (similar to an SPD matrix)
+            raise np.linalg.LinAlgError(f"M-step solve failed (dgesv info={info})")
         T = X + G @ W
         Np = float(P1.sum())
         old = sig2
