@@ -38,6 +38,14 @@ def positive(name: str, value: float) -> float:
     return v
 
 
+def non_negative(name: str, value: float) -> float:
+    """``value`` as a finite float >= 0, or ``ValueError``."""
+    v = float(value)
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return v
+
+
 def unit_interval(name: str, value: float) -> float:
     """``value`` as a float in [0, 1), or ``ValueError``."""
     v = float(value)

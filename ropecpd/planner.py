@@ -18,8 +18,17 @@ from types import MappingProxyType
 import numpy as np
 import scipy.linalg
 
-from .checks import as_points, positive, positive_int, unit_interval
-from .cpd import DenseTarget, estep_dense, gaussian_kernel
+from .checks import as_points, non_negative, positive, positive_int, unit_interval
+from .cpd import (
+    DenseTarget,
+    Registration,
+    _FinalStats,
+    _log_likelihood,
+    _make_frame,
+    _weighted_sq,
+    estep_dense,
+    gaussian_kernel,
+)
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -63,10 +72,10 @@ class Decision:
     needs_recovery: bool  # max eta < threshold
     alignment: TableAlignment  # its table-plane placement and eta
     threshold: float
-    _register: Callable[[], TableRegistration | ChainRegistration] = field(repr=False)
+    _register: Callable[[], TableRegistration] = field(repr=False)
 
     @cached_property
-    def registration(self) -> TableRegistration | ChainRegistration:
+    def registration(self) -> TableRegistration:
         """The chosen scenario's template registered onto the current state (nonrigid CPD).
 
         Computed on first use: a decision that only asks for a recovery never needs it.
@@ -85,49 +94,15 @@ class Decision:
 
 
 @dataclass(frozen=True, eq=False)
-class ChainRegistration:
-    """A table-plane rigid stage, then nonrigid CPD with a chain-order prior: z -> v(R z + t).
+class ChainRegistration(TableRegistration):
+    """:class:`TableRegistration` whose nonrigid stage ran with the chain-order prior
+    (``register_chain``); ``nonrigid`` is an ordinary CPD result in the current state's working
+    frame (``normalize="shared"``), so ``transform`` and ``jacobian`` are CPD's own.
 
-    Working coordinates are the current state's (centred on its mean, scaled to its RMS radius,
-    as ``register(normalize="shared")``); ``W`` and ``beta`` are in them. ``transform`` and
-    ``jacobian`` are of the whole composed map in world units; a rigid motion of the table plane
-    is carried exactly (the nonrigid stage then stays at the identity).
+    reversed: template node n was matched with current node N - 1 - n.
     """
 
-    R: np.ndarray  # (3, 3) rotation about z
-    t: np.ndarray  # (3,) metres
-    centers: np.ndarray  # (N, 3) the placed template, working coordinates
-    W: np.ndarray  # (N, 3) kernel weights, working coordinates
-    beta: float
-    offset: np.ndarray  # (3,) the working frame's origin, metres
-    scale: float  # metres per working unit
-    sigma2: float  # final sigma^2, metres squared
-    iterations: int
-    reversed: bool  # template node n was matched with current node N - 1 - n
-
-    @property
-    def points(self) -> np.ndarray:
-        """(N, 3) the template carried onto the current state, metres."""
-        X = self.centers + gaussian_kernel(self.centers, self.centers, self.beta) @ self.W
-        return X * self.scale + self.offset
-
-    def _work(self, Z: np.ndarray) -> np.ndarray:
-        Z = as_points("Z", Z, dims=(3,), min_points=0)
-        return (Z @ self.R.T + self.t - self.offset) / self.scale
-
-    def transform(self, Z: np.ndarray) -> np.ndarray:
-        """(K, 3) world points: the composed map at Z (K, 3) world points."""
-        U = self._work(Z)
-        return (U + gaussian_kernel(U, self.centers, self.beta) @ self.W) * self.scale + self.offset
-
-    def jacobian(self, Z: np.ndarray) -> np.ndarray:
-        """(K, 3, 3) Jacobian of the composed map at Z (K, 3)."""
-        U = self._work(Z)
-        g = gaussian_kernel(U, self.centers, self.beta)  # (K, N)
-        diff = U[:, None, :] - self.centers[None, :, :]  # (K, N, 3)
-        # d/du of sum_n g(u - x_n) w_n = -sum_n g_n w_n (u - x_n)^T / beta^2
-        Jv = -np.einsum("kn,ni,knj->kij", g, self.W, diff) / (self.beta**2)
-        return (np.eye(3)[None] + Jv) @ self.R
+    reversed: bool
 
 
 def register_chain(
@@ -159,12 +134,10 @@ def register_chain(
     Y0 = as_points("current", current, dims=(3,), min_points=2)
     if X0.shape != Y0.shape:
         raise ValueError(f"template {X0.shape} and current {Y0.shape} must be chains of equal length")
-    kappa = float(order_weight)
-    if not np.isfinite(kappa) or kappa < 0:
-        raise ValueError(f"order_weight must be >= 0, got {order_weight!r}")
+    kappa = non_negative("order_weight", order_weight)
     placed = X0 @ alignment.R.T + alignment.t
-    offset = Y0.mean(axis=0)
-    scale = max(float(np.sqrt(((Y0 - offset) ** 2).sum(axis=1).mean())), 1e-12)
+    frame = _make_frame(placed, Y0, "shared")
+    offset, scale = frame.dst_offset, frame.dst_scale
     X = (placed - offset) / scale
     Y = (Y0 - offset) / scale
     N, D = X.shape
@@ -179,10 +152,11 @@ def register_chain(
     diag = np.diag_indices(N)
     T = X.copy()
     it = 0
+    converged = False
     while it < max_iter:
         it += 1
         post = estep_dense(T, target, sig2, mu)  # CPD's exact E-step (eqs. 3-4)
-        P1, Pt1, PY = post.P1, post.Pt1, post.PY
+        P1, PY = post.P1, post.PY
         w = P1 + kappa
         A = np.multiply(G, w[:, None], order="F")  # LAPACK's layout: no copy in dgesv
         A[diag] += lam * sig2
@@ -190,15 +164,35 @@ def register_chain(
         if info != 0:  # cannot happen for lam sigma2 > 0 (similar to an SPD matrix)
             raise np.linalg.LinAlgError(f"M-step solve failed (dgesv info={info})")
         T = X + G @ W
-        Np = float(P1.sum())
         old = sig2
-        wsum = Pt1 @ y2 - 2.0 * (PY * T).sum() + P1 @ (T**2).sum(axis=1)
-        sig2 = max(float(wsum) / max(Np * D, 1e-12), floor)
+        sig2 = max(_weighted_sq(post, y2, T) / max(post.Np * D, 1e-12), floor)
         if abs(sig2 - old) <= tol:
+            converged = True
             break
-    return ChainRegistration(
-        alignment.R.copy(), alignment.t.copy(), X, W, float(beta), offset, scale, sig2 * scale**2, it, rev
+
+    def final() -> _FinalStats:
+        post = estep_dense(T, target, sig2, mu)
+        q = _log_likelihood(post, sig2, mu, N, N, D, _weighted_sq(post, y2, T))
+        # eq. (9) with the order term: - kappa / (2 sigma^2) sum_n |y_pi(n) - x_bar_n|^2
+        smooth = 0.5 * lam * float(W.ravel() @ (T - X).ravel())  # tr(W^T G W) / 2, G W = T - X
+        order = kappa * float(((Ypi - T) ** 2).sum()) / (2.0 * sig2)
+        return _FinalStats(q, q - smooth - order, post.Np / N, post.P1, post.Pt1, 0.0)
+
+    nonrigid = Registration(
+        points=T * scale + offset,
+        W=W,
+        sigma2=sig2 * scale**2,
+        iterations=it,
+        converged=converged,
+        beta=float(beta),
+        lam=lam,
+        mu=mu,
+        method=f"dense+order(kappa={kappa:g})",
+        _frame=frame,
+        _centers=X,
+        _final=final,
     )
+    return ChainRegistration(alignment.R.copy(), alignment.t.copy(), nonrigid, rev)
 
 
 class Planner:
@@ -240,9 +234,7 @@ class Planner:
         self.lam = positive("lam", lam)
         self.cpd_mu = unit_interval("cpd_mu", cpd_mu)
         self.max_iter = positive_int("max_iter", max_iter)
-        self.order_weight = float(order_weight)
-        if not np.isfinite(self.order_weight) or self.order_weight < 0:
-            raise ValueError(f"order_weight must be >= 0, got {order_weight!r}")
+        self.order_weight = non_negative("order_weight", order_weight)
         self._check_pool(pool)
         # (scenarios, templates) swapped as one tuple, so a concurrent plan() sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]))
@@ -311,7 +303,7 @@ class Planner:
         best = int(np.argmax(np.where(allowed, etas, -np.inf)))
         chosen = pool[best]
 
-        def register() -> TableRegistration | ChainRegistration:
+        def register() -> TableRegistration:
             kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}
             if self.order_weight > 0:
                 return register_chain(chosen.state, Y, als[best], order_weight=self.order_weight, **kw)

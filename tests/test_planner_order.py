@@ -56,7 +56,7 @@ def test_the_jacobian_is_that_of_the_transform():
     Y[:, 2] += 0.02 * np.sin(np.linspace(0, 3, len(Y)))
     al = align_on_table(HOOK, Y)
     reg = register_chain(HOOK, Y, al)
-    assert np.abs(reg.W).max() > 1e-3  # a real deformation, not the identity
+    assert np.abs(reg.nonrigid.W).max() > 1e-3  # a real deformation, not the identity
     Z = rng.uniform(-0.4, 0.4, (6, 3))
     eps = 1e-6
     numeric = np.stack(
