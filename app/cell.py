@@ -23,6 +23,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
+from ropecpd.checks import non_negative, positive
 from ropecpd.tracker import DepthImage
 
 Arm = Literal["left", "right"]
@@ -220,10 +221,9 @@ class TrackingHints:
     def __post_init__(self) -> None:
         if isinstance(self.nodes, bool) or int(self.nodes) != self.nodes or self.nodes < 3:
             raise ValueError(f"nodes must be an integer >= 3, got {self.nodes!r}")
-        if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
-            raise ValueError(f"radius must be a finite number > 0, got {self.radius!r}")
-        if not (np.isfinite(self.end_inset) and self.end_inset >= 0):
-            raise ValueError(f"end_inset must be a finite number >= 0, got {self.end_inset!r}")
+        if self.radius is not None:
+            positive("radius", self.radius)
+        non_negative("end_inset", self.end_inset)
         if self.camera is not None:
             c = np.asarray(self.camera, dtype=np.float64)
             if c.shape != (3,) or not np.isfinite(c).all():

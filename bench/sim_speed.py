@@ -23,6 +23,7 @@ from app.cell import Waypoint
 from app.sim import SimCell, SimConfig
 from app.sim.cell import arm_base
 from app.sim.kinematics import HOME, PandaKinematics
+from app.teaching import Hold
 
 
 def row(name: str, value: str, target: str, ok: bool | None) -> None:
@@ -234,30 +235,17 @@ def bench_tracker(
                 True,
             ),
         ]
-        held: dict[int, np.ndarray] | None = None
+        held: Hold | None = None
         grasped = False
         for path, grasp in phases:
             if grasp and cell.close_gripper("left"):
                 grasped = True
-                # what the robot knows of what it holds: the tracked node nearest the hand at the
-                # grasp, and its offset in the hand's frame (no ground truth)
-                pose = cell.pose("left")
-                est = tracker.nodes
-                j = int(np.argmin(np.linalg.norm(est - pose.position, axis=1)))
-                # the fixed grasp holds the capsule's position and direction: its node and the
-                # two beside it keep their offsets in the hand's frame
-                held = {
-                    i: pose.rotation.T @ (est[i] - pose.position)
-                    for i in (j - 1, j, j + 1)
-                    if 0 <= i < len(est)
-                }
+                # what the robot knows of what it holds (no ground truth): the tracked node
+                # nearest the hand at the grasp and its two neighbours, as the station holds them
+                held = Hold.of(tracker.nodes, cell.pose("left"))
             for _ in lead_through(cell, "left", path, r, speed, rate):
-                cloud, image = cell.cloud_and_depth()
-                visible = cell.config.camera.depth_view(image) if depth else None
-                anchors = None
-                if held is not None and anchored:
-                    pose = cell.pose("left")
-                    anchors = {i: pose.position + pose.rotation @ off for i, off in held.items()}
+                cloud, visible = cell.cloud_and_view() if depth else (cell.cloud(), None)
+                anchors = held.anchors(cell.pose("left")) if held is not None and anchored else None
                 t = time.process_time()
                 nodes = tracker.update(cloud.points, anchors=anchors, visible=visible)
                 times.append(time.process_time() - t)
