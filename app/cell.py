@@ -4,11 +4,18 @@ A cell has two arms (``"left"``, ``"right"``) with parallel grippers, a depth ca
 world-frame point cloud, and a clock. ``app.sim.SimCell`` implements it with pybullet; a driver
 for real robots can implement the same protocol without touching its users.
 
-Beyond :class:`Cell`, a cell may offer what helps track its rope (``app.teaching.Station`` uses
-each where the cell has it, and does without it elsewhere): the depth image each cloud came
-from (:class:`DepthCell`), the tool pose at which a gripper closed on what it holds
-(:class:`GraspCell`), and the rope's and the camera's geometry (:class:`TrackingHints`, from
-``tracking_hints()``).
+Beyond :class:`Cell`, a cell may offer more, each as a Protocol of its own that its users test
+with ``isinstance`` (never by probing attributes), and do without where the cell lacks it:
+
+* what helps track its rope (``app.teaching.Station``): the depth image each cloud came from
+  (:class:`DepthCell`), the tool pose at which a gripper closed on what it holds
+  (:class:`GraspCell`), and the rope's and the camera's geometry (:class:`HintedCell`, giving
+  :class:`TrackingHints`);
+* what lets a motion be checked or drawn before it runs: each arm's kinematics
+  (:class:`KinematicCell`, giving :class:`Kinematics`), a check of a waypoint list against
+  everything ``execute`` would refuse (:class:`CheckingCell`), and the table
+  (:class:`TableCell`, giving :class:`Table`);
+* resources to let go of (:class:`ClosableCell`).
 
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
 frame is the grasp point between the fingertips, z along the approach direction.
@@ -239,6 +246,107 @@ class TrackingHints:
         if self.camera is not None:
             out["camera"] = self.camera
         return out
+
+
+@dataclass(frozen=True)
+class Table:
+    """The table the rope lies on: its top is the rectangle |x| <= half[0], |y| <= half[1] at
+    height ``top`` in the world frame, ``thickness`` deep (metres). The one description of the
+    table: the simulator builds it from this, the console draws it and the planner's warped grid
+    spans it."""
+
+    half: tuple[float, float] = (0.6, 0.42)
+    top: float = 0.0
+    thickness: float = 0.04
+
+    def __post_init__(self) -> None:
+        hx, hy = (positive("table half extent", float(v)) for v in self.half)
+        object.__setattr__(self, "half", (hx, hy))
+        object.__setattr__(self, "thickness", positive("table thickness", self.thickness))
+        if not np.isfinite(self.top):
+            raise ValueError(f"table top must be finite, got {self.top!r}")
+
+    def corners(self) -> tuple[FloatArray, FloatArray]:
+        """The lower and upper corners (3,) of the table top, metres (z = ``top`` for both)."""
+        hx, hy = self.half
+        return np.array([-hx, -hy, self.top]), np.array([hx, hy, self.top])
+
+
+TABLE = Table()
+"""The cell's table when the cell does not say (:class:`TableCell`)."""
+
+
+@runtime_checkable
+class TableCell(Protocol):
+    """A cell that describes its table."""
+
+    @property
+    def table(self) -> Table:
+        """The table the rope lies on."""
+        ...
+
+
+class IKSolution(Protocol):
+    """What an inverse-kinematics solve gives: joint angles (radians) and whether they reach."""
+
+    q: FloatArray
+    success: bool
+
+
+class Kinematics(Protocol):
+    """One arm's kinematics: base (4, 4) base-to-world transform; lower, upper (7,) joint
+    limits, radians; forward and inverse kinematics of the tool frame (see the module docstring)."""
+
+    base: FloatArray
+    lower: FloatArray
+    upper: FloatArray
+
+    def fk(self, q: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Tool pose for joint angles q (7,): position (3,) m and rotation (3, 3), world frame."""
+        ...
+
+    def ik(
+        self, position: npt.ArrayLike, rotation: npt.ArrayLike, q0: npt.ArrayLike | None = None, **kw: object
+    ) -> IKSolution:
+        """Joint angles reaching the tool pose, started from q0 (default the home posture)."""
+        ...
+
+
+@runtime_checkable
+class KinematicCell(Protocol):
+    """A cell that gives each arm's kinematics (to check reach, or to draw an arm at a pose)."""
+
+    def kinematics(self, arm: Arm) -> Kinematics:
+        """The arm's kinematics."""
+        ...
+
+
+@runtime_checkable
+class CheckingCell(Protocol):
+    """A cell that can say, before anything moves, whether ``execute`` would accept a motion."""
+
+    def check(self, arm: Arm, waypoints: Sequence[Waypoint]) -> tuple[int | None, str]:
+        """(None, "") when ``execute`` would run ``waypoints`` for ``arm`` from where it is now,
+        else (the first refused waypoint, why)."""
+        ...
+
+
+@runtime_checkable
+class HintedCell(Protocol):
+    """A cell that knows its rope's and camera's geometry."""
+
+    def tracking_hints(self) -> TrackingHints:
+        """What a tracker can use (see :class:`TrackingHints`)."""
+        ...
+
+
+@runtime_checkable
+class ClosableCell(Protocol):
+    """A cell holding resources (a simulator, a driver connection) to let go of."""
+
+    def close(self) -> None:
+        """Let go of them; the cell is unusable afterwards."""
+        ...
 
 
 @runtime_checkable

@@ -41,7 +41,7 @@ import viser
 from scipy.spatial.transform import Rotation
 
 import ropecpd
-from app.cell import ARMS, Cloud
+from app.cell import ARMS, TABLE, Cloud, TableCell
 from app.sim.camera import CameraModel, MirrorCamera
 from app.sim.cell import SimCell, SimConfig, coarse_panda_urdf
 from app.sim.kinematics import PANDA_URDF
@@ -484,10 +484,14 @@ class Console:
 
         scene = self.server.scene
         scene.set_up_direction("+z")
-        cfg = getattr(self.station.cell, "config", None)
-        hx, hy = cfg.table_half if cfg is not None else (0.6, 0.42)
+        cell = self.station.cell
+        table = cell.table if isinstance(cell, TableCell) else TABLE
+        (hx, hy), depth = table.half, table.thickness
         scene.add_box(
-            "/table", color=COLOURS["table"], dimensions=(2 * hx, 2 * hy, 0.04), position=(0, 0, -0.021)
+            "/table",
+            color=COLOURS["table"],
+            dimensions=(2 * hx, 2 * hy, depth),
+            position=(0, 0, table.top - 0.5 * depth - 0.001),
         )
         scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.05), plane="xy")
         root = os.path.dirname(PANDA_URDF)

@@ -44,7 +44,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import ropecpd
-from app.cell import ARMS, Cell, Cloud, Outcome, Pose, TrackingHints
+from app.cell import ARMS, TABLE, Cell, Cloud, Outcome, Pose, TableCell, TrackingHints
 from app.cell import Waypoint as CellWaypoint
 from server.library import Library, LibraryError, PerArm, Step
 from server.security import check_name
@@ -493,8 +493,8 @@ def too_many_recoveries(rp: RepeatPlan, made: int, cap: int = MAX_RECOVERY_MOVES
     )
 
 
-GRID_BOUNDS = (np.array([-0.6, -0.42, 0.0]), np.array([0.6, 0.42, 0.0]))
 GRID_SPACING = 0.06
+"""Spacing of the warped grid drawn over the table (the paper's Fig. 10), metres."""
 
 
 class Repeater:
@@ -559,7 +559,9 @@ class Repeater:
         """The decision for the rope as the camera sees it now; a failure is recorded when it
         needs a recovery. Raises ``ValueError`` (the library's reason) e.g. for a task without steps."""
         obs = self.station.observe()
-        kw = {"cloud": obs.cloud.points, "grid": (*GRID_BOUNDS, GRID_SPACING)}
+        cell = self.station.cell
+        table = cell.table if isinstance(cell, TableCell) else TABLE
+        kw = {"cloud": obs.cloud.points, "grid": (*table.corners(), GRID_SPACING)}
         try:
             plan = None
             among = self.following(task)

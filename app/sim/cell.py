@@ -50,6 +50,7 @@ from app.cell import (
     JointState,
     Outcome,
     Pose,
+    Table,
     TrackingHints,
     Trajectories,
     Waypoint,
@@ -77,7 +78,8 @@ class SimConfig:
     time_step: physics step. solver_iterations: constraint solver iterations per step.
     solver_erp: share of a constraint's position error corrected per step (pybullet's default
     0.2 lets table friction hold the rope's links apart by centimetres when it is dragged).
-    table_half: table top half extents (x, y). arm_y: the arm bases stand at (0, +-arm_y, 0).
+    table: the table (``app.cell.Table``: top half extents, height, thickness).
+    arm_y: the arm bases stand at (0, +-arm_y, 0).
     workspace: where ropes are placed ((x_min, x_max), (y_min, y_max)).
     rope_nodes, rope_length, rope_radius, rope_mass: the rope (mass of the whole rope).
     rope_friction, rope_damping: lateral friction with the table, linear and angular damping.
@@ -108,7 +110,7 @@ class SimConfig:
     time_step: float = 1.0 / 120.0
     solver_iterations: int = 30
     solver_erp: float = 0.9
-    table_half: tuple[float, float] = (0.6, 0.42)
+    table: Table = field(default_factory=Table)
     arm_y: float = 0.5
     workspace: tuple[tuple[float, float], tuple[float, float]] = ((-0.48, 0.48), (-0.27, 0.27))
     rope_nodes: int = 50
@@ -259,6 +261,11 @@ class SimCell:
         return self._steps * self.config.time_step
 
     @property
+    def table(self) -> Table:
+        """The table (``app.cell.TableCell``)."""
+        return self.config.table
+
+    @property
     def client(self) -> int:
         """The pybullet client id (for tests and tools inside app/sim)."""
         return self._client
@@ -305,12 +312,14 @@ class SimCell:
         self._steps = 0
 
     def _build_table(self) -> None:
-        c, (hx, hy) = self._client, self.config.table_half
-        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, 0.02], physicsClientId=c)
+        c, table = self._client, self.config.table
+        half = [*table.half, 0.5 * table.thickness]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(
-            pb.GEOM_BOX, halfExtents=[hx, hy, 0.02], rgbaColor=[0.55, 0.5, 0.45, 1.0], physicsClientId=c
+            pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.55, 0.5, 0.45, 1.0], physicsClientId=c
         )
-        self._table = pb.createMultiBody(0.0, col, vis, [0.0, 0.0, -0.02], physicsClientId=c)
+        centre = [0.0, 0.0, table.top - half[2]]
+        self._table = pb.createMultiBody(0.0, col, vis, centre, physicsClientId=c)
         pb.changeDynamics(self._table, -1, lateralFriction=1.0, physicsClientId=c)
         # a floor far below, so a rope pushed off the table comes to rest somewhere
         # (with a speck as its visual: pybullet would otherwise draw the infinite plane)
