@@ -15,6 +15,7 @@ with ``isinstance`` (never by probing attributes), and do without where the cell
   (:class:`KinematicCell`, giving :class:`Kinematics`), a check of a waypoint list against
   everything ``execute`` would refuse (:class:`CheckingCell`), and the table
   (:class:`TableCell`, giving :class:`Table`);
+* where each arm waits out of the camera's view between steps (:class:`RestingCell`);
 * resources to let go of (:class:`ClosableCell`).
 
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
@@ -31,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ropecpd.checks import non_negative, positive
+from ropecpd.task import Sync, Waypoint  # the one waypoint and sync of the project
 from ropecpd.tracker import DepthImage
 
 Arm = Literal["left", "right"]
@@ -64,23 +66,6 @@ class Pose:
         p, r = _pose_arrays(self.position, self.rotation)
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "rotation", r)
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    """One waypoint of an arm's trajectory: the tool pose to pass through and the gripper state
-    to have once there (a change of state is a gripper event at this waypoint)."""
-
-    position: FloatArray
-    rotation: FloatArray
-    gripper: Gripper = "open"
-
-    def __post_init__(self) -> None:
-        p, r = _pose_arrays(self.position, self.rotation)
-        object.__setattr__(self, "position", p)
-        object.__setattr__(self, "rotation", r)
-        if self.gripper not in ("open", "closed"):
-            raise ValueError(f"gripper must be 'open' or 'closed', got {self.gripper!r}")
 
 
 @dataclass(frozen=True)
@@ -142,6 +127,7 @@ class JointState:
 
 
 Trajectories = Mapping[Arm, Sequence[Waypoint]]
+"""Per arm, the ``ropecpd.Waypoint`` list to run (each waypoint's ``arm`` is its key)."""
 
 
 @runtime_checkable
@@ -181,9 +167,13 @@ class Cell(Protocol):
         target when the pose has no IK solution."""
         ...
 
-    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
-        """Run a waypoint trajectory per arm (arms run at once), interpolating positions linearly
-        and rotations by slerp, with gripper events at their waypoints. Returns when done."""
+    def execute(
+        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+    ) -> Outcome:
+        """Run a waypoint trajectory per arm, interpolating positions linearly and rotations by
+        slerp, with gripper events at their waypoints. The arms run at once, each on its own
+        time, except where ``syncs`` make one wait for the other (``ropecpd.Sync``: indices into
+        these lists). Returns when done."""
         ...
 
     def close_gripper(self, arm: Arm) -> bool:
@@ -337,6 +327,15 @@ class HintedCell(Protocol):
 
     def tracking_hints(self) -> TrackingHints:
         """What a tracker can use (see :class:`TrackingHints`)."""
+        ...
+
+
+@runtime_checkable
+class RestingCell(Protocol):
+    """A cell that knows where its arms wait between steps, out of the camera's view."""
+
+    def rest_pose(self, arm: Arm) -> Pose:
+        """The arm's rest pose: above the table and clear of the camera's view of the rope."""
         ...
 
 

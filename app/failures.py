@@ -35,23 +35,21 @@ missed.
 
 from __future__ import annotations
 
-import sys
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pybullet as pb
-from tqdm import tqdm
 
 import ropecpd
-from app import repeat as rp_hooks
 from app import tasks
-from app.repeat import Trial, TrialRecorder, TrialResult, new_trial, run_trial, summary
+from app.cell import KinematicCell
+from app.loop import clear_view, settle
+from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, run_trials, summary
 from app.sim import SimCell
 from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
-from server.library import Library
+from server.library import Library, step_record
 
 KINDS = ("slip", "knock")
 SLIP_DISTANCE = 0.25
@@ -92,7 +90,8 @@ def knock(
 ) -> None:
     """Sweep ``nodes`` nodes around ``centre`` sideways by about ``distance`` metres: each capsule's
     velocity is held, for ``seconds``, at a bell-shaped share of distance / seconds along the
-    rope's left normal there. Simulated cells only (a real cell is knocked by the world)."""
+    rope's left normal there (``SimCell.sweep_rope``). Simulated cells only (a real cell is
+    knocked by the world)."""
     g = cell.ground_truth()
     tangent = g[min(centre + 2, len(g) - 1)] - g[max(centre - 2, 0)]
     normal = np.array([-tangent[1], tangent[0], 0.0])
@@ -100,13 +99,7 @@ def knock(
     half = nodes // 2
     idx = np.arange(max(centre - half, 0), min(centre + half + 1, len(g)))
     weight = np.cos(0.5 * np.pi * (idx - centre) / (half + 1)) ** 2
-    speed = distance / seconds
-    bodies = cell._rope  # noqa: SLF001 - the simulator's capsules; a knock has no public handle
-    dt = cell.config.time_step
-    for _ in range(int(round(seconds / dt))):
-        for i, w in zip(idx, weight, strict=True):
-            pb.resetBaseVelocity(bodies[i], (speed * w * normal).tolist(), physicsClientId=cell.client)
-        cell.step(dt)
+    cell.sweep_rope(idx, (distance / seconds) * weight[:, None] * normal, seconds)
     cell.step(0.5)
 
 
@@ -125,7 +118,7 @@ class Injector:
         inj = self.injection
         if inj.kind == "knock" and not self.fired and k == inj.decision:
             knock(trial.cell)
-            tasks.settle(trial.station)
+            settle(trial.station)
             self.fired = True
 
     def on_frame(self, trial: Trial, obs: Observation) -> None:
@@ -216,7 +209,8 @@ def teach_recovery(
     similar to ``target`` than before is taken back from its draft and not saved (the rope stays
     where it left it; the next move starts from there); when the first move does not help, the
     operator stops. Returns the names of the moves saved, in the order they were taught."""
-    kin = getattr(station.cell, "kinematics", None)
+    cell = station.cell
+    kin = cell.kinematics if isinstance(cell, KinematicCell) else None
     saved: list[str] = []
     before = ropecpd.similarity(target, station.state())
     for _ in range(moves):
@@ -252,7 +246,7 @@ def _demonstrate_or_undo(teach: TeachSession, arm: str, wps: list) -> bool:
     except RuntimeError:
         for i in reversed(range(before, len(draft.waypoints))):
             teach.delete_waypoint(i)
-        tasks.clear_view(teach.station)
+        clear_view(teach.station)
         return False
     return True
 
@@ -264,7 +258,9 @@ class Recoveries:
     taught: dict[str, str] = field(default_factory=dict)  # kind -> recovery name
 
 
-def make_on_failure(injector: Injector, recoveries: Recoveries) -> rp_hooks.FailureHook:
+def make_on_failure(
+    injector: Injector, recoveries: Recoveries
+) -> Callable[[Trial, RepeatPlan, TrialRecorder], bool]:
     """The trial's answer to a needed recovery: the first time a kind is flagged, teach one."""
 
     def on_failure(trial: Trial, rp: RepeatPlan, rec: TrialRecorder) -> bool:
@@ -296,7 +292,7 @@ def make_on_failure(injector: Injector, recoveries: Recoveries) -> rp_hooks.Fail
 def _recovery_record(trial: Trial, name: str) -> Any:
     step = trial.task.find(name)
     assert step is not None
-    return step.record(trial.spec.name)
+    return step_record(trial.spec.name, step)
 
 
 def assess(
@@ -338,38 +334,37 @@ def repeat_with_failures(
     source: Path | None = None,
     out: Path | None = None,
 ) -> dict[str, Any]:
-    """Trials of ``task`` with one injected failure each (kinds alternating); returns the summary
-    of ``app.repeat.summary`` plus ``injected``: the failure counts."""
-    trial = new_trial(task, source, out)
+    """Trials of ``task`` with one injected failure each (kinds alternating), run by
+    ``app.repeat.run_trials`` with this module's hooks; returns the summary of
+    ``app.repeat.summary`` plus ``injected``: the failure counts."""
     recoveries = Recoveries()
-    results: list[TrialResult] = []
-    started = time.perf_counter()
-    bar = tqdm(
-        total=trials, desc=f"repeat {task} with failures", file=sys.stderr, disable=not progress, unit="trial"
+    injectors: dict[int, Injector] = {}
+    had: dict[int, bool] = {}
+
+    def hooks(i: int) -> TrialHooks:
+        kind = KINDS[i % len(KINDS)]
+        injector = injectors[i] = Injector(Injection(kind, 0 if kind == "slip" else 1))
+        had[i] = kind in recoveries.taught
+        return TrialHooks(injector.on_frame, injector.before_plan, make_on_failure(injector, recoveries))
+
+    def after(trial: Trial, i: int, r: TrialResult) -> None:
+        names = {s.name for s in trial.task.steps}
+        rnames = {s.name for s in trial.task.recoveries}
+        r.injected = assess(injectors[i], r, names, rnames, had[i])
+
+    results, seconds, folder = run_trials(
+        task,
+        trials,
+        seed,
+        progress=progress,
+        source=source,
+        out=out,
+        hooks=hooks,
+        after=after,
+        desc=f"repeat {task} with failures",
     )
-    try:
-        for i in range(trials):
-            kind = KINDS[i % len(KINDS)]
-            injector = Injector(Injection(kind, 0 if kind == "slip" else 1))
-            had = kind in recoveries.taught
-            r = run_trial(
-                trial,
-                i,
-                seed + i,
-                on_frame=injector.on_frame,
-                before_plan=injector.before_plan,
-                on_failure=make_on_failure(injector, recoveries),
-            )
-            names = {s.name for s in trial.task.steps}
-            rnames = {s.name for s in trial.task.recoveries}
-            r.injected = assess(injector, r, names, rnames, had)
-            results.append(r)
-            bar.update(1)
-    finally:
-        bar.close()
-        trial.cell.close()
-    s = summary(results, task, time.perf_counter() - started)
-    s["recordings"] = str(trial.out)
+    s = summary(results, task, seconds)
+    s["recordings"] = str(folder)
     s["injected"] = count(results)
     return s
 

@@ -38,11 +38,11 @@ import numpy as np
 from tqdm import tqdm
 
 from app import tasks
+from app.loop import MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, finished
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
-from app.teaching import MAX_RECOVERY_MOVES, Observation, Repeater, RepeatPlan, Station
+from app.station import Observation, Station
 from server import messages
-from server.convert import quaternions
 from server.library import Library, Task
 from server.session import SessionRecorder
 from server.settings import default_recordings_dir
@@ -74,6 +74,19 @@ class StepRecord:
     status: str
     detail: str = ""
     seconds: float = 0.0
+
+    @staticmethod
+    def of(report: StepReport) -> StepRecord:
+        p = report.plan.plan
+        return StepRecord(
+            step=p.step,
+            kind=p.kind,
+            eta=p.similarity,
+            similarities=dict(p.similarities),
+            status=report.status,
+            detail=report.detail,
+            seconds=report.seconds,
+        )
 
 
 @dataclass
@@ -114,10 +127,9 @@ class TrialRecorder:
 
     def decision(self, rp: RepeatPlan) -> None:
         plan = rp.plan
-        wps = {arm: (P, quaternions(R)) for arm, (P, R, _) in plan.waypoints.items() if len(P)}
-        self.session.decision(plan.record(), wps, plan.grid)
+        self.session.decision(plan.record(), plan.poses(), plan.grid)
 
-    def grasps(self, report: Any) -> None:
+    def grasps(self, report: StepReport) -> None:
         outcome = report.outcome
         for e in () if outcome is None else outcome.events:
             rec = messages.GraspRecord(
@@ -156,27 +168,21 @@ def lay_trial_rope(cell: SimCell, seed: int) -> np.ndarray:
     return xy
 
 
-# A hook run on every tracked frame while a step executes, and one run before each decision:
-# app.failures uses them to make the rope slip or to knock it.
-FrameHook = Callable[[Trial, Observation], None]
-PlanHook = Callable[[Trial, int], None]
-FailureHook = Callable[[Trial, RepeatPlan, "TrialRecorder"], bool]
+@dataclass
+class TrialHooks:
+    """What a run of trials adds to the loop of each trial (``app.failures`` makes the rope slip
+    on a frame, knocks it before a decision, and teaches a recovery on a failure): the hooks of
+    ``app.loop.Repeater``, each given the trial too. on_failure returns True when a recovery was
+    taught and demonstrated there (the trial goes on)."""
+
+    on_frame: Callable[[Trial, Observation], None] | None = None
+    before_plan: Callable[[Trial, int], None] | None = None
+    on_failure: Callable[[Trial, RepeatPlan, TrialRecorder], bool] | None = None
 
 
-def run_trial(
-    trial: Trial,
-    index: int,
-    seed: int,
-    *,
-    on_frame: FrameHook | None = None,
-    before_plan: PlanHook | None = None,
-    on_failure: FailureHook | None = None,
-) -> TrialResult:
-    """Run one trial (see the module docstring) and judge it.
-
-    on_failure(trial, plan, recorder) is asked when the planner needs a recovery; True means a
-    recovery was taught and demonstrated there, and the trial goes on.
-    """
+def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = None) -> TrialResult:
+    """Run one trial (see the module docstring) through the one task loop and judge it."""
+    hooks = hooks or TrialHooks()
     started = time.perf_counter()
     cell, station, spec = trial.cell, trial.station, trial.spec
     lay_trial_rope(cell, seed)
@@ -187,58 +193,34 @@ def run_trial(
 
     def frame(obs: Observation) -> None:
         rec.frame(obs)
-        if on_frame is not None:
-            on_frame(trial, obs)
+        if hooks.on_frame is not None:
+            hooks.on_frame(trial, obs)
 
-    repeater = Repeater(station, trial.library, on_frame=frame)
-    rest = tasks.rest_poses(cell)
+    def failure(rp: RepeatPlan) -> bool:
+        rec.failure(trial.library, spec.name, rp.plan.failure)
+        return hooks.on_failure is not None and hooks.on_failure(trial, rp, rec)
+
+    def before(k: int) -> None:
+        if hooks.before_plan is not None:
+            hooks.before_plan(trial, k)
+
+    repeater = Repeater(
+        station,
+        trial.library,
+        on_frame=frame,
+        on_plan=rec.decision,
+        before_plan=before,
+        on_failure=failure,
+        after_step=rec.grasps,
+    )
     try:
         rec.frame(station.observe())
-        tasks.settle(station, on_frame=rec.frame)
+        reports = repeater.run_task(spec.name)
+        result.steps = [StepRecord.of(r) for r in reports]
         steps = trial.task.steps
-        last = steps[-1].name
-        limit = 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
-        done = False
-        repeater.begin()
-        for k in range(limit):
-            if before_plan is not None:
-                before_plan(trial, k)
-            t0 = time.perf_counter()
-            rp = repeater.plan(spec.name)
-            rec.decision(rp)
-            plan = rp.plan
-            step = StepRecord(plan.step, plan.kind, plan.similarity, dict(plan.similarities), "", "")
-            result.steps.append(step)
-            if plan.needs_recovery:
-                rec.failure(trial.library, spec.name, plan.failure)
-                if on_failure is not None and on_failure(trial, rp, rec):
-                    step.status, step.detail = "recovered", "a recovery was taught and demonstrated"
-                    step.seconds = time.perf_counter() - t0
-                    continue
-                step.status = "needs_recovery"
-                step.detail = f"best match {plan.step} at {plan.similarity:.0%} is below {plan.threshold:.0%}"
-                step.seconds = time.perf_counter() - t0
-                result.reason = f"the planner asked for a recovery: {step.detail}"
-                break
-            capped = repeater.capped(rp)
-            if capped:
-                step.status, step.detail = "capped", capped
-                step.seconds = time.perf_counter() - t0
-                result.reason = capped
-                break
-            report = repeater.execute(rp)
-            rec.grasps(report)
-            tasks.clear_view(station, rest, on_frame=rec.frame)
-            step.status, step.detail = report.status, report.detail
-            step.seconds = time.perf_counter() - t0
-            if report.status != "done":
-                result.reason = f"{plan.step}: {report.detail}"
-                break
-            if plan.kind == "step" and plan.step == last:
-                done = True
-                break
-        else:
-            result.reason = f"the last step did not run within {limit} decisions"
+        done = finished(reports, steps[-1].name)
+        if not done:
+            result.reason = _why_not(reports, 2 * len(steps) + 2 + MAX_RECOVERY_MOVES)
         truth = cell.ground_truth()
         final = truth if truth is not None else station.state()
         if truth is not None:
@@ -258,6 +240,22 @@ def run_trial(
         rec.close()
     result.seconds = time.perf_counter() - started
     return result
+
+
+def _why_not(reports: list[StepReport], limit: int) -> str:
+    """Why a trial's run ended before its last step ran."""
+    last = reports[-1] if reports else None
+    if last is None or last.status in ("done", "recovered"):
+        return f"the last step did not run within {limit} decisions"
+    if last.status == "needs_recovery":
+        p = last.plan.plan
+        return (
+            f"the planner asked for a recovery: best match {p.step} at {p.similarity:.0%} "
+            f"is below {p.threshold:.0%}"
+        )
+    if last.status == "capped":
+        return last.detail
+    return f"{last.step}: {last.detail}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,6 +332,41 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
     }
 
 
+def run_trials(
+    task: str,
+    trials: int,
+    seed: int = 0,
+    *,
+    progress: bool = True,
+    source: Path | None = None,
+    out: Path | None = None,
+    hooks: Callable[[int], TrialHooks] | None = None,
+    after: Callable[[Trial, int, TrialResult], None] | None = None,
+    desc: str = "",
+) -> tuple[list[TrialResult], float, Path]:
+    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...) one after another in one cell:
+    ``hooks(i)`` gives trial i's hooks, ``after(trial, i, result)`` sees each result. Returns the
+    results, the wall time and the folder of the trials' recordings."""
+    trial = new_trial(task, source, out)
+    results: list[TrialResult] = []
+    started = time.perf_counter()
+    bar = tqdm(
+        total=trials, desc=desc or f"repeat {task}", file=sys.stderr, disable=not progress, unit="trial"
+    )
+    try:
+        for i in range(trials):
+            r = run_trial(trial, i, seed + i, None if hooks is None else hooks(i))
+            if after is not None:
+                after(trial, i, r)
+            results.append(r)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    finally:
+        bar.close()
+        trial.cell.close()
+    return results, time.perf_counter() - started, trial.out
+
+
 def repeat(
     task: str,
     trials: int,
@@ -344,21 +377,9 @@ def repeat(
     out: Path | None = None,
 ) -> dict[str, Any]:
     """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...); returns the summary."""
-    trial = new_trial(task, source, out)
-    results: list[TrialResult] = []
-    started = time.perf_counter()
-    bar = tqdm(total=trials, desc=f"repeat {task}", file=sys.stderr, disable=not progress, unit="trial")
-    try:
-        for i in range(trials):
-            r = run_trial(trial, i, seed + i)
-            results.append(r)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
-    finally:
-        bar.close()
-        trial.cell.close()
-    out_summary = summary(results, task, time.perf_counter() - started)
-    out_summary["recordings"] = str(trial.out)
+    results, seconds, folder = run_trials(task, trials, seed, progress=progress, source=source, out=out)
+    out_summary = summary(results, task, seconds)
+    out_summary["recordings"] = str(folder)
     return out_summary
 
 
@@ -391,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         tasks.spec(args.task)
-        if getattr(args, "inject_failures", False):
+        if args.inject_failures:
             from app import failures
 
             s = failures.repeat_with_failures(args.task, args.trials, args.seed, progress=True)

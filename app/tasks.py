@@ -38,19 +38,16 @@ import math
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 import ropecpd
-from app.cell import Cell, Pose
+from app.loop import AT_WAYPOINT, FRAME_EVERY, clear_view, settle
 from app.scenes import to_table
-from app.sim.kinematics import HOME
-from app.teaching import AT_WAYPOINT, Observation, Station, TeachSession, tool_down
+from app.teaching import Station, TeachSession, tool_down
 from server.library import Library
 
 FloatArray = npt.NDArray[np.float64]
@@ -61,11 +58,6 @@ GRASP_DZ = 0.004
 """The tool comes down this far above a tracked node's centre to grasp it, metres."""
 APPROACH = 0.08
 """Height above the grasp and the place point at which the tool arrives and leaves, metres."""
-FRAME_EVERY = 0.1
-"""While teaching, the camera frame is tracked this often (simulated seconds)."""
-CLEAR_FRAMES = 6
-"""Frames tracked with the arms out of the camera's view after each step (the tracker loses the
-parts an arm hides and finds them again once they are seen)."""
 
 
 @dataclass(frozen=True)
@@ -198,96 +190,6 @@ def demonstrate(teach: TeachSession, arm: str, waypoints: list[tuple[np.ndarray,
             )
         station.observe()
     clear_view(station)
-
-
-def clear_view(
-    station: Station,
-    rest: dict[str, Pose] | None = None,
-    on_frame: Callable[[Observation], None] | None = None,
-) -> None:
-    """Send the arms back to their rest poses (out of the camera's view; not part of any taught
-    trajectory, since a rest pose has nothing to do with the rope), tracking the rope meanwhile,
-    then let the rope settle (``settle``). rest: {arm: pose}, default ``rest_poses(cell)``."""
-    cell = station.cell
-    rest = rest or rest_poses(cell)
-    for arm, pose in rest.items():
-        cell.follow(arm, pose.position, pose.rotation)
-    for _ in range(int(10.0 / FRAME_EVERY)):
-        if all(np.linalg.norm(cell.pose(a).position - p.position) <= AT_WAYPOINT for a, p in rest.items()):
-            break
-        station.step(FRAME_EVERY)
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-    settle(station, on_frame=on_frame)
-
-
-def rest_poses(cell: Cell) -> dict[str, Pose]:
-    """Each arm's rest pose: where a simulated cell's arms start (home), above the table."""
-    kin = getattr(cell, "kinematics", None)
-    if kin is None:
-        raise ValueError("the cell has no kinematics: give the rest poses")
-    return {arm: Pose(*kin(arm).fk(HOME)) for arm in cell.arms}
-
-
-def settle(
-    station: Station, frames: int = CLEAR_FRAMES, on_frame: Callable[[Observation], None] | None = None
-) -> None:
-    """Let the rope come to rest with the arms out of view, tracking it meanwhile; then make sure
-    the estimate covers the whole rope the camera sees (``reacquire``)."""
-    for _ in range(frames):
-        station.step(FRAME_EVERY)
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-    if reacquire(station):
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-
-
-UNEXPLAINED = 0.015
-"""A cloud point farther than this from the tracked chain is not explained by it, metres."""
-MAX_UNEXPLAINED = 0.02
-"""Share of unexplained points above which the estimate is checked against a fresh chain."""
-
-
-def unexplained(cloud: np.ndarray, nodes: np.ndarray, far: float = UNEXPLAINED) -> float:
-    """Share of the cloud's points (M, 3) farther than ``far`` metres from the chain (N, 3)."""
-    if len(cloud) == 0:
-        return 0.0
-    u = np.linspace(0.0, 1.0, 5, endpoint=False)
-    X = np.asarray(nodes, dtype=np.float64)
-    dense = (X[:-1, None] + u[None, :, None] * (X[1:] - X[:-1])[:, None]).reshape(-1, 3)
-    d, _ = cKDTree(np.vstack([dense, X[-1:]])).query(np.asarray(cloud, dtype=np.float64))
-    return float(np.mean(d > far))
-
-
-def reacquire(station: Station) -> bool:
-    """With the arms out of view, a tracker can be left with part of the rope it lost while an
-    arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
-    back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
-    the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
-    if it explains the cloud better. Uses the camera only; True when the tracker was reset."""
-    obs = station.latest
-    if obs is None:
-        return False
-    cloud = obs.cloud.points
-    before = unexplained(cloud, obs.nodes)
-    if before <= MAX_UNEXPLAINED:
-        return False
-    tracker = station.tracker
-    old, rest = tracker.nodes, tracker.rest_length
-    try:
-        found = tracker.initialize(cloud)  # as the first frame: find_chain, seen-half corrected
-    except ValueError:
-        tracker.reset(old, rest)
-        return False
-    if unexplained(cloud, found) >= before:
-        tracker.reset(old, rest)
-        return False
-    tracker.reset(found, rest)
-    return True
 
 
 def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropecpd.Scenario]:

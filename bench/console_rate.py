@@ -75,7 +75,9 @@ def _grasp_end(console: Console) -> np.ndarray:
     end = truth[0] if np.linalg.norm(truth[0] - base) < np.linalg.norm(truth[-1] - base) else truth[-1]
     R = tool_down("left")
     with console.station.lock:
-        out = cell.execute({"left": [Waypoint(end + [0, 0, 0.06], R), Waypoint(end, R, "closed")]})
+        out = cell.execute(
+            {"left": [Waypoint("left", end + [0, 0, 0.06], R), Waypoint("left", end, R, "closed")]}
+        )
     if not out.ok:
         raise RuntimeError(f"could not grasp the rope's end: {out.detail}")
     return end

@@ -40,24 +40,14 @@ def picture(path: Path, task: str = "z_shape", seed: int = 7) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from app import tasks
-    from app.teaching import Repeater
+    from app.loop import Repeater
 
     trial = repeat.new_trial(task, out=Path(repeat.default_recordings_dir() / "sessions" / "picture"))
-    plans: list = []
     repeat.lay_trial_rope(trial.cell, seed)
     trial.station.restart_tracking()
     trial.station.observe()
-    tasks.settle(trial.station)
-    rp = Repeater(trial.station, trial.library)
-    for _ in trial.task.steps:
-        p = rp.plan(task)
-        if p.plan.needs_recovery:
-            break
-        plans.append(p)
-        if rp.execute(p).status != "done":
-            break
-        tasks.clear_view(trial.station)
+    reports = Repeater(trial.station, trial.library).run_task(task)  # the loop ``ropecpd repeat`` runs
+    plans = [r.plan for r in reports if r.status == "done"]
     final = trial.cell.ground_truth()
     trial.cell.close()
     fig, axes = plt.subplots(1, len(plans) + 1, figsize=(3.4 * (len(plans) + 1), 3.0))

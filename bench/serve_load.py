@@ -76,7 +76,7 @@ class Server:
         cmd = [
             sys.executable,
             "-m",
-            "ropecpd.cli",
+            "app.cli",
             "serve",
             "--port",
             str(self.port),

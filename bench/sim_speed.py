@@ -40,9 +40,9 @@ def nearest_node(gt: np.ndarray, point: tuple[float, float], nodes: slice = slic
     return int(idx[np.argmin(np.linalg.norm(gt[idx, :2] - np.asarray(point), axis=1))])
 
 
-def grasp_waypoints(g: np.ndarray, r: np.ndarray) -> list[Waypoint]:
+def grasp_waypoints(g: np.ndarray, r: np.ndarray, arm: str = "left") -> list[Waypoint]:
     at = g + [0.0, 0.0, 0.004]
-    return [Waypoint(at + [0, 0, 0.08], r), Waypoint(at, r), Waypoint(at, r, "closed")]
+    return [Waypoint(arm, at + [0, 0, 0.08], r), Waypoint(arm, at, r), Waypoint(arm, at, r, "closed")]
 
 
 def bench_speed(cell: SimCell, seed: int) -> None:
@@ -60,15 +60,15 @@ def bench_speed(cell: SimCell, seed: int) -> None:
     g = gt[nearest_node(gt, (0.0, 0.5), slice(10, 40))]
     rl, rr = down(cell, "left"), down(cell, "right")
     left = grasp_waypoints(g, rl) + [
-        Waypoint(g + [0.0, 0.0, 0.12], rl, "closed"),
-        Waypoint(g + [0.15, -0.15, 0.05], rl, "closed"),
-        Waypoint(g + [0.15, -0.15, 0.015], rl, "closed"),
-        Waypoint(g + [0.15, -0.15, 0.015], rl, "open"),
-        Waypoint(g + [0.15, -0.15, 0.1], rl, "open"),
+        Waypoint("left", g + [0.0, 0.0, 0.12], rl, "closed"),
+        Waypoint("left", g + [0.15, -0.15, 0.05], rl, "closed"),
+        Waypoint("left", g + [0.15, -0.15, 0.015], rl, "closed"),
+        Waypoint("left", g + [0.15, -0.15, 0.015], rl, "open"),
+        Waypoint("left", g + [0.15, -0.15, 0.1], rl, "open"),
     ]
     # the right arm moves on its own side meanwhile
     right_path = ([-0.2, -0.2, 0.3], [-0.3, -0.25, 0.2], [-0.1, -0.2, 0.35], [-0.25, -0.15, 0.25])
-    right = [Waypoint(p, rr) for p in right_path]
+    right = [Waypoint("right", p, rr) for p in right_path]
     t, c = time.perf_counter(), time.process_time()
     out = cell.execute({"left": left, "right": right})
     wall, cpu = time.perf_counter() - t, time.process_time() - c

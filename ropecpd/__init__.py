@@ -23,7 +23,7 @@ from .similarity import (
     register_on_table,
     similarity,
 )
-from .task import Scenario, Trajectory, TrajectorySamples, Waypoint
+from .task import Scenario, Sync, Trajectory, TrajectorySamples, Waypoint
 from .tracker import DepthImage, FitQuality, Tracker, TrackerConfig
 from .warp import orth, warp_poses, warp_trajectory, warped_grid
 
@@ -54,6 +54,7 @@ __all__ = [
     "register_on_table",
     "similarity",
     "Scenario",
+    "Sync",
     "Trajectory",
     "TrajectorySamples",
     "Waypoint",

@@ -1,6 +1,9 @@
-"""Taught-task value types: waypoints, per-arm trajectories, scenarios (taught steps, recoveries).
+"""Taught-task value types: waypoints, per-arm trajectories, sync points, scenarios (taught steps,
+recoveries).
 
-All are immutable and validated on construction. Positions are metres in the world frame (z up).
+This is the one model of a step: the planner plans with it, the task library stores it, the
+service and the recordings convert it at their edges. All are immutable and validated on
+construction. Positions are metres in the world frame (z up).
 Rotations are held as 3x3 matrices; ``to_dict`` writes them as scalar-last quaternions
 ``[x, y, z, w]`` (scipy's ``Rotation.as_quat`` convention) under ``"rotation"``, and ``from_dict``
 accepts that or a nested 3x3 list. ``to_dict`` output is plain JSON (lists, str, int, float, None).
@@ -277,6 +280,84 @@ class Trajectory:
         return traj
 
 
+@dataclass(frozen=True)
+class Sync:
+    """Two arms in time: ``arm`` starts towards its waypoint ``waypoint`` only once ``after_arm``
+    has reached its waypoint ``after_waypoint`` (and acted its gripper there).
+
+    Indices count each arm's own waypoints from 0. Without syncs the arms run at once, each on its
+    own time. Example, one arm holds a strand up while the other passes the free end under it:
+    the passing arm's first waypoint under the strand waits for the holding arm's lift, and the
+    holding arm's lowering waits for the passing arm's last waypoint beyond it.
+    """
+
+    arm: str
+    waypoint: int
+    after_arm: str
+    after_waypoint: int
+
+    def __post_init__(self) -> None:
+        _choice("sync arm", self.arm, ARMS)
+        _choice("sync after_arm", self.after_arm, ARMS)
+        if self.arm == self.after_arm:
+            raise ValueError(f"a sync joins two arms; both are {self.arm!r}")
+        for name in ("waypoint", "after_waypoint"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or int(v) < 0:
+                raise ValueError(f"sync {name} must be an integer >= 0, got {v!r}")
+            object.__setattr__(self, name, int(v))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "arm": self.arm,
+            "waypoint": self.waypoint,
+            "after_arm": self.after_arm,
+            "after_waypoint": self.after_waypoint,
+        }
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> Sync:
+        if not isinstance(d, Mapping):
+            raise ValueError(f"a sync must be an object, got {type(d).__name__}")
+        missing = [k for k in ("arm", "waypoint", "after_arm", "after_waypoint") if k not in d]
+        if missing:
+            raise ValueError(f"sync is missing {', '.join(missing)}")
+        return Sync(d["arm"], d["waypoint"], d["after_arm"], d["after_waypoint"])
+
+
+def check_syncs(counts: Mapping[str, int], syncs: Iterable[Sync]) -> tuple[Sync, ...]:
+    """``syncs`` as a tuple, checked against the waypoint ``counts`` per arm: every index names a
+    waypoint, and no set of syncs waits in a circle (the arms would wait for each other forever).
+    Raises ``ValueError`` naming the sync at fault."""
+    out = tuple(syncs)
+    for i, y in enumerate(out):
+        if not isinstance(y, Sync):
+            raise ValueError(f"syncs[{i}] is a {type(y).__name__}, not a Sync")
+        for arm, k in ((y.arm, y.waypoint), (y.after_arm, y.after_waypoint)):
+            if k >= counts.get(arm, 0):
+                n = counts.get(arm, 0)
+                raise ValueError(f"syncs[{i}]: the {arm} arm has no waypoint {k} ({n} in all)")
+    # events (arm, k): reaching waypoint k; arm's waypoint k needs (arm, k - 1) and each sync's
+    # awaited event. Kahn's algorithm over the events: a circle leaves events unreached.
+    needs: dict[tuple[str, int], list[tuple[str, int]]] = {
+        (arm, k): ([(arm, k - 1)] if k else []) for arm, n in counts.items() for k in range(n)
+    }
+    for y in out:
+        needs[(y.arm, y.waypoint)].append((y.after_arm, y.after_waypoint))
+    done: set[tuple[str, int]] = set()
+    while True:
+        ready = [e for e, pre in needs.items() if e not in done and all(p in done for p in pre)]
+        if not ready:
+            break
+        done.update(ready)
+    if len(done) < len(needs):
+        stuck = next(y for y in out if (y.arm, y.waypoint) not in done)
+        raise ValueError(
+            f"the syncs wait in a circle: the {stuck.arm} arm's waypoint {stuck.waypoint} can never start"
+        )
+    return out
+
+
 def _json_copy(name: str, value: Mapping[str, Any]) -> Mapping[str, Any]:
     if not isinstance(value, Mapping):
         raise ValueError(f"{name} must be a mapping, got {type(value).__name__}")
@@ -292,8 +373,10 @@ class Scenario:
     """A taught step or a recovery: the rope state X_s (N, 3) metres and each arm's trajectory.
 
     name: unique within a planner. kind: 'step' (taught in order; ``index`` its position in the
-    task) or 'recovery' (taught after a failure; ``metadata`` may link the failure). metadata is
-    any JSON object (copied, read-only).
+    task) or 'recovery' (taught after a failure: ``failure`` is that failure's id; ``index`` its
+    place among the task's recoveries). syncs: where one arm waits for the other
+    (:class:`Sync`); none: each arm runs on its own time. time: when it was taught, seconds
+    since the epoch (None: unknown). metadata is any JSON object (copied, read-only).
     """
 
     name: str
@@ -302,6 +385,9 @@ class Scenario:
     kind: str = "step"
     index: int | None = None
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    syncs: tuple[Sync, ...] = ()
+    failure: str | None = None
+    time: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -325,6 +411,15 @@ class Scenario:
                 raise ValueError(f"index must be an integer >= 0 or None, got {self.index!r}")
             object.__setattr__(self, "index", int(self.index))
         object.__setattr__(self, "metadata", _json_copy("metadata", self.metadata))
+        counts = {arm: len(tr) for arm, tr in trajs.items()}
+        object.__setattr__(self, "syncs", check_syncs(counts, self.syncs))
+        if self.failure is not None and (not isinstance(self.failure, str) or not self.failure):
+            raise ValueError(f"failure must be a failure id (a non-empty string), got {self.failure!r}")
+        if self.time is not None:
+            t = float(self.time)
+            if not np.isfinite(t):
+                raise ValueError(f"time must be finite or None, got {self.time!r}")
+            object.__setattr__(self, "time", t)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Scenario):
@@ -337,6 +432,10 @@ class Scenario:
     def n_nodes(self) -> int:
         return self.state.shape[0]
 
+    def waypoint_counts(self) -> dict[str, int]:
+        """{arm: waypoints} of the arms that have a trajectory."""
+        return {arm: len(tr) for arm, tr in self.trajectories.items()}
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form; rotations as scalar-last quaternions (``rotation_format``)."""
         return {
@@ -346,6 +445,9 @@ class Scenario:
             "state": [[float(v) for v in p] for p in self.state],
             "trajectories": {arm: tr.to_dict() for arm, tr in self.trajectories.items()},
             "metadata": json.loads(json.dumps(dict(self.metadata))),
+            "syncs": [y.to_dict() for y in self.syncs],
+            "failure": self.failure,
+            "time": self.time,
             "rotation_format": ROTATION_FORMAT,
         }
 
@@ -370,4 +472,7 @@ class Scenario:
             kind=d.get("kind", "step"),
             index=d.get("index"),
             metadata=d.get("metadata", {}),
+            syncs=tuple(Sync.from_dict(y) for y in d.get("syncs", ())),
+            failure=d.get("failure"),
+            time=d.get("time"),
         )

@@ -5,12 +5,15 @@ Every refusal is an :class:`ApiError` whose ``detail`` names the argument and th
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .models import ArmWaypoints, ArmWaypointsOut, WaypointOut
+import ropecpd
+
+from .models import ArmWaypoints, ArmWaypointsOut, SyncModel, WaypointOut
 
 ARMS = ("left", "right")
 
@@ -65,16 +68,16 @@ def raw_points(body: bytes, count: int | None, *, max_points: int) -> np.ndarray
     return points("points", np.frombuffer(body, dtype="<f4").reshape(n, 3), max_points=max_points)
 
 
-def waypoint_arrays(
-    waypoints: ArmWaypoints, *, max_waypoints: int
-) -> dict[str, tuple[np.ndarray, np.ndarray, list[str]]]:
-    """Per arm: (K, 3) positions, (K, 3, 3) rotation matrices, K gripper states. Rotations must be
-    proper (orthonormal within 1e-3, determinant +1); they are re-orthonormalised."""
+def trajectories(waypoints: ArmWaypoints, *, max_waypoints: int) -> dict[str, ropecpd.Trajectory]:
+    """Per arm with waypoints: its ``ropecpd.Trajectory``. Rotations must be proper (orthonormal
+    within 1e-3, determinant +1); they are re-orthonormalised."""
     out = {}
     for arm in ARMS:
         wps = getattr(waypoints, arm)
         if len(wps) > max_waypoints:
             raise ApiError(413, f"{arm} has {len(wps)} waypoints, above the limit of {max_waypoints}")
+        if not wps:
+            continue
         P = np.array([w.position for w in wps], dtype=np.float64).reshape(-1, 3)
         R = np.array([w.rotation for w in wps], dtype=np.float64).reshape(-1, 3, 3)
         for k, r in enumerate(R):
@@ -87,10 +90,18 @@ def waypoint_arrays(
                     f"waypoints.{arm}[{k}].rotation is not a rotation matrix "
                     f"(|R R^T - I| = {err:.2g}, det = {det:.3g})",
                 )
-        if len(R):
-            R = Rotation.from_matrix(R).as_matrix()
-        out[arm] = (P, R, [w.gripper for w in wps])
+        R = Rotation.from_matrix(R).as_matrix()
+        out[arm] = ropecpd.Trajectory.from_poses(arm, P, R, [w.gripper for w in wps])
     return out
+
+
+def syncs(models: list[SyncModel], trajs: Mapping[str, ropecpd.Trajectory]) -> tuple[ropecpd.Sync, ...]:
+    """The request's syncs, checked against its waypoints (422 naming the sync at fault)."""
+    try:
+        found = [ropecpd.Sync(m.arm, m.waypoint, m.after_arm, m.after_waypoint) for m in models]
+        return ropecpd.task.check_syncs({arm: len(tr) for arm, tr in trajs.items()}, found)
+    except ValueError as exc:
+        raise ApiError(422, f"syncs: {exc}") from None
 
 
 def quaternions(R: np.ndarray) -> np.ndarray:
@@ -100,12 +111,18 @@ def quaternions(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat()
 
 
-def waypoints_out(per_arm: dict[str, tuple[np.ndarray, np.ndarray, list[str]]]) -> ArmWaypointsOut:
-    def one(P: np.ndarray, R: np.ndarray, grippers: list[str]) -> list[WaypointOut]:
-        Q = quaternions(R)
+def waypoints_out(trajs: Mapping[str, ropecpd.Trajectory]) -> ArmWaypointsOut:
+    """Each arm's waypoints as the service answers them (matrix and quaternion)."""
+
+    def one(tr: ropecpd.Trajectory) -> list[WaypointOut]:
+        R = tr.rotations
         return [
             WaypointOut(position=p.tolist(), rotation=r.tolist(), quaternion=q.tolist(), gripper=g)
-            for p, r, q, g in zip(P, R, Q, grippers, strict=True)
+            for p, r, q, g in zip(tr.positions, R, quaternions(R), tr.grippers, strict=True)
         ]
 
-    return ArmWaypointsOut(**{arm: one(*per_arm[arm]) for arm in ARMS if arm in per_arm})
+    return ArmWaypointsOut(**{arm: one(trajs[arm]) for arm in ARMS if arm in trajs})
+
+
+def syncs_out(found: tuple[ropecpd.Sync, ...]) -> list[SyncModel]:
+    return [SyncModel(**y.to_dict()) for y in found]

@@ -19,8 +19,8 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -29,8 +29,7 @@ import numpy as np
 import ropecpd
 
 from . import messages
-from .convert import ARMS, quaternions
-from .models import ArmWaypointsOut, WaypointOut
+from .convert import ARMS, quaternions, syncs_out, waypoints_out
 from .recordings import (
     GRID_COLOR,
     BadRecording,
@@ -45,9 +44,6 @@ from .security import check_name
 log = logging.getLogger(__name__)
 
 Kind = Literal["step", "recovery"]
-PerArm = dict[
-    str, tuple[np.ndarray, np.ndarray, list[str]]
-]  # (K, 3) positions, (K, 3, 3) rotations, grippers
 MAX_FAILURES = 1000
 
 
@@ -60,34 +56,48 @@ class LibraryError(Exception):
         self.detail = detail
 
 
-@dataclass
-class Step:
-    """A taught step or a recovery (a scenario of the planner)."""
+def step_record(task: str, step: ropecpd.Scenario) -> messages.TaughtStepRecord:
+    """The file's record of a taught step or recovery (``server.models.StepBase`` and its task)."""
+    fields: dict[str, Any] = dict(
+        task=task,
+        name=step.name,
+        index=step.index or 0,
+        state=step.state.tolist(),
+        waypoints=waypoints_out(step.trajectories),
+        syncs=syncs_out(step.syncs),
+        time=step.time or 0.0,
+    )
+    if step.kind == "recovery":
+        return messages.RecoveryRecord(failure=step.failure, **fields)
+    return messages.TaughtStepRecord(**fields)
 
-    name: str
-    index: int
-    kind: Kind
-    state: np.ndarray  # (N, 3) metres, X_s
-    waypoints: PerArm
-    time: float
-    failure: str | None = None  # for a recovery
 
-    def record(self, task: str) -> messages.TaughtStepRecord:
-        fields: dict[str, Any] = dict(
-            task=task,
-            name=self.name,
-            index=self.index,
-            state=self.state.tolist(),
-            waypoints=_waypoints_out(self.waypoints),
-            time=self.time,
-        )
-        if self.kind == "recovery":
-            return messages.RecoveryRecord(failure=self.failure, **fields)
-        return messages.TaughtStepRecord(**fields)
+def _scenario(rec: messages.TaughtStepRecord) -> ropecpd.Scenario:
+    """The ``ropecpd.Scenario`` a file's record holds (``ValueError`` where it is not a valid one)."""
+    trajectories = {}
+    for arm in ARMS:
+        wps = getattr(rec.waypoints, arm)
+        if wps:
+            trajectories[arm] = ropecpd.Trajectory(
+                ropecpd.Waypoint(arm, w.position, w.rotation, w.gripper) for w in wps
+            )
+    recovery = isinstance(rec, messages.RecoveryRecord)
+    return ropecpd.Scenario(
+        name=rec.name,
+        state=np.asarray(rec.state, dtype=np.float64).reshape(-1, 3),
+        trajectories=trajectories,
+        kind="recovery" if recovery else "step",
+        index=rec.index,
+        syncs=tuple(ropecpd.Sync(**y.model_dump()) for y in rec.syncs),
+        failure=rec.failure if recovery else None,
+        time=rec.time,
+    )
 
 
 @dataclass
 class Failure:
+    """A failure of a task and the names of its recovery moves, in the order they were taught."""
+
     id: str
     time: float
     state: np.ndarray  # (N, 3)
@@ -102,8 +112,9 @@ class Failure:
         """The first move of the failure's recovery (None: no recovery taught yet)."""
         return self.recoveries[0] if self.recoveries else None
 
-    def record(self, task: str) -> messages.FailureRecord:
-        return messages.FailureRecord(
+    def fields(self, task: str) -> dict[str, Any]:
+        """The fields of ``server.models.FailureBase`` (the file's record and the service's answer)."""
+        return dict(
             id=self.id,
             task=task,
             time=self.time,
@@ -114,10 +125,17 @@ class Failure:
             best_similarity=self.best_similarity,
         )
 
+    def record(self, task: str) -> messages.FailureRecord:
+        return messages.FailureRecord(**self.fields(task))
+
 
 @dataclass
 class Plan:
-    """A planner decision with the chosen scenario's waypoints warped onto the current state."""
+    """A planner decision, the chosen scenario, and its trajectories warped onto the current state.
+
+    trajectories: {arm: ropecpd.Trajectory} warped (eqs. 13-14); syncs: the scenario's, which
+    the warp keeps (it moves poses, not their order). grid: the warped grid's lines, if asked.
+    """
 
     task: str
     step: str
@@ -126,10 +144,20 @@ class Plan:
     similarity: float
     threshold: float
     needs_recovery: bool
-    waypoints: PerArm
+    scenario: ropecpd.Scenario
+    trajectories: dict[str, ropecpd.Trajectory]
     grid: list[np.ndarray] | None
     failure: str | None
     seconds: float
+
+    @property
+    def syncs(self) -> tuple[ropecpd.Sync, ...]:
+        return self.scenario.syncs
+
+    def poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """{arm: ((K, 3) positions, (K, 4) scalar-last quaternions)} of the warped trajectories,
+        as a session records them."""
+        return {arm: (tr.positions, quaternions(tr.rotations)) for arm, tr in self.trajectories.items()}
 
     def record(self) -> messages.DecisionRecord:
         return messages.DecisionRecord(
@@ -147,70 +175,35 @@ class Plan:
 
 @dataclass
 class Task:
+    """A task: its taught steps in order, its recoveries in the order they were taught (each a
+    ``ropecpd.Scenario``), its failures by id and its goal shape."""
+
     name: str
     path: Path
     threshold: float
-    steps: list[Step] = field(default_factory=list)
-    recoveries: list[Step] = field(default_factory=list)
+    steps: list[ropecpd.Scenario] = field(default_factory=list)
+    recoveries: list[ropecpd.Scenario] = field(default_factory=list)
     failures: dict[str, Failure] = field(default_factory=dict)
     goal: np.ndarray | None = None
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
-    _planner: Any = field(default=None, repr=False)
+    _planner: ropecpd.Planner | None = field(default=None, repr=False)
 
-    def scenarios(self) -> list[Step]:
+    def scenarios(self) -> list[ropecpd.Scenario]:
         return self.steps + self.recoveries
 
-    def find(self, name: str) -> Step | None:
+    def find(self, name: str) -> ropecpd.Scenario | None:
         return next((s for s in self.scenarios() if s.name == name), None)
 
-
-def _waypoints_out(per_arm: PerArm) -> ArmWaypointsOut:
-    def one(P: np.ndarray, R: np.ndarray, grippers: list[str]) -> list[WaypointOut]:
-        Q = quaternions(R)
-        return [
-            WaypointOut(position=p.tolist(), rotation=r.tolist(), quaternion=q.tolist(), gripper=g)
-            for p, r, q, g in zip(P, R, Q, grippers, strict=True)
-        ]
-
-    return ArmWaypointsOut(**{arm: one(*per_arm[arm]) for arm in ARMS if arm in per_arm})
+    def planner(self) -> ropecpd.Planner:
+        """The task's planner over its scenarios (built on first use after a change)."""
+        if self._planner is None:
+            self._planner = ropecpd.Planner(self.scenarios(), threshold=self.threshold)
+        return self._planner
 
 
-def _per_arm(wps: ArmWaypointsOut) -> PerArm:
-    out: PerArm = {}
-    for arm in ARMS:
-        items = getattr(wps, arm)
-        P = np.array([w.position for w in items], dtype=np.float64).reshape(-1, 3)
-        R = np.array([w.rotation for w in items], dtype=np.float64).reshape(-1, 3, 3)
-        out[arm] = (P, R, [w.gripper for w in items])
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# The planner's view of a task (ropecpd.Scenario / Planner)
-
-
-def _scenario(step: Step) -> Any:
-    """The ``ropecpd.Scenario`` of a step, with its waypoints as a ``ropecpd.Trajectory`` per arm."""
-    trajectories = {}
-    for arm, (P, R, grippers) in step.waypoints.items():
-        if len(P):
-            wps = [ropecpd.Waypoint(arm, p, r, g) for p, r, g in zip(P, R, grippers, strict=True)]
-            trajectories[arm] = ropecpd.Trajectory(wps)
-    metadata = {} if step.failure is None else {"failure": step.failure}
-    return ropecpd.Scenario(
-        name=step.name,
-        state=step.state,
-        trajectories=trajectories,
-        kind=step.kind,
-        index=step.index,
-        metadata=metadata,
-    )
-
-
-def _planner(task: Task) -> Any:
-    if task._planner is None:
-        task._planner = ropecpd.Planner([_scenario(s) for s in task.scenarios()], threshold=task.threshold)
-    return task._planner
+def _reindexed(scenarios: list[ropecpd.Scenario]) -> list[ropecpd.Scenario]:
+    """The scenarios with ``index`` their place in the list."""
+    return [s if s.index == k else replace(s, index=k) for k, s in enumerate(scenarios)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -236,11 +229,10 @@ def _write_task(task: Task) -> None:
         for k, step in enumerate(task.scenarios()):
             t = t0 + (k + 1) * 1_000_000
             base = "/task/steps" if step.kind == "step" else "/task/recoveries"
-            messages.log(f, base, step.record(task.name), t)
+            messages.log(f, base, step_record(task.name, step), t)
             f.rope(f"{base}/rope", step.state, t, entity=step.name)
-            for arm, (P, R, _) in step.waypoints.items():
-                if len(P):
-                    f.poses(f"{base}/{arm}", P, quaternions(R), t)
+            for arm, tr in step.trajectories.items():
+                f.poses(f"{base}/{arm}", tr.positions, quaternions(tr.rotations), t)
         for k, failure in enumerate(task.failures.values()):
             t = t0 + (k + 1) * 1_000_000
             messages.log(f, "/task/failures", failure.record(task.name), t)
@@ -261,23 +253,17 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
         threshold=header.threshold,
         goal=None if header.goal is None else np.asarray(header.goal, dtype=np.float64),
     )
-    steps: dict[str, Step] = {}
+    names: set[str] = set()
     for _, rec in records:
         if isinstance(rec, messages.TaughtStepRecord):
-            kind: Kind = "recovery" if isinstance(rec, messages.RecoveryRecord) else "step"
-            if rec.name in steps:
+            if rec.name in names:
                 raise BadRecording(f"step {rec.name!r} appears twice")
-            step = Step(
-                name=rec.name,
-                index=rec.index,
-                kind=kind,
-                state=np.asarray(rec.state, dtype=np.float64).reshape(-1, 3),
-                waypoints=_per_arm(rec.waypoints),
-                time=rec.time,
-                failure=getattr(rec, "failure", None),
-            )
-            steps[rec.name] = step
-            (task.recoveries if kind == "recovery" else task.steps).append(step)
+            names.add(rec.name)
+            try:
+                step = _scenario(rec)
+            except ValueError as exc:
+                raise BadRecording(f"step {rec.name!r} is not a valid scenario: {exc}") from None
+            (task.recoveries if step.kind == "recovery" else task.steps).append(step)
         elif isinstance(rec, messages.FailureRecord):
             task.failures[rec.id] = Failure(
                 id=rec.id,
@@ -288,21 +274,16 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
                 best_step=rec.best_step,
                 best_similarity=rec.best_similarity,
             )
-    missing = [n for n in header.steps if n not in steps]
+    missing = [n for n in header.steps if n not in names]
     if missing:
         raise BadRecording(f"the task lists steps with no record: {missing}")
-    task.steps.sort(key=lambda s: s.index)
+    task.steps.sort(key=lambda s: s.index or 0)
     for r in task.recoveries:  # the file keeps the moves in the order they were taught
         if r.failure in task.failures:
             task.failures[r.failure].recoveries.append(r.name)
     n_nodes = {len(s.state) for s in task.scenarios()}
     if len(n_nodes) > 1:
         raise BadRecording(f"the task's steps have different node counts: {sorted(n_nodes)}")
-    for step in task.scenarios():
-        try:
-            _scenario(step)
-        except ValueError as exc:
-            raise BadRecording(f"step {step.name!r} is not a valid scenario: {exc}") from None
     return task
 
 
@@ -325,6 +306,11 @@ def read_task(source: Path | bytes, path: Path | None = None) -> Task:
     meta = info.metadata.get(messages.METADATA, {})
     if meta.get("kind") != "task":
         raise BadRecording("the file's 'ropecpd' metadata does not say kind=task")
+    fmt = meta.get("format", "1")
+    if fmt not in messages.FORMATS:
+        raise BadRecording(
+            f"the file is of format {fmt!r}; this version reads formats {', '.join(messages.FORMATS)}"
+        )
     return _task_from_records(path or Path(str(meta.get("task", "task")) + ".mcap"), records)
 
 
@@ -430,33 +416,59 @@ class Library:
         return task
 
     def teach_step(
-        self, task_name: str, name: str, state: np.ndarray, waypoints: PerArm, index: int | None
-    ) -> Step:
+        self,
+        task_name: str,
+        name: str,
+        state: np.ndarray,
+        trajectories: Mapping[str, ropecpd.Trajectory],
+        index: int | None = None,
+        *,
+        syncs: tuple[ropecpd.Sync, ...] = (),
+    ) -> ropecpd.Scenario:
         """Add a taught step (index: its place, default last); saved before returning."""
         task = self._task_or_new(task_name)
         with task.lock:
             if task.find(name) is not None:
                 raise LibraryError(409, f"task {task_name!r} has a step or recovery named {name!r} already")
             self._check_nodes(task, state, "state")
-            step = Step(name, 0, "step", state, waypoints, time.time())
+            step = self._new_scenario(name, state, trajectories, syncs, "step", None)
             before = list(task.steps)
             pos = len(task.steps) if index is None else min(index, len(task.steps))
-            task.steps.insert(pos, step)
-            for k, s in enumerate(task.steps):
-                s.index = k
+            task.steps[:] = _reindexed([*before[:pos], step, *before[pos:]])
             old_planner, task._planner = task._planner, None
 
             def undo() -> None:
                 task.steps[:] = before
-                for k, s in enumerate(task.steps):
-                    s.index = k
                 task._planner = old_planner
                 if not task.scenarios() and not task.path.exists():  # a new task that never got saved
                     with self._lock:
                         self.tasks.pop(task.name, None)
 
             self._save(task, undo)
-            return step
+            return task.steps[pos]
+
+    @staticmethod
+    def _new_scenario(
+        name: str,
+        state: np.ndarray,
+        trajectories: Mapping[str, ropecpd.Trajectory],
+        syncs: tuple[ropecpd.Sync, ...],
+        kind: Kind,
+        failure: str | None,
+    ) -> ropecpd.Scenario:
+        try:
+            return ropecpd.Scenario(
+                name=name,
+                state=state,
+                trajectories=trajectories,
+                kind=kind,
+                index=0,
+                syncs=syncs,
+                failure=failure,
+                time=time.time(),
+            )
+        except ValueError as exc:
+            raise LibraryError(422, f"not a valid {kind}: {exc}") from None
 
     def set_goal(self, task_name: str, goal: np.ndarray) -> Task:
         task = self.task(task_name)
@@ -480,7 +492,7 @@ class Library:
         record_failure: bool = True,
         among: list[str] | None = None,
     ) -> Plan:
-        """Choose a scenario for ``state`` (N, 3), warp its waypoints (and the grid's lines, for
+        """Choose a scenario for ``state`` (N, 3), warp its trajectories (and the grid's lines, for
         ``grid`` = (lower, upper, spacing)); a decision below the threshold is kept as a failure.
         among: choose only from these scenarios (``ropecpd.Planner.plan``; None: from all)."""
         task = self.task(task_name)
@@ -492,23 +504,18 @@ class Library:
                 check_grid(*grid)
             t0 = time.perf_counter()
             try:
-                planner = _planner(task)
+                planner = task.planner()
             except ValueError as exc:
                 raise LibraryError(409, f"task {task_name!r} cannot be planned: {exc}") from None
             try:
                 decision = planner.plan(state, among)
             except ValueError as exc:
                 raise LibraryError(422, f"the planner refused the state: {exc}") from None
-            chosen = task.find(decision.step)
-            if chosen is None:  # the planner only knows our scenarios
-                raise RuntimeError(f"the planner chose an unknown scenario {decision.step!r}")
-            warped: PerArm = {}
-            for arm, (P, R, grippers) in chosen.waypoints.items():
-                if len(P):
-                    P2, R2 = ropecpd.warp_poses(decision.registration, P, R)
-                    warped[arm] = (np.asarray(P2, float), np.asarray(R2, float), grippers)
-                else:
-                    warped[arm] = (P, R, grippers)
+            chosen = decision.scenario
+            warped = {}
+            for arm, tr in chosen.trajectories.items():
+                P, R = ropecpd.warp_poses(decision.registration, tr.positions, tr.rotations)
+                warped[arm] = ropecpd.Trajectory.from_poses(arm, P, R, tr.grippers)
             lines = None
             if grid is not None:
                 lower, upper, spacing = grid
@@ -521,12 +528,13 @@ class Library:
             return Plan(
                 task=task.name,
                 step=chosen.name,
-                kind=chosen.kind,
+                kind=chosen.kind,  # type: ignore[arg-type]
                 similarities=similarities,
                 similarity=best,
                 threshold=task.threshold,
                 needs_recovery=bool(decision.needs_recovery),
-                waypoints=warped,
+                scenario=chosen,
+                trajectories=warped,
                 grid=lines,
                 failure=failure_id,
                 seconds=time.perf_counter() - t0,
@@ -575,11 +583,12 @@ class Library:
         self,
         task_name: str,
         failure_id: str,
-        waypoints: PerArm,
+        trajectories: Mapping[str, ropecpd.Trajectory],
         *,
         name: str | None = None,
         state: np.ndarray | None = None,
-    ) -> Step:
+        syncs: tuple[ropecpd.Sync, ...] = (),
+    ) -> ropecpd.Scenario:
         """Add a recovery move for a failure: it joins the planner at once and is saved before
         returning. The first move starts from ``state`` (default: the failure's state); a further
         move (the failure has a recovery already) needs the ``state`` it starts from, the rope as
@@ -601,8 +610,9 @@ class Library:
                 raise LibraryError(409, f"task {task_name!r} has a step or recovery named {name!r} already")
             state = failure.state if state is None else state
             self._check_nodes(task, state, "state")
-            step = Step(name, len(task.recoveries), "recovery", state, waypoints, time.time(), failure_id)
-            planner = _planner(task)
+            step = self._new_scenario(name, state, trajectories, syncs, "recovery", failure_id)
+            step = replace(step, index=len(task.recoveries))
+            planner = task.planner()
             task.recoveries.append(step)
             failure.recoveries.append(name)
 
@@ -612,17 +622,17 @@ class Library:
                 task._planner = None  # rebuilt without it on the next plan
 
             self._save(task, undo)
-            planner.add(_scenario(step))  # joins planning at once
+            planner.add(step)  # joins planning at once
             return step
 
-    def recovery_moves(self, task_name: str, failure_id: str) -> list[Step]:
+    def recovery_moves(self, task_name: str, failure_id: str) -> list[ropecpd.Scenario]:
         """The moves of a failure's recovery, in the order they were taught (empty: none yet)."""
         task = self.task(task_name)
         with task.lock:
             failure = self.failure(task_name, failure_id)
             return [self.recovery(task_name, n) for n in failure.recoveries]
 
-    def recovery(self, task_name: str, name: str) -> Step:
+    def recovery(self, task_name: str, name: str) -> ropecpd.Scenario:
         """The recovery ``name`` of a task (404 if the task has none of that name)."""
         task = self.task(task_name)
         with task.lock:
@@ -631,28 +641,24 @@ class Library:
                 raise LibraryError(404, f"task {task_name!r} has no recovery {name!r}")
             return step
 
-    def delete_recovery(self, task_name: str, name: str) -> Step:
+    def delete_recovery(self, task_name: str, name: str) -> ropecpd.Scenario:
         """Remove a recovery move from planning and from the task's file; its failure stays, with
         its other moves (without a recovery when it was the only one: one can be taught for it
-        again). Saved before returning; returns the step."""
+        again). Saved before returning; returns the recovery."""
         task = self.task(task_name)
         with task.lock:
             step = self.recovery(task_name, name)
-            at = task.recoveries.index(step)
+            before = list(task.recoveries)
             failure = task.failures.get(step.failure or "")
             moves = None if failure is None else list(failure.recoveries)
             old_planner = task._planner
-            task.recoveries.remove(step)
-            for k, r in enumerate(task.recoveries):
-                r.index = k
+            task.recoveries[:] = _reindexed([r for r in before if r is not step])
             if failure is not None:
                 failure.recoveries.remove(step.name)
             task._planner = None  # rebuilt without it on the next plan
 
             def undo() -> None:
-                task.recoveries.insert(at, step)
-                for k, r in enumerate(task.recoveries):
-                    r.index = k
+                task.recoveries[:] = before
                 if failure is not None and moves is not None:
                     failure.recoveries[:] = moves
                 task._planner = old_planner
@@ -660,9 +666,9 @@ class Library:
             self._save(task, undo)
             return step
 
-    def rename_recovery(self, task_name: str, name: str, new_name: str) -> Step:
+    def rename_recovery(self, task_name: str, name: str, new_name: str) -> ropecpd.Scenario:
         """Give a recovery move a new name (its failure points to it by the new name, and planning
-        names it so). Saved before returning; returns the step."""
+        names it so). Saved before returning; returns the renamed recovery."""
         check_name(new_name, "recovery name")
         task = self.task(task_name)
         with task.lock:
@@ -675,21 +681,23 @@ class Library:
                 )
             failure = task.failures.get(step.failure or "")
             old_planner = task._planner
+            at = task.recoveries.index(step)
+            renamed = replace(step, name=new_name)
 
-            def rename(to: str) -> None:
+            def put(s: ropecpd.Scenario, old: str, to: str) -> None:
+                task.recoveries[at] = s
                 if failure is not None:
-                    failure.recoveries[failure.recoveries.index(step.name)] = to
-                step.name = to
+                    failure.recoveries[failure.recoveries.index(old)] = to
 
-            rename(new_name)
+            put(renamed, name, new_name)
             task._planner = None  # the planner's scenario carries the name: rebuilt on the next plan
 
             def undo() -> None:
-                rename(name)
+                put(step, new_name, name)
                 task._planner = old_planner
 
             self._save(task, undo)
-            return step
+            return renamed
 
 
 MAX_GRID_POINTS = 50_000

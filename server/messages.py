@@ -14,10 +14,14 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .models import ArmWaypointsOut, Fit, Gripper, Name, Points, Timing
+from .models import FailureBase, Fit, Gripper, Name, Points, StepBase, Timing
 from .recordings import McapFile
 
-FORMAT = "1"
+FORMAT = "2"
+"""Version of our files' content: "2" adds the syncs of two-arm steps; files of format "1" (no
+syncs) load as they are."""
+FORMATS = ("1", "2")
+"""The formats this version reads."""
 METADATA = "ropecpd"
 
 
@@ -34,19 +38,15 @@ class TaskRecord(AppMessage):
     threshold: float = Field(ge=0, le=1)
     steps: list[str]
     goal: Points | None = None
-    format: Literal["1"] = FORMAT
+    format: Literal["1", "2"] = FORMAT
 
 
-class TaughtStepRecord(AppMessage):
-    """A taught step: the rope state X_s when teaching began and each arm's waypoints."""
+class TaughtStepRecord(StepBase, AppMessage):
+    """A taught step (``server.models.StepBase``: X_s, each arm's waypoints, syncs) of a task."""
 
+    model_config = ConfigDict(extra="forbid")
     schema_name: ClassVar[str] = "ropecpd.TaughtStep"
     task: Name
-    name: Name
-    index: int = Field(ge=0)
-    state: Points
-    waypoints: ArmWaypointsOut
-    time: float
 
 
 class RecoveryRecord(TaughtStepRecord):
@@ -56,18 +56,11 @@ class RecoveryRecord(TaughtStepRecord):
     failure: Name
 
 
-class FailureRecord(AppMessage):
-    """A state the planner could not match: its best similarity was below the threshold."""
+class FailureRecord(FailureBase, AppMessage):
+    """A state the planner could not match (``server.models.FailureBase``)."""
 
+    model_config = ConfigDict(extra="forbid")
     schema_name: ClassVar[str] = "ropecpd.Failure"
-    id: Name
-    task: Name
-    time: float
-    state: Points
-    cloud: Points | None = None
-    similarities: dict[str, float]
-    best_step: str
-    best_similarity: float
 
 
 class DecisionRecord(AppMessage):

@@ -190,6 +190,17 @@ class ArmWaypointsOut(BaseModel):
     right: list[WaypointOut] = Field(default_factory=list)
 
 
+class SyncModel(Strict):
+    """Two arms in time: ``arm`` starts towards its waypoint ``waypoint`` only once ``after_arm``
+    has reached its waypoint ``after_waypoint`` (and acted its gripper there). Indices count
+    each arm's own waypoints from 0."""
+
+    arm: Arm
+    waypoint: Annotated[int, Field(ge=0)]
+    after_arm: Arm
+    after_waypoint: Annotated[int, Field(ge=0)]
+
+
 class StepIn(Strict):
     name: Name = Field(description="unique in its task")
     index: Annotated[int, Field(ge=0, le=10_000)] | None = Field(
@@ -197,16 +208,24 @@ class StepIn(Strict):
     )
     state: Points = Field(description="the rope state X_s (N, 3) when teaching started")
     waypoints: ArmWaypoints
+    syncs: list[SyncModel] = Field(default_factory=list, description="where one arm waits for the other")
 
 
-class StepOut(BaseModel):
-    name: str
-    index: int
+class StepBase(BaseModel):
+    """A taught step or recovery as it leaves the library (a ``ropecpd.Scenario``): the service's
+    answer and, with its task, the record in the task's file."""
+
+    name: Name
+    index: int = Field(ge=0, description="place among the task's steps (or its recoveries)")
+    state: Points = Field(description="the rope state X_s (N, 3) when teaching started")
+    waypoints: ArmWaypointsOut
+    syncs: list[SyncModel] = Field(default_factory=list, description="where one arm waits for the other")
+    time: float = Field(description="when it was taught")
+
+
+class StepOut(StepBase):
     kind: Literal["step", "recovery"]
     failure: str | None = Field(None, description="for a recovery: the failure it was taught for")
-    state: Points
-    waypoints: ArmWaypointsOut
-    time: float
 
 
 class StepSummary(BaseModel):
@@ -262,20 +281,27 @@ class PlanOut(BaseModel):
     waypoints: ArmWaypointsOut = Field(
         description="the chosen scenario's waypoints warped onto the current state"
     )
+    syncs: list[SyncModel] = Field(default_factory=list, description="the chosen scenario's syncs")
     grid: list[Points] | None = Field(None, description="the grid's lines pushed through the warp")
     failure: str | None = Field(None, description="id of the failure recorded for this plan")
     timing_ms: float
 
 
-class FailureOut(BaseModel):
-    id: str
-    task: str
+class FailureBase(BaseModel):
+    """A state the planner could not match (its best similarity was below the threshold): the
+    service's answer and the record in the task's file."""
+
+    id: Name
+    task: Name
     time: float
-    state: Points
-    cloud: Points | None = None
+    state: Points = Field(description="the tracked rope (N, 3)")
+    cloud: Points | None = Field(None, description="the cloud it was tracked in")
     similarities: dict[str, float]
     best_step: str
     best_similarity: float
+
+
+class FailureOut(FailureBase):
     recovery: str | None = Field(None, description="name of the first move of the recovery taught for it")
     recoveries: list[str] = Field(
         default_factory=list, description="every move of its recovery, each a recovery scenario, in order"
@@ -285,6 +311,7 @@ class FailureOut(BaseModel):
 class RecoveryIn(Strict):
     name: Name | None = Field(None, description="default: recovery-<failure id>, -<k> added for move k >= 2")
     waypoints: ArmWaypoints
+    syncs: list[SyncModel] = Field(default_factory=list, description="where one arm waits for the other")
     state: Points | None = Field(
         None,
         description="the rope when the move starts, its X_s; default: the failure's state. Needed for a "

@@ -60,7 +60,9 @@ def test_mirror_camera_cloud_is_the_cells_while_an_arm_hides_the_rope(cell: SimC
         # the arm comes down over the middle of the rope: fewer points, the same in both
         node = cell.ground_truth()[25]
         R = tool_down("left")
-        out = cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]})
+        out = cell.execute(
+            {"left": [Waypoint("left", node + [0, 0, 0.12], R), Waypoint("left", node + [0, 0, 0.03], R)]}
+        )
         assert out.ok
         hidden = _same_cloud(cell, camera)
         assert hidden < free - 50
@@ -151,7 +153,9 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
     cell.reset(3, "bent")
     node = cell.ground_truth()[25]
     R = tool_down("left")
-    assert cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]}).ok
+    assert cell.execute(
+        {"left": [Waypoint("left", node + [0, 0, 0.12], R), Waypoint("left", node + [0, 0, 0.03], R)]}
+    ).ok
     truth = cell.ground_truth()
     margin = cell.config.rope_radius + 0.005
     _, full = cell.cloud_and_view(None)

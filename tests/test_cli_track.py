@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from ropecpd.cli import main
+from app.cli import main
 from server.recordings import Decoder, McapFile, RecordingReader, scene_lines
 
 POINTCLOUD2 = """\
@@ -131,7 +131,7 @@ def test_track_reads_our_own_recordings_and_writes_beside_them(tmp_path):
             f.rope("/trackers/a/rope", rope_at(i), T0 + i * 33_000_000)
     # a real process, as a user runs it
     done = subprocess.run(
-        [sys.executable, "-m", "ropecpd.cli", "track", str(src)], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "app.cli", "track", str(src)], capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 0, done.stderr
     out = tmp_path / "session.tracked.mcap"
@@ -182,23 +182,10 @@ def test_track_says_what_is_wrong_with_its_input(tmp_path, capsys, case):
     assert expected[1] in err
 
 
-def test_console_and_repeat_say_they_are_not_available_yet(capsys):
-    import importlib.util
-
-    for command, module in (
-        (["console"], "app.console"),
-        (["repeat", "--task", "x", "--trials", "1"], "app.repeat"),
-    ):
-        if importlib.util.find_spec(module) is not None:
-            continue  # the issue that adds it has landed
-        assert main(command) == 2
-        assert "not available yet" in capsys.readouterr().err
-
-
-def test_importing_the_cli_pulls_in_nothing_beyond_numpy_and_scipy():
+def test_starting_the_cli_imports_no_service_simulator_or_recording_library():
     code = (
-        "import sys, ropecpd, ropecpd.cli; "
-        "heavy = ('fastapi', 'foxglove', 'mcap', 'tqdm', 'server', 'uvicorn'); "
+        "import sys, ropecpd, app.cli; "
+        "heavy = ('fastapi', 'foxglove', 'mcap', 'tqdm', 'server', 'uvicorn', 'pybullet', 'viser'); "
         "heavy = [m for m in heavy if m in sys.modules]; "
         "print(heavy)"
     )

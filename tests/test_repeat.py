@@ -12,8 +12,8 @@ import pytest
 
 import ropecpd
 from app import failures, repeat, tasks
+from app.cli import main as cli_main
 from app.scenes import SHIFT_MAX, TURN_MAX, training_rope, trial_rope
-from ropecpd.cli import main as cli_main
 from server.library import read_task
 from server.session import read_session
 
@@ -94,8 +94,8 @@ def test_shipped_tasks_hold_their_taught_steps_and_goals() -> None:
     for t in (z, loop):
         assert t.goal is not None and t.goal.shape == (50, 3)
         for step in t.steps:
-            assert any(len(w[0]) for w in step.waypoints.values())
-            assert "closed" in [g for w in step.waypoints.values() for g in w[2]]  # each step grasps
+            assert step.trajectories
+            assert "closed" in [g for tr in step.trajectories.values() for g in tr.grippers]  # each grasps
     # every step changes the rope enough that the planner tells its result from its start
     for t in (z, loop):
         states = [s.state for s in t.steps] + [t.goal]
@@ -175,15 +175,13 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     target is taken back, and the next one starts from where it left the rope."""
     from types import SimpleNamespace
 
-    from app.teaching import DraftWaypoint, Observation, TeachSession
+    import ropecpd
+    from app.teaching import Observation, TeachSession
     from server.library import Library
 
     target, ropes = _bumped(offsets)
     library = Library(tmp_path)
-    wps = {
-        "left": (np.zeros((1, 3)), np.eye(3)[None], ["open"]),
-        "right": (np.zeros((0, 3)), np.zeros((0, 3, 3)), []),
-    }
+    wps = {"left": ropecpd.Trajectory.from_poses("left", np.zeros((1, 3)), np.eye(3)[None], ["open"])}
     library.teach_step("t", "s", target, wps, None)
     plan = library.plan("t", ropes[0])
     assert plan.needs_recovery and plan.failure is not None
@@ -205,7 +203,7 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     def demonstrate(teach: TeachSession, arm: str, moves: list) -> bool:
         starts.append(teach.draft.state.copy())
         for p, R, g in moves:
-            teach.draft.waypoints.append(DraftWaypoint(arm, p, R, g))
+            teach.draft.insert(len(teach.draft.waypoints), ropecpd.Waypoint(arm, p, R, g))
         station.made += 1
         return True
 

@@ -40,7 +40,7 @@ def start_server(recordings: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     env = {k: v for k, v in os.environ.items() if k != "ROPECPD_TOKEN"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ropecpd.cli", "serve", "--port", str(port), "--recordings", str(recordings)],
+        [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--recordings", str(recordings)],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,

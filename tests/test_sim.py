@@ -121,10 +121,10 @@ def test_grasp_lift_and_drag_move_the_grasped_part_of_the_rope(cell: SimCell) ->
     out = cell.execute(
         {
             "left": [
-                Waypoint(g + [0, 0, 0.1], r),
-                Waypoint(at, r),
-                Waypoint(at, r, "closed"),
-                Waypoint(lift, r, "closed"),
+                Waypoint("left", g + [0, 0, 0.1], r),
+                Waypoint("left", at, r),
+                Waypoint("left", at, r, "closed"),
+                Waypoint("left", lift, r, "closed"),
             ]
         }
     )
@@ -134,7 +134,7 @@ def test_grasp_lift_and_drag_move_the_grasped_part_of_the_rope(cell: SimCell) ->
     assert gt1[cell.grasped_node("left"), 2] > 0.12  # the grasped node is up in the air
     tool = cell.pose("left").position
     assert np.linalg.norm(gt1[cell.grasped_node("left")] - tool) < 0.02
-    out = cell.execute({"left": [Waypoint(drag, r, "closed")]})
+    out = cell.execute({"left": [Waypoint("left", drag, r, "closed")]})
     assert out.status == "reached", out.detail
     gt2 = cell.ground_truth()
     k = cell.grasped_node("left")
@@ -200,7 +200,7 @@ def test_an_arm_between_camera_and_rope_removes_points_there(cell: SimCell) -> N
 
     before = points_near(hidden)
     assert before.min() > 0
-    out = cell.execute({"left": [Waypoint(tool, rot)]})
+    out = cell.execute({"left": [Waypoint("left", tool, rot)]})
     assert out.status == "reached", out.detail
     after = points_near(hidden)
     assert after.sum() < 0.2 * before.sum()
@@ -219,7 +219,9 @@ def test_unreachable_waypoint_fails_before_anything_moves(cell: SimCell) -> None
     cell.reset(3, "s")
     q0 = cell.joints("left").positions
     r = _down(cell, "left")
-    out = cell.execute({"left": [Waypoint([0.0, 0.3, 0.3], r), Waypoint([0.0, -1.2, 0.1], r)]})
+    out = cell.execute(
+        {"left": [Waypoint("left", [0.0, 0.3, 0.3], r), Waypoint("left", [0.0, -1.2, 0.1], r)]}
+    )
     assert out.status == "ik_failed"
     assert out.arm == "left" and out.waypoint == 1
     cell.step(0.2)
@@ -229,7 +231,7 @@ def test_unreachable_waypoint_fails_before_anything_moves(cell: SimCell) -> None
 def test_execution_times_out_when_the_trajectory_outlasts_the_timeout(cell: SimCell) -> None:
     cell.reset(3, "s")
     r = _down(cell, "right")
-    out = cell.execute({"right": [Waypoint([0.2, -0.2, 0.2], r)]}, timeout=0.2)
+    out = cell.execute({"right": [Waypoint("right", [0.2, -0.2, 0.2], r)]}, timeout=0.2)
     assert out.status == "timed_out"
     assert "timeout" in out.detail
 
@@ -237,7 +239,7 @@ def test_execution_times_out_when_the_trajectory_outlasts_the_timeout(cell: SimC
 def test_both_arms_reach_their_waypoints_at_once(cell: SimCell) -> None:
     cell.reset(3, "s")
     goals = {"left": np.array([0.15, 0.15, 0.25]), "right": np.array([-0.15, -0.15, 0.25])}
-    out = cell.execute({arm: [Waypoint(p, _down(cell, arm))] for arm, p in goals.items()})
+    out = cell.execute({arm: [Waypoint(arm, p, _down(cell, arm))] for arm, p in goals.items()})
     assert out.status == "reached", out.detail
     for arm, p in goals.items():
         assert np.linalg.norm(cell.pose(arm).position - p) < 0.005
@@ -262,7 +264,7 @@ def test_follow_moves_smoothly_within_the_velocity_limit(cell: SimCell) -> None:
     assert np.linalg.norm(positions[-1] - goal) < 0.005
     # and again after an executed move, which leaves the setpoint's rotation exactly the target's
     r = _down(cell, "right")
-    assert cell.execute({"right": [Waypoint(goal + [0.0, 0.0, 0.05], r)]}).ok
+    assert cell.execute({"right": [Waypoint("right", goal + [0.0, 0.0, 0.05], r)]}).ok
     assert cell.follow("right", goal, r)
     cell.step(0.5)
     assert np.linalg.norm(cell.pose("right").position - goal) < 0.005
@@ -290,10 +292,10 @@ def _scripted_run(seed: int) -> tuple[np.ndarray, np.ndarray]:
         c.execute(
             {
                 "right": [
-                    Waypoint(at + [0, 0, 0.08], r),
-                    Waypoint(at, r),
-                    Waypoint(at, r, "closed"),
-                    Waypoint(at + [0.1, 0.05, 0.05], r, "closed"),
+                    Waypoint("right", at + [0, 0, 0.08], r),
+                    Waypoint("right", at, r),
+                    Waypoint("right", at, r, "closed"),
+                    Waypoint("right", at + [0.1, 0.05, 0.05], r, "closed"),
                 ]
             }
         )
@@ -327,8 +329,9 @@ def test_planned_joint_motion_keeps_within_velocity_limits(cell: SimCell) -> Non
     cell.config = replace(config, move_turn=6.0, move_speed=1.0)
     try:
         r = _down(cell, "left") @ Rotation.from_euler("z", 1.5).as_matrix()
-        wps = [Waypoint([0.3, 0.1, 0.1], r), Waypoint([-0.3, 0.1, 0.3], _down(cell, "left"))]
-        samples, _, bad, msg = cell._plan_arm("left", wps)
+        wps = [Waypoint("left", [0.3, 0.1, 0.1], r), Waypoint("left", [-0.3, 0.1, 0.3], _down(cell, "left"))]
+        plan = cell._plan_arm("left", wps)
+        samples, bad, msg = plan.samples, plan.bad, plan.error
     finally:
         cell.config = config
     assert bad is None, msg

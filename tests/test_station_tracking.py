@@ -76,7 +76,7 @@ def _drag(station: Station, cell: SimCell, chunk: int = 3) -> tuple[list[float],
         "left", np.array([p for p, _ in path]), np.array([R] * len(path)), [w for _, w in path]
     )
     s = tr.sample(spacing=0.04)
-    samples = [Waypoint(s.positions[k], s.rotations[k], s.grippers[k]) for k in range(len(s))]
+    samples = [Waypoint("left", s.positions[k], s.rotations[k], s.grippers[k]) for k in range(len(s))]
     errors, holds, held = [], [], []
     for a in range(0, len(samples), chunk):
         assert cell.execute({"left": samples[a : a + chunk]}).ok

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from ropecpd import Scenario, Trajectory, Waypoint
+from ropecpd import Scenario, Sync, Trajectory, Waypoint
 
 
 def wp(pos, yaw=0.0, gripper="open", arm="left"):
@@ -105,6 +105,8 @@ def _scenario():
         kind="step",
         index=1,
         metadata={"task": "knot", "taught_at": "2026-12-13T00:00:00Z"},
+        syncs=(Sync("right", 0, "left", 1),),
+        time=1.8e9,
     )
 
 
@@ -144,3 +146,49 @@ def test_scenario_rejects_bad_input():
         Scenario("a", np.ones((3, 3)), index=-1)
     with pytest.raises(ValueError, match="missing"):
         Scenario.from_dict({"name": "a"})
+
+
+def _two_arms(syncs, left=3, right=2):
+    state = np.column_stack([np.linspace(-0.5, 0.5, 10), np.zeros(10), np.zeros(10)])
+    trajectories = {
+        "left": Trajectory([wp([0.3, 0, 0.1 * k]) for k in range(left)]),
+        "right": Trajectory([wp([-0.3, 0, 0.1 * k], arm="right") for k in range(right)]),
+    }
+    return Scenario("two arms", state, trajectories, syncs=syncs)
+
+
+def test_a_sync_joins_two_arms_and_names_existing_waypoints():
+    s = _two_arms((Sync("right", 1, "left", 2), Sync("left", 2, "right", 0)))
+    assert s.syncs[0].after_waypoint == 2
+    with pytest.raises(ValueError, match="both are"):
+        Sync("left", 0, "left", 1)
+    with pytest.raises(ValueError, match="integer"):
+        Sync("left", -1, "right", 0)
+    with pytest.raises(ValueError, match="no waypoint 2"):
+        _two_arms((Sync("right", 2, "left", 0),))
+    with pytest.raises(ValueError, match="no waypoint 0"):
+        Scenario(
+            "one arm",
+            np.ones((3, 3)),
+            {"left": Trajectory([wp([0, 0, 0])])},
+            syncs=(Sync("left", 0, "right", 0),),
+        )
+
+
+def test_syncs_that_wait_in_a_circle_are_refused():
+    # right 1 waits for left 1, left 1 waits for right 1: neither can start
+    with pytest.raises(ValueError, match="circle"):
+        _two_arms((Sync("right", 1, "left", 1), Sync("left", 1, "right", 1)))
+    # through the order of an arm's own waypoints: left 1 waits for right 1, right 0 for left 2
+    with pytest.raises(ValueError, match="circle"):
+        _two_arms((Sync("left", 1, "right", 1), Sync("right", 0, "left", 2)))
+    # waiting one way after the other is fine: right 1 after left 0, left 2 after right 1
+    _two_arms((Sync("right", 1, "left", 0), Sync("left", 2, "right", 1)))
+
+
+def test_a_scenario_without_syncs_or_time_reads_as_before():
+    d = _scenario().to_dict()
+    for key in ("syncs", "failure", "time"):
+        del d[key]
+    back = Scenario.from_dict(d)
+    assert back.syncs == () and back.time is None and back.failure is None

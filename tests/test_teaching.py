@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import ropecpd
 from app.sim import SimCell
 from app.teaching import MAX_RECOVERY_MOVES, Repeater, Station, TeachSession, tool_down
 from server.library import Library, read_task
@@ -153,7 +154,7 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     assert np.allclose(draft.state, library.failure("demo", failure).state)
     assert teach.add_waypoint("right", cell.pose("right").position + [0, 0, -0.05], tool_down("right")).ok
     recovery = teach.save()
-    assert recovery.kind == "recovery" and recovery.metadata["failure"] == failure
+    assert recovery.kind == "recovery" and recovery.failure == failure
     # it joins the planner at once: the same state now plans to the recovery
     again = repeat.plan("demo")
     assert again.plan.step == recovery.name and not again.plan.needs_recovery
@@ -195,11 +196,15 @@ def test_a_run_that_keeps_choosing_recoveries_stops_at_the_cap_as_a_failure(
     plan = library.plan("demo", rope)
     assert plan.needs_recovery and plan.failure is not None
     here = station.cell.pose("left").position
-    wps = {"left": (np.array([here + [0.02, 0.0, 0.0]]), tool_down("left")[None], ["open"])}
+    wps = {
+        "left": ropecpd.Trajectory.from_poses(
+            "left", [here + [0.02, 0.0, 0.0]], tool_down("left")[None], ["open"]
+        )
+    }
     library.teach_recovery("demo", plan.failure, wps, name="hover")
     reports = Repeater(station, library).run_task("demo")
     assert [r.plan.plan.step for r in reports] == ["hover"] * (MAX_RECOVERY_MOVES + 1)
-    assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["failed"]
+    assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["capped"]
     assert reports[-1].outcome is None  # refused before anything moved
     assert f"after {MAX_RECOVERY_MOVES} recovery moves" in reports[-1].detail
 
@@ -218,7 +223,9 @@ def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Stati
     assert fid is not None
     bent = rope.copy()
     bent[:, 1] += 0.03 * np.exp(-0.5 * ((np.arange(len(rope)) - 25) / 5.0) ** 2)
-    wps = {"left": (np.array([[0.3, 0.2, 0.2]]), tool_down("left")[None], ["open"])}
+    wps = {
+        "left": ropecpd.Trajectory.from_poses("left", [[0.3, 0.2, 0.2]], tool_down("left")[None], ["open"])
+    }
     library.teach_recovery("demo", fid, wps, name="first")
     library.teach_recovery("demo", fid, wps, name="second", state=bent)
     repeat = Repeater(station, library)
@@ -236,7 +243,7 @@ def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Stati
 
 def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell: SimCell) -> None:
     from app.cell import Waypoint
-    from app.teaching import fit_reach
+    from app.reach import fit_reach
 
     cell.reset(seed=2, shape="bent")
     R = tool_down("right")
@@ -245,7 +252,11 @@ def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell:
     def grasp(x: float, y: float) -> list[Waypoint]:
         p = np.array([x, y, 0.013])
         up, lift = p + [0, 0, 0.08], p + [0, 0, 0.05]
-        return [Waypoint(up, R), Waypoint(p, R, "closed"), Waypoint(lift, R, "closed")]
+        return [
+            Waypoint("right", up, R),
+            Waypoint("right", p, R, "closed"),
+            Waypoint("right", lift, R, "closed"),
+        ]
 
     easy = grasp(0.0, -0.05)  # half a metre from the right arm's base: straight down is fine
     assert cell.check("right", easy)[0] is None

@@ -19,8 +19,8 @@ Measured figures (speed, camera time, IK, stretch, tracking): ``bench/sim_speed.
     cell = SimCell(seed=7, shape="s")
     down = cell.pose("left").rotation  # the home pose points the gripper down
     node = cell.ground_truth()[25]
-    grab = [Waypoint(node + [0, 0, 0.08], down), Waypoint(node, down), Waypoint(node, down, "closed")]
-    out = cell.execute({"left": grab + [Waypoint(node + [0.1, 0, 0.05], down, "closed")]})
+    grab = [Waypoint("left", node + [0, 0, 0.08], down), Waypoint("left", node, down, "closed")]
+    out = cell.execute({"left": grab + [Waypoint("left", node + [0.1, 0, 0.05], down, "closed")]})
     # out.status: "reached"; out.events[0].grasped: True
     cloud = cell.cloud()  # (about 200, 3) world points
 """
@@ -31,7 +31,7 @@ import functools
 import os
 import tempfile
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -50,6 +50,7 @@ from app.cell import (
     JointState,
     Outcome,
     Pose,
+    Sync,
     Table,
     TrackingHints,
     Trajectories,
@@ -58,6 +59,7 @@ from app.cell import (
 from app.sim.camera import CameraModel, render, rope_cloud
 from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
 from app.sim.shapes import SHAPES, Shape, rope_centreline
+from ropecpd.task import check_syncs
 from ropecpd.tracker import DepthImage
 
 FloatArray = npt.NDArray[np.float64]
@@ -207,6 +209,49 @@ def _locked(method: Callable[..., T]) -> Callable[..., T]:
 def _smoothstep(u: FloatArray) -> FloatArray:
     """Quintic time scaling: zero velocity and acceleration at both ends; peak speed 1.875."""
     return u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+@dataclass
+class _ArmPlan:
+    """One arm's executed trajectory, planned: the joint targets (7,) at every physics step; the
+    gripper events {step: waypoint}; for each waypoint, the step its segment starts at and the
+    step it is reached at (its gripper acted). bad / error: the first waypoint refused, and why."""
+
+    samples: list[FloatArray] = field(default_factory=list)
+    events: dict[int, int] = field(default_factory=dict)
+    starts: list[int] = field(default_factory=list)
+    reached: list[int] = field(default_factory=list)
+    bad: int | None = None
+    error: str = ""
+
+    def hold(self, k: int, steps: int) -> None:
+        """Wait ``steps`` physics steps where the segment to waypoint ``k`` starts (at the pose
+        before it): everything from there on happens that much later."""
+        at = self.starts[k]
+        q = self.samples[at - 1] if at else self.samples[at]
+        self.samples[at:at] = [q] * steps
+        self.events = {i + steps if i >= at else i: w for i, w in self.events.items()}
+        self.starts[k:] = [i + steps for i in self.starts[k:]]
+        self.reached[k:] = [i + steps for i in self.reached[k:]]
+
+
+def _hold_for(plans: dict[Arm, _ArmPlan], syncs: tuple[Sync, ...]) -> None:
+    """Delay segments until the waypoints their syncs await are reached (checked acyclic, so
+    this settles within as many rounds as there are syncs). An arm without a plan (no waypoints
+    in this call) awaits nothing: a sync on it is void."""
+    for _ in range(len(syncs) + 1):
+        moved = False
+        for y in syncs:
+            a, b = plans.get(y.arm), plans.get(y.after_arm)
+            if a is None or b is None:
+                continue
+            late = b.reached[y.after_waypoint] + 1 - a.starts[y.waypoint]
+            if late > 0:
+                a.hold(y.waypoint, late)
+                moved = True
+        if not moved:
+            return
+    raise AssertionError("acyclic syncs settle")  # pragma: no cover - check_syncs refuses circles
 
 
 class SimCell:
@@ -477,6 +522,28 @@ class SimCell:
             gaps[i] = np.linalg.norm(np.subtract(wa, wb))
         return gaps
 
+    def rest_pose(self, arm: Arm) -> Pose:
+        """The tool pose at the home posture, where the arms start: above the table, out of the
+        camera's view of the rope (``app.cell.RestingCell``)."""
+        return Pose(*self.kinematics(arm).fk(HOME))
+
+    @_locked
+    def sweep_rope(self, nodes: npt.ArrayLike, velocities: npt.ArrayLike, seconds: float) -> None:
+        """Something sweeps the rope: the capsules ``nodes`` (K,) are held at ``velocities`` (K, 3)
+        m/s for ``seconds`` (the rest of the cell steps on as usual), then let go. Simulated cells
+        only: a real rope is swept by the world (``app.failures`` knocks the rope with it)."""
+        idx = np.asarray(nodes, dtype=np.intp).reshape(-1)
+        vel = np.asarray(velocities, dtype=np.float64).reshape(len(idx), 3)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self._rope)):
+            raise ValueError(f"nodes must lie in [0, {len(self._rope)}), got {idx.tolist()}")
+        if not np.isfinite(vel).all() or not (np.isfinite(seconds) and seconds >= 0):
+            raise ValueError("velocities and seconds must be finite (seconds >= 0)")
+        dt = self.config.time_step
+        for _ in range(int(round(seconds / dt))):
+            for i, v in zip(idx, vel, strict=True):
+                pb.resetBaseVelocity(self._rope[i], v.tolist(), physicsClientId=self._client)
+            self._advance(dt)
+
     def kinematics(self, arm: Arm) -> PandaKinematics:
         """The arm's pinocchio kinematics (world-frame FK and IK of its tool)."""
         return self._arm(arm).kin
@@ -689,23 +756,17 @@ class SimCell:
         self._advance(seconds)
 
     # ----------------------------------------------------------------- execution
-    def _plan_arm(
-        self, arm: Arm, waypoints: list[Waypoint]
-    ) -> tuple[list[FloatArray], dict[int, int], int | None, str]:
-        """Joint targets at every physics step, and the step index of each gripper event.
-
-        Returns (samples, events {sample index: waypoint index}, failed waypoint, message); the
-        failed waypoint is None on success, else the first waypoint without an IK solution on
-        the way to it or at it (nothing is commanded then).
-        """
+    def _plan_arm(self, arm: Arm, waypoints: list[Waypoint]) -> _ArmPlan:
+        """Joint targets at every physics step, and where each waypoint's segment starts and ends
+        (see :class:`_ArmPlan`); ``bad`` is the first waypoint without an IK solution on the way
+        to it or at it (nothing is commanded then)."""
         cfg = self.config
         s = self._arms[arm]
         dt = cfg.time_step
         q = s.q_cmd.copy()
         pos, rot = s.set_pos.copy(), s.set_rot
         gripper = s.gripper
-        samples: list[FloatArray] = []
-        events: dict[int, int] = {}
+        plan = _ArmPlan()
         for k, wp in enumerate(waypoints):
             goal_rot = Rotation.from_matrix(wp.rotation)
             dist = float(np.linalg.norm(wp.position - pos))
@@ -725,16 +786,20 @@ class SimCell:
                 duration *= 1.1 * ratio
             else:
                 if qs is None:
-                    return [], {}, k, f"{arm} arm: no IK solution on the way to or at waypoint {k}"
-                return [], {}, k, f"{arm} arm: waypoint {k} needs joint speeds beyond the limits"
-            samples.extend(qs)
+                    why = f"no IK solution on the way to or at waypoint {k}"
+                else:
+                    why = f"waypoint {k} needs joint speeds beyond the limits"
+                return _ArmPlan(bad=k, error=f"{arm} arm: {why}")
+            plan.starts.append(len(plan.samples))
+            plan.samples.extend(qs)
             q = qs[-1]
             pos, rot = wp.position.copy(), goal_rot
             if wp.gripper != gripper:
-                events[len(samples) - 1] = k
+                plan.events[len(plan.samples) - 1] = k
                 gripper = wp.gripper
-                samples.extend([q] * int(np.ceil(cfg.gripper_time / dt)))
-        return samples, events, None, ""
+                plan.samples.extend([q] * int(np.ceil(cfg.gripper_time / dt)))
+            plan.reached.append(len(plan.samples) - 1)
+        return plan
 
     def _solve_segment(
         self,
@@ -779,11 +844,13 @@ class SimCell:
         wps = list(waypoints)
         if not wps:
             return None, ""
-        _, _, bad, error = self._plan_arm(arm, wps)
-        return bad, error
+        plan = self._plan_arm(arm, wps)
+        return plan.bad, plan.error
 
     @_locked
-    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
+    def execute(
+        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+    ) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
         Positions are interpolated linearly and rotations by slerp between neighbouring
@@ -791,32 +858,40 @@ class SimCell:
         speeds are ``move_speed`` and ``move_turn``; every physics step's pose is solved by IK
         beforehand, so an unreachable pose fails with ``ik_failed`` before anything moves. A
         waypoint whose gripper state differs from the current one closes or opens the gripper
-        there. ``timed_out`` when an arm is not within ``reach_tol`` of its last waypoint by
-        ``timeout`` simulated seconds (blocked, or a trajectory longer than the timeout).
+        there. Each arm runs on its own time, except that an arm held by a sync
+        (``ropecpd.Sync``: indices into these lists) stays where it is until the other arm has
+        reached the awaited waypoint and acted its gripper there. ``timed_out`` when an arm is not
+        within ``reach_tol`` of its last waypoint by ``timeout`` simulated seconds (blocked, or a
+        trajectory longer than the timeout).
         """
         cfg = self.config
-        plans: dict[Arm, tuple[list[FloatArray], dict[int, int]]] = {}
+        plans: dict[Arm, _ArmPlan] = {}
         for arm, wps in trajectories.items():
             self._arm(arm)
             wps = list(wps)
             for i, w in enumerate(wps):
                 if not isinstance(w, Waypoint):
                     raise TypeError(f"{arm} waypoint {i} is a {type(w).__name__}, expected Waypoint")
+                if w.arm != arm:
+                    raise ValueError(f"{arm} waypoint {i} is a waypoint of the {w.arm} arm")
             if not wps:
                 continue
-            samples, events, bad, error = self._plan_arm(arm, wps)
-            if bad is not None:
-                return Outcome("ik_failed", error, arm, bad)
-            plans[arm] = (samples, events)
+            plan = self._plan_arm(arm, wps)
+            if plan.bad is not None:
+                return Outcome("ik_failed", plan.error, arm, plan.bad)
+            plans[arm] = plan
+        counts = {arm: len(p.starts) for arm, p in plans.items()}
+        _hold_for(plans, check_syncs(counts, syncs))
         for arm in plans:
             self._arms[arm].target_pos = self._arms[arm].target_rot = None
         start = self.time
         log: list[GraspEvent] = []
-        length = max((len(p[0]) for p in plans.values()), default=0)
+        length = max((len(p.samples) for p in plans.values()), default=0)
         limit = int(round(timeout / cfg.time_step))
         dt = cfg.time_step
         for i in range(min(length, limit)):
-            for arm, (samples, events) in plans.items():
+            for arm, plan in plans.items():
+                samples, events = plan.samples, plan.events
                 if i >= len(samples):
                     continue
                 s = self._arms[arm]

@@ -9,9 +9,11 @@ from fastapi import APIRouter, Depends, Path, Query, Response
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
+import ropecpd
+
 from .. import messages
-from ..convert import ApiError, points, quaternions, waypoint_arrays, waypoints_out
-from ..library import Failure, Step, Task
+from ..convert import ApiError, points, syncs, syncs_out, trajectories, waypoints_out
+from ..library import Failure, Task
 from ..models import (
     ErrorOut,
     FailureOut,
@@ -41,14 +43,14 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _summary(step: Step) -> StepSummary:
+def _summary(step: ropecpd.Scenario) -> StepSummary:
     return StepSummary(
         name=step.name,
-        index=step.index,
-        kind=step.kind,
+        index=step.index or 0,
+        kind=step.kind,  # type: ignore[arg-type]
         failure=step.failure,
-        n_nodes=len(step.state),
-        waypoints={arm: len(P) for arm, (P, _, _) in step.waypoints.items()},
+        n_nodes=step.n_nodes,
+        waypoints={arm: step.waypoint_counts().get(arm, 0) for arm in ("left", "right")},
     )
 
 
@@ -66,20 +68,27 @@ def _task_out(service: Service, task: Task) -> TaskOut:
         )
 
 
-def _step_out(step: Step) -> StepOut:
+def _step_out(step: ropecpd.Scenario) -> StepOut:
     return StepOut(
         name=step.name,
-        index=step.index,
-        kind=step.kind,
+        index=step.index or 0,
+        kind=step.kind,  # type: ignore[arg-type]
         failure=step.failure,
         state=step.state.tolist(),
-        waypoints=waypoints_out(step.waypoints),
-        time=step.time,
+        waypoints=waypoints_out(step.trajectories),
+        syncs=syncs_out(step.syncs),
+        time=step.time or 0.0,
     )
 
 
+def _taught(service: Service, body: StepIn | RecoveryIn) -> tuple[dict, tuple[ropecpd.Sync, ...]]:
+    """The request's trajectories per arm and its syncs, checked."""
+    trajs = trajectories(body.waypoints, max_waypoints=service.settings.max_waypoints)
+    return trajs, syncs(body.syncs, trajs)
+
+
 def _failure_out(task: str, f: Failure) -> FailureOut:
-    return FailureOut(**f.record(task).model_dump(), recovery=f.recovery, recoveries=list(f.recoveries))
+    return FailureOut(**f.fields(task), recovery=f.recovery, recoveries=list(f.recoveries))
 
 
 def _state(service: Service, name: str, value: Any) -> np.ndarray:
@@ -111,8 +120,8 @@ def teach_step(task: TaskName, body: StepIn, service: ServiceDep) -> StepOut:
     """Teach a step: the rope state when teaching started and each arm's waypoints (a gripper
     change at a waypoint is a gripper event). Creates the task if new; saved before answering."""
     state = _state(service, "state", body.state)
-    wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
-    return _step_out(service.library.teach_step(task, body.name, state, wps, body.index))
+    trajs, synced = _taught(service, body)
+    return _step_out(service.library.teach_step(task, body.name, state, trajs, body.index, syncs=synced))
 
 
 @router.get("/{task}/steps/{step}", response_model=StepOut, responses=ERRORS)
@@ -168,10 +177,8 @@ async def plan(task: TaskName, body: PlanIn, service: ServiceDep) -> PlanOut:
         service.library.plan, task, state, cloud=cloud, grid=grid, record_failure=body.record_failure
     )
     if body.session is not None:
-        per_arm = {arm: (P, R) for arm, (P, R, _) in result.waypoints.items()}
-        waypoints = {arm: (P, quaternions(R)) for arm, (P, R) in per_arm.items()}
         try:
-            service.sessions.get(body.session).decision(result.record(), waypoints, result.grid)
+            service.sessions.get(body.session).decision(result.record(), result.poses(), result.grid)
             if result.failure is not None:
                 failure = service.library.failure(task, result.failure)
                 service.sessions.get(body.session).event("/events/failure", failure.record(task))
@@ -179,7 +186,8 @@ async def plan(task: TaskName, body: PlanIn, service: ServiceDep) -> PlanOut:
             pass  # the session was stopped meanwhile; the plan stands
     return PlanOut(
         **result.record().model_dump(exclude={"time"}),
-        waypoints=waypoints_out(result.waypoints),
+        waypoints=waypoints_out(result.trajectories),
+        syncs=syncs_out(result.syncs),
         grid=None if result.grid is None else [line.tolist() for line in result.grid],
         timing_ms=result.seconds * 1e3,
     )
@@ -206,8 +214,8 @@ def teach_recovery(
     further one from the ``state`` the previous moves left the rope in, which it then needs): it
     joins planning at once, as a scenario of its own, and is saved before answering."""
     state = None if body.state is None else _state(service, "state", body.state)
-    wps = waypoint_arrays(body.waypoints, max_waypoints=service.settings.max_waypoints)
-    step = service.library.teach_recovery(task, failure, wps, name=body.name, state=state)
+    trajs, synced = _taught(service, body)
+    step = service.library.teach_recovery(task, failure, trajs, name=body.name, state=state, syncs=synced)
     return _step_out(step)
 
 

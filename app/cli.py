@@ -7,18 +7,15 @@
     ropecpd console [--host 127.0.0.1] [--port 8080] [--task NAME]
     ropecpd repeat --task NAME --trials K [--seed S] [--json] [--inject-failures]
 
-``serve`` and ``track`` live here. ``console`` and ``repeat`` are hooks: they run
-``app.console.run(args)`` and ``app.repeat.run(args)`` (each returning an exit code) once those
-modules exist, and until then say they are not available and exit 2.
-
-Everything beyond numpy and scipy (the service, foxglove, mcap, tqdm) is imported inside the
-subcommands, so ``import ropecpd`` stays light.
+The composition root, at the top of the layers (``app`` -> ``server`` -> ``ropecpd``): ``serve``
+and ``track`` run the service and its offline tracker; ``console`` runs ``app.console.run(args)``
+and ``repeat`` runs ``app.repeat.run(args)``, each returning an exit code. Each subcommand imports
+what it needs when it runs, so ``ropecpd --help`` stays quick.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -65,18 +62,16 @@ def _track(args: argparse.Namespace) -> int:
     return 0
 
 
-def _hook(module: str, what: str) -> object:
-    def run(args: argparse.Namespace) -> int:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and module.startswith(exc.name):
-                print(f"ropecpd {what}: not available yet", file=sys.stderr)
-                return 2
-            raise
-        return int(mod.run(args) or 0)
+def _console(args: argparse.Namespace) -> int:
+    from app import console
 
-    return run
+    return int(console.run(args) or 0)
+
+
+def _repeat(args: argparse.Namespace) -> int:
+    from app import repeat
+
+    return int(repeat.run(args) or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--task", default=None)
-    p.set_defaults(run=_hook("app.console", "console"))
+    p.set_defaults(run=_console)
 
     p = sub.add_parser("repeat", help="repeat a taught task headless and print the success rate")
     p.add_argument("--task", required=True)
@@ -117,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--inject-failures", action="store_true")
-    p.set_defaults(run=_hook("app.repeat", "repeat"))
+    p.set_defaults(run=_repeat)
     return parser
 
 

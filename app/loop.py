@@ -1,0 +1,518 @@
+"""The one task loop: plan -> warp -> check -> execute -> track -> clear the view -> next decision.
+
+The console's "Repeat one step" and "Repeat whole task", ``ropecpd repeat`` and the failure
+benchmark all run :class:`Repeater`, so what a benchmark measures is what an operator runs::
+
+    repeater = Repeater(station, library, on_frame=draw)   # hooks: see the class
+    reports = repeater.run_task("z_shape")                 # one StepReport per decision
+    reports[-1].status, reports[-1].step                   # 'done', 'fold-right'
+
+Each decision is made on the rope as the camera sees it (the tracker, never the simulator), with
+the arms out of the camera's view: the loop sends them to their rest poses after every step
+(``clear_view``; an arm that still holds the rope stays where it is), lets the rope settle and
+makes sure the estimate covers the rope the camera sees (``reacquire``). The chosen scenario's
+trajectories are warped onto the tracked rope (eqs. 13-14), sampled densely, tilted where an arm
+cannot hold a pose as warped (``app.reach.fit_reach``, checked by the cell before anything
+moves), and run a few samples at a time with the rope tracked in between; where one arm waits
+for the other (``ropecpd.Sync``), the parts are cut so that the wait holds (``split_in_time``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from app.cell import TABLE, Cell, Outcome, Pose, RestingCell, Sync, TableCell, Waypoint
+from app.reach import fit_reach
+from app.station import Observation, Station
+from server.library import Library, LibraryError, Plan
+
+AT_WAYPOINT = 0.01
+"""An arm within this distance (metres) of a waypoint is there (its gripper may act)."""
+FRAME_EVERY = 0.1
+"""While the arms move outside an executed trajectory, the camera frame is tracked this often
+(simulated seconds)."""
+CLEAR_FRAMES = 6
+"""Frames tracked with the arms out of the camera's view after each step (the tracker loses the
+parts an arm hides and finds them again once they are seen)."""
+GRID_SPACING = 0.06
+"""Spacing of the warped grid drawn over the table (the paper's Fig. 10), metres."""
+MAX_RECOVERY_MOVES = 8
+"""Most recovery moves one run of a task makes (twice the moves a scripted recovery teaches): the
+planner re-plans after every move, so a rope that a move leaves in its own start state, or two
+moves that undo each other, would otherwise be recovered forever. Planning one more is refused
+before anything moves and reported ``capped``."""
+
+
+# --------------------------------------------------------------------------------------------
+# What a decision is and what became of it
+
+
+@dataclass(frozen=True)
+class RepeatPlan:
+    """A planner decision ready to run, computed before anything moves.
+
+    plan: the library's decision (step, kind, similarities, needs_recovery, failure id, grid,
+    the warped trajectories). taught / warped: {arm: (K, 3) positions} of the chosen scenario's
+    waypoints, as taught and warped onto the current state. trajectories: the warped trajectory
+    per arm sampled as the cell runs it (the tool tilted where the arm could not otherwise reach;
+    ``tilts`` says how far, radians). syncs: the scenario's syncs on those samples.
+    observation: the frame the decision was made on.
+    """
+
+    plan: Plan
+    taught: dict[str, np.ndarray]
+    warped: dict[str, np.ndarray]
+    trajectories: dict[str, list[Waypoint]]
+    observation: Observation
+    tilts: dict[str, float] = field(default_factory=dict)
+    syncs: tuple[Sync, ...] = ()
+
+    @property
+    def step(self) -> str:
+        """The chosen step's or recovery's name."""
+        return self.plan.step
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """One decision of the loop and what became of it.
+
+    status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
+    'recovered' (nothing moved; the ``on_failure`` hook had a recovery taught and demonstrated),
+    'capped' (a recovery move refused after ``MAX_RECOVERY_MOVES`` of them; nothing moved),
+    'failed' (the cell refused or timed out: ``outcome`` says why), 'stopped' (by ``stop``).
+    seconds: wall time of the decision, its execution and the clearing after it.
+    """
+
+    status: str
+    plan: RepeatPlan
+    outcome: Outcome | None = None
+    detail: str = ""
+    seconds: float = 0.0
+
+    @property
+    def step(self) -> str:
+        """The chosen step's or recovery's name."""
+        return self.plan.step
+
+
+FrameHook = Callable[[Observation], None]
+PlanHook = Callable[[RepeatPlan], None]
+DecisionHook = Callable[[int], None]
+FailureHook = Callable[[RepeatPlan], bool]
+StepHook = Callable[[StepReport], None]
+
+
+# --------------------------------------------------------------------------------------------
+# Two arms in time
+
+
+@dataclass(frozen=True)
+class Part:
+    """A piece of a two-arm motion run by one ``cell.execute`` call: each arm's waypoints in it
+    and the syncs between them (indices into these lists)."""
+
+    trajectories: dict[str, list[Waypoint]]
+    syncs: tuple[Sync, ...] = ()
+
+
+def split_in_time(
+    trajectories: Mapping[str, Sequence[Waypoint]], syncs: Sequence[Sync], pieces: int
+) -> list[Part]:
+    """Cut each arm's waypoints into about ``pieces`` consecutive parts (each arm's share in
+    proportion to its length), run one after another, so that every sync still holds: a part
+    ends when every arm has reached its last waypoint in it, so a waypoint waiting for the other
+    arm's waypoint goes into that waypoint's part or a later one. Syncs within a part are
+    passed on to the cell. Parts with no waypoint are dropped."""
+    part: dict[str, np.ndarray] = {}
+    for arm, wps in trajectories.items():
+        n = len(wps)
+        cuts = [round(j * n / pieces) for j in range(pieces + 1)]
+        part[arm] = np.repeat(np.arange(pieces), np.diff(cuts))
+    for _ in range(len(syncs) + 1):
+        moved = False
+        for y in syncs:
+            a, b = part.get(y.arm), part.get(y.after_arm)
+            if a is None or b is None:
+                continue
+            need = b[y.after_waypoint]
+            if a[y.waypoint] < need:
+                np.maximum(a[y.waypoint :], need, out=a[y.waypoint :])
+                moved = True
+        if not moved:
+            break
+    out = []
+    for j in range(pieces):
+        where = {arm: np.flatnonzero(p == j) for arm, p in part.items()}
+        trs = {arm: list(trajectories[arm][w[0] : w[-1] + 1]) for arm, w in where.items() if len(w)}
+        if not trs:
+            continue
+        local = tuple(
+            Sync(
+                y.arm,
+                y.waypoint - int(where[y.arm][0]),
+                y.after_arm,
+                y.after_waypoint - int(where[y.after_arm][0]),
+            )
+            for y in syncs
+            if part[y.arm][y.waypoint] == j and part[y.after_arm][y.after_waypoint] == j
+        )
+        out.append(Part(trs, local))
+    return out
+
+
+def sample_syncs(syncs: Sequence[Sync], at: Mapping[str, np.ndarray]) -> tuple[Sync, ...]:
+    """The syncs of waypoint lists carried onto their samples: ``at[arm]`` (K,) is the sample
+    index of each waypoint of that arm."""
+    return tuple(
+        Sync(y.arm, int(at[y.arm][y.waypoint]), y.after_arm, int(at[y.after_arm][y.after_waypoint]))
+        for y in syncs
+        if y.arm in at and y.after_arm in at
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Keeping the camera's view clear
+
+
+def rest_poses(cell: Cell) -> dict[str, Pose]:
+    """Each arm's rest pose (:class:`app.cell.RestingCell`); empty for a cell that has none."""
+    if not isinstance(cell, RestingCell):
+        return {}
+    return {arm: cell.rest_pose(arm) for arm in cell.arms}
+
+
+def clear_view(
+    station: Station,
+    rest: Mapping[str, Pose] | None = None,
+    on_frame: FrameHook | None = None,
+    stop: threading.Event | None = None,
+) -> None:
+    """Send the arms that hold nothing to their rest poses (out of the camera's view; not part of
+    any taught trajectory), tracking the rope meanwhile; an arm that holds the rope stays where
+    it is. Then let the rope settle (``settle``). rest: {arm: pose}, default ``rest_poses``;
+    ``stop`` set: return at once where the arms are."""
+    cell = station.cell
+    rest = rest_poses(cell) if rest is None else rest
+    with station.lock:
+        going = {arm: pose for arm, pose in rest.items() if not cell.holding(arm)}
+        for arm, pose in going.items():
+            cell.follow(arm, pose.position, pose.rotation)
+    for _ in range(int(10.0 / FRAME_EVERY)):
+        if stop is not None and stop.is_set():
+            return
+        with station.lock:
+            there = all(
+                np.linalg.norm(cell.pose(a).position - p.position) <= AT_WAYPOINT for a, p in going.items()
+            )
+        if there:
+            break
+        station.step(FRAME_EVERY)
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+    settle(station, on_frame=on_frame)
+
+
+def settle(station: Station, frames: int = CLEAR_FRAMES, on_frame: FrameHook | None = None) -> None:
+    """Let the rope come to rest with the arms out of view, tracking it meanwhile; then make sure
+    the estimate covers the whole rope the camera sees (``reacquire``)."""
+    for _ in range(frames):
+        station.step(FRAME_EVERY)
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+    if reacquire(station):
+        obs = station.observe()
+        if on_frame is not None:
+            on_frame(obs)
+
+
+UNEXPLAINED = 0.015
+"""A cloud point farther than this from the tracked chain is not explained by it, metres."""
+MAX_UNEXPLAINED = 0.02
+"""Share of unexplained points above which the estimate is checked against a fresh chain."""
+
+
+def unexplained(cloud: np.ndarray, nodes: np.ndarray, far: float = UNEXPLAINED) -> float:
+    """Share of the cloud's points (M, 3) farther than ``far`` metres from the chain (N, 3)."""
+    if len(cloud) == 0:
+        return 0.0
+    u = np.linspace(0.0, 1.0, 5, endpoint=False)
+    X = np.asarray(nodes, dtype=np.float64)
+    dense = (X[:-1, None] + u[None, :, None] * (X[1:] - X[:-1])[:, None]).reshape(-1, 3)
+    d, _ = cKDTree(np.vstack([dense, X[-1:]])).query(np.asarray(cloud, dtype=np.float64))
+    return float(np.mean(d > far))
+
+
+def reacquire(station: Station) -> bool:
+    """With the arms out of view, a tracker can be left with part of the rope it lost while an
+    arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
+    back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
+    the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
+    if it explains the cloud better. Uses the camera only; True when the tracker was reset."""
+    obs = station.latest
+    if obs is None:
+        return False
+    cloud = obs.cloud.points
+    before = unexplained(cloud, obs.nodes)
+    if before <= MAX_UNEXPLAINED:
+        return False
+    tracker = station.tracker
+    old, rest = tracker.nodes, tracker.rest_length
+    try:
+        found = tracker.initialize(cloud)  # as the first frame: find_chain, seen-half corrected
+    except ValueError:
+        tracker.reset(old, rest)
+        return False
+    if unexplained(cloud, found) >= before:
+        tracker.reset(old, rest)
+        return False
+    tracker.reset(found, rest)
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+
+
+def too_many_recoveries(rp: RepeatPlan, made: int, cap: int = MAX_RECOVERY_MOVES) -> str | None:
+    """Why ``rp`` must not run when ``made`` recovery moves ran already in this run (None: it may)."""
+    p = rp.plan
+    if p.kind != "recovery" or made < cap:
+        return None
+    return (
+        f"the planner chose recovery {p.step!r} after {made} recovery moves in this run "
+        f"(at most {cap}): stopped, the rope is not recovering"
+    )
+
+
+class Repeater:
+    """Plan a step from the tracked rope and run its warped trajectory in the cell: the one loop.
+
+    spacing: the warped trajectory is sampled this densely (metres) and run ``chunk`` samples
+    at a time per arm, the rope tracked between chunks. chunk None runs each step in one
+    ``cell.execute`` call. reach: where the cell would refuse a warped trajectory, tilt the tool
+    so that the arm can follow it (``app.reach.fit_reach``; cells that cannot check a trajectory
+    beforehand are left alone).
+
+    Hooks, each optional, each called in the loop's thread:
+
+    * ``on_frame(observation)``: every tracked frame (between chunks, while clearing the view);
+    * ``before_plan(k)``: before decision k of a run (from 0);
+    * ``on_plan(plan)``: each decision, before anything moves;
+    * ``on_failure(plan)``: the planner needs a recovery; return True when one was taught and
+      demonstrated there (the run goes on), False to stop;
+    * ``after_step(report)``: after each decision has run (or was refused).
+
+    A recovery taught as several moves is followed in its order: after move k of a failure's
+    recovery has run, the next decision chooses between move k + 1 and the taught steps, each
+    registered onto the rope as it lies now (the moves are taught one from where the previous
+    left the rope, and their starts can look alike to the similarity); when none of them reaches
+    the threshold, it chooses among every scenario as usual (``following``).
+    """
+
+    def __init__(
+        self,
+        station: Station,
+        library: Library,
+        *,
+        spacing: float = 0.04,
+        chunk: int | None = 3,
+        reach: bool = True,
+        on_frame: FrameHook | None = None,
+        on_plan: PlanHook | None = None,
+        before_plan: DecisionHook | None = None,
+        on_failure: FailureHook | None = None,
+        after_step: StepHook | None = None,
+    ):
+        self.station = station
+        self.library = library
+        self.reach = reach
+        self.spacing = spacing
+        self.chunk = chunk
+        self.on_frame = on_frame
+        self.on_plan = on_plan
+        self.before_plan = before_plan
+        self.on_failure = on_failure
+        self.after_step = after_step
+        self._stop = threading.Event()
+        self.after: str | None = None  # the recovery move that ran last (None: no recovery under way)
+        self.recovery_moves = 0
+        """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
+
+    def stop(self) -> None:
+        """Ask a running step or task to stop (between chunks; the arms stop where they are)."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def begin(self) -> None:
+        """Start a new run of a task: no recovery under way, no recovery moves counted."""
+        self._stop.clear()
+        self.after = None
+        self.recovery_moves = 0
+
+    def capped(self, rp: RepeatPlan) -> str | None:
+        """Why ``rp`` must not run: a recovery move after ``MAX_RECOVERY_MOVES`` of them in this
+        run (None: it may run)."""
+        return too_many_recoveries(rp, self.recovery_moves)
+
+    def clear_view(self) -> None:
+        """The arms that hold nothing to their rest poses, the rope settled and tracked
+        (:func:`clear_view`); what the loop does before its first decision and after each step."""
+        clear_view(self.station, on_frame=self.on_frame, stop=self._stop)
+
+    # ---- one decision
+
+    def plan(self, task: str) -> RepeatPlan:
+        """The decision for the rope as the camera sees it now; a failure is recorded when it
+        needs a recovery. Raises ``ValueError`` (the library's reason) e.g. for a task without steps."""
+        obs = self.station.observe()
+        cell = self.station.cell
+        table = cell.table if isinstance(cell, TableCell) else TABLE
+        kw = {"cloud": obs.cloud.points, "grid": (*table.corners(), GRID_SPACING)}
+        try:
+            plan = None
+            among = self.following(task)
+            if among is not None:
+                plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
+            if plan is None or plan.needs_recovery:
+                plan = self.library.plan(task, obs.nodes, **kw)
+        except LibraryError as exc:
+            raise ValueError(exc.detail) from None
+        taught = {arm: tr.positions for arm, tr in plan.scenario.trajectories.items()}
+        warped = {arm: tr.positions for arm, tr in plan.trajectories.items()}
+        trajectories, at = {}, {}
+        for arm, tr in plan.trajectories.items():
+            s = tr.sample(spacing=self.spacing)
+            trajectories[arm] = [
+                Waypoint(arm, s.positions[k], s.rotations[k], s.grippers[k]) for k in range(len(s))
+            ]
+            at[arm] = np.flatnonzero(s.waypoint >= 0)
+        tilts: dict[str, float] = {}
+        if self.reach:
+            with self.station.lock:
+                for arm in list(trajectories):
+                    trajectories[arm], tilts[arm] = fit_reach(self.station.cell, arm, trajectories[arm])
+        rp = RepeatPlan(plan, taught, warped, trajectories, obs, tilts, sample_syncs(plan.syncs, at))
+        if self.on_plan is not None:
+            self.on_plan(rp)
+        return rp
+
+    def following(self, task: str) -> list[str] | None:
+        """The scenarios the next decision chooses from while a recovery is under way: the
+        task's taught steps and the move after the one that ran last, if it has one (None: no
+        recovery under way, every scenario)."""
+        t = self.library.task(task)
+        last = t.find(self.after) if self.after is not None else None
+        if last is None or last.kind != "recovery":
+            return None
+        failure = t.failures.get(last.failure or "")
+        moves = failure.recoveries if failure is not None else []
+        after = moves[moves.index(last.name) + 1 :][:1] if last.name in moves else []
+        return [s.name for s in t.steps] + after
+
+    def execute(self, rp: RepeatPlan, timeout: float = 60.0) -> StepReport:
+        """Run the plan's warped trajectories (refused when the plan needs a recovery), a part at
+        a time, the rope tracked after each part (``on_frame``)."""
+        if rp.plan.needs_recovery:
+            return StepReport("needs_recovery", rp, None, _needs(rp))
+        self.recovery_moves += rp.plan.kind == "recovery"
+        trs = rp.trajectories
+        size = max(len(v) for v in trs.values())
+        pieces = 1 if self.chunk is None else max(1, int(np.ceil(size / self.chunk)))
+        parts = split_in_time(trs, rp.syncs, pieces)
+        started = time.monotonic()
+        outcome: Outcome | None = None
+        for j, part in enumerate(parts):
+            if self._stop.is_set():
+                return StepReport("stopped", rp, outcome, f"stopped after {j} of {len(parts)} parts")
+            with self.station.lock:
+                outcome = self.station.cell.execute(part.trajectories, timeout=timeout, syncs=part.syncs)
+            if self.on_frame is not None or j == len(parts) - 1:
+                obs = self.station.observe()
+                if self.on_frame is not None:
+                    self.on_frame(obs)
+            if not outcome.ok:
+                return StepReport("failed", rp, outcome, outcome.detail)
+        took = time.monotonic() - started
+        self.after = rp.plan.step if rp.plan.kind == "recovery" else None
+        return StepReport("done", rp, outcome, f"{rp.plan.step} done in {took:.1f} s")
+
+    def decide(self, task: str, k: int = 0) -> StepReport:
+        """One decision of the loop: plan on the tracked rope; when it needs a recovery, ask
+        ``on_failure``; else run it (unless capped) and clear the view after it."""
+        t0 = time.perf_counter()
+        if self.before_plan is not None:
+            self.before_plan(k)
+        rp = self.plan(task)
+        if rp.plan.needs_recovery:
+            if self.on_failure is not None and self.on_failure(rp):
+                report = StepReport("recovered", rp, None, "a recovery was taught and demonstrated")
+            else:
+                report = StepReport("needs_recovery", rp, None, _needs(rp))
+        elif (capped := self.capped(rp)) is not None:
+            report = StepReport("capped", rp, None, capped)
+        else:
+            report = self.execute(rp)
+            if report.status != "stopped":
+                self.clear_view()
+        report = replace(report, seconds=time.perf_counter() - t0)
+        if self.after_step is not None:
+            self.after_step(report)
+        return report
+
+    # ---- runs
+
+    def run_step(self, task: str) -> StepReport:
+        """Clear the view, plan one step and run it (nothing moves when it needs a recovery)."""
+        self._stop.clear()
+        self.clear_view()
+        return self.decide(task)
+
+    def run_task(self, task: str, max_steps: int | None = None) -> list[StepReport]:
+        """Step after step until the task's last taught step has run; stops early at a failure,
+        a needed recovery that ``on_failure`` does not answer, ``stop``, or a recovery move
+        beyond ``MAX_RECOVERY_MOVES``. max_steps: decisions at most (default 2 x steps + 2, plus
+        the recovery moves allowed). Returns one report per decision."""
+        self.begin()
+        steps = self.library.task(task).steps
+        last = steps[-1].name if steps else None
+        limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
+        reports: list[StepReport] = []
+        self.clear_view()
+        for k in range(limit):
+            if self._stop.is_set():
+                break
+            report = self.decide(task, k)
+            reports.append(report)
+            if report.status == "recovered":
+                continue
+            if report.status != "done" or (report.plan.plan.kind == "step" and report.step == last):
+                break
+        return reports
+
+
+def _needs(rp: RepeatPlan) -> str:
+    p = rp.plan
+    return (
+        f"best match {p.step!r} at {p.similarity:.0%} is below the {p.threshold:.0%} threshold: "
+        "teach a recovery"
+    )
+
+
+def finished(reports: Sequence[StepReport], last: str) -> bool:
+    """Whether a run's reports end with the task's last taught step done."""
+    if not reports:
+        return False
+    r = reports[-1]
+    return r.status == "done" and r.plan.plan.kind == "step" and r.step == last

@@ -1,0 +1,114 @@
+"""Reach: tilting the tool where an arm cannot hold a warped pose as it was taught.
+
+A trajectory carried onto a new rope can come down on the rope close to an arm's base or at the
+edge of its reach; :func:`fit_reach` tips the tool there so that the arm can follow, checked by
+the cell before anything moves.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from app.cell import Cell, CheckingCell, KinematicCell, Kinematics, Waypoint
+
+TILTS = np.deg2rad([10.0, 20.0, 30.0, 40.0])
+"""Tool tilts tried at a pose the arm cannot reach as warped, radians (towards and away from
+the arm's base)."""
+TILT_RATE = np.deg2rad(1.0) / 0.01
+"""How fast the tilt is brought in and taken out again along the path's horizontal length,
+radians per metre (1 degree per cm: a 30 degree tilt over 30 cm)."""
+JOINT_MARGIN = 0.1
+"""A pose counts as comfortably reachable when IK solves it with every joint at least this far
+from its limits, radians (a joint at its limit leaves no room for the path to it)."""
+
+
+def tilted(rotation: np.ndarray, position: np.ndarray, base: np.ndarray, angle: float) -> np.ndarray:
+    """``rotation`` (3, 3) turned by ``angle`` about the horizontal axis across the line from the
+    arm's ``base`` (3,) to ``position`` (3,): positive tips the tool's tip back towards the base
+    (the wrist moves outwards: reach near the base), negative away from it (far reach)."""
+    d = np.asarray(position, float)[:2] - np.asarray(base, float)[:2]
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    axis = np.array([-d[1], d[0], 0.0])
+    return Rotation.from_rotvec(axis * angle).as_matrix() @ rotation
+
+
+def _needed_tilt(
+    kin: Kinematics,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    base: np.ndarray,
+    q0: np.ndarray | None,
+    side: float = 1.0,
+) -> tuple[float, np.ndarray | None]:
+    """The smallest tilt (0 first, then ``TILTS`` either way, the sign of ``side`` first) at which
+    the pose is comfortably reachable, and its joint angles; (0, None) when none is."""
+    lower, upper = kin.lower + JOINT_MARGIN, kin.upper - JOINT_MARGIN
+    first = 1.0 if side >= 0 else -1.0
+    for angle in (0.0, *[s * a for a in TILTS for s in (first, -first)]):
+        R = tilted(rotation, position, base, angle) if angle else rotation
+        sol = kin.ik(position, R, q0=q0, restarts=2)
+        if sol.success and np.all(sol.q >= lower) and np.all(sol.q <= upper):
+            return angle, sol.q
+    return 0.0, None
+
+
+def fit_reach(cell: Cell, arm: str, waypoints: list[Waypoint]) -> tuple[list[Waypoint], float]:
+    """The waypoints as the cell will run them: unchanged when the cell accepts them from where
+    the arm is; otherwise with the tool tilted where the arm cannot hold it as warped.
+
+    A trajectory carried onto a new rope can come down on the rope close to an arm's base (the
+    elbow then folds against its limit, and the path to the pose needs joint speeds beyond the
+    limits) or at the edge of its reach. A gripper grasping a rope needs its tip at the rope and
+    its fingers across it, not to point straight down, so the tool is tipped about the horizontal
+    axis across the line from the base: back towards the base near it, away from it far out.
+    Each waypoint gets the smallest tilt in ``TILTS`` at which IK solves it with every joint
+    ``JOINT_MARGIN`` from its limits; the tilts are then spread along the path's horizontal length
+    at ``TILT_RATE`` (so they come and go smoothly, and a grasp's way down and up keep the
+    grasp's tilt), and the cell checks the result; if it still refuses, every tilt grows by one
+    step; then the whole trajectory is tilted alike, by each of ``TILTS`` either way, until the
+    cell accepts one. Returns the waypoints and the largest tilt, radians (0: unchanged, also
+    when nothing helps: the cell then refuses the trajectory as warped).
+
+    Needs a cell that checks a trajectory beforehand (:class:`app.cell.CheckingCell`) and has
+    kinematics (:class:`app.cell.KinematicCell`), as ``app.sim.SimCell``; any other cell gets the
+    waypoints back unchanged.
+    """
+    if not (isinstance(cell, CheckingCell) and isinstance(cell, KinematicCell)) or not waypoints:
+        return waypoints, 0.0
+    check = cell.check
+    bad, _ = check(arm, waypoints)
+    if bad is None:
+        return waypoints, 0.0
+    kin = cell.kinematics(arm)
+    base = np.asarray(kin.base, float)[:3, 3]
+    need = np.zeros(len(waypoints))
+    q: np.ndarray | None = np.asarray(cell.joints(arm).positions, float)
+    side = 1.0
+    for k, w in enumerate(waypoints):  # keep to one side along the path where either side works
+        need[k], sol = _needed_tilt(kin, w.position, w.rotation, base, q, side)
+        if sol is not None:
+            q = sol
+        if need[k]:
+            side = float(np.sign(need[k]))
+    xy = np.array([w.position[:2] for w in waypoints])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    gap = np.abs(s[:, None] - s[None, :])
+    step = float(TILTS[1] - TILTS[0])
+    profiles = []
+    if np.any(need):
+        for extra in (0.0, step):
+            grown = np.where(need > 0, need + extra, np.where(need < 0, need - extra, 0.0))
+            up = np.max(np.clip(grown, 0.0, None)[None, :] - TILT_RATE * gap, axis=1).clip(0.0, None)
+            down = np.max(np.clip(-grown, 0.0, None)[None, :] - TILT_RATE * gap, axis=1).clip(0.0, None)
+            profiles.append(np.where(up >= down, up, -down))  # the stronger side wins where both reach
+    # then the whole trajectory tilted alike, the smaller tilts first
+    profiles += [np.full(len(waypoints), sign * a) for a in TILTS for sign in (1.0, -1.0)]
+    for angles in profiles:
+        out = [
+            Waypoint(arm, w.position, tilted(w.rotation, w.position, base, a) if a else w.rotation, w.gripper)
+            for w, a in zip(waypoints, angles, strict=True)
+        ]
+        if check(arm, out)[0] is None:
+            return out, float(np.max(np.abs(angles)))
+    return waypoints, 0.0

@@ -1,0 +1,69 @@
+"""The one task loop (app.loop.Repeater): what the console's buttons and ``ropecpd repeat`` run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import repeat, tasks
+from app.cell import Waypoint
+from app.loop import AT_WAYPOINT, Repeater, clear_view, rest_poses
+from app.teaching import tool_down
+
+SHIPPED = Path(__file__).resolve().parent.parent / "recordings"
+
+
+@pytest.fixture(scope="module")
+def trial(tmp_path_factory: pytest.TempPathFactory) -> repeat.Trial:
+    t = repeat.new_trial("z_shape", SHIPPED, tmp_path_factory.mktemp("sessions"))
+    yield t
+    t.cell.close()
+
+
+def test_clearing_the_view_leaves_an_arm_that_holds_the_rope_where_it_is(trial: repeat.Trial) -> None:
+    cell, station = trial.cell, trial.station
+    repeat.lay_trial_rope(cell, 3)
+    station.restart_tracking()
+    station.observe()
+    node = cell.ground_truth()[5]
+    R = tool_down("right")
+    grasp = [
+        Waypoint("right", node + [0, 0, 0.08], R),
+        Waypoint("right", node + [0, 0, 0.004], R, "closed"),
+        Waypoint("right", node + [0, 0, 0.05], R, "closed"),
+    ]
+    assert cell.execute({"right": grasp}).ok and cell.holding("right")
+    assert cell.follow("left", [0.1, 0.1, 0.25], tool_down("left"))
+    cell.step(2.0)
+    held = cell.pose("right").position.copy()
+    clear_view(station)
+    rest = rest_poses(cell)
+    assert np.linalg.norm(cell.pose("left").position - rest["left"].position) <= AT_WAYPOINT
+    assert cell.holding("right")
+    assert np.linalg.norm(cell.pose("right").position - held) < 0.01  # still holding the rope up
+    cell.open_gripper("right")
+
+
+def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(trial: repeat.Trial) -> None:
+    """'Repeat whole task' after 'Reset rope' (``Repeater.run_task`` on the station, as the
+    console calls it) ends the task on a trial rope as ``ropecpd repeat``'s trial does: the arms
+    clear the camera's view between steps in both, so the second step is planned on the whole
+    rope, not on one half hidden under the arm that made the first fold."""
+    cell, station = trial.cell, trial.station
+    seed = 1
+    repeat.lay_trial_rope(cell, seed)
+    station.restart_tracking()
+    frames: list = []
+    reports = Repeater(station, trial.library, on_frame=frames.append).run_task("z_shape")
+    assert [r.status for r in reports] == ["done", "done"], [r.detail for r in reports]
+    assert [r.step for r in reports] == [s.name for s in trial.task.steps]
+    console_final = cell.ground_truth()
+    result = repeat.run_trial(trial, 0, seed)
+    assert result.success, result.reason
+    assert [s.status for s in result.steps] == ["done", "done"]
+    goal = trial.task.goal
+    tol = tasks.tolerance(goal, [s.state for s in trial.task.steps])
+    assert tasks.judge(trial.spec, goal, console_final, tol).success
+    assert frames  # the console draws every tracked frame
