@@ -37,7 +37,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,7 +45,7 @@ import ropecpd
 from app import tasks
 from app.cell import KinematicCell
 from app.loop import clear_view, settle
-from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, run_trials, summary
+from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, repeat
 from app.sim import SimCell
 from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
 from server.library import Library, step_record
@@ -325,48 +324,36 @@ def assess(
     return out
 
 
-def repeat_with_failures(
-    task: str,
-    trials: int,
-    seed: int = 0,
-    *,
-    progress: bool = True,
-    source: Path | None = None,
-    out: Path | None = None,
-) -> dict[str, Any]:
-    """Trials of ``task`` with one injected failure each (kinds alternating), run by
-    ``app.repeat.run_trials`` with this module's hooks; returns the summary of
-    ``app.repeat.summary`` plus ``injected``: the failure counts."""
-    recoveries = Recoveries()
-    injectors: dict[int, Injector] = {}
-    had: dict[int, bool] = {}
+class Injections:
+    """The failure campaign of a run (``app.repeat.Campaign``): trial i suffers one failure,
+    slip and knock alternating; the first of each kind that is flagged is answered by a scripted
+    recovery; the run's report counts what the planner made of them (``count``)."""
 
-    def hooks(i: int) -> TrialHooks:
-        kind = KINDS[i % len(KINDS)]
-        injector = injectors[i] = Injector(Injection(kind, 0 if kind == "slip" else 1))
-        had[i] = kind in recoveries.taught
-        return TrialHooks(injector.on_frame, injector.before_plan, make_on_failure(injector, recoveries))
+    def __init__(self, task: str) -> None:
+        self.desc = f"repeat {task} with failures"
+        self.recoveries = Recoveries()
+        self.injectors: dict[int, Injector] = {}
+        self.had: dict[int, bool] = {}
 
-    def after(trial: Trial, i: int, r: TrialResult) -> None:
+    def hooks(self, index: int) -> TrialHooks:
+        kind = KINDS[index % len(KINDS)]
+        injector = self.injectors[index] = Injector(Injection(kind, 0 if kind == "slip" else 1))
+        self.had[index] = kind in self.recoveries.taught
+        return TrialHooks(injector.on_frame, injector.before_plan, make_on_failure(injector, self.recoveries))
+
+    def after(self, trial: Trial, index: int, result: TrialResult) -> None:
         names = {s.name for s in trial.task.steps}
         rnames = {s.name for s in trial.task.recoveries}
-        r.injected = assess(injectors[i], r, names, rnames, had[i])
+        result.injected = assess(self.injectors[index], result, names, rnames, self.had[index])
 
-    results, seconds, folder = run_trials(
-        task,
-        trials,
-        seed,
-        progress=progress,
-        source=source,
-        out=out,
-        hooks=hooks,
-        after=after,
-        desc=f"repeat {task} with failures",
-    )
-    s = summary(results, task, seconds)
-    s["recordings"] = str(folder)
-    s["injected"] = count(results)
-    return s
+    def report(self, results: list[TrialResult]) -> dict[str, Any]:
+        return {"injected": count(results)}
+
+
+def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) -> dict[str, Any]:
+    """Trials of ``task`` with one injected failure each (``Injections``), through
+    ``app.repeat.repeat``; the summary holds ``injected``: the failure counts."""
+    return repeat(task, trials, seed, campaign=Injections(task), **options)
 
 
 def count(results: list[TrialResult]) -> dict[str, Any]:

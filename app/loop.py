@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from app.cell import TABLE, Cell, Outcome, Pose, RestingCell, Sync, TableCell, Waypoint
 from app.reach import fit_reach
 from app.station import Observation, Station
+from ropecpd.task import settle_syncs
 from server.library import Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
@@ -135,18 +136,13 @@ def split_in_time(
         n = len(wps)
         cuts = [round(j * n / pieces) for j in range(pieces + 1)]
         part[arm] = np.repeat(np.arange(pieces), np.diff(cuts))
-    for _ in range(len(syncs) + 1):
-        moved = False
-        for y in syncs:
-            a, b = part.get(y.arm), part.get(y.after_arm)
-            if a is None or b is None:
-                continue
-            need = b[y.after_waypoint]
-            if a[y.waypoint] < need:
-                np.maximum(a[y.waypoint :], need, out=a[y.waypoint :])
-                moved = True
-        if not moved:
-            break
+    syncs = [y for y in syncs if y.arm in part and y.after_arm in part]
+
+    def later(y: Sync, by: float) -> None:
+        tail = part[y.arm][y.waypoint :]
+        np.maximum(tail, part[y.arm][y.waypoint] + int(by), out=tail)
+
+    settle_syncs(syncs, lambda y: part[y.after_arm][y.after_waypoint] - part[y.arm][y.waypoint], later)
     out = []
     for j in range(pieces):
         where = {arm: np.flatnonzero(p == j) for arm, p in part.items()}
@@ -403,7 +399,15 @@ class Repeater:
             with self.station.lock:
                 for arm in list(trajectories):
                     trajectories[arm], tilts[arm] = fit_reach(self.station.cell, arm, trajectories[arm])
-        rp = RepeatPlan(plan, taught, warped, trajectories, obs, tilts, sample_syncs(plan.syncs, at))
+        rp = RepeatPlan(
+            plan=plan,
+            taught=taught,
+            warped=warped,
+            trajectories=trajectories,
+            observation=obs,
+            tilts=tilts,
+            syncs=sample_syncs(plan.syncs, at),
+        )
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
@@ -425,7 +429,7 @@ class Repeater:
         """Run the plan's warped trajectories (refused when the plan needs a recovery), a part at
         a time, the rope tracked after each part (``on_frame``)."""
         if rp.plan.needs_recovery:
-            return StepReport("needs_recovery", rp, None, _needs(rp))
+            return StepReport(status="needs_recovery", plan=rp, detail=_needs(rp))
         self.recovery_moves += rp.plan.kind == "recovery"
         trs = rp.trajectories
         size = max(len(v) for v in trs.values())
@@ -435,7 +439,12 @@ class Repeater:
         outcome: Outcome | None = None
         for j, part in enumerate(parts):
             if self._stop.is_set():
-                return StepReport("stopped", rp, outcome, f"stopped after {j} of {len(parts)} parts")
+                return StepReport(
+                    status="stopped",
+                    plan=rp,
+                    outcome=outcome,
+                    detail=f"stopped after {j} of {len(parts)} parts",
+                )
             with self.station.lock:
                 outcome = self.station.cell.execute(part.trajectories, timeout=timeout, syncs=part.syncs)
             if self.on_frame is not None or j == len(parts) - 1:
@@ -443,10 +452,12 @@ class Repeater:
                 if self.on_frame is not None:
                     self.on_frame(obs)
             if not outcome.ok:
-                return StepReport("failed", rp, outcome, outcome.detail)
+                return StepReport(status="failed", plan=rp, outcome=outcome, detail=outcome.detail)
         took = time.monotonic() - started
         self.after = rp.plan.step if rp.plan.kind == "recovery" else None
-        return StepReport("done", rp, outcome, f"{rp.plan.step} done in {took:.1f} s")
+        return StepReport(
+            status="done", plan=rp, outcome=outcome, detail=f"{rp.plan.step} done in {took:.1f} s"
+        )
 
     def decide(self, task: str, k: int = 0) -> StepReport:
         """One decision of the loop: plan on the tracked rope; when it needs a recovery, ask
@@ -457,11 +468,13 @@ class Repeater:
         rp = self.plan(task)
         if rp.plan.needs_recovery:
             if self.on_failure is not None and self.on_failure(rp):
-                report = StepReport("recovered", rp, None, "a recovery was taught and demonstrated")
+                report = StepReport(
+                    status="recovered", plan=rp, detail="a recovery was taught and demonstrated"
+                )
             else:
-                report = StepReport("needs_recovery", rp, None, _needs(rp))
+                report = StepReport(status="needs_recovery", plan=rp, detail=_needs(rp))
         elif (capped := self.capped(rp)) is not None:
-            report = StepReport("capped", rp, None, capped)
+            report = StepReport(status="capped", plan=rp, detail=capped)
         else:
             report = self.execute(rp)
             if report.status != "stopped":

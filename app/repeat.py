@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -189,7 +189,7 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
     station.restart_tracking()
     path = trial.out / f"trial-{index:03d}.mcap"
     rec = TrialRecorder(path)
-    result = TrialResult(index, seed, False, "", recording=str(path))
+    result = TrialResult(index=index, seed=seed, success=False, reason="", recording=str(path))
 
     def frame(obs: Observation) -> None:
         rec.frame(obs)
@@ -226,7 +226,7 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         if truth is not None:
             obs = station.latest
             if obs is not None:
-                rec.frame(Observation(obs.cloud, truth, obs.time, None), tracker=TRUTH_TRACKER)
+                rec.frame(Observation(cloud=obs.cloud, nodes=truth, time=obs.time), tracker=TRUTH_TRACKER)
         goal = trial.task.goal
         if goal is None:
             raise RuntimeError(f"task {spec.name!r} has no goal shape: teach it again")
@@ -332,39 +332,23 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
     }
 
 
-def run_trials(
-    task: str,
-    trials: int,
-    seed: int = 0,
-    *,
-    progress: bool = True,
-    source: Path | None = None,
-    out: Path | None = None,
-    hooks: Callable[[int], TrialHooks] | None = None,
-    after: Callable[[Trial, int, TrialResult], None] | None = None,
-    desc: str = "",
-) -> tuple[list[TrialResult], float, Path]:
-    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...) one after another in one cell:
-    ``hooks(i)`` gives trial i's hooks, ``after(trial, i, result)`` sees each result. Returns the
-    results, the wall time and the folder of the trials' recordings."""
-    trial = new_trial(task, source, out)
-    results: list[TrialResult] = []
-    started = time.perf_counter()
-    bar = tqdm(
-        total=trials, desc=desc or f"repeat {task}", file=sys.stderr, disable=not progress, unit="trial"
-    )
-    try:
-        for i in range(trials):
-            r = run_trial(trial, i, seed + i, None if hooks is None else hooks(i))
-            if after is not None:
-                after(trial, i, r)
-            results.append(r)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
-    finally:
-        bar.close()
-        trial.cell.close()
-    return results, time.perf_counter() - started, trial.out
+class Campaign(Protocol):
+    """What a run of trials adds to each trial and to the run's report (``app.failures``
+    injects one failure a trial and counts what the planner made of them)."""
+
+    desc: str
+
+    def hooks(self, index: int) -> TrialHooks:
+        """Trial ``index``'s hooks."""
+        ...
+
+    def after(self, trial: Trial, index: int, result: TrialResult) -> None:
+        """Sees each trial's result (and may add to it)."""
+        ...
+
+    def report(self, results: list[TrialResult]) -> dict[str, Any]:
+        """What the run's summary gets beside the success rate."""
+        ...
 
 
 def repeat(
@@ -375,11 +359,31 @@ def repeat(
     progress: bool = True,
     source: Path | None = None,
     out: Path | None = None,
+    campaign: Campaign | None = None,
 ) -> dict[str, Any]:
-    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...); returns the summary."""
-    results, seconds, folder = run_trials(task, trials, seed, progress=progress, source=source, out=out)
-    out_summary = summary(results, task, seconds)
-    out_summary["recordings"] = str(folder)
+    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...) one after another in one cell,
+    each through the one task loop (``run_trial``) with the ``campaign``'s hooks where given;
+    returns the summary (``summary``, plus what the campaign reports)."""
+    trial = new_trial(task, source, out)
+    results: list[TrialResult] = []
+    started = time.perf_counter()
+    desc = campaign.desc if campaign is not None else f"repeat {task}"
+    bar = tqdm(total=trials, desc=desc, file=sys.stderr, disable=not progress, unit="trial")
+    try:
+        for i in range(trials):
+            r = run_trial(trial, i, seed + i, None if campaign is None else campaign.hooks(i))
+            if campaign is not None:
+                campaign.after(trial, i, r)
+            results.append(r)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    finally:
+        bar.close()
+        trial.cell.close()
+    out_summary = summary(results, task, time.perf_counter() - started)
+    out_summary["recordings"] = str(trial.out)
+    if campaign is not None:
+        out_summary.update(campaign.report(results))
     return out_summary
 
 
@@ -412,12 +416,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         tasks.spec(args.task)
+        campaign = None
         if args.inject_failures:
             from app import failures
 
-            s = failures.repeat_with_failures(args.task, args.trials, args.seed, progress=True)
-        else:
-            s = repeat(args.task, args.trials, args.seed)
+            campaign = failures.Injections(args.task)
+        s = repeat(args.task, args.trials, args.seed, campaign=campaign)
     except (ValueError, FileNotFoundError) as exc:
         print(f"ropecpd repeat: {exc}", file=sys.stderr)
         return 2

@@ -104,7 +104,7 @@ class Station:
             else:
                 anchors = self._anchors()
                 nodes = self.tracker.update(cloud.points, anchors=anchors or None, visible=view)
-            self.latest = Observation(cloud, nodes, cloud.time, self.tracker.quality)
+            self.latest = Observation(cloud=cloud, nodes=nodes, time=cloud.time, quality=self.tracker.quality)
             return self.latest
 
     def _anchors(self) -> dict[int, np.ndarray]:

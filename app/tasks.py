@@ -262,7 +262,7 @@ def crossings(nodes: np.ndarray) -> list[Crossing]:
             if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
                 zi = P[i, 2] + u * (Q[i, 2] - P[i, 2])
                 zj = P[j, 2] + v * (Q[j, 2] - P[j, 2])
-                out.append(Crossing(i, j, "i" if zi > zj else "j", float(abs(zi - zj))))
+                out.append(Crossing(i=i, j=j, over="i" if zi > zj else "j", height=float(abs(zi - zj))))
     return out
 
 
@@ -298,7 +298,7 @@ def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Ve
     why = f"shape distance {d:.3f} (tolerance {tol:.3f})"
     if loop is not None:
         why += ", closed loop" if loop else ", no closed loop"
-    return Verdict(bool(ok), d, loop, why)
+    return Verdict(success=bool(ok), distance=d, loop=loop, detail=why)
 
 
 # --------------------------------------------------------------------------------------------

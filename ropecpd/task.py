@@ -12,7 +12,7 @@ accepts that or a nested 3x3 list. ``to_dict`` output is plain JSON (lists, str,
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
@@ -356,6 +356,25 @@ def check_syncs(counts: Mapping[str, int], syncs: Iterable[Sync]) -> tuple[Sync,
             f"the syncs wait in a circle: the {stuck.arm} arm's waypoint {stuck.waypoint} can never start"
         )
     return out
+
+
+def settle_syncs(
+    syncs: Sequence[Sync], lag: Callable[[Sync], float], delay: Callable[[Sync, float], None]
+) -> None:
+    """Delay every waiting waypoint until what it waits for is done: ``lag(y)`` says how much
+    too early ``y.arm``'s waypoint ``y.waypoint`` starts for sync ``y`` (<= 0: not early) and
+    ``delay(y, amount)`` moves it, and every later waypoint of that arm, that much later. Delays
+    only grow, so acyclic syncs (:func:`check_syncs`) settle within ``len(syncs) + 1`` rounds."""
+    for _ in range(len(syncs) + 1):
+        moved = False
+        for y in syncs:
+            late = lag(y)
+            if late > 0:
+                delay(y, late)
+                moved = True
+        if not moved:
+            return
+    raise ValueError("the syncs wait in a circle")
 
 
 def _json_copy(name: str, value: Mapping[str, Any]) -> Mapping[str, Any]:

@@ -550,7 +550,15 @@ class Library:
         best: float,
     ) -> str:
         fid = f"f{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
-        failure = Failure(fid, time.time(), state, cloud, similarities, best_step, best)
+        failure = Failure(
+            id=fid,
+            time=time.time(),
+            state=state,
+            cloud=cloud,
+            similarities=similarities,
+            best_step=best_step,
+            best_similarity=best,
+        )
         dropped: list[tuple[str, Failure]] = []
         task.failures[fid] = failure
         while len(task.failures) > MAX_FAILURES:  # drop the oldest failures that have no recovery

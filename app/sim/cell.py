@@ -59,7 +59,7 @@ from app.cell import (
 from app.sim.camera import CameraModel, render, rope_cloud
 from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
 from app.sim.shapes import SHAPES, Shape, rope_centreline
-from ropecpd.task import check_syncs
+from ropecpd.task import check_syncs, settle_syncs
 from ropecpd.tracker import DepthImage
 
 FloatArray = npt.NDArray[np.float64]
@@ -236,22 +236,13 @@ class _ArmPlan:
 
 
 def _hold_for(plans: dict[Arm, _ArmPlan], syncs: tuple[Sync, ...]) -> None:
-    """Delay segments until the waypoints their syncs await are reached (checked acyclic, so
-    this settles within as many rounds as there are syncs). An arm without a plan (no waypoints
-    in this call) awaits nothing: a sync on it is void."""
-    for _ in range(len(syncs) + 1):
-        moved = False
-        for y in syncs:
-            a, b = plans.get(y.arm), plans.get(y.after_arm)
-            if a is None or b is None:
-                continue
-            late = b.reached[y.after_waypoint] + 1 - a.starts[y.waypoint]
-            if late > 0:
-                a.hold(y.waypoint, late)
-                moved = True
-        if not moved:
-            return
-    raise AssertionError("acyclic syncs settle")  # pragma: no cover - check_syncs refuses circles
+    """Delay segments until the waypoints their syncs await are reached, the step after
+    (``ropecpd.task.settle_syncs``)."""
+    settle_syncs(
+        syncs,
+        lambda y: plans[y.after_arm].reached[y.after_waypoint] + 1 - plans[y.arm].starts[y.waypoint],
+        lambda y, late: plans[y.arm].hold(y.waypoint, int(late)),
+    )
 
 
 class SimCell:
@@ -878,7 +869,7 @@ class SimCell:
                 continue
             plan = self._plan_arm(arm, wps)
             if plan.bad is not None:
-                return Outcome("ik_failed", plan.error, arm, plan.bad)
+                return Outcome(status="ik_failed", detail=plan.error, arm=arm, waypoint=plan.bad)
             plans[arm] = plan
         counts = {arm: len(p.starts) for arm, p in plans.items()}
         _hold_for(plans, check_syncs(counts, syncs))
@@ -906,7 +897,9 @@ class SimCell:
                     else:
                         self.open_gripper(arm)
                         grasped = False
-                    log.append(GraspEvent(arm, k, wp.gripper, grasped, self.time))
+                    log.append(
+                        GraspEvent(arm=arm, waypoint=k, gripper=wp.gripper, grasped=grasped, time=self.time)
+                    )
             self._physics_step()
         for arm in plans:
             s = self._arms[arm]
@@ -916,12 +909,10 @@ class SimCell:
             self._command(arm)
         if length > limit:
             return Outcome(
-                "timed_out",
-                f"the trajectories take {length * dt:.1f} s, over the {timeout:.1f} s timeout",
-                None,
-                None,
-                tuple(log),
-                self.time - start,
+                status="timed_out",
+                detail=f"the trajectories take {length * dt:.1f} s, over the {timeout:.1f} s timeout",
+                events=tuple(log),
+                duration=self.time - start,
             )
         # let the arms settle onto their last waypoint
         pending = set(plans)
@@ -936,15 +927,18 @@ class SimCell:
             arm = sorted(pending)[0]
             err = np.linalg.norm(self.pose(arm).position - trajectories[arm][-1].position)
             return Outcome(
-                "timed_out",
-                f"{arm} arm is {err * 100:.1f} cm from its last waypoint after {timeout:.1f} s",
-                arm,
-                len(trajectories[arm]) - 1,
-                tuple(log),
-                self.time - start,
+                status="timed_out",
+                detail=f"{arm} arm is {err * 100:.1f} cm from its last waypoint after {timeout:.1f} s",
+                arm=arm,
+                waypoint=len(trajectories[arm]) - 1,
+                events=tuple(log),
+                duration=self.time - start,
             )
         return Outcome(
-            "reached", "every arm reached its last waypoint", None, None, tuple(log), self.time - start
+            status="reached",
+            detail="every arm reached its last waypoint",
+            events=tuple(log),
+            duration=self.time - start,
         )
 
     def _at(self, arm: Arm, wp: Waypoint) -> bool:
@@ -986,7 +980,9 @@ class SimCell:
         cfg = self.config
         piece = cfg.rope_length / cfg.rope_nodes
         inset = 0.5 * (cfg.rope_length - (cfg.rope_nodes - 1) * piece) / piece
-        return TrackingHints(cfg.rope_nodes, cfg.rope_radius, inset, cfg.camera.eye)
+        return TrackingHints(
+            nodes=cfg.rope_nodes, radius=cfg.rope_radius, end_inset=inset, camera=cfg.camera.eye
+        )
 
     @_locked
     def camera_image(self) -> tuple[npt.NDArray[np.uint8], FloatArray]:
