@@ -17,6 +17,34 @@ def test_readme_register_example_runs_and_prints():
     assert res.points.shape == (50, 3) and res.sigma2 > 0
 
 
-def test_readme_shows_both_commands():
-    text = README.read_text()
-    assert "make run" in text and "make test" in text
+def test_the_two_commands_set_up_and_then_run_the_console_and_the_tests():
+    """``make run`` and ``make test`` (the README's two commands) create the venv, install, then
+    start the console / run ruff and pytest: what make would do, read without doing it."""
+    import subprocess
+
+    root = README.parent
+    for target, runs in (
+        ("run", ["ropecpd console"]),
+        ("test", ["ruff check", "ruff format --check", "pytest"]),
+    ):
+        plan = subprocess.run(
+            ["make", "-n", "-B", target], cwd=root, capture_output=True, text=True, timeout=60
+        ).stdout
+        assert "-m venv" in plan and "pip install" in plan, plan
+        for command in runs:
+            assert command in plan, f"make {target} does not run {command!r}:\n{plan}"
+
+
+def test_readme_scripting_example_runs_a_whole_task_as_the_console_does(tmp_path, monkeypatch):
+    """The scripting section's example, as written: a trial rope, the one task loop, the judge."""
+    monkeypatch.setenv("ROPECPD_RECORDINGS", str(tmp_path))  # its session files go here
+    shipped = README.parent / "recordings"
+    for f in shipped.glob("*.mcap"):
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    script = next(b for b in blocks if "new_trial" in b)
+    namespace: dict = {}
+    exec(compile(script, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
+    reports = namespace["reports"]
+    assert [r.step for r in reports] == ["fold-left", "fold-right"]
+    assert all(r.status == "done" for r in reports)
