@@ -48,6 +48,7 @@ import ropecpd
 from app.loop import AT_WAYPOINT, FRAME_EVERY, clear_view, settle
 from app.scenes import to_table
 from app.teaching import Station, TeachSession, tool_down
+from ropecpd.topology import crossings
 from server.library import Library
 
 FloatArray = npt.NDArray[np.float64]
@@ -230,40 +231,6 @@ def shape_distance(a: np.ndarray, b: np.ndarray) -> float:
         R = np.array([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]])
         best = min(best, float(np.sqrt(((A - B @ R.T) ** 2).sum(axis=1).mean())))
     return best
-
-
-@dataclass(frozen=True)
-class Crossing:
-    """Segments i and j (i < j) of a chain cross in the table plane; ``over`` says which is on top
-    (``"i"`` or ``"j"``); ``height`` is how far apart the strands are there, metres."""
-
-    i: int
-    j: int
-    over: str
-    height: float
-
-
-def crossings(nodes: np.ndarray) -> list[Crossing]:
-    """Where the chain (N, 3) crosses itself seen from above: pairs of non-neighbouring segments
-    whose xy projections intersect."""
-    X = np.asarray(nodes, dtype=np.float64)
-    P, Q = X[:-1], X[1:]
-    out = []
-    for i in range(len(P)):
-        for j in range(i + 2, len(P)):
-            a, b, c, d = P[i, :2], Q[i, :2], P[j, :2], Q[j, :2]
-            r, s = b - a, d - c
-            den = r[0] * s[1] - r[1] * s[0]
-            if abs(den) < 1e-12:
-                continue
-            w = c - a
-            u = (w[0] * s[1] - w[1] * s[0]) / den
-            v = (w[0] * r[1] - w[1] * r[0]) / den
-            if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
-                zi = P[i, 2] + u * (Q[i, 2] - P[i, 2])
-                zj = P[j, 2] + v * (Q[j, 2] - P[j, 2])
-                out.append(Crossing(i=i, j=j, over="i" if zi > zj else "j", height=float(abs(zi - zj))))
-    return out
 
 
 def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: float = 0.008) -> bool:
