@@ -2,15 +2,21 @@
 
 ::
 
-    ropecpd serve [--host 127.0.0.1] [--port 8000] [--recordings DIR]
+    ropecpd serve [--host 127.0.0.1] [--port 8000] [--recordings DIR] [--foxglove [PORT]]
     ropecpd track INPUT.mcap [--topic T] [-o OUT.mcap] [--nodes 50]
-    ropecpd console [--host 127.0.0.1] [--port 8080] [--task NAME]
+    ropecpd console [--host 127.0.0.1] [--port 8080] [--task NAME] [--foxglove [PORT]]
     ropecpd repeat --task NAME --trials K [--seed S] [--json] [--inject-failures]
 
 The composition root, at the top of the layers (``app`` -> ``server`` -> ``ropecpd``): ``serve``
 and ``track`` run the service and its offline tracker; ``console`` runs ``app.console.run(args)``
 and ``repeat`` runs ``app.repeat.run(args)``, each returning an exit code. Each subcommand imports
 what it needs when it runs, so ``ropecpd --help`` stays quick.
+
+``--foxglove [PORT]`` (default 8765) streams the session topics live to Foxglove
+(``server.live``), on 127.0.0.1 only whatever ``--host`` says: Foxglove's WebSocket protocol has
+no authentication, so remote viewers come through an SSH tunnel. ``--foxglove-frame`` names the
+world frame; the console's ``--foxglove-clock`` stamps messages with the wall clock or the
+cell's own.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.service import Service
     from server.settings import TOKEN_ENV, Settings
 
     try:
@@ -32,11 +39,24 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"ropecpd serve: {exc}", file=sys.stderr)
         return 2
-    app = create_app(settings)
+    live = None
+    if args.foxglove is not None:
+        from server.live import LiveStream
+
+        try:
+            live = LiveStream(args.foxglove, frame=args.foxglove_frame)
+        except RuntimeError as exc:
+            print(
+                f"ropecpd serve: the Foxglove stream could not start on port {args.foxglove}: {exc}",
+                file=sys.stderr,
+            )
+            return 2
+    app = create_app(settings, Service.start(settings, live=live))
     token = f", token from ${TOKEN_ENV} required" if settings.token else ""
+    streaming = "" if live is None else f"; Foxglove live at {live.url}"
     print(
         f"ropecpd service on http://{settings.host}:{settings.port} (docs at /docs{token}); "
-        f"recordings in {settings.recordings_dir}",
+        f"recordings in {settings.recordings_dir}{streaming}",
         file=sys.stderr,
         flush=True,
     )
@@ -74,6 +94,48 @@ def _repeat(args: argparse.Namespace) -> int:
     return int(repeat.run(args) or 0)
 
 
+DEFAULT = "default"
+"""``--foxglove`` without a port: ``server.live.DEFAULT_PORT``."""
+
+
+def foxglove_port(args: argparse.Namespace) -> int | None:
+    """The live stream's port asked for by ``--foxglove [PORT]``; None without the option."""
+    if args.foxglove == DEFAULT:
+        from server.live import DEFAULT_PORT
+
+        return DEFAULT_PORT
+    return args.foxglove
+
+
+def _port(text: str) -> int:
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port (0 to 65535; 0: any free one)")
+    return port
+
+
+def _add_foxglove(p: argparse.ArgumentParser, *, clock: bool) -> None:
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=DEFAULT,
+        type=_port,
+        metavar="PORT",
+        help="stream live to Foxglove on ws://127.0.0.1:PORT (default 8765, Foxglove's usual port); "
+        "loopback only, whatever --host says (tunnel it over SSH to watch from elsewhere)",
+    )
+    p.add_argument(
+        "--foxglove-frame", default="world", metavar="NAME", help="the world frame's name (default world)"
+    )
+    if clock:
+        p.add_argument(
+            "--foxglove-clock",
+            choices=["wall", "cell"],
+            default="wall",
+            help="stamp messages with the wall clock (default) or the cell's simulated time",
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ropecpd",
@@ -90,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"]
     )
+    _add_foxglove(p, clock=False)
     p.set_defaults(run=_serve)
 
     p = sub.add_parser("track", help="track the clouds of a recording offline (MCAP, ROS 2 bags)")
@@ -104,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--task", default=None)
+    _add_foxglove(p, clock=True)
     p.set_defaults(run=_console)
 
     p = sub.add_parser("repeat", help="repeat a taught task headless and print the success rate")

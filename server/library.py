@@ -31,7 +31,6 @@ import ropecpd
 from . import messages
 from .convert import ARMS, quaternions, syncs_out, waypoints_out
 from .recordings import (
-    GRID_COLOR,
     BadRecording,
     McapFile,
     RecordedMessage,
@@ -40,6 +39,7 @@ from .recordings import (
     write_atomic,
 )
 from .security import check_name
+from .topics import GRID_COLOR
 
 log = logging.getLogger(__name__)
 

@@ -1,10 +1,9 @@
 """MCAP files: written with foxglove-sdk, read back tolerantly, validated strictly.
 
-Writing: :class:`McapFile` owns one ``foxglove.Context`` and one MCAP sink, so two files written
-at once never see each other's channels. Well-known Foxglove schemas carry what Foxglove can draw
-(``foxglove.PointCloud`` clouds, ``foxglove.SceneUpdate`` line strips for the rope and the warped
-grid, ``foxglove.PosesInFrame`` waypoints); our own JSON schemas (``server.messages``) carry the
-app messages. :func:`write_atomic` writes a file to a temporary name and renames it into place.
+Writing: :class:`McapFile` is a ``server.topics.Publisher`` (Foxglove's well-known schemas for
+what Foxglove can draw, our own JSON schemas from ``server.messages`` for app messages) whose own
+``foxglove.Context`` has one MCAP sink, so two files written at once never see each other's
+channels. :func:`write_atomic` writes a file to a temporary name and renames it into place.
 
 Reading: :class:`RecordingReader` walks the records in file order. A file cut off by a crash
 reads back up to its last complete chunk (``truncated`` is then set); nothing past a damaged
@@ -13,7 +12,8 @@ record is trusted. Chunks are decompressed with a bound, so a hostile file canno
 Validation: :func:`inspect_recording` reads a whole file strictly and decodes every message; it
 raises :class:`BadRecording` with the reason on the first problem.
 
-Units: metres, world frame ``"world"``, times in nanoseconds since the epoch.
+Units: metres, world frame ``"world"`` (unless a writer names another), times in nanoseconds
+since the epoch.
 """
 
 from __future__ import annotations
@@ -23,32 +23,14 @@ import json
 import os
 import struct
 import tempfile
-import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove.channels import PointCloudChannel, PosesInFrameChannel, SceneUpdateChannel
-from foxglove.messages import (
-    Color,
-    LinePrimitive,
-    LinePrimitiveLineType,
-    PackedElementField,
-    PackedElementFieldNumericType,
-    Point3,
-    PointCloud,
-    Pose,
-    PosesInFrame,
-    Quaternion,
-    SceneEntity,
-    SceneUpdate,
-    Timestamp,
-    Vector3,
-)
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
@@ -56,7 +38,8 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
-WORLD = "world"
+from .topics import WORLD, Clock, Publisher, now_ns
+
 MAGIC = b"\x89MCAP0\r\n"
 POINT_CLOUD = "foxglove.PointCloud"
 SCENE_UPDATE = "foxglove.SceneUpdate"
@@ -66,53 +49,36 @@ CLOUD_SCHEMAS = (POINT_CLOUD, ROS2_POINT_CLOUD)
 KNOWN_SCHEMA_ENCODINGS = ("protobuf", "jsonschema", "ros2msg", "")
 KNOWN_MESSAGE_ENCODINGS = ("protobuf", "json", "cdr")
 
-RGBA = tuple[float, float, float, float]
-ROPE_COLOR: RGBA = (0.9, 0.2, 0.1, 1.0)
-GRID_COLOR: RGBA = (0.2, 0.5, 0.9, 0.8)
-
-
-def now_ns() -> int:
-    return time.time_ns()
-
-
-def _stamp(t_ns: int) -> Timestamp:
-    return Timestamp(t_ns // 1_000_000_000, t_ns % 1_000_000_000)
-
-
-def _color(rgba: RGBA) -> Color:
-    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
-
-
-_IDENTITY = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
-_XYZ = [
-    PackedElementField(name=n, offset=4 * k, type=PackedElementFieldNumericType.Float32)
-    for k, n in enumerate(("x", "y", "z"))
-]
-_XYZRGBA = _XYZ + [
-    PackedElementField(name=n, offset=12 + k, type=PackedElementFieldNumericType.Uint8)
-    for k, n in enumerate(("red", "green", "blue", "alpha"))
-]
-
 
 # --------------------------------------------------------------------------------------------
 # Writing
 
 
-class McapFile:
-    """One MCAP file being written, with its own ``foxglove.Context``.
+class McapFile(Publisher):
+    """One MCAP file being written: a :class:`~server.topics.Publisher` (the logging methods:
+    ``cloud``, ``lines``, ``rope``, ``poses``, ``transforms``, ``meshes``, ``image``, ``json``)
+    whose own ``foxglove.Context`` has this file as its sink, so two files written at once never
+    see each other's channels.
 
-    Channels are made on first use of a topic. ``flush()`` ends the current chunk and pushes it
-    to the file: whatever was logged before a flush survives a crash.
+    ``flush()`` ends the current chunk and pushes it to the file: whatever was logged before a
+    flush survives a crash.
     """
 
-    def __init__(self, path: Path | str, *, allow_overwrite: bool = False, chunk_size: int = 256 * 1024):
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        allow_overwrite: bool = False,
+        chunk_size: int = 256 * 1024,
+        frame: str = WORLD,
+        clock: Clock = now_ns,
+    ):
+        super().__init__(frame=frame, clock=clock)
         self.path = Path(path)
-        self.context = foxglove.Context()
         options = foxglove.mcap.MCAPWriteOptions(chunk_size=chunk_size)
         self._writer = foxglove.open_mcap(
             self.path, allow_overwrite=allow_overwrite, context=self.context, writer_options=options
         )
-        self._channels: dict[str, Any] = {}
         self._closed = False
 
     def __enter__(self) -> McapFile:
@@ -120,88 +86,6 @@ class McapFile:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    def _channel(self, topic: str, make: Callable[[], Any]) -> Any:
-        ch = self._channels.get(topic)
-        if ch is None:
-            ch = self._channels[topic] = make()
-        return ch
-
-    def cloud(self, topic: str, points: np.ndarray, t_ns: int, colors: np.ndarray | None = None) -> None:
-        """Log (M, 3) metres points, optional (M, 3) uint8 colours, as ``foxglove.PointCloud``."""
-        pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
-        if colors is None:
-            data, stride, fields = pts.tobytes(), 12, _XYZ
-        else:
-            rec = np.empty(len(pts), dtype=[("xyz", "<f4", 3), ("rgba", "u1", 4)])
-            rec["xyz"] = pts
-            rec["rgba"][:, :3] = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-            rec["rgba"][:, 3] = 255
-            data, stride, fields = rec.tobytes(), 16, _XYZRGBA
-        msg = PointCloud(
-            timestamp=_stamp(t_ns),
-            frame_id=WORLD,
-            pose=_IDENTITY,
-            point_stride=stride,
-            fields=fields,
-            data=data,
-        )
-        self._channel(topic, lambda: PointCloudChannel(topic, context=self.context)).log(msg, log_time=t_ns)
-
-    def lines(
-        self,
-        topic: str,
-        polylines: Sequence[np.ndarray],
-        t_ns: int,
-        *,
-        entity: str,
-        color: RGBA = ROPE_COLOR,
-        thickness: float = 0.01,
-    ) -> None:
-        """Log polylines, each (K, 3) metres, as one ``foxglove.SceneUpdate`` entity of line strips."""
-        prims = [
-            LinePrimitive(
-                type=LinePrimitiveLineType.LineStrip,
-                pose=_IDENTITY,
-                thickness=thickness,
-                points=[Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in np.asarray(line, float)],
-                color=_color(color),
-            )
-            for line in polylines
-        ]
-        msg = SceneUpdate(
-            entities=[SceneEntity(timestamp=_stamp(t_ns), frame_id=WORLD, id=entity, lines=prims)]
-        )
-        self._channel(topic, lambda: SceneUpdateChannel(topic, context=self.context)).log(msg, log_time=t_ns)
-
-    def rope(
-        self, topic: str, nodes: np.ndarray, t_ns: int, *, entity: str = "rope", color: RGBA = ROPE_COLOR
-    ) -> None:
-        """Log (N, 3) metres rope nodes as a line strip through them."""
-        self.lines(topic, [nodes], t_ns, entity=entity, color=color)
-
-    def poses(self, topic: str, positions: np.ndarray, quaternions: np.ndarray, t_ns: int) -> None:
-        """Log (K, 3) metres positions with (K, 4) scalar-last quaternions as ``foxglove.PosesInFrame``."""
-        poses = [
-            Pose(
-                position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
-            )
-            for p, q in zip(np.asarray(positions, float), np.asarray(quaternions, float), strict=True)
-        ]
-        msg = PosesInFrame(timestamp=_stamp(t_ns), frame_id=WORLD, poses=poses)
-        self._channel(topic, lambda: PosesInFrameChannel(topic, context=self.context)).log(msg, log_time=t_ns)
-
-    def json(
-        self, topic: str, schema_name: str, schema: dict[str, Any], message: dict[str, Any], t_ns: int
-    ) -> None:
-        """Log an app message as JSON under our own named JSON schema."""
-
-        def make() -> foxglove.Channel:
-            fs = foxglove.Schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
-            return foxglove.Channel(topic, schema=fs, message_encoding="json", context=self.context)
-
-        self._channel(topic, make).log(json.dumps(message, separators=(",", ":")).encode(), log_time=t_ns)
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.write_metadata(name, values)
@@ -214,14 +98,7 @@ class McapFile:
         if not self._closed:
             self._closed = True
             self._writer.close()
-            for ch in self._channels.values():
-                ch.close()
-                # foxglove-sdk 0.30 keeps every JSON Channel it ever made in a module-level dict
-                # (about 0.7 kB each); drop ours so a long-running service does not accumulate them
-                registry = getattr(foxglove.channel, "_channels_by_id", None)
-                if isinstance(ch, foxglove.Channel) and isinstance(registry, dict):
-                    registry.pop(ch.id(), None)
-            self._channels.clear()
+            self.close_channels()
 
 
 def _fsync_path(path: Path, directory: bool = False) -> None:

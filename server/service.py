@@ -1,4 +1,5 @@
-"""What one running service holds: its settings, trackers, task library and open sessions."""
+"""What one running service holds: its settings, trackers, task library, open sessions and,
+when it streams to Foxglove, its live stream."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 from fastapi import Request, WebSocket
 
 from .library import Library
-from .session import SessionRegistry
+from .session import SessionRegistry, SessionStream
 from .settings import Settings
 from .trackers import TrackerRegistry
 
@@ -22,9 +23,12 @@ class Service:
     trackers: TrackerRegistry
     library: Library
     sessions: SessionRegistry
+    live: SessionStream | None = None
+    """Every tracker's frames, every plan and event, streamed live (``server.live.LiveStream``,
+    ``ropecpd serve --foxglove``), whatever session they are recorded in, if any."""
 
     @classmethod
-    def start(cls, settings: Settings) -> Service:
+    def start(cls, settings: Settings, live: SessionStream | None = None) -> Service:
         root = Path(settings.recordings_dir)
         root.mkdir(parents=True, exist_ok=True)
         return cls(
@@ -32,14 +36,25 @@ class Service:
             trackers=TrackerRegistry(settings.max_trackers),
             library=Library(root, max_points=settings.max_points).load(),
             sessions=SessionRegistry(root / SESSIONS_DIR, settings.max_sessions),
+            live=live,
         )
 
     @property
     def root(self) -> Path:
         return Path(self.settings.recordings_dir)
 
+    def streams(self, session: str | None) -> list[SessionStream]:
+        """Where a frame, plan or event goes: the live stream (when on) and the session
+        ``session`` (when given; ``KeyError`` when it is not open)."""
+        out = [] if self.live is None else [self.live]
+        if session is not None:
+            out.append(self.sessions.get(session))
+        return out
+
     def close(self) -> None:
         self.sessions.close_all()
+        if self.live is not None:
+            self.live.close()
 
 
 def get_service(request: Request) -> Service:

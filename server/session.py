@@ -1,22 +1,30 @@
-"""Recording a session (every frame, estimate and decision) to MCAP, and reading it back.
+"""A session's topics (every frame, estimate and decision; the cell's arms and camera where a cell
+is at hand), written to a recording or streamed live, and read back.
 
-Topics of a session file (frame ``world``):
+Topics (geometry in the world frame, ``world`` unless the writer names another):
 
-==============================  =========================  ===========================================
-``/trackers/<id>/cloud``        ``foxglove.PointCloud``     each frame's cloud
-``/trackers/<id>/rope``         ``foxglove.SceneUpdate``    the estimate as a line strip
-``/trackers/<id>/estimate``     ``ropecpd.TrackerEstimate`` nodes, fit quality, timing
-``/planner/decision``           ``ropecpd.PlannerDecision`` each plan
-``/planner/left``, ``/right``   ``foxglove.PosesInFrame``   the warped waypoints of the chosen step
-``/planner/grid``               ``foxglove.SceneUpdate``    the warped grid, when asked for
-``/events/grasp``               ``ropecpd.GraspEvent``      gripper events
-``/events/failure``             ``ropecpd.Failure``         failures found by the planner
-``/events/step``, ``/recovery`` ``ropecpd.TaughtStep``...  steps and recoveries taught meanwhile
-==============================  =========================  ===========================================
+===============================  ===========================  =========================================
+``/trackers/<id>/cloud``         ``foxglove.PointCloud``      each frame's cloud
+``/trackers/<id>/rope``          ``foxglove.SceneUpdate``     the estimate as a line strip
+``/trackers/<id>/estimate``      ``ropecpd.TrackerEstimate``  nodes, fit quality, timing
+``/planner/decision``            ``ropecpd.PlannerDecision``  each plan
+``/planner/left``, ``/right``    ``foxglove.PosesInFrame``    the warped waypoints of the chosen step
+``/planner/grid``                ``foxglove.SceneUpdate``     the warped grid, when asked for
+``/events/grasp``                ``ropecpd.GraspEvent``       gripper events
+``/events/failure``              ``ropecpd.Failure``          failures found by the planner
+``/events/step``, ``/recovery``  ``ropecpd.TaughtStep``...    steps and recoveries taught meanwhile
+``/cell/tf``                     ``foxglove.FrameTransforms`` every arm link's frame (and the camera's)
+``/cell/arms``                   ``foxglove.SceneUpdate``     the arms' meshes, each locked to its link
+``/cell/camera/image``           ``foxglove.RawImage``        the camera's colour image (``rgb8``)
+===============================  ===========================  =========================================
 
-Crash safety: decisions and events are flushed (their chunk ends and is written) at once; frames
-at most every ``flush_interval`` seconds. Whatever was flushed survives a SIGKILL: the file then
-has no footer and reads back, with :func:`read_session`, up to its last complete chunk.
+:class:`SessionStream` writes them to any ``server.topics.Publisher``: :class:`SessionRecorder`
+to an MCAP file, ``server.live.LiveStream`` to the live WebSocket server, through the same code.
+
+Crash safety of a recording: decisions and events are flushed (their chunk ends and is written)
+at once; frames at most every ``flush_interval`` seconds. Whatever was flushed survives a SIGKILL:
+the file then has no footer and reads back, with :func:`read_session`, up to its last complete
+chunk.
 """
 
 from __future__ import annotations
@@ -24,45 +32,62 @@ from __future__ import annotations
 import secrets
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from . import messages
-from .recordings import Decoder, McapFile, RecordingReader, cloud_points, now_ns
+from .recordings import Decoder, McapFile, RecordingReader, cloud_points
+from .topics import WORLD, Clock, Mesh, Publisher, Transform, now_ns
+
+DECISION = "/planner/decision"
+GRID = "/planner/grid"
+GRASP = "/events/grasp"
+FAILURE = "/events/failure"
+STEP = "/events/step"
+RECOVERY = "/events/recovery"
+EVENTS = (GRASP, FAILURE, STEP, RECOVERY)
+CELL_TF = "/cell/tf"
+CELL_ARMS = "/cell/arms"
+CAMERA_IMAGE = "/cell/camera/image"
 
 
-class SessionRecorder:
-    """Writes one session file; safe to call from several threads."""
+def tracker_topic(tracker: str, kind: str) -> str:
+    """``/trackers/<tracker>/<kind>``, kind ``cloud``, ``rope`` or ``estimate``."""
+    return f"/trackers/{tracker}/{kind}"
 
-    def __init__(self, path: Path, *, flush_interval: float = 0.25, id: str | None = None):
+
+def waypoints_topic(arm: str) -> str:
+    """``/planner/<arm>``: the warped waypoints of the chosen step for that arm."""
+    return f"/planner/{arm}"
+
+
+class SessionStream:
+    """Writes the session topics (module docstring) to ``out``; safe to call from several
+    threads. Each call stamps its messages with ``out.clock()``.
+
+    ``frames`` and ``events`` count what was written; :meth:`close` ends the stream (later calls
+    raise ``RuntimeError``).
+    """
+
+    def __init__(self, out: Publisher, *, id: str | None = None):
         self.id = id or secrets.token_hex(6)
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.flush_interval = flush_interval
-        self.started = time.time()
-        self._file = McapFile(self.path)
-        self._file.metadata(messages.METADATA, {"kind": "session", "format": messages.FORMAT, "id": self.id})
-        self._lock = threading.Lock()
-        self._last_flush = time.monotonic()
+        self.out = out
+        self.lock = threading.Lock()
         self.frames = 0
         self.events = 0
-        self.saved_frames = 0
-        self.saved_events = 0
         self.open = True
-
-    def _flush_locked(self) -> None:
-        self._file.flush()
-        self._last_flush = time.monotonic()
-        self.saved_frames = self.frames
-        self.saved_events = self.events
 
     def _check_open(self) -> None:
         if not self.open:
             raise RuntimeError(f"session {self.id} is closed")
+
+    def _written(self, *, urgent: bool) -> None:
+        """Called under the lock after each write; ``urgent`` for decisions and events."""
 
     def frame(
         self,
@@ -72,26 +97,27 @@ class SessionRecorder:
         nodes: np.ndarray,
         fit: dict[str, Any],
         timing: dict[str, float],
+        colors: np.ndarray | None = None,
     ) -> None:
-        """Record one tracked frame: the (M, 3) cloud and the (N, 3) estimate, metres."""
-        t = now_ns()
+        """One tracked frame: the (M, 3) cloud (optional (M, 3) uint8 colours) and the (N, 3)
+        estimate, metres."""
+        t = self.out.clock()
         record = messages.EstimateRecord(
             tracker=tracker,
             frame=frame,
-            nodes=nodes.tolist(),
+            nodes=np.asarray(nodes).tolist(),
             fit=fit,
             timing=timing,
             cloud_points=len(cloud),
             time=t / 1e9,
         )
-        with self._lock:
+        with self.lock:
             self._check_open()
-            self._file.cloud(f"/trackers/{tracker}/cloud", cloud, t)
-            self._file.rope(f"/trackers/{tracker}/rope", nodes, t)
-            messages.log(self._file, f"/trackers/{tracker}/estimate", record, t)
+            self.out.cloud(tracker_topic(tracker, "cloud"), cloud, t, colors)
+            self.out.rope(tracker_topic(tracker, "rope"), nodes, t)
+            messages.log(self.out, tracker_topic(tracker, "estimate"), record, t)
             self.frames += 1
-            if time.monotonic() - self._last_flush >= self.flush_interval:
-                self._flush_locked()
+            self._written(urgent=False)
 
     def decision(
         self,
@@ -99,38 +125,110 @@ class SessionRecorder:
         waypoints: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
         grid: list[np.ndarray] | None = None,
     ) -> None:
-        """Record a planner decision, its warped waypoints per arm ((K, 3) positions, (K, 4)
-        scalar-last quaternions) and the warped grid lines; flushed at once."""
-        t = now_ns()
-        with self._lock:
+        """A planner decision, its warped waypoints per arm ((K, 3) positions, (K, 4) scalar-last
+        quaternions) and the warped grid lines."""
+        t = self.out.clock()
+        with self.lock:
             self._check_open()
-            messages.log(self._file, "/planner/decision", record, t)
+            messages.log(self.out, DECISION, record, t)
             for arm, (positions, quats) in (waypoints or {}).items():
                 if len(positions):
-                    self._file.poses(f"/planner/{arm}", positions, quats, t)
+                    self.out.poses(waypoints_topic(arm), positions, quats, t)
             if grid:
-                self._file.lines("/planner/grid", grid, t, entity="grid", thickness=0.003)
+                self.out.lines(GRID, grid, t, entity="grid", thickness=0.003)
             self.events += 1
-            self._flush_locked()
+            self._written(urgent=True)
 
     def event(self, topic: str, record: messages.AppMessage) -> None:
-        """Record an app message (grasp event, failure, taught step...) and flush at once."""
-        t = now_ns()
-        with self._lock:
+        """An app message (grasp event, failure, taught step...) on one of :data:`EVENTS`."""
+        t = self.out.clock()
+        with self.lock:
             self._check_open()
-            messages.log(self._file, topic, record, t)
+            messages.log(self.out, topic, record, t)
             self.events += 1
+            self._written(urgent=True)
+
+    def cell(self, transforms: Sequence[Transform]) -> None:
+        """The cell's frames now: each arm link in its parent, each arm's base and the camera in
+        the world frame (``/cell/tf``)."""
+        t = self.out.clock()
+        with self.lock:
+            self._check_open()
+            self.out.transforms(CELL_TF, transforms, t)
+            self._written(urgent=False)
+
+    def arm_meshes(self, meshes: Sequence[Mesh]) -> None:
+        """The arms' meshes, each in its link's frame (``/cell/arms``; once is enough for a
+        recording, as they follow the frames of ``/cell/tf``)."""
+        t = self.out.clock()
+        with self.lock:
+            self._check_open()
+            self.out.meshes(CELL_ARMS, meshes, t)
+            self._written(urgent=False)
+
+    def image(self, rgb: npt.NDArray[np.uint8], camera_frame: str) -> None:
+        """The camera's (H, W, 3) uint8 colour image, taken in frame ``camera_frame``."""
+        t = self.out.clock()
+        with self.lock:
+            self._check_open()
+            self.out.image(CAMERA_IMAGE, rgb, t, frame=camera_frame)
+            self._written(urgent=False)
+
+    def close(self) -> None:
+        with self.lock:
+            self.open = False
+
+    def wants(self, topic: str) -> bool:
+        """Whether writing ``topic`` reaches anyone now (a recording always listens; a live
+        stream only to what a client subscribed to): costly messages ask first."""
+        return self.out.subscribed(topic)
+
+
+class SessionRecorder(SessionStream):
+    """Writes one session file (the :class:`SessionStream` topics, to MCAP).
+
+    frame: the world frame's name; clock: the recording's clock (``server.topics.Clock``, the
+    wall clock by default)."""
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        flush_interval: float = 0.25,
+        id: str | None = None,
+        frame: str = WORLD,
+        clock: Clock = now_ns,
+    ):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = McapFile(self.path, frame=frame, clock=clock)
+        super().__init__(self._file, id=id)
+        self.flush_interval = flush_interval
+        self.started = time.time()
+        self._file.metadata(messages.METADATA, {"kind": "session", "format": messages.FORMAT, "id": self.id})
+        self._last_flush = time.monotonic()
+        self.saved_frames = 0
+        self.saved_events = 0
+
+    def _written(self, *, urgent: bool) -> None:
+        if urgent or time.monotonic() - self._last_flush >= self.flush_interval:
             self._flush_locked()
 
+    def _flush_locked(self) -> None:
+        self._file.flush()
+        self._last_flush = time.monotonic()
+        self.saved_frames = self.frames
+        self.saved_events = self.events
+
     def flush(self) -> None:
-        with self._lock:
+        with self.lock:
             if self.open:
                 self._flush_locked()
 
     def flush_stale(self, max_age: float) -> bool:
         """Flush when something recorded is unflushed and the last flush is older than
         ``max_age`` seconds (frames that stopped coming are written out all the same)."""
-        with self._lock:
+        with self.lock:
             pending = self.frames > self.saved_frames or self.events > self.saved_events
             if self.open and pending and time.monotonic() - self._last_flush >= max_age:
                 self._flush_locked()
@@ -138,7 +236,7 @@ class SessionRecorder:
             return False
 
     def close(self) -> None:
-        with self._lock:
+        with self.lock:
             if self.open:
                 self.open = False
                 self._flush_locked()

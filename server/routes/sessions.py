@@ -12,7 +12,7 @@ from ..convert import ApiError
 from ..models import ErrorOut, GraspIn, SessionIn, SessionOut
 from ..security import NameError_, resolve_inside
 from ..service import SESSIONS_DIR, Service, get_service
-from ..session import SessionRecorder
+from ..session import GRASP, SessionRecorder
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 ServiceDep = Annotated[Service, Depends(get_service)]
@@ -77,7 +77,8 @@ def get_session(id: SessionId, service: ServiceDep) -> SessionOut:
 
 @router.post("/{id}/grasp", response_model=SessionOut, responses=ERRORS)
 def grasp_event(id: SessionId, body: GraspIn, service: ServiceDep) -> SessionOut:
-    """Record a gripper event; flushed to disk before answering."""
+    """Record a gripper event (and stream it live, when the service streams); flushed to disk
+    before answering."""
     rec = _get(service, id)
     record = messages.GraspRecord(
         arm=body.arm,
@@ -87,9 +88,11 @@ def grasp_event(id: SessionId, body: GraspIn, service: ServiceDep) -> SessionOut
         time=time.time() if body.time is None else body.time,
     )
     try:
-        rec.event("/events/grasp", record)
+        rec.event(GRASP, record)
     except RuntimeError as exc:
         raise ApiError(404, str(exc)) from None
+    if service.live is not None:
+        service.live.event(GRASP, record)
     return _out(service, rec)
 
 

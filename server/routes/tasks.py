@@ -11,7 +11,6 @@ from starlette.concurrency import run_in_threadpool
 
 import ropecpd
 
-from .. import messages
 from ..convert import ApiError, points, syncs, syncs_out, trajectories, waypoints_out
 from ..library import Failure, Task
 from ..models import (
@@ -30,6 +29,7 @@ from ..models import (
 )
 from ..security import NAME_PATTERN
 from ..service import Service, get_service
+from ..session import FAILURE
 from .recordings import existing_recording
 
 router = APIRouter(prefix="/tasks", tags=["tasks"])
@@ -93,15 +93,6 @@ def _failure_out(task: str, f: Failure) -> FailureOut:
 
 def _state(service: Service, name: str, value: Any) -> np.ndarray:
     return points(name, value, max_points=service.settings.max_nodes, min_points=3)
-
-
-def _session_event(service: Service, session: str | None, topic: str, record: messages.AppMessage) -> None:
-    if session is None:
-        return
-    try:
-        service.sessions.get(session).event(topic, record)
-    except (KeyError, RuntimeError) as exc:
-        raise ApiError(404, str(exc.args[0])) from None
 
 
 @router.get("", response_model=list[TaskOut])
@@ -176,14 +167,18 @@ async def plan(task: TaskName, body: PlanIn, service: ServiceDep) -> PlanOut:
     result = await run_in_threadpool(
         service.library.plan, task, state, cloud=cloud, grid=grid, record_failure=body.record_failure
     )
-    if body.session is not None:
+    try:
+        streams = service.streams(body.session)
+    except KeyError:
+        streams = service.streams(None)  # the session was stopped meanwhile; the plan stands
+    failure = None if result.failure is None else service.library.failure(task, result.failure).record(task)
+    for out in streams:
         try:
-            service.sessions.get(body.session).decision(result.record(), result.poses(), result.grid)
-            if result.failure is not None:
-                failure = service.library.failure(task, result.failure)
-                service.sessions.get(body.session).event("/events/failure", failure.record(task))
-        except (KeyError, RuntimeError):
-            pass  # the session was stopped meanwhile; the plan stands
+            out.decision(result.record(), result.poses(), result.grid)
+            if failure is not None:
+                out.event(FAILURE, failure)
+        except RuntimeError:
+            pass  # closed meanwhile; the plan stands
     return PlanOut(
         **result.record().model_dump(exclude={"time"}),
         waypoints=waypoints_out(result.trajectories),

@@ -57,7 +57,8 @@ def _out(live: LiveTracker) -> TrackerOut:
 
 
 def track(service: Service, live: LiveTracker, cloud: np.ndarray, t_start: float) -> dict[str, Any]:
-    """Run one frame and record it in the tracker's session; the answer as plain JSON values."""
+    """Run one frame, record it in the tracker's session and stream it live (when the service
+    streams); the answer as plain JSON values."""
     try:
         up = live.update(cloud)
     except NotStarted as exc:
@@ -65,11 +66,17 @@ def track(service: Service, live: LiveTracker, cloud: np.ndarray, t_start: float
     except ValueError as exc:
         raise ApiError(422, f"the frame was refused by the tracker: {exc}") from None
     timing = {"update_ms": up.update_ms, "total_ms": (time.perf_counter() - t_start) * 1e3}
-    if live.session is not None:
+    try:
+        streams = service.streams(live.session)
+    except KeyError:
+        live.session = None  # the session was stopped: tracking goes on unrecorded
+        streams = service.streams(None)
+    for out in streams:
         try:
-            service.sessions.get(live.session).frame(live.id, up.frame, cloud, up.nodes, up.fit, timing)
-        except (KeyError, RuntimeError):
-            live.session = None  # the session was stopped: tracking goes on unrecorded
+            out.frame(live.id, up.frame, cloud, up.nodes, up.fit, timing)
+        except RuntimeError:  # closed meanwhile
+            if out is not service.live:
+                live.session = None
     return {
         "tracker": live.id,
         "frame": up.frame,
