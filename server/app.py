@@ -13,6 +13,7 @@ import anyio
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 
 import ropecpd
 
@@ -61,7 +62,9 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             flusher.cancel()
             service.close()
 
-    app = FastAPI(
+    # /docs and /redoc with their Swagger UI and ReDoc assets served from the fastapi-offline
+    # package, not from a CDN: they work on a cell's network with no way out
+    app = FastAPIOffline(
         title="RopeCPD",
         version=ropecpd.__version__,
         description=DESCRIPTION,
