@@ -587,6 +587,36 @@ class Library:
             raise LibraryError(404, f"task {task_name!r} has no failure {failure_id!r}")
         return failure
 
+    def delete_failure(self, task_name: str, failure_id: str, *, recoveries: bool = False) -> Failure:
+        """Remove a failure from the task and its file. A failure with recovery moves is refused
+        (409, naming them) unless ``recoveries``: then its moves go too (they leave planning).
+        Saved before returning; returns the failure."""
+        task = self.task(task_name)
+        with task.lock:
+            failure = self.failure(task_name, failure_id)
+            if failure.recoveries and not recoveries:
+                raise LibraryError(
+                    409,
+                    f"failure {failure_id!r} has recovery moves {failure.recoveries}: delete them first, "
+                    "or delete the failure with its recoveries",
+                )
+            before_failures, before_recoveries = dict(task.failures), list(task.recoveries)
+            old_planner = task._planner
+            del task.failures[failure_id]
+            gone = set(failure.recoveries)
+            if gone:
+                task.recoveries[:] = _reindexed([r for r in before_recoveries if r.name not in gone])
+                task._planner = None
+
+            def undo() -> None:
+                task.failures.clear()
+                task.failures.update(before_failures)
+                task.recoveries[:] = before_recoveries
+                task._planner = old_planner
+
+            self._save(task, undo)
+            return failure
+
     def teach_recovery(
         self,
         task_name: str,

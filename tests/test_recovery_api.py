@@ -115,3 +115,21 @@ def test_a_recovery_of_several_moves_plans_each_from_its_own_start_and_survives_
         assert client.get(f"/tasks/t/failures/{fid}").json()["recovery"] == "smooth"
         assert client.delete("/tasks/t/recoveries/smooth").status_code == 204
         assert client.get("/tasks/t").json()["open_failures"] == 1
+
+
+def test_a_failure_is_deleted_only_with_its_recoveries_when_it_has_some(tmp_path):
+    with make_client(tmp_path) as client:
+        fid = _with_recovery(client)
+        r = client.delete(f"/tasks/t/failures/{fid}")
+        assert r.status_code == 409 and "untangle" in r.json()["detail"]  # nothing deleted
+        assert client.get(f"/tasks/t/failures/{fid}").status_code == 200
+        assert client.delete(f"/tasks/t/failures/{fid}?recoveries=true").status_code == 204
+        assert client.get(f"/tasks/t/failures/{fid}").status_code == 404
+        assert client.get("/tasks/t").json()["recoveries"] == []
+        assert client.post("/tasks/t/plan", json={"state": _tangle().tolist()}).json()["step"] == "straight"
+        lone = client.post("/tasks/t/plan", json={"state": _tangle().tolist()}).json()["failure"]
+        assert client.delete(f"/tasks/t/failures/{lone}").status_code == 204
+        assert client.delete(f"/tasks/t/failures/{lone}").status_code == 404
+        assert client.delete("/tasks/nope/failures/x").status_code == 404
+    with make_client(tmp_path) as client:  # saved
+        assert {f["id"] for f in client.get("/tasks/t/failures").json()}.isdisjoint({fid, lone})

@@ -206,6 +206,19 @@ def get_failure(
     return _failure_out(task, service.library.failure(task, failure))
 
 
+@router.delete("/{task}/failures/{failure}", status_code=204, responses=ERRORS)
+def delete_failure(
+    task: TaskName,
+    failure: Annotated[str, Path(max_length=100)],
+    service: ServiceDep,
+    recoveries: Annotated[bool, Query(description="delete its recovery moves too")] = False,
+) -> Response:
+    """Remove a failure (a failure with recovery moves only with ``recoveries=true``, which
+    removes them from planning too). Saved before answering."""
+    service.library.delete_failure(task, failure, recoveries=recoveries)
+    return Response(status_code=204)
+
+
 @router.post("/{task}/failures/{failure}/recovery", status_code=201, response_model=StepOut, responses=ERRORS)
 def teach_recovery(
     task: TaskName, failure: Annotated[str, Path(max_length=100)], body: RecoveryIn, service: ServiceDep
