@@ -30,6 +30,9 @@ HOST = "127.0.0.1"
 """The only address the live server binds (see the module docstring)."""
 DEFAULT_PORT = 8765
 """Foxglove's usual WebSocket port."""
+CONSOLE_TRACKER = "console"
+"""The tracker id under which the console streams its own frames (``/trackers/console/...``), so
+that a layout can name its topics (``docs/foxglove-layout.json``)."""
 BACKLOG = 64
 """Messages queued per client before the oldest is dropped. The largest messages are the camera
 image (a 340 x 255 RGB image, 260 kB) and the cloud (5,000 points, 80 kB), so a client that stops
@@ -95,10 +98,10 @@ class LiveServer(Publisher):
         meshes needs them sent again: a live stream keeps nothing for latecomers)."""
         return self._listener.counts[topic]
 
-    def broadcast_time(self) -> None:
-        """Tell the clients the stream's time now."""
+    def broadcast_time(self, t_ns: int) -> None:
+        """Tell the clients the stream's time (ns on its clock)."""
         if not self._closed:
-            self.server.broadcast_time(self.clock())
+            self.server.broadcast_time(t_ns)
 
     def close(self) -> None:
         if not self._closed:
@@ -126,8 +129,8 @@ class LiveStream(SessionStream):
     def url(self) -> str:
         return self.server.url
 
-    def _written(self, *, urgent: bool) -> None:
-        self.server.broadcast_time()
+    def _written(self, t: int, *, urgent: bool) -> None:
+        self.server.broadcast_time(t)
 
     def close(self) -> None:
         super().close()

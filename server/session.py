@@ -86,8 +86,15 @@ class SessionStream:
         if not self.open:
             raise RuntimeError(f"session {self.id} is closed")
 
-    def _written(self, *, urgent: bool) -> None:
-        """Called under the lock after each write; ``urgent`` for decisions and events."""
+    def __enter__(self) -> SessionStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _written(self, t: int, *, urgent: bool) -> None:
+        """Called under the lock after each write stamped ``t``; ``urgent`` for decisions and
+        events."""
 
     def frame(
         self,
@@ -117,7 +124,7 @@ class SessionStream:
             self.out.rope(tracker_topic(tracker, "rope"), nodes, t)
             messages.log(self.out, tracker_topic(tracker, "estimate"), record, t)
             self.frames += 1
-            self._written(urgent=False)
+            self._written(t, urgent=False)
 
     def decision(
         self,
@@ -137,7 +144,7 @@ class SessionStream:
             if grid:
                 self.out.lines(GRID, grid, t, entity="grid", thickness=0.003)
             self.events += 1
-            self._written(urgent=True)
+            self._written(t, urgent=True)
 
     def event(self, topic: str, record: messages.AppMessage) -> None:
         """An app message (grasp event, failure, taught step...) on one of :data:`EVENTS`."""
@@ -146,7 +153,7 @@ class SessionStream:
             self._check_open()
             messages.log(self.out, topic, record, t)
             self.events += 1
-            self._written(urgent=True)
+            self._written(t, urgent=True)
 
     def cell(self, transforms: Sequence[Transform]) -> None:
         """The cell's frames now: each arm link in its parent, each arm's base and the camera in
@@ -155,7 +162,7 @@ class SessionStream:
         with self.lock:
             self._check_open()
             self.out.transforms(CELL_TF, transforms, t)
-            self._written(urgent=False)
+            self._written(t, urgent=False)
 
     def arm_meshes(self, meshes: Sequence[Mesh]) -> None:
         """The arms' meshes, each in its link's frame (``/cell/arms``; once is enough for a
@@ -164,7 +171,7 @@ class SessionStream:
         with self.lock:
             self._check_open()
             self.out.meshes(CELL_ARMS, meshes, t)
-            self._written(urgent=False)
+            self._written(t, urgent=False)
 
     def image(self, rgb: npt.NDArray[np.uint8], camera_frame: str) -> None:
         """The camera's (H, W, 3) uint8 colour image, taken in frame ``camera_frame``."""
@@ -172,7 +179,7 @@ class SessionStream:
         with self.lock:
             self._check_open()
             self.out.image(CAMERA_IMAGE, rgb, t, frame=camera_frame)
-            self._written(urgent=False)
+            self._written(t, urgent=False)
 
     def close(self) -> None:
         with self.lock:
@@ -210,7 +217,7 @@ class SessionRecorder(SessionStream):
         self.saved_frames = 0
         self.saved_events = 0
 
-    def _written(self, *, urgent: bool) -> None:
+    def _written(self, t: int, *, urgent: bool) -> None:
         if urgent or time.monotonic() - self._last_flush >= self.flush_interval:
             self._flush_locked()
 
