@@ -92,6 +92,30 @@ _XYZRGBA = _XYZ + [
 ]
 
 
+def quaternions(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(K, 3, 3) rotation matrices as (K, 4) scalar-last unit quaternions with w >= 0, as
+    ``scipy.spatial.transform.Rotation.from_matrix(R).as_quat()`` up to sign. When every rotation
+    turns by less than about 160 degrees (4 w^2 = 1 + trace > 0.2), w comes from the trace and
+    x, y, z from the skew part, in a tenth of scipy's time for the few dozen frames of a message;
+    otherwise scipy does it all."""
+    m = np.asarray(R, float).reshape(-1, 3, 3)
+    four_w2 = 1.0 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    if not np.all(four_w2 > 0.2):
+        q = Rotation.from_matrix(m).as_quat()
+        return q * np.where(q[:, 3:] < 0, -1.0, 1.0)
+    w4 = 2.0 * np.sqrt(four_w2)  # 4 w
+    q = np.stack(
+        [
+            (m[:, 2, 1] - m[:, 1, 2]) / w4,
+            (m[:, 0, 2] - m[:, 2, 0]) / w4,
+            (m[:, 1, 0] - m[:, 0, 1]) / w4,
+            w4 / 4.0,
+        ],
+        axis=1,
+    )
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
 def _points(xyz: npt.ArrayLike) -> list[Point3]:
     return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in np.asarray(xyz, float).reshape(-1, 3)]
 
@@ -223,7 +247,8 @@ class Publisher:
         if not transforms:
             return
         mats = np.asarray([tf.matrix for tf in transforms], dtype=float).reshape(-1, 4, 4)
-        quats = Rotation.from_matrix(mats[:, :3, :3]).as_quat()
+        xyz = mats[:, :3, 3].tolist()
+        quats = quaternions(mats[:, :3, :3]).tolist()
         ts = stamp(t_ns)
         msg = FrameTransforms(
             transforms=[
@@ -231,10 +256,10 @@ class Publisher:
                     timestamp=ts,
                     parent_frame_id=tf.parent,
                     child_frame_id=tf.child,
-                    translation=Vector3(x=float(m[0, 3]), y=float(m[1, 3]), z=float(m[2, 3])),
-                    rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+                    translation=Vector3(x=p[0], y=p[1], z=p[2]),
+                    rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
                 )
-                for tf, m, q in zip(transforms, mats, quats, strict=True)
+                for tf, p, q in zip(transforms, xyz, quats, strict=True)
             ]
         )
         self._typed(topic, FrameTransformsChannel).log(msg, log_time=t_ns)

@@ -344,3 +344,45 @@ def test_the_layout_shows_topics_the_stream_writes():
     assert {"similarity", "threshold"} <= set(fields)  # what the plot reads is in the decision
     other = json.loads(pretty(layout(frame="base_link", tracker="abc")))
     assert "/trackers/abc/cloud" in json.dumps(other) and '"followTf": "base_link"' in json.dumps(other)
+
+
+# --------------------------------------------------------------------------------------------
+# The arms
+
+
+def test_the_streamed_link_frames_put_the_tool_where_the_simulator_has_it():
+    from app.sim.cell import SimCell
+    from app.urdf import configuration, link_frames, panda_model
+
+    model = panda_model()
+    with SimCell(seed=1) as cell:
+        cell.teleport("left", [0.3, -0.4, 0.2, -2.0, 0.1, 1.8, 0.5])
+        cell.teleport("right", [-0.2, 0.3, -0.1, -1.6, 0.0, 2.0, -0.4])
+        for arm in ("left", "right"):
+            base = cell.kinematics(arm).base
+            q = configuration(cell.joints(arm))
+            tool = link_frames(model, q, base)["panda_grasptarget"]
+            pose = cell.pose(arm)
+            np.testing.assert_allclose(tool[:3, 3], pose.position, atol=1e-7)
+            np.testing.assert_allclose(tool[:3, :3], pose.rotation, atol=1e-7)
+            tfs = model.transforms(q, base, world="world", prefix=arm)
+            assert tfs[0].parent == "world" and tfs[0].child == f"{arm}/panda_link0"
+            assert {t.child for t in tfs} == {f"{arm}/{link}" for link in model.links}
+            meshes = model.link_meshes(prefix=arm)
+            assert {m.frame for m in meshes} <= {t.child for t in tfs}  # every mesh hangs on a streamed frame
+            assert sum(len(m.faces) for m in meshes) == sum(len(m.faces) for m in model.meshes)
+
+
+def test_quaternions_agree_with_scipy_on_every_rotation():
+    from scipy.spatial.transform import Rotation
+
+    from server.topics import quaternions
+
+    rs = [Rotation.random(500, random_state=0), Rotation.from_rotvec(np.eye(3) * np.pi)]
+    rs.append(Rotation.from_rotvec(np.random.default_rng(1).normal(size=(30, 3)) * 0.3))
+    for r in rs:
+        ref = r.as_quat()
+        ref *= np.where(ref[:, 3:] < 0, -1.0, 1.0)
+        got = quaternions(r.as_matrix())
+        assert np.all(got[:, 3] >= 0)
+        np.testing.assert_allclose(np.abs(got @ ref.T).diagonal(), 1.0, atol=1e-12)  # the same rotation
