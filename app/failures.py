@@ -230,7 +230,11 @@ def teach_recovery(
             if not saved:
                 break
         else:
-            saved.append(teach.save().name)
+            try:
+                saved.append(teach.save().name)
+            except ValueError:  # it did not raise the rope's likeness to a taught step enough
+                teach.cancel()
+                break
         before = after
     return saved
 

@@ -31,7 +31,7 @@ from app.cell import TABLE, Cell, Outcome, Pose, RestingCell, Sync, TableCell, W
 from app.reach import fit_reach
 from app.station import Observation, Station
 from ropecpd.task import settle_syncs
-from server.library import Library, LibraryError, Plan
+from server.library import Failure, Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
 """An arm within this distance (metres) of a waypoint is there (its gripper may act)."""
@@ -87,7 +87,8 @@ class StepReport:
     status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
     'recovered' (nothing moved; the ``on_failure`` hook had a recovery taught and demonstrated),
     'capped' (a recovery move refused after ``MAX_RECOVERY_MOVES`` of them; nothing moved),
-    'failed' (the cell refused or timed out: ``outcome`` says why), 'stopped' (by ``stop``).
+    'failed' (the cell refused or timed out: ``outcome`` says why; recorded in the library as an
+    execution failure, ``failure`` its id), 'stopped' (by ``stop``).
     seconds: wall time of the decision, its execution and the clearing after it.
     """
 
@@ -96,6 +97,12 @@ class StepReport:
     outcome: Outcome | None = None
     detail: str = ""
     seconds: float = 0.0
+    failure: str | None = None
+
+    @property
+    def failure_id(self) -> str | None:
+        """The failure recorded for this decision: the planner's, or the execution's."""
+        return self.failure or self.plan.plan.failure
 
     @property
     def step(self) -> str:
@@ -369,9 +376,11 @@ class Repeater:
 
     # ---- one decision
 
-    def plan(self, task: str) -> RepeatPlan:
+    def plan(self, task: str, *, record: bool = True) -> RepeatPlan:
         """The decision for the rope as the camera sees it now; a failure is recorded when it
-        needs a recovery. Raises ``ValueError`` (the library's reason) e.g. for a task without steps."""
+        needs a recovery, unless ``record`` is False (a preview: ``record_failure`` keeps it
+        later if the operator chooses to teach a recovery from there). Raises ``ValueError`` (the
+        library's reason) e.g. for a task without steps."""
         obs = self.station.observe()
         cell = self.station.cell
         table = cell.table if isinstance(cell, TableCell) else TABLE
@@ -382,7 +391,7 @@ class Repeater:
             if among is not None:
                 plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
             if plan is None or plan.needs_recovery:
-                plan = self.library.plan(task, obs.nodes, **kw)
+                plan = self.library.plan(task, obs.nodes, record_failure=record, **kw)
         except LibraryError as exc:
             raise ValueError(exc.detail) from None
         taught = {arm: tr.positions for arm, tr in plan.scenario.trajectories.items()}
@@ -411,6 +420,24 @@ class Repeater:
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
+
+    def record_failure(self, rp: RepeatPlan, kind: str = "planning", detail: str = "") -> str:
+        """Keep the decision's rope (its frame's tracked state and cloud) as a failure of the task
+        (a preview the operator teaches a recovery from; a step whose execution failed); its id."""
+        p = rp.plan
+        obs = rp.observation
+        failure = Failure(
+            id="",
+            time=time.time(),
+            state=obs.nodes,
+            cloud=obs.cloud.points,
+            similarities=dict(p.similarities),
+            best_step=p.step,
+            best_similarity=p.similarity,
+            kind=kind,
+            detail=detail or (_needs(rp) if p.needs_recovery else ""),
+        )
+        return self.library.record_failure(p.task, failure)
 
     def following(self, task: str) -> list[str] | None:
         """The scenarios the next decision chooses from while a recovery is under way: the
@@ -447,12 +474,17 @@ class Repeater:
                 )
             with self.station.lock:
                 outcome = self.station.cell.execute(part.trajectories, timeout=timeout, syncs=part.syncs)
-            if self.on_frame is not None or j == len(parts) - 1:
+            if self.on_frame is not None or j == len(parts) - 1 or not outcome.ok:
                 obs = self.station.observe()
                 if self.on_frame is not None:
                     self.on_frame(obs)
             if not outcome.ok:
-                return StepReport(status="failed", plan=rp, outcome=outcome, detail=outcome.detail)
+                # the rope as the failed step left it (the frame just tracked), kept for Review
+                after = replace(rp, observation=obs)
+                fid = self.record_failure(after, "execution", f"{rp.plan.step}: {outcome.detail}")
+                return StepReport(
+                    status="failed", plan=rp, outcome=outcome, detail=outcome.detail, failure=fid
+                )
         took = time.monotonic() - started
         self.after = rp.plan.step if rp.plan.kind == "recovery" else None
         return StepReport(

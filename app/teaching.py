@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 
 import ropecpd
 from app.cell import ARMS
-from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport
+from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, clear_view
 from app.station import Hold, Observation, Station
 from server.library import Library, LibraryError
 from server.security import check_name
@@ -173,6 +173,32 @@ class TeachSession:
         with self._lock:
             self.draft = Draft(task, name, "recovery", state, failure=failure_id)
             return self.draft
+
+    def recovery_check(self) -> str:
+        """Why the recovery being taught may not be saved ("" when it may): with the arms out of
+        the camera's view (an arm holding the rope stays), the rope as tracked now must be at
+        least ``RECOVERY_GAIN`` more similar to a taught step than the failure's rope, or reach
+        the task's threshold."""
+        d = self._need_draft()
+        task = self.library.task(d.task)
+        steps = [s.name for s in task.steps]
+        if not steps:
+            return ""
+        failure = self.library.failure(d.task, d.failure or "")
+        clear_view(self.station)
+        planner = task.planner()
+        before = planner.similarities(failure.state)
+        after = planner.similarities(self.station.state())
+        b = max(before[n] for n in steps)
+        best = max(steps, key=lambda n: after[n])
+        a = after[best]
+        if a >= task.threshold or a >= b + RECOVERY_GAIN:
+            return ""
+        return (
+            f"this recovery leaves the rope {a:.0%} like the nearest taught step ({best!r}), "
+            f"from {b:.0%} at the failure: a recovery must raise that by {RECOVERY_GAIN:.0%} or reach "
+            f"{task.threshold:.0%}. Add moves that bring the rope towards a taught step, or cancel"
+        )
 
     def cancel(self) -> None:
         with self._lock:
@@ -331,12 +357,17 @@ class TeachSession:
 
     def save(self) -> ropecpd.Scenario:
         """Write the draft to the library (the task's MCAP file) and return it as a Scenario. A
-        recovery joins the task's planner at once. Raises ``ValueError`` when there is nothing to
-        save or the library refuses (its reason)."""
+        recovery joins the task's planner at once, if it teaches something (``recovery_check``).
+        Raises ``ValueError`` when there is nothing to save, the recovery does not help, or the
+        library refuses (its reason); the draft stays."""
         with self._lock:
             d = self._need_draft()
             if not d.waypoints:
                 raise ValueError("the step has no waypoints: add at least one before saving")
+            if d.kind == "recovery":
+                why = self.recovery_check()
+                if why:
+                    raise ValueError(why)
             trajectories, syncs = d.trajectories(), d.syncs()
             try:
                 if d.kind == "recovery":
@@ -352,6 +383,13 @@ class TeachSession:
                 raise ValueError(exc.detail) from None
             self.draft = None
             return step
+
+
+RECOVERY_GAIN = 0.05
+"""A recovery is kept only when, after it ran, the rope is at least this much more similar to a
+taught step than it was at the failure (or reaches the planner's threshold): a recovery that
+leaves the rope as it was would be chosen again and again on a repeat (seen: one waypoint in the
+air, no grasp, run 8 times until the cap)."""
 
 
 def _fmt(p: np.ndarray) -> str:

@@ -106,6 +106,8 @@ class Failure:
     best_step: str
     best_similarity: float
     recoveries: list[str] = field(default_factory=list)  # its recovery moves' names, in order
+    kind: str = "planning"  # or "execution": the chosen step did not run to its end
+    detail: str = ""
 
     @property
     def recovery(self) -> str | None:
@@ -123,6 +125,8 @@ class Failure:
             similarities=self.similarities,
             best_step=self.best_step,
             best_similarity=self.best_similarity,
+            kind=self.kind,
+            detail=self.detail,
         )
 
     def record(self, task: str) -> messages.FailureRecord:
@@ -273,6 +277,8 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
                 similarities=rec.similarities,
                 best_step=rec.best_step,
                 best_similarity=rec.best_similarity,
+                kind=rec.kind,
+                detail=rec.detail,
             )
     missing = [n for n in header.steps if n not in names]
     if missing:
@@ -524,7 +530,19 @@ class Library:
             best = similarities.get(chosen.name, max(similarities.values()))
             failure_id = None
             if decision.needs_recovery and record_failure:
-                failure_id = self._add_failure(task, state, cloud, similarities, chosen.name, best)
+                failure_id = self._add_failure(
+                    task,
+                    Failure(
+                        id="",
+                        time=time.time(),
+                        state=state,
+                        cloud=cloud,
+                        similarities=similarities,
+                        best_step=chosen.name,
+                        best_similarity=best,
+                        detail=f"best match {chosen.name!r} at {best:.0%}, below {task.threshold:.0%}",
+                    ),
+                )
             return Plan(
                 task=task.name,
                 step=chosen.name,
@@ -540,25 +558,18 @@ class Library:
                 seconds=time.perf_counter() - t0,
             )
 
-    def _add_failure(
-        self,
-        task: Task,
-        state: np.ndarray,
-        cloud: np.ndarray | None,
-        similarities: dict[str, float],
-        best_step: str,
-        best: float,
-    ) -> str:
+    def record_failure(self, task_name: str, failure: Failure) -> str:
+        """Keep a failure found outside ``plan`` (a step whose execution failed; a state the
+        operator chose to teach a recovery for from a preview). Its id is made here (``id`` is
+        ignored); saved before returning; returns the id."""
+        task = self.task(task_name)
+        with task.lock:
+            self._check_nodes(task, failure.state, "state")
+            return self._add_failure(task, failure)
+
+    def _add_failure(self, task: Task, failure: Failure) -> str:
         fid = f"f{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
-        failure = Failure(
-            id=fid,
-            time=time.time(),
-            state=state,
-            cloud=cloud,
-            similarities=similarities,
-            best_step=best_step,
-            best_similarity=best,
-        )
+        failure = replace(failure, id=fid, recoveries=[])
         dropped: list[tuple[str, Failure]] = []
         task.failures[fid] = failure
         while len(task.failures) > MAX_FAILURES:  # drop the oldest failures that have no recovery

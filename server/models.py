@@ -288,8 +288,10 @@ class PlanOut(BaseModel):
 
 
 class FailureBase(BaseModel):
-    """A state the planner could not match (its best similarity was below the threshold): the
-    service's answer and the record in the task's file."""
+    """A failure of a task: a state the planner could not match (``planning``: its best
+    similarity was below the threshold), or a step whose execution failed (``execution``: the cell
+    refused it or an arm did not get there); the service's answer and the record in the task's
+    file."""
 
     id: Name
     task: Name
@@ -299,6 +301,8 @@ class FailureBase(BaseModel):
     similarities: dict[str, float]
     best_step: str
     best_similarity: float
+    kind: Literal["planning", "execution"] = "planning"
+    detail: str = Field("", description="what failed, for the operator")
 
 
 class FailureOut(FailureBase):

@@ -67,3 +67,32 @@ def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(tria
     tol = tasks.tolerance(goal, [s.state for s in trial.task.steps])
     assert tasks.judge(trial.spec, goal, console_final, tol).success
     assert frames  # the console draws every tracked frame
+
+
+def test_a_preview_records_no_failure_until_the_operator_keeps_it(trial: repeat.Trial) -> None:
+    cell, station, library = trial.cell, trial.station, trial.library
+    cell.reset(2, "random")  # a rope no step of z_shape starts from
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    before = set(trial.task.failures)
+    rp = repeater.plan("z_shape", record=False)
+    assert rp.plan.needs_recovery and rp.plan.failure is None
+    assert set(trial.task.failures) == before
+    fid = repeater.record_failure(rp)
+    kept = library.failure("z_shape", fid)
+    assert kept.kind == "planning" and np.array_equal(kept.state, rp.observation.nodes)
+    library.delete_failure("z_shape", fid)
+
+
+def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: repeat.Trial) -> None:
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 5)
+    station.restart_tracking()
+    repeater = Repeater(station, library, chunk=None)
+    rp = repeater.plan("z_shape")
+    assert not rp.plan.needs_recovery
+    report = repeater.execute(rp, timeout=0.5)  # the arm cannot get there in time
+    assert report.status == "failed" and report.failure is not None
+    kept = library.failure("z_shape", report.failure)
+    assert kept.kind == "execution" and rp.plan.step in kept.detail
+    assert report.failure_id == report.failure

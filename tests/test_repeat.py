@@ -173,9 +173,11 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     """Each move the scripted operator keeps is a recovery scenario of its own in the library,
     its X_s the rope as it lay just before that move; a move that made the rope less like the
     target is taken back, and the next one starts from where it left the rope."""
+    import threading
     from types import SimpleNamespace
 
     import ropecpd
+    from app.cell import Cloud
     from app.teaching import Observation, TeachSession
     from server.library import Library
 
@@ -187,15 +189,24 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     assert plan.needs_recovery and plan.failure is not None
 
     class Rope:
-        """The rope as the camera sees it: it changes only when a move is made."""
+        """The rope as the camera sees it: it changes only when a move is made (a station whose
+        cell has no kinematics and no rest poses: every move is tried, the arms stay put)."""
 
-        cell = SimpleNamespace()  # no kinematics: every move is tried
+        cell = SimpleNamespace()
+        lock = threading.RLock()
         latest: Observation | None = None
         made = 0
 
+        def observe(self) -> Observation:
+            rope = ropes[self.made]
+            self.latest = Observation(cloud=Cloud(points=rope), nodes=rope, time=0.0)
+            return self.latest
+
         def state(self) -> np.ndarray:
-            self.latest = Observation(None, ropes[self.made], 0.0)  # type: ignore[arg-type]
-            return ropes[self.made]
+            return self.observe().nodes
+
+        def step(self, seconds: float) -> None:
+            pass
 
     station = Rope()
     starts: list[np.ndarray] = []

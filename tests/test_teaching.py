@@ -152,17 +152,35 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     draft = teach.start_recovery("demo", failure)
     assert draft.kind == "recovery"
     assert np.allclose(draft.state, library.failure("demo", failure).state)
+    # a "recovery" that teaches nothing (one waypoint in the air, no grasp) is refused, the draft kept
     assert teach.add_waypoint("right", cell.pose("right").position + [0, 0, -0.05], tool_down("right")).ok
+    with pytest.raises(ValueError, match="must raise that by 5%"):
+        teach.save()
+    assert teach.draft is draft and len(draft.waypoints) == 1
+    teach.delete_waypoint(0)
+    # one that drags the end back where the step found it is kept
+    taught, moved = library.task("demo").steps[0].state, library.failure("demo", failure).state
+    k = int(np.argmin(np.linalg.norm(moved[:, :2] - (taught[0, :2] + [0.1, 0.1]), axis=1)))
+    grab, home, R = moved[k] + [0, 0, 0.004], taught[0] + [0, 0, 0.004], tool_down("left")
+    for p, g in (
+        (grab + [0, 0, 0.08], "open"),
+        (grab, "closed"),
+        (grab + [0, 0, 0.05], "closed"),
+        (home + [0, 0, 0.05], "closed"),
+        (home, "open"),
+        (home + [0, 0, 0.08], "open"),
+    ):
+        assert teach.add_waypoint("left", p, R, g, wait=True).ok
     recovery = teach.save()
     assert recovery.kind == "recovery" and recovery.failure == failure
-    # it joins the planner at once: the same state now plans to the recovery
-    again = repeat.plan("demo")
-    assert again.plan.step == recovery.name and not again.plan.needs_recovery
+    # it joins the planner at once: the failure's state now plans to the recovery
+    again = library.plan("demo", moved, record_failure=False)
+    assert again.step == recovery.name and not again.needs_recovery
     assert library.failure("demo", failure).recovery == recovery.name
 
     library.rename_recovery("demo", recovery.name, "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries[0].name == "lift-right"
-    assert repeat.plan("demo").plan.step == "lift-right"
+    assert library.plan("demo", moved, record_failure=False).step == "lift-right"
     library.delete_recovery("demo", "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries == []
     assert library.failure("demo", failure).recovery is None
