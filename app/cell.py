@@ -13,7 +13,8 @@ with ``isinstance`` (never by probing attributes), and do without where the cell
   :class:`TrackingHints`);
 * what lets a motion be checked or drawn before it runs: each arm's kinematics
   (:class:`KinematicCell`, giving :class:`Kinematics`), a check of a waypoint list against
-  everything ``execute`` would refuse (:class:`CheckingCell`), and the table
+  everything ``execute`` would refuse (:class:`CheckingCell`), a check of a whole two-arm motion
+  against the workspace limits (:class:`LimitedCell`, giving a :class:`Refusal`), and the table
   (:class:`TableCell`, giving :class:`Table`);
 * where each arm waits out of the camera's view between steps (:class:`RestingCell`);
 * resources to let go of (:class:`ClosableCell`).
@@ -318,6 +319,33 @@ class CheckingCell(Protocol):
     def check(self, arm: Arm, waypoints: Sequence[Waypoint]) -> tuple[int | None, str]:
         """(None, "") when ``execute`` would run ``waypoints`` for ``arm`` from where it is now,
         else (the first refused waypoint, why)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Why a motion may not run, found before anything moves: the ``limit`` it breaks
+    (``table``: a gripper too near the table top; ``arms``: the arms too near each other;
+    ``reach``: a pose without an IK solution within the joint limits), ``by`` how much (metres;
+    0 for reach), the ``arm`` and its ``waypoint`` the motion was heading to, ``time`` seconds into
+    the motion, and a sentence for the operator."""
+
+    limit: str
+    by: float
+    arm: str | None
+    waypoint: int | None
+    time: float
+    detail: str
+
+
+@runtime_checkable
+class LimitedCell(Protocol):
+    """A cell that checks a whole two-arm motion against its workspace limits before it runs."""
+
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """The first limit the motion would break, over its whole sweep (every control step,
+        every link of both arms, the arms together in time), as ``execute`` would run it from
+        where the arms are now; None when it breaks none."""
         ...
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from app.cell import TABLE, Cell, Outcome, Pose, RestingCell, Sync, TableCell, Waypoint
+from app.cell import TABLE, Cell, LimitedCell, Outcome, Pose, Refusal, RestingCell, Sync, TableCell, Waypoint
 from app.reach import fit_reach
 from app.station import Observation, Station
 from ropecpd.task import settle_syncs
@@ -87,8 +87,10 @@ class StepReport:
     status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
     'recovered' (nothing moved; the ``on_failure`` hook had a recovery taught and demonstrated),
     'capped' (a recovery move refused after ``MAX_RECOVERY_MOVES`` of them; nothing moved),
-    'failed' (the cell refused or timed out: ``outcome`` says why; recorded in the library as an
-    execution failure, ``failure`` its id), 'stopped' (by ``stop``).
+    'refused' (nothing moved: the motion would break a workspace limit, ``refusal`` says which and
+    by how much), 'failed' (the cell refused or timed out: ``outcome`` says why), 'stopped' (by
+    ``stop``). A refused or failed step is recorded in the library as an execution failure
+    (``failure`` its id).
     seconds: wall time of the decision, its execution and the clearing after it.
     """
 
@@ -98,6 +100,7 @@ class StepReport:
     detail: str = ""
     seconds: float = 0.0
     failure: str | None = None
+    refusal: Refusal | None = None
 
     @property
     def failure_id(self) -> str | None:
@@ -421,6 +424,16 @@ class Repeater:
             self.on_plan(rp)
         return rp
 
+    def check(self, rp: RepeatPlan) -> Refusal | None:
+        """The workspace limit the plan's whole motion would break (``app.cell.LimitedCell``: the
+        sweep of both arms together in time, from where they are now); None when it breaks none
+        or the cell cannot say."""
+        cell = self.station.cell
+        if not isinstance(cell, LimitedCell):
+            return None
+        with self.station.lock:
+            return cell.check_motion(rp.trajectories, rp.syncs)
+
     def record_failure(self, rp: RepeatPlan, kind: str = "planning", detail: str = "") -> str:
         """Keep the decision's rope (its frame's tracked state and cloud) as a failure of the task
         (a preview the operator teaches a recovery from; a step whose execution failed); its id."""
@@ -459,6 +472,16 @@ class Repeater:
             return StepReport(status="needs_recovery", plan=rp, detail=_needs(rp))
         self.recovery_moves += rp.plan.kind == "recovery"
         trs = rp.trajectories
+        refusal = self.check(rp)
+        if refusal is not None:
+            fid = self.record_failure(rp, "execution", f"{rp.plan.step}: refused: {refusal.detail}")
+            return StepReport(
+                status="refused",
+                plan=rp,
+                detail=f"refused before moving: {refusal.detail}",
+                failure=fid,
+                refusal=refusal,
+            )
         size = max(len(v) for v in trs.values())
         pieces = 1 if self.chunk is None else max(1, int(np.ceil(size / self.chunk)))
         parts = split_in_time(trs, rp.syncs, pieces)

@@ -313,6 +313,12 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
             for r in results
             if not r.success
         ],
+        "refusals": [
+            {"trial": r.index, "seed": r.seed, "step": s.step, "detail": s.detail}
+            for r in results
+            for s in r.steps
+            if s.status == "refused"
+        ],
         "per_trial": [
             {
                 "trial": r.index,
@@ -398,6 +404,8 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  similarity at {name:<16} mean {v['mean']:.0%}  min {v['min']:.0%}  ({v['count']} plans)")
     for f in s["failures"]:
         print(f"  trial {f['trial']} (seed {f['seed']}) failed: {f['reason']}")
+    if s["refusals"]:
+        print(f"  {len(s['refusals'])} step(s) refused before moving (workspace limits)")
     if "injected" in s:
         c = s["injected"]
         print(

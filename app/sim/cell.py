@@ -50,6 +50,7 @@ from app.cell import (
     JointState,
     Outcome,
     Pose,
+    Refusal,
     Sync,
     Table,
     TrackingHints,
@@ -58,6 +59,7 @@ from app.cell import (
 )
 from app.sim.camera import CameraModel, render, rope_cloud
 from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
+from app.sim.limits import ArmSweep, Limits, MotionChecker, stack
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 from ropecpd.task import check_syncs, settle_syncs
 from ropecpd.tracker import DepthImage
@@ -106,7 +108,8 @@ class SimConfig:
     torques are updated twice as often (each read of the rope's 50 bodies costs as much as a
     fifth of a physics step).
     camera: the RGB-D camera. coarse_visuals: draw the arms with their collision meshes (faster
-    rendering; the arms occlude as much as their collision shapes do).
+    rendering; the arms occlude as much as their collision shapes do). limits: the workspace
+    limits every motion is checked against before it runs (``app.sim.limits``).
     """
 
     time_step: float = 1.0 / 120.0
@@ -142,6 +145,7 @@ class SimConfig:
     integral_gain: float = 0.03
     camera: CameraModel = field(default_factory=CameraModel)
     coarse_visuals: bool = True
+    limits: Limits = field(default_factory=Limits)
 
 
 @dataclass
@@ -261,6 +265,7 @@ class SimCell:
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
         self._kink_torques: list[tuple[int, list[float]]] = []
+        self._checker: MotionChecker | None = None  # made on the first check_motion
         self._steps = 0
         self._frames = 0
         self._seed = seed
@@ -271,10 +276,13 @@ class SimCell:
         return (self.config.arm_y, -self.config.arm_y)
 
     def close(self) -> None:
-        """Disconnect from the physics server."""
+        """Disconnect from the physics server (and the limits checker's)."""
         if self._client >= 0:
             pb.disconnect(self._client)
             self._client = -1
+        if self._checker is not None:
+            self._checker.close()
+            self._checker = None
 
     def __enter__(self) -> SimCell:
         return self
@@ -837,6 +845,53 @@ class SimCell:
             return None, ""
         plan = self._plan_arm(arm, wps)
         return plan.bad, plan.error
+
+    @_locked
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """The first workspace limit (``app.sim.limits``: grippers above the table top, the arms
+        apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
+        run it from where the arms are now, both arms together in time; None when it breaks none.
+        Implements ``app.cell.LimitedCell``; nothing moves."""
+        plans: dict[Arm, _ArmPlan] = {}
+        for arm, wps in trajectories.items():
+            self._arm(arm)
+            wps = list(wps)
+            if not wps:
+                continue
+            plan = self._plan_arm(arm, wps)
+            if plan.bad is not None:
+                return Refusal(limit="reach", by=0.0, arm=arm, waypoint=plan.bad, time=0.0, detail=plan.error)
+            plans[arm] = plan
+        _hold_for(plans, check_syncs({arm: len(p.starts) for arm, p in plans.items()}, syncs))
+        length = max((len(p.samples) for p in plans.values()), default=1)
+        sweeps = {arm: self._sweep(arm, plans.get(arm), trajectories.get(arm, ()), length) for arm in ARMS}
+        if self._checker is None:
+            bases = {arm: self._kin[arm].base for arm in ARMS}
+            urdf = coarse_panda_urdf() if self.config.coarse_visuals else PANDA_URDF
+            self._checker = MotionChecker(urdf, bases, self.config.table, self.config.limits)
+        return self._checker.check(sweeps, self.config.time_step)
+
+    def _sweep(self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int) -> ArmSweep:
+        """One arm's joints, finger opening and whether its fingertips may be at the rope's height,
+        at every control step of a planned motion (an arm with no plan holds where it is)."""
+        s = self._arms[arm]
+        closed = s.gripper == "closed"
+        if plan is None:
+            q = np.repeat(s.q_cmd[None], length, axis=0)
+            grip = np.full(length, closed)
+            return ArmSweep(q, np.where(grip, 0.0, 0.08), grip, np.zeros(length, dtype=int))
+        toward = np.zeros(length, dtype=int)
+        for k, start in enumerate(plan.starts):
+            end = plan.starts[k + 1] if k + 1 < len(plan.starts) else length
+            toward[start:end] = k
+        # the fingertips are at the rope's height on the way to a grasp, while holding, and on the
+        # way up from where the gripper acted: a segment is gripping when its own waypoint's
+        # gripper is closed, the one before it was, or the gripper acted at the one before it
+        g = [closed] + [w.gripper == "closed" for w in waypoints]  # g[k + 1]: at waypoint k
+        seg = [g[k + 1] or g[k] or (k >= 1 and g[k] != g[k - 1]) for k in range(len(waypoints))]
+        grip = np.asarray(seg, dtype=bool)[toward]
+        opening = np.where(grip, 2.0 * self.config.rope_radius, 0.08)
+        return ArmSweep(stack(plan.samples, length), opening, grip, toward)
 
     @_locked
     def execute(
