@@ -33,12 +33,13 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import clouds  # noqa: E402
 
 import ropecpd  # noqa: E402
-import ropecpd.perception  # noqa: E402
 from ropecpd.initialize import resample_chain  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -46,32 +47,14 @@ N_NODES = 50
 
 
 # --------------------------------------------------------------------------------------------
-# Cloud synthesis
-
-
-def marker_spline(markers: np.ndarray) -> tuple[CubicSpline, np.ndarray]:
-    """Cubic spline through markers (K, 3) on chord length; returns it and the markers' parameters."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(markers, axis=0), axis=1))])
-    return CubicSpline(s, markers, bc_type="natural"), s
+# Cloud synthesis (bench/clouds.py)
 
 
 def centreline(markers: np.ndarray, step: float = 0.002) -> np.ndarray:
-    cs, s = marker_spline(markers)
-    return cs(np.linspace(0.0, s[-1], max(int(s[-1] / step), 10)))
+    return clouds.spline_centreline(markers, step)
 
 
-def marker_fractions(markers: np.ndarray) -> np.ndarray:
-    """Arclength fraction of each marker along the spline through them (first frame)."""
-    C = centreline(markers, 0.0005)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
-    _, idx = ropecpd_kdtree(C).query(markers)
-    return arc[idx] / arc[-1]
-
-
-def ropecpd_kdtree(P: np.ndarray):
-    from scipy.spatial import cKDTree
-
-    return cKDTree(P)
+marker_fractions = clouds.marker_fractions
 
 
 @dataclass(frozen=True)
@@ -87,49 +70,21 @@ class Scene:
 def synth_cloud(
     markers: np.ndarray, scene: Scene, rng: np.random.Generator, occluder: float | None
 ) -> np.ndarray:
-    """Cloud (M, 3) of the half of a tube around the marker spline that faces the camera.
+    """Protocol a: cloud (M, 3) of the half of a tube around the marker spline that faces the camera.
 
     occluder: arclength fraction of the rope under the sphere's centre, or None.
     """
     C = centreline(markers)
-    T = np.gradient(C, axis=0)
-    T /= np.linalg.norm(T, axis=1, keepdims=True)
-    V = scene.camera - C
-    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    B = np.cross(T, V)
-    per = 10
-    u = rng.uniform(-1.0, 1.0, size=(len(C), per))
-    P = C[:, None] + scene.radius * (u[..., None] * B[:, None] + np.sqrt(1 - u * u)[..., None] * V[:, None])
-    P = P.reshape(-1, 3)
-    ray = P - scene.camera
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    P = P + rng.normal(0.0, scene.noise, size=(len(P), 1)) * ray
+    sampling = clouds.Sampling(
+        radius=scene.radius, noise=scene.noise, voxel=scene.voxel, outliers=scene.outliers
+    )
+    sphere = None
     if occluder is not None:
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
-        k = int(np.searchsorted(arc, occluder * arc[-1]))
-        k = min(k, len(C) - 1)
-        centre = C[k] + (scene.sphere_radius + scene.radius + 0.02) * _unit(scene.camera - C[k])
-        # ray camera -> point hits the sphere before the point?
-        oc = scene.camera - centre
-        d = P - scene.camera
-        dn = np.linalg.norm(d, axis=1)
-        dh = d / dn[:, None]
-        b = dh @ oc
-        disc = b * b - (oc @ oc - scene.sphere_radius**2)
-        t_hit = -b - np.sqrt(np.maximum(disc, 0.0))
-        hidden = (disc > 0) & (t_hit > 0) & (t_hit < dn)
-        P = P[~hidden]
-    if len(P):
-        P = ropecpd.perception.voxel_downsample(P, scene.voxel)[0]
-    n_out = int(round(scene.outliers * len(P) / (1 - scene.outliers)))
-    lo = C.min(axis=0) - 0.1
-    hi = C.max(axis=0) + 0.1
-    return np.concatenate([P, rng.uniform(lo, hi, size=(n_out, 3))], axis=0)
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+        sphere = (
+            clouds.sphere_over(C, scene.camera, occluder, scene.sphere_radius, scene.radius),
+            scene.sphere_radius,
+        )
+    return clouds.seen_half_cloud(C, scene.camera, sampling, rng, sphere=sphere)
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,9 +132,9 @@ def make_tracker(camera: np.ndarray, radius: float) -> ropecpd.Tracker:
     return ropecpd.Tracker(N_NODES, radius=radius, camera=tuple(float(c) for c in camera))
 
 
-def run_clip(est, clouds: list[np.ndarray]) -> tuple[list[np.ndarray], list[float], int]:
+def run_clip(est, ys: list[np.ndarray]) -> tuple[list[np.ndarray], list[float], int]:
     out, times, flagged = [], [], 0
-    for Y in clouds:
+    for Y in ys:
         t0 = time.process_time()  # CPU time: the machine is shared, wall time counts other jobs
         nodes = est.update(Y)
         times.append(time.process_time() - t0)
@@ -232,7 +187,7 @@ def deform(args: argparse.Namespace) -> dict:
                     scene = Scene(camera=camera, radius=args.radius)
                     frac = marker_fractions(frames[0])
                     fr_occ = np.linspace(1 / 3, 2 / 3, len(frames)) if occl else [None] * len(frames)
-                    clouds = [synth_cloud(m, scene, rng, o) for m, o in zip(frames, fr_occ, strict=True)]
+                    ys = [synth_cloud(m, scene, rng, o) for m, o in zip(frames, fr_occ, strict=True)]
                     start = resample_chain(centreline(frames[0], 0.0005), N_NODES)
                     ests = {}
                     tr = make_tracker(camera, args.radius)
@@ -240,7 +195,7 @@ def deform(args: argparse.Namespace) -> dict:
                     ests["ours"] = tr
                     tr2 = make_tracker(camera, args.radius)
                     try:
-                        init = tr2.initialize(clouds[0])
+                        init = tr2.initialize(ys[0])
                         if np.linalg.norm(init[0] - frames[0][0]) > np.linalg.norm(init[-1] - frames[0][0]):
                             tr2.reset(init[::-1].copy(), tr2.rest_length)
                         ests["ours_init"] = tr2
@@ -249,7 +204,7 @@ def deform(args: argparse.Namespace) -> dict:
                     if not args.no_peer:
                         ests["pycpd"] = PaperEstimator(start)
                     for name, est in ests.items():
-                        nodes, times, flagged = run_clip(est, clouds)
+                        nodes, times, flagged = run_clip(est, ys)
                         errs = [marker_errors(n, m, frac) for n, m in zip(nodes, frames, strict=True)]
                         rows[name].errors += errs
                         rows[name].times += times
@@ -306,6 +261,204 @@ def print_row(rope: str, hz: int, occl: bool, rows: dict) -> None:
             f"{rope:5} {hz:3d} {occ:>4} | {name:10} {n:6d} {mean * 100:8.2f} {p95 * 100:7.2f} "
             f"{over:5d} {row.flagged:5d} {t * 1e3:9.3f} {sp:7.1f}x",
             flush=True,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Protocols a, b, c under three conditions, no hints beside told
+
+
+PROTOCOLS = {
+    "a": "half tube seen from straight above (as above), 3 mm noise, 1 cm voxels, 5 % outliers",
+    "b": "camera drawn per clip (35-90 deg elevation, 0.8-1.6 m, aimed up to 25 cm off the rope's "
+    "centre), radius 4-12 mm, surface samples uniform in width or angle within 60-90 deg, 4-20 per "
+    "2 mm, noise 1-5 mm, voxels 0.6-1.5 cm, outliers 0-10 %",
+    "c": "depth image rendered per clip (camera drawn as b; 640x480, 848x480 or 1280x720, 58-87 deg "
+    "field of view), self-occlusion, depth noise a + b z^2 (a 0.5-2 mm, b 1-4 mm/m^2), dropouts "
+    "0-15 %, no return below cos 0.05-0.3 incidence, 1 mm steps, voxels 0.6-1.5 cm, outliers 0-10 %",
+}
+CONDITIONS = ("clear", "sphere", "quarter")
+ESTIMATORS = ("no hints", "told", "pycpd")
+
+
+@dataclass(frozen=True)
+class ClipScene:
+    """One clip's camera and rope. eye: camera centre (3,). radius: the tube's. sampling: surface
+    samples (protocols a, b). camera, noise, voxel, outliers: depth rendering (protocol c)."""
+
+    eye: np.ndarray
+    radius: float
+    sampling: clouds.Sampling | None = None
+    camera: clouds.Camera | None = None
+    noise: clouds.DepthNoise | None = None
+    voxel: float = 0.01
+    outliers: float = 0.05
+
+
+def draw_scene(protocol: str, frames: np.ndarray, rng: np.random.Generator, radius: float) -> ClipScene:
+    """The clip's scene under ``protocol``, drawn from rng (a: fixed, camera 1 m above the clip)."""
+    pts = frames.reshape(-1, 3)
+    if protocol == "a":
+        eye = np.array([pts[:, 0].mean(), pts[:, 1].mean(), pts[:, 2].max() + 1.0])
+        return ClipScene(eye, radius, sampling=clouds.Sampling(radius=radius))
+    r = rng.uniform(0.004, 0.012)
+    if protocol == "b":
+        eye, _ = clouds.draw_camera(rng, pts)
+        sampling = clouds.Sampling(
+            radius=r,
+            noise=rng.uniform(0.001, 0.005),
+            voxel=rng.uniform(0.006, 0.015),
+            outliers=rng.uniform(0.0, 0.10),
+            per=int(rng.integers(4, 21)),
+            law=("width", "angle")[int(rng.integers(2))],
+            max_angle=math.radians(rng.uniform(60.0, 90.0)),
+        )
+        return ClipScene(eye, r, sampling=sampling)
+    if protocol == "c":
+        cam = clouds.draw_depth_camera(rng, pts)
+        noise = clouds.DepthNoise(
+            a=rng.uniform(0.0005, 0.002),
+            b=rng.uniform(0.001, 0.004),
+            dropout=rng.uniform(0.0, 0.15),
+            grazing=rng.uniform(0.05, 0.3),
+        )
+        return ClipScene(
+            cam.eye,
+            r,
+            camera=cam,
+            noise=noise,
+            voxel=rng.uniform(0.006, 0.015),
+            outliers=rng.uniform(0.0, 0.10),
+        )
+    raise ValueError(f"unknown protocol {protocol!r}")
+
+
+def scene_cloud(
+    scene: ClipScene, markers: np.ndarray, condition: str, t: float, rng: np.random.Generator
+) -> np.ndarray:
+    """The cloud of one frame; t in [0, 1] is the frame's place in the clip (the occluders slide with it).
+
+    sphere: a 12 cm sphere between camera and rope over the point at fraction 1/3 .. 2/3;
+    quarter: the rope's arclength fractions c -+ 1/8 hidden, c = 3/8 .. 5/8."""
+    C = centreline(markers)
+    sphere = hidden = None
+    if condition == "sphere":
+        R = 0.06
+        sphere = (clouds.sphere_over(C, scene.eye, 1 / 3 + t / 3, R, scene.radius), R)
+    elif condition == "quarter":
+        c = 3 / 8 + t / 4
+        hidden = (c - 1 / 8, c + 1 / 8)
+    elif condition != "clear":
+        raise ValueError(f"unknown condition {condition!r}")
+    if scene.camera is None:
+        return clouds.seen_half_cloud(C, scene.eye, scene.sampling, rng, sphere=sphere, hidden=hidden)
+    render = clouds.render_depth(C, scene.radius, scene.camera, spheres=(sphere,) if sphere else ())
+    P = clouds.depth_cloud(render, scene.camera, scene.noise, rng, hidden=hidden)
+    return clouds.finish(P, C, scene.voxel, scene.outliers, rng)
+
+
+def protocols(args: argparse.Namespace) -> dict:
+    """Every rope, rate and condition under each protocol in args.protocols; no hints, told, pycpd."""
+    results: dict = {}
+    for protocol in args.protocols:
+        t0 = time.perf_counter()
+        print(f"\nprotocol {protocol}: {PROTOCOLS[protocol]}")
+        print(PROTOCOL_HEADER)
+        for ri, rope in enumerate(args.ropes):
+            data = np.load(DATA / "deform" / f"{rope}.npz")
+            clips = data[args.split].astype(np.float64)
+            rate = float(data["rate_hz"])
+            if args.clips:
+                clips = clips[: args.clips]
+            pid = "abc".index(protocol)
+            scenes = [
+                draw_scene(protocol, clip, np.random.default_rng([args.seed, pid, ri, ci]), args.radius)
+                for ci, clip in enumerate(clips)
+            ]
+            for hz in args.rates:
+                idx = np.round(np.arange(0, clips.shape[1], rate / hz)).astype(int)
+                idx = idx[idx < clips.shape[1]]
+                for ki, cond in enumerate(CONDITIONS):
+                    rows = {k: Row([], []) for k in ESTIMATORS}
+                    for ci, clip in enumerate(clips):
+                        frames = clip[idx]
+                        scene = scenes[ci]
+                        rng = np.random.default_rng([args.seed, pid, ri, ci, hz, ki])
+                        ts = np.linspace(0.0, 1.0, len(frames))
+                        ys = [scene_cloud(scene, m, cond, t, rng) for m, t in zip(frames, ts, strict=True)]
+                        frac = marker_fractions(frames[0])
+                        start = resample_chain(centreline(frames[0], 0.0005), N_NODES)
+                        ests = {
+                            "no hints": ropecpd.Tracker(N_NODES),
+                            "told": make_tracker(scene.eye, scene.radius),
+                        }
+                        for tr in ests.values():
+                            tr.reset(start)
+                        if not args.no_peer:
+                            ests["pycpd"] = PaperEstimator(start)
+                        for name, est in ests.items():
+                            nodes, times, flagged = run_clip(est, ys)
+                            rows[name].errors += [
+                                marker_errors(n, m, frac) for n, m in zip(nodes, frames, strict=True)
+                            ]
+                            rows[name].times += times
+                            rows[name].flagged += flagged
+                    results[(protocol, rope, hz, cond)] = rows
+                    print_protocol_row(protocol, rope, hz, cond, rows)
+        print_protocol_summary(protocol, results)
+        print(f"protocol {protocol}: {time.perf_counter() - t0:.0f} s")
+    return results
+
+
+PROTOCOL_HEADER = (
+    f"{'':1} {'':5} {'':>3} {'':7} {'':>6} |{'no hints':^29}|{'told':^29}|{'pycpd (paper)':^24}\n"
+    f"{'':1} {'rope':5} {'Hz':>3} {'cond':7} {'frames':>6} |"
+    + "|".join(f" {'mean':>5} {'p95':>5} {'>5cm':>4} {'ms':>6} {'x':>5} " for _ in ESTIMATORS[:2])
+    + f"| {'mean':>5} {'p95':>5} {'>5cm':>4} {'ms':>6}"
+)
+
+
+def print_protocol_row(protocol: str, rope: str, hz: int, cond: str, rows: dict) -> None:
+    """One line: frames, then per estimator mean and 95th percentile (cm), frames with a marker
+    over 5 cm, median CPU ms per frame and the speed-up over pycpd."""
+    peer_t = np.median(rows["pycpd"].times) if rows["pycpd"].times else math.nan
+    n = len(rows["told"].errors)
+    parts = []
+    for name in ESTIMATORS:
+        row = rows[name]
+        if not row.errors:
+            parts.append(f" {'-':>5} {'-':>5} {'-':>4} {'-':>6} ")
+            continue
+        mean, p95, over, t, _ = row.summary()
+        cell = f" {mean * 100:5.2f} {p95 * 100:5.2f} {over:4d} {t * 1e3:6.2f}"
+        parts.append(cell + (f" {peer_t / t:4.1f}x " if name != "pycpd" else ""))
+    print(f"{protocol:1} {rope:5} {hz:3d} {cond:7} {n:6d} |" + "|".join(parts), flush=True)
+
+
+def print_protocol_summary(protocol: str, results: dict) -> None:
+    """Per condition over ropes and rates: mean error, worst row's mean, frames over 5 cm, and the
+    no-hint tracker's worst excess over the told one (issue 16: at most 0.2 cm on every row)."""
+    for cond in CONDITIONS:
+        keys = [k for k in results if k[0] == protocol and k[3] == cond]
+        if not keys:
+            continue
+        parts = []
+        for name in ESTIMATORS:
+            rows = [results[k][name] for k in keys if results[k][name].errors]
+            if not rows:
+                continue
+            means = [r.summary()[0] for r in rows]
+            E = np.concatenate([np.stack(r.errors) for r in rows])
+            over = sum(r.summary()[2] for r in rows)
+            worst = max(means) * 100
+            parts.append(
+                f"{name} {E.mean() * 100:.2f} cm (worst row {worst:.2f}), {over}/{len(E)} frames > 5 cm"
+            )
+        gap = max(results[k]["no hints"].summary()[0] - results[k]["told"].summary()[0] for k in keys)
+        print(
+            f"  {protocol} {cond:7}: "
+            + "; ".join(parts)
+            + f"; no hints - told, worst row {gap * 100:+.2f} cm"
         )
 
 
@@ -409,6 +562,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--no-realsense", action="store_true")
+    ap.add_argument(
+        "--protocols",
+        nargs="*",
+        default=[],
+        choices=sorted(PROTOCOLS),
+        help="after today's table, every row under these protocols: no hints, told, pycpd",
+    )
+    ap.add_argument("--no-legacy", action="store_true", help="skip today's table (and realsense)")
     default_plot = Path(__file__).resolve().parents[1] / "docs" / "tracking_error.png"
     ap.add_argument("--plot", default=str(default_plot))
     args = ap.parse_args()
@@ -421,12 +582,15 @@ def main() -> None:
         "times: median CPU time of this process per frame (one BLAS thread), both estimators in this run; "
         f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
     )
-    print(HEADER)
-    res = deform(args)
-    if res.get("trace") and args.plot:
-        plot(res["trace"], Path(args.plot))
-    if not args.no_realsense:
-        realsense()
+    if not args.no_legacy:
+        print(HEADER)
+        res = deform(args)
+        if res.get("trace") and args.plot:
+            plot(res["trace"], Path(args.plot))
+        if not args.no_realsense:
+            realsense()
+    if args.protocols:
+        protocols(args)
     print(
         f"\nbenchmark time {time.perf_counter() - t_start:.0f} s; load average "
         f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}"
