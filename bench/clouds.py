@@ -41,7 +41,7 @@ import ropecpd.perception as perception
 
 
 def spline_centreline(markers: np.ndarray, step: float = 0.002) -> np.ndarray:
-    """(K, 3) points every ~step metres along a natural cubic spline through markers (k, 3) on chord length."""
+    """(K, 3) points every ~step metres on a natural cubic spline (chord length) through markers (k, 3)."""
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(markers, axis=0), axis=1))])
     cs = CubicSpline(s, markers, bc_type="natural")
     return cs(np.linspace(0.0, s[-1], max(int(s[-1] / step), 10)))
