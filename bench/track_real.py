@@ -14,8 +14,23 @@ nodes (their tracker's output, not ground truth).
 Peer, in the same run: the paper's estimator (Section IV-A) on pycpd, each set normalised to zero
 mean and unit variance, beta=2, alpha (lambda)=3, w (mu)=0.1, pycpd's default stopping.
 
-    .venv/bin/python bench/track_real.py            # eval clips of the three ropes
+With ``--protocols a b c`` every rope, rate and condition is then run again under each protocol,
+ropecpd.Tracker built with no hints (``Tracker(50)``) and told the camera centre and rope radius,
+beside the paper's estimator, one line per row (bench/clouds.py makes the clouds):
+
+a. today's synthesis (camera 1 m above the clip's centre, radius ``--radius``);
+b. camera placement, rope radius, surface sampling, noise, voxels and outliers drawn per clip;
+c. a depth image of the tube rendered per clip (pinhole camera drawn as in b, self-occlusion,
+   depth noise, dropouts, quantisation), back-projected to points.
+
+Conditions: clear; sphere (the 12 cm sphere above); quarter (a quarter of the rope's length hidden
+in its middle, sliding from fractions 1/4-1/2 to 1/2-3/4 over the clip; no depth image given).
+Each clip's scene is drawn from (seed, protocol, rope, clip), each frame's noise from (seed,
+protocol, rope, clip, rate, condition): a row does not depend on which others are run.
+
+    .venv/bin/python bench/track_real.py            # eval clips of the three ropes, today's table
     .venv/bin/python bench/track_real.py --quick    # 3 clips per rope
+    .venv/bin/python bench/track_real.py --no-legacy --quick --protocols a b c
 """
 
 from __future__ import annotations
@@ -269,7 +284,7 @@ def print_row(rope: str, hz: int, occl: bool, rows: dict) -> None:
 
 
 PROTOCOLS = {
-    "a": "half tube seen from straight above (as above), 3 mm noise, 1 cm voxels, 5 % outliers",
+    "a": "half tube seen from straight above (the first table), 3 mm noise, 1 cm voxels, 5 % outliers",
     "b": "camera drawn per clip (35-90 deg elevation, 0.8-1.6 m, aimed up to 25 cm off the rope's "
     "centre), radius 4-12 mm, surface samples uniform in width or angle within 60-90 deg, 4-20 per "
     "2 mm, noise 1-5 mm, voxels 0.6-1.5 cm, outliers 0-10 %",
