@@ -463,7 +463,8 @@ def print_protocol_summary(protocol: str, results: dict) -> None:
             if not rows:
                 continue
             means = [r.summary()[0] for r in rows]
-            E = np.concatenate([np.stack(r.errors) for r in rows])
+            E = np.concatenate([np.concatenate(r.errors) for r in rows])  # ropes differ in markers
+            frames = sum(len(r.errors) for r in rows)
             over = sum(r.summary()[2] for r in rows)
             worst = max(means) * 100
             parts.append(
