@@ -468,7 +468,7 @@ def print_protocol_summary(protocol: str, results: dict) -> None:
             over = sum(r.summary()[2] for r in rows)
             worst = max(means) * 100
             parts.append(
-                f"{name} {E.mean() * 100:.2f} cm (worst row {worst:.2f}), {over}/{len(E)} frames > 5 cm"
+                f"{name} {E.mean() * 100:.2f} cm (worst row {worst:.2f}), {over}/{frames} frames > 5 cm"
             )
         gap = max(results[k]["no hints"].summary()[0] - results[k]["told"].summary()[0] for k in keys)
         print(
