@@ -17,6 +17,8 @@ with ``isinstance`` (never by probing attributes), and do without where the cell
   against the workspace limits (:class:`LimitedCell`, giving a :class:`Refusal`), and the table
   (:class:`TableCell`, giving :class:`Table`);
 * where each arm waits out of the camera's view between steps (:class:`RestingCell`);
+* what shows the cell to people: the colour image each cloud came from (:class:`ImageCell`,
+  giving a :class:`CameraImage`);
 * resources to let go of (:class:`ClosableCell`).
 
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
@@ -373,6 +375,26 @@ class ClosableCell(Protocol):
 
     def close(self) -> None:
         """Let go of them; the cell is unusable afterwards."""
+        ...
+
+
+@dataclass(frozen=True)
+class CameraImage:
+    """A camera's colour image: rgb (H, W, 3) uint8, and the camera's pose when it was taken,
+    camera_to_world (4, 4), world from the optical frame (x right, y down, z along the view),
+    metres."""
+
+    rgb: npt.NDArray[np.uint8]
+    camera_to_world: FloatArray
+
+
+@runtime_checkable
+class ImageCell(Protocol):
+    """A cell whose camera gives the colour image its clouds come from."""
+
+    def last_image(self) -> CameraImage | None:
+        """The colour image the last cloud was segmented from (None before the first cloud).
+        May share memory with the cell: read it, do not write it."""
         ...
 
 

@@ -107,22 +107,27 @@ class SessionStream:
         colors: np.ndarray | None = None,
     ) -> None:
         """One tracked frame: the (M, 3) cloud (optional (M, 3) uint8 colours) and the (N, 3)
-        estimate, metres."""
+        estimate, metres (each topic only where it is listened to, :meth:`wants`)."""
         t = self.out.clock()
-        record = messages.EstimateRecord(
-            tracker=tracker,
-            frame=frame,
-            nodes=np.asarray(nodes).tolist(),
-            fit=fit,
-            timing=timing,
-            cloud_points=len(cloud),
-            time=t / 1e9,
-        )
+        topics = [tracker_topic(tracker, kind) for kind in ("cloud", "rope", "estimate")]
         with self.lock:
             self._check_open()
-            self.out.cloud(tracker_topic(tracker, "cloud"), cloud, t, colors)
-            self.out.rope(tracker_topic(tracker, "rope"), nodes, t)
-            messages.log(self.out, tracker_topic(tracker, "estimate"), record, t)
+            wanted = [self.wants(topic) for topic in topics]
+            if wanted[0]:
+                self.out.cloud(topics[0], cloud, t, colors)
+            if wanted[1]:
+                self.out.rope(topics[1], nodes, t)
+            if wanted[2]:
+                record = messages.EstimateRecord(
+                    tracker=tracker,
+                    frame=frame,
+                    nodes=np.asarray(nodes).tolist(),
+                    fit=fit,
+                    timing=timing,
+                    cloud_points=len(cloud),
+                    time=t / 1e9,
+                )
+                messages.log(self.out, topics[2], record, t)
             self.frames += 1
             self._written(t, urgent=False)
 

@@ -7,7 +7,7 @@ server (``server.live.LiveServer``). So a recording and a live stream of the sam
 same topics, schemas and encodings, byte for byte.
 
 Schemas: ``foxglove.PointCloud`` (clouds), ``foxglove.SceneUpdate`` (line strips: the rope, the
-warped grid; triangle meshes: the arms), ``foxglove.PosesInFrame`` (waypoints),
+warped grid; embedded STL models: the arms), ``foxglove.PosesInFrame`` (waypoints),
 ``foxglove.FrameTransforms`` (link frames), ``foxglove.RawImage`` (camera images), and our own
 JSON schemas (``server.messages``) for app messages.
 
@@ -41,6 +41,7 @@ from foxglove.messages import (
     FrameTransforms,
     LinePrimitive,
     LinePrimitiveLineType,
+    ModelPrimitive,
     PackedElementField,
     PackedElementFieldNumericType,
     Point3,
@@ -52,7 +53,6 @@ from foxglove.messages import (
     SceneEntity,
     SceneUpdate,
     Timestamp,
-    TriangleListPrimitive,
     Vector3,
 )
 from scipy.spatial.transform import Rotation
@@ -116,6 +116,24 @@ def quaternions(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+STL = "model/stl"
+"""The media type of :func:`stl`'s models."""
+
+
+def stl(vertices: npt.ArrayLike, faces: npt.ArrayLike) -> bytes:
+    """A triangle mesh, vertices (V, 3) metres and faces (F, 3) indices, as binary STL: an
+    80-byte header, the triangle count (u32), then per triangle its unit normal and three corners
+    (float32) and two spare bytes, little-endian."""
+    v = np.asarray(vertices, float).reshape(-1, 3)
+    tri = v[np.asarray(faces, np.int64).reshape(-1, 3)]  # (F, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    rec = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    rec["n"], rec["v"] = normal, tri
+    return b"RopeCPD mesh".ljust(80, b" ") + np.uint32(len(tri)).astype("<u4").tobytes() + rec.tobytes()
+
+
 def _points(xyz: npt.ArrayLike) -> list[Point3]:
     return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in np.asarray(xyz, float).reshape(-1, 3)]
 
@@ -170,6 +188,12 @@ class Publisher:
 
     def _typed(self, topic: str, kind: type) -> Any:
         return self._channel(topic, lambda: kind(topic, context=self.context))
+
+    def subscriptions(self, topic: str) -> int:
+        """How many times a sink began listening to ``topic``: 1 here, for sinks that take every
+        channel from its start (an MCAP file); a live server counts its clients' subscriptions
+        (``server.live.LiveServer``)."""
+        return 1
 
     def subscribed(self, topic: str) -> bool:
         """Whether anything listens on ``topic`` now: a sink that takes every channel (an MCAP
@@ -265,20 +289,23 @@ class Publisher:
         self._typed(topic, FrameTransformsChannel).log(msg, log_time=t_ns)
 
     def meshes(self, topic: str, meshes: Sequence[Mesh], t_ns: int) -> None:
-        """Log triangle meshes as one ``foxglove.SceneUpdate``, an entity per mesh locked to its
-        frame (it follows the frame's transforms) and kept until replaced."""
+        """Log triangle meshes as one ``foxglove.SceneUpdate``: an entity per mesh, locked to its
+        frame (it follows the frame's transforms) and kept until replaced, holding the mesh as an
+        embedded binary STL model (:func:`stl`)."""
         entities = [
             SceneEntity(
                 timestamp=stamp(t_ns),
                 frame_id=m.frame,
                 id=m.id,
                 frame_locked=True,
-                triangles=[
-                    TriangleListPrimitive(
+                models=[
+                    ModelPrimitive(
                         pose=_IDENTITY,
-                        points=_points(m.vertices),
+                        scale=Vector3(x=1.0, y=1.0, z=1.0),
                         color=_color(m.color),
-                        indices=np.asarray(m.faces, dtype=np.int64).ravel().tolist(),
+                        override_color=True,
+                        media_type=STL,
+                        data=stl(m.vertices, m.faces),
                     )
                 ],
             )

@@ -386,3 +386,56 @@ def test_quaternions_agree_with_scipy_on_every_rotation():
         got = quaternions(r.as_matrix())
         assert np.all(got[:, 3] >= 0)
         np.testing.assert_allclose(np.abs(got @ ref.T).diagonal(), 1.0, atol=1e-12)  # the same rotation
+
+
+def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_every_frame(tmp_path):
+    from app.cell import ARMS
+    from app.sim.cell import SimCell
+    from app.station import Station
+    from app.stream import IMAGE_STEP, CellStream
+    from server.recordings import Decoder
+
+    with SimCell(seed=2) as cell:
+        station = Station(cell)
+        with SessionRecorder(tmp_path / "s.mcap") as recorder:
+            stream = CellStream(recorder, cell)
+            for _ in range(3):
+                obs = station.observe()
+                stream.frame(obs, {arm: cell.joints(arm) for arm in ARMS}, cell.last_image())
+        h, w = cell.config.camera.height, cell.config.camera.width
+    reader = RecordingReader(tmp_path / "s.mcap", strict=True)
+    decode = Decoder(reader)
+    got: dict[str, list] = {}
+    for m in reader.messages():
+        got.setdefault(m.topic, []).append(decode(m))
+    assert {len(v) for k, v in got.items() if k != CELL_ARMS} == {3} and len(got[CELL_ARMS]) == 1
+    frames = {t.child_frame_id: t.parent_frame_id for t in got[CELL_TF][0].transforms}
+    assert frames["left/panda_link0"] == frames["right/panda_link0"] == frames["camera"] == "world"
+    assert frames["left/panda_hand"] == "left/panda_link8"
+    meshes = got[CELL_ARMS][0].entities
+    assert {e.frame_id for e in meshes} <= set(frames) and all(e.frame_locked for e in meshes)
+    assert all(e.models[0].media_type == "model/stl" and len(e.models[0].data) > 84 for e in meshes)
+    image = got[CAMERA_IMAGE][0]
+    assert (image.height, image.width, image.encoding) == (-(-h // IMAGE_STEP), -(-w // IMAGE_STEP), "rgb8")
+    assert len(image.data) == image.height * image.step and image.frame_id == "camera"
+
+
+def test_each_new_viewer_of_the_arms_gets_their_meshes():
+    from app.cell import ARMS
+    from app.sim.cell import SimCell
+    from app.station import Station
+    from app.stream import CellStream
+
+    with SimCell(seed=2) as cell, LiveStream(0) as live:
+        station = Station(cell)
+        stream = CellStream(live, cell)
+        obs = station.observe()
+        joints = {arm: cell.joints(arm) for arm in ARMS}
+        stream.frame(obs, joints)  # advertises the topics
+        for _ in range(2):  # one viewer, then another
+            with LiveClient(live.url) as viewer:
+                viewer.subscribe(viewer.wait_for([CELL_ARMS]).values())
+                time.sleep(0.3)
+                stream.frame(obs, joints)
+                scene = viewer.decode(viewer.receive_topic(CELL_ARMS))
+                assert len(scene.entities) == sum(len(stream.model.link_meshes(prefix=a)) for a in ARMS)

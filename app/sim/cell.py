@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from app.cell import (
     ARMS,
     Arm,
+    CameraImage,
     Cloud,
     GraspEvent,
     Gripper,
@@ -268,6 +269,9 @@ class SimCell:
         self._checker: MotionChecker | None = None  # made on the first check_motion
         self._steps = 0
         self._frames = 0
+        self._image: CameraImage | None = None
+        self._camera_to_world = self.config.camera.camera_to_world()
+        self._camera_to_world.flags.writeable = False
         self._seed = seed
         self.reset(seed, shape)
 
@@ -1017,8 +1021,13 @@ class SimCell:
         nodes something hides from the camera."""
         rgb, depth = render(self.config.camera, self._client)
         self._frames += 1
+        self._image = CameraImage(rgb, self._camera_to_world)
         points, colours = rope_cloud(self.config.camera, rgb, depth, self._noise_rng, target=target)
         return Cloud(points, colours, self.time), depth
+
+    def last_image(self) -> CameraImage | None:
+        """The colour image the last cloud came from (``app.cell.ImageCell``)."""
+        return self._image
 
     @_locked
     def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
