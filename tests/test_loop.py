@@ -96,3 +96,21 @@ def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: rep
     kept = library.failure("z_shape", report.failure)
     assert kept.kind == "execution" and rp.plan.step in kept.detail
     assert report.failure_id == report.failure
+
+
+def test_the_loop_refuses_a_step_that_would_break_a_limit_before_anything_moves(trial: repeat.Trial) -> None:
+    from dataclasses import replace
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 6)
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    rp = repeater.plan("z_shape")
+    arm = next(iter(rp.trajectories))
+    sunk = [replace(w, position=w.position - [0, 0, 0.05]) for w in rp.trajectories[arm]]  # into the table
+    q = cell.joints(arm).positions.copy()
+    report = repeater.execute(replace(rp, trajectories={arm: sunk}))
+    assert report.status == "refused" and report.refusal is not None and report.refusal.limit == "table"
+    assert np.allclose(cell.joints(arm).positions, q)  # nothing moved
+    kept = library.failure("z_shape", report.failure)
+    assert kept.kind == "execution" and "refused" in kept.detail

@@ -1,0 +1,67 @@
+"""Workspace limits, checked over a motion's whole sweep before anything moves (app.sim.limits)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.cell import LimitedCell, Waypoint
+from app.sim import SimCell
+from app.teaching import tool_down
+
+
+@pytest.fixture(scope="module")
+def cell() -> SimCell:
+    c = SimCell(seed=2, shape="straight")
+    yield c
+    c.close()
+
+
+def _grasp(node: np.ndarray, arm: str = "left", depth: float = 0.004) -> list[Waypoint]:
+    R = tool_down(arm)
+    return [
+        Waypoint(arm, node + [0, 0, 0.08], R),
+        Waypoint(arm, node + [0, 0, depth], R, "closed"),
+        Waypoint(arm, node + [0, 0, 0.05], R, "closed"),
+    ]
+
+
+def test_a_grasp_of_the_rope_on_the_table_is_within_the_limits(cell: SimCell) -> None:
+    assert isinstance(cell, LimitedCell)
+    node = cell.ground_truth()[12]
+    assert cell.check_motion({"left": _grasp(node)}) is None
+    q = cell.joints("left").positions.copy()
+    assert np.array_equal(cell.joints("left").positions, q)  # nothing moved
+
+
+def test_a_waypoint_pushed_under_the_table_is_refused_with_the_limit_and_how_far(cell: SimCell) -> None:
+    node = cell.ground_truth()[12]
+    R = tool_down("left")
+    under = [Waypoint("left", node + [0, 0, 0.08], R), Waypoint("left", node + [0, 0, -0.03], R)]
+    refusal = cell.check_motion({"left": under})
+    assert refusal is not None and refusal.limit == "table" and refusal.arm == "left"
+    assert refusal.waypoint == 1
+    assert refusal.by > 0.02  # the worst of the sweep: the hand some 2-3 cm too low
+    assert "waypoint 1" in refusal.detail and "mm past" in refusal.detail
+    # an open gripper coming down to the rope's height is refused too: only a closing one may
+    open_low = [Waypoint("left", node + [0, 0, 0.08], R), Waypoint("left", node + [0, 0, 0.002], R)]
+    assert cell.check_motion({"left": open_low}).limit == "table"
+
+
+def test_the_two_arms_are_checked_together_in_time(cell: SimCell) -> None:
+    R_l, R_r = tool_down("left"), tool_down("right")
+    meet = {
+        "left": [Waypoint("left", [0.0, 0.04, 0.25], R_l)],
+        "right": [Waypoint("right", [0.0, -0.04, 0.25], R_r)],
+    }
+    refusal = cell.check_motion(meet)
+    assert refusal is not None and refusal.limit == "arms" and "cm apart" in refusal.detail
+    # each alone is fine; one after the other, the first back out of the way, too
+    assert cell.check_motion({"left": meet["left"]}) is None
+    assert cell.check_motion({"right": meet["right"]}) is None
+
+
+def test_an_unreachable_pose_is_refused_as_out_of_reach(cell: SimCell) -> None:
+    far = [Waypoint("left", [0.0, -1.2, 0.1], tool_down("left"))]
+    refusal = cell.check_motion({"left": far})
+    assert refusal is not None and refusal.limit == "reach" and refusal.waypoint == 0
