@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import ropecpd
-from app.cell import ARMS
+from app.cell import ARMS, LimitedCell
 from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, clear_view
 from app.station import Hold, Observation, Station
 from server.library import Library, LibraryError
@@ -243,6 +243,9 @@ class TeachSession:
             if gripper not in ("open", "closed"):
                 raise ValueError(f"gripper must be 'open' or 'closed', got {gripper!r}")
             if position is not None or rotation is not None:
+                refused = self.refusal(arm, p, r, gripper)
+                if refused:
+                    return Result(False, None, f"{refused}; no waypoint added")
                 with self.station.lock:
                     if not self.station.cell.follow(arm, p, r):
                         return Result(
@@ -255,11 +258,15 @@ class TeachSession:
 
     def move_waypoint(self, i: int, position: np.ndarray, rotation: np.ndarray | None = None) -> Result:
         """Move waypoint ``i``; its arm follows there by IK. Refused (the waypoint stays where it
-        was, ``ok`` False) when the pose has no IK solution."""
+        was, ``ok`` False) when the way there breaks a workspace limit or the pose has no IK
+        solution."""
         with self._lock:
             w = self._waypoint(i)
             p = ropecpd.task.as_position("position", position)
             r = w.rotation if rotation is None else ropecpd.task.as_rotation("rotation", rotation)
+            refused = self.refusal(w.arm, p, r, w.gripper)
+            if refused:
+                return Result(False, i, f"{refused}: waypoint {i} stays put")
             with self.station.lock:
                 ok = self.station.cell.follow(w.arm, p, r)
             if not ok:
@@ -268,6 +275,17 @@ class TeachSession:
                 )
             self._need_draft().waypoints[i] = replace(w, position=p, rotation=r)
             return Result(True, i, f"waypoint {i} ({w.arm}) at {_fmt(p)}")
+
+    def refusal(self, arm: str, position: np.ndarray, rotation: np.ndarray, gripper: str) -> str:
+        """Why the arm may not move from where it is to this pose ("" when it may): the workspace
+        limits of the cell over the whole way there (``app.cell.LimitedCell``; a cell that cannot
+        check says nothing)."""
+        cell = self.station.cell
+        if not isinstance(cell, LimitedCell):
+            return ""
+        with self.station.lock:
+            found = cell.check_motion({arm: [ropecpd.Waypoint(arm, position, rotation, gripper)]})
+        return "" if found is None else found.detail
 
     def go_to(self, i: int) -> Result:
         """Send waypoint ``i``'s arm to it (to act its gripper there, or after a reorder)."""

@@ -43,9 +43,12 @@ def test_a_waypoint_pushed_under_the_table_is_refused_with_the_limit_and_how_far
     assert refusal.waypoint == 1
     assert refusal.by > 0.02  # the worst of the sweep: the hand some 2-3 cm too low
     assert "waypoint 1" in refusal.detail and "mm past" in refusal.detail
-    # an open gripper coming down to the rope's height is refused too: only a closing one may
-    open_low = [Waypoint("left", node + [0, 0, 0.08], R), Waypoint("left", node + [0, 0, 0.002], R)]
-    assert cell.check_motion({"left": open_low}).limit == "table"
+    # an open gripper may come down to the rope to grasp it, its fingertips not into the table
+    to_rope = [Waypoint("left", node + [0, 0, 0.08], R), Waypoint("left", node + [0, 0, 0.002], R)]
+    assert cell.check_motion({"left": to_rope}) is None
+    into = [Waypoint("left", node + [0, 0, 0.08], R), Waypoint("left", node + [0, 0, -0.008], R)]
+    refusal = cell.check_motion({"left": into})
+    assert refusal.limit == "table" and "fingertips" in refusal.detail
 
 
 def test_the_two_arms_are_checked_together_in_time(cell: SimCell) -> None:
@@ -65,3 +68,23 @@ def test_an_unreachable_pose_is_refused_as_out_of_reach(cell: SimCell) -> None:
     far = [Waypoint("left", [0.0, -1.2, 0.1], tool_down("left"))]
     refusal = cell.check_motion({"left": far})
     assert refusal is not None and refusal.limit == "reach" and refusal.waypoint == 0
+
+
+def test_teaching_refuses_a_waypoint_moved_under_the_table_and_keeps_it_where_it_was(
+    cell: SimCell, tmp_path
+) -> None:
+    from app.teaching import Station, TeachSession
+    from server.library import Library
+
+    cell.reset(2, "straight")
+    teach = TeachSession(Station(cell), Library(tmp_path).load())
+    teach.start_step("t", "s")
+    node = cell.ground_truth()[12]
+    R = tool_down("left")
+    assert teach.add_waypoint("left", node + [0, 0, 0.08], R, wait=True).ok
+    r = teach.move_waypoint(0, node + [0, 0, -0.03])
+    assert not r.ok and "mm past" in r.detail and "stays put" in r.detail
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, node + [0, 0, 0.08])
+    r = teach.add_waypoint("left", node + [0, 0, -0.03], R)
+    assert not r.ok and len(teach.draft.waypoints) == 1
+    assert teach.move_waypoint(0, node + [0, 0, 0.004]).ok  # down to the rope, to grasp it

@@ -58,7 +58,7 @@ from app.cell import (
     Waypoint,
 )
 from app.sim.camera import CameraModel, render, rope_cloud
-from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
+from app.sim.kinematics import HOME, PANDA_URDF, REST, PandaKinematics
 from app.sim.limits import ArmSweep, Limits, MotionChecker, stack
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 from ropecpd.task import check_syncs, settle_syncs
@@ -522,9 +522,9 @@ class SimCell:
         return gaps
 
     def rest_pose(self, arm: Arm) -> Pose:
-        """The tool pose at the home posture, where the arms start: above the table, out of the
-        camera's view of the rope (``app.cell.RestingCell``)."""
-        return Pose(*self.kinematics(arm).fk(HOME))
+        """The tool pose at the rest posture (``app.sim.kinematics.REST``): above the arm's base,
+        out of the camera's view of the rope and of the other arm's way (``app.cell.RestingCell``)."""
+        return Pose(*self.kinematics(arm).fk(REST))
 
     @_locked
     def sweep_rope(self, nodes: npt.ArrayLike, velocities: npt.ArrayLike, seconds: float) -> None:
@@ -872,26 +872,22 @@ class SimCell:
         return self._checker.check(sweeps, self.config.time_step)
 
     def _sweep(self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int) -> ArmSweep:
-        """One arm's joints, finger opening and whether its fingertips may be at the rope's height,
-        at every control step of a planned motion (an arm with no plan holds where it is)."""
+        """One arm's joints and finger opening at every control step of a planned motion, and the
+        waypoint each step heads to (an arm with no plan holds where it is)."""
         s = self._arms[arm]
-        closed = s.gripper == "closed"
+        shut = 2.0 * self.config.rope_radius  # fingers closed on the rope
         if plan is None:
             q = np.repeat(s.q_cmd[None], length, axis=0)
-            grip = np.full(length, closed)
-            return ArmSweep(q, np.where(grip, 0.0, 0.08), grip, np.zeros(length, dtype=int))
+            width = shut if s.gripper == "closed" else 0.08
+            return ArmSweep(q, np.full(length, width), np.zeros(length, dtype=int))
         toward = np.zeros(length, dtype=int)
         for k, start in enumerate(plan.starts):
             end = plan.starts[k + 1] if k + 1 < len(plan.starts) else length
             toward[start:end] = k
-        # the fingertips are at the rope's height on the way to a grasp, while holding, and on the
-        # way up from where the gripper acted: a segment is gripping when its own waypoint's
-        # gripper is closed, the one before it was, or the gripper acted at the one before it
-        g = [closed] + [w.gripper == "closed" for w in waypoints]  # g[k + 1]: at waypoint k
-        seg = [g[k + 1] or g[k] or (k >= 1 and g[k] != g[k - 1]) for k in range(len(waypoints))]
-        grip = np.asarray(seg, dtype=bool)[toward]
-        opening = np.where(grip, 2.0 * self.config.rope_radius, 0.08)
-        return ArmSweep(stack(plan.samples, length), opening, grip, toward)
+        closed = np.full(length, s.gripper == "closed")
+        for i, k in sorted(plan.events.items()):  # each gripper event changes it from then on
+            closed[i:] = waypoints[k].gripper == "closed"
+        return ArmSweep(stack(plan.samples, length), np.where(closed, shut, 0.08), toward)
 
     @_locked
     def execute(

@@ -27,6 +27,16 @@ FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 _EYE3 = np.eye(3)
 _EYE6 = np.eye(6)
 HOME = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
+"""The Panda's home posture: the arms start there (tool 0.31 m out from the base, 0.49 m up)."""
+REST = HOME + np.array([0.0, -0.35, 0.0, -0.25, 0.0, 0.0, 0.0])
+"""Where an arm waits between steps: the home posture folded a little back over its base (tool
+0.23 m out, 0.46 m up), out of the camera's view of the rope as the home posture is (the same
+cloud points on straight, bent and random ropes) and out of the other arm's way: at home, the
+right arm lifting the rope's end 20 cm over its middle (the ``loop`` task's last step) passes
+within 1.1-1.9 cm of the left hand, inside the 3 cm the arms keep apart (``app.sim.limits``;
+seeds 4100 and 4102); from this posture it clears it. Folded further (tool 0.20 m out, 0.40 m
+up) the way back to it from low poses near the base leaves the straight line IK can follow, and
+an arm was seen stuck 16 cm above the table."""
 
 
 @dataclass(frozen=True)

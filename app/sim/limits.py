@@ -5,9 +5,9 @@ the two arms together in time (syncs included), against the cell's own collision
 pybullet client of its own that holds only the two arms and the table (kinematic: joints are set,
 nothing is simulated). Three limits (:class:`Limits`):
 
-* **table**: no part of a gripper (hand and fingers) comes within ``table`` of the table top;
-  while a gripper closes on the rope or holds it, its fingertips may go down to ``fingertips``
-  above the top (a rope lies on the table: grasping it takes the fingertips to its height);
+* **table**: no part of a gripper comes within ``table`` of the table top, except its fingertips,
+  which go down to the rope to grasp it (a rope lies on the table: its centre is a radius above
+  the top) and may come down to ``fingertips`` above the top, never into it;
 * **arms**: no link of one arm comes within ``arms`` of a link of the other;
 * **reach**: every pose has an IK solution within the joint speed limits (the cell's planner
   refuses it before this check runs).
@@ -36,9 +36,9 @@ ARM_JOINTS = tuple(range(7))
 
 @dataclass(frozen=True)
 class Limits:
-    """Clearances, metres: ``table`` between a gripper and the table top; ``fingertips`` the
-    least a closing or holding gripper's fingers keep above the top; ``arms`` between the arms.
-    ``every``: check every this many control steps (1: all of them)."""
+    """Clearances, metres: ``table`` between a gripper's hand and the table top; ``fingertips``
+    the least its fingers keep above the top; ``arms`` between the arms. ``every``: check every
+    this many control steps (1: all of them)."""
 
     table: float = 0.005
     fingertips: float = 0.0005
@@ -49,12 +49,10 @@ class Limits:
 @dataclass(frozen=True)
 class ArmSweep:
     """One arm's motion at every control step: joint angles (T, 7), radians; finger opening (T,),
-    metres between the fingers; whether the gripper is closing or closed (T,); the waypoint each
-    step is heading to (T,)."""
+    metres between the fingers; the waypoint each step is heading to (T,)."""
 
     joints: FloatArray
     fingers: FloatArray
-    gripping: npt.NDArray[np.bool_]
     waypoint: npt.NDArray[np.int_]
 
 
@@ -108,8 +106,7 @@ class MotionChecker:
             pb.performCollisionDetection(physicsClientId=self._client)
             for arm, s in sweeps.items():
                 k = at[arm]
-                need = {HAND_LINK: lim.table}
-                need.update({link: lim.fingertips if s.gripping[k] else lim.table for link in FINGER_LINKS})
+                need = {HAND_LINK: lim.table, **{link: lim.fingertips for link in FINGER_LINKS}}
                 for link, margin in need.items():
                     d = self._clearance(self._arms[arm], self._table, margin, link)
                     if d < margin and (worst is None or margin - d > worst.by):
