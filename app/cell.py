@@ -25,6 +25,7 @@ frame is the grasp point between the fingertips, z along the approach direction.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
@@ -39,7 +40,7 @@ from ropecpd.tracker import DepthImage
 Arm = Literal["left", "right"]
 ARMS: tuple[Arm, Arm] = ("left", "right")
 Gripper = Literal["open", "closed"]
-Status = Literal["reached", "ik_failed", "timed_out"]
+Status = Literal["reached", "ik_failed", "timed_out", "stopped"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -85,8 +86,9 @@ class Outcome:
     """What became of ``Cell.execute``.
 
     status: ``reached`` (every arm reached its last waypoint), ``ik_failed`` (some waypoint or
-    interpolated pose has no IK solution; nothing moved), or ``timed_out`` (an arm did not reach
-    its last waypoint in time, for example when blocked).
+    interpolated pose has no IK solution; nothing moved), ``timed_out`` (an arm did not reach
+    its last waypoint in time, for example when blocked), or ``stopped`` (asked to stop: the arms
+    hold where they were).
     detail: a sentence for the operator. arm / waypoint: where it failed, when it did.
     events: the gripper events that happened, in order. duration: simulated seconds spent.
     """
@@ -169,12 +171,17 @@ class Cell(Protocol):
         ...
 
     def execute(
-        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
     ) -> Outcome:
         """Run a waypoint trajectory per arm, interpolating positions linearly and rotations by
         slerp, with gripper events at their waypoints. The arms run at once, each on its own
         time, except where ``syncs`` make one wait for the other (``ropecpd.Sync``: indices into
-        these lists). Returns when done."""
+        these lists). Returns when done, or within a control step of ``stop`` being set (from any
+        thread; the arms then hold where they are)."""
         ...
 
     def close_gripper(self, arm: Arm) -> bool:

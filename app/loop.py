@@ -212,6 +212,10 @@ def clear_view(
             cell.follow(arm, pose.position, pose.rotation)
     for _ in range(int(10.0 / FRAME_EVERY)):
         if stop is not None and stop.is_set():
+            with station.lock:  # hold where they are
+                for arm in going:
+                    here = cell.pose(arm)
+                    cell.follow(arm, here.position, here.rotation)
             return
         with station.lock:
             there = all(
@@ -223,13 +227,20 @@ def clear_view(
         obs = station.observe()
         if on_frame is not None:
             on_frame(obs)
-    settle(station, on_frame=on_frame)
+    settle(station, on_frame=on_frame, stop=stop)
 
 
-def settle(station: Station, frames: int = CLEAR_FRAMES, on_frame: FrameHook | None = None) -> None:
+def settle(
+    station: Station,
+    frames: int = CLEAR_FRAMES,
+    on_frame: FrameHook | None = None,
+    stop: threading.Event | None = None,
+) -> None:
     """Let the rope come to rest with the arms out of view, tracking it meanwhile; then make sure
-    the estimate covers the whole rope the camera sees (``reacquire``)."""
+    the estimate covers the whole rope the camera sees (``reacquire``). ``stop`` set: return."""
     for _ in range(frames):
+        if stop is not None and stop.is_set():
+            return
         station.step(FRAME_EVERY)
         obs = station.observe()
         if on_frame is not None:
@@ -354,7 +365,8 @@ class Repeater:
         """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
 
     def stop(self) -> None:
-        """Ask a running step or task to stop (between chunks; the arms stop where they are)."""
+        """Stop a running step or task from any thread: the cell stops the arms within a control
+        step (``Cell.execute``'s ``stop``), where they are."""
         self._stop.set()
 
     @property
@@ -496,7 +508,17 @@ class Repeater:
                     detail=f"stopped after {j} of {len(parts)} parts",
                 )
             with self.station.lock:
-                outcome = self.station.cell.execute(part.trajectories, timeout=timeout, syncs=part.syncs)
+                outcome = self.station.cell.execute(
+                    part.trajectories, timeout=timeout, syncs=part.syncs, stop=self._stop
+                )
+            if outcome.status == "stopped":
+                self.station.observe()
+                return StepReport(
+                    status="stopped",
+                    plan=rp,
+                    outcome=outcome,
+                    detail=f"{outcome.detail} (part {j + 1} of {len(parts)})",
+                )
             if self.on_frame is not None or j == len(parts) - 1 or not outcome.ok:
                 obs = self.station.observe()
                 if self.on_frame is not None:

@@ -114,3 +114,30 @@ def test_the_loop_refuses_a_step_that_would_break_a_limit_before_anything_moves(
     assert np.allclose(cell.joints(arm).positions, q)  # nothing moved
     kept = library.failure("z_shape", report.failure)
     assert kept.kind == "execution" and "refused" in kept.detail
+
+
+def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Trial) -> None:
+    import threading
+    import time
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 8)
+    station.restart_tracking()
+    repeater = Repeater(station, library, chunk=None)  # one long part: stopping between parts is not enough
+    rp = repeater.plan("z_shape")
+    start = cell.time
+    done: list = []
+    worker = threading.Thread(target=lambda: done.append(repeater.execute(rp)))
+    worker.start()
+    while cell.time < start + 1.0:  # well into the motion
+        time.sleep(0.001)
+    asked = cell.time
+    repeater.stop()
+    worker.join(30)
+    (report,) = done
+    assert report.status == "stopped", report.detail
+    assert report.outcome.duration - (asked - start) < 0.1  # simulated seconds after the stop
+    arm = next(iter(rp.trajectories))
+    q = cell.joints(arm).positions.copy()
+    cell.step(0.5)
+    assert np.abs(cell.joints(arm).positions - q).max() < 0.01  # and they stay where they stopped

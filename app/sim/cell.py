@@ -891,7 +891,11 @@ class SimCell:
 
     @_locked
     def execute(
-        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
     ) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
@@ -904,7 +908,8 @@ class SimCell:
         (``ropecpd.Sync``: indices into these lists) stays where it is until the other arm has
         reached the awaited waypoint and acted its gripper there. ``timed_out`` when an arm is not
         within ``reach_tol`` of its last waypoint by ``timeout`` simulated seconds (blocked, or a
-        trajectory longer than the timeout).
+        trajectory longer than the timeout). ``stopped`` within a control step of ``stop`` being
+        set (from any thread: it is read without the cell's lock); the arms hold where they are.
         """
         cfg = self.config
         plans: dict[Arm, _ArmPlan] = {}
@@ -932,6 +937,18 @@ class SimCell:
         limit = int(round(timeout / cfg.time_step))
         dt = cfg.time_step
         for i in range(min(length, limit)):
+            if stop is not None and stop.is_set():
+                for arm in plans:
+                    s = self._arms[arm]
+                    p, r = s.kin.fk(s.q_cmd)
+                    s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+                    self._command(arm)
+                return Outcome(
+                    status="stopped",
+                    detail=f"stopped {i * dt:.2f} s into the motion",
+                    events=tuple(log),
+                    duration=self.time - start,
+                )
             for arm, plan in plans.items():
                 samples, events = plan.samples, plan.events
                 if i >= len(samples):
