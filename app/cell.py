@@ -345,9 +345,52 @@ class Refusal:
     detail: str
 
 
+@dataclass(frozen=True, eq=False)
+class ArmMotion:
+    """One arm's planned motion at every control step: ``joints`` (T, 7) radians, ``fingers`` (T,)
+    metres between the fingers, and the ``waypoint`` (T,) each step heads to."""
+
+    joints: FloatArray
+    fingers: FloatArray
+    waypoint: npt.NDArray[np.int_]
+
+
+@dataclass(frozen=True)
+class MotionEvent:
+    """A gripper acting during a planned motion: ``time`` seconds in, which ``arm``, at which
+    ``waypoint``, to what ``gripper`` state, with the tool at ``position`` (3,) metres."""
+
+    time: float
+    arm: str
+    waypoint: int
+    gripper: Gripper
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """A two-arm motion as the cell will run it, before it runs: each arm's :class:`ArmMotion`
+    on one clock (``dt`` seconds a step; syncs applied), the gripper events in time order, and
+    ``refusal`` when a pose cannot be reached (the arms are then empty)."""
+
+    dt: float
+    arms: Mapping[str, ArmMotion]
+    events: tuple[MotionEvent, ...] = ()
+    refusal: Refusal | None = None
+
+    @property
+    def duration(self) -> float:
+        return self.dt * max((len(a.joints) for a in self.arms.values()), default=0)
+
+
 @runtime_checkable
 class LimitedCell(Protocol):
-    """A cell that checks a whole two-arm motion against its workspace limits before it runs."""
+    """A cell that plans a whole two-arm motion before it runs (to preview it: where each arm is
+    at any moment, where grippers close and open) and checks it against its workspace limits."""
+
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """The motion ``execute`` would run from where the arms are now; nothing moves."""
+        ...
 
     def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
         """The first limit the motion would break, over its whole sweep (every control step,

@@ -113,11 +113,36 @@ class StepReport:
         return self.plan.step
 
 
+@dataclass(frozen=True)
+class Progress:
+    """Where a run of the loop is, for a console to show: ``phase`` ('planning', 'executing' or
+    'clearing' the view), the ``decision`` (from 0), the ``step`` chosen (None while planning)
+    with its place among the task's ``steps`` (``index`` from 1; None for a recovery move), and
+    the ``part`` of its motion running out of ``parts``."""
+
+    phase: str
+    decision: int
+    steps: int
+    step: str | None = None
+    index: int | None = None
+    part: int = 0
+    parts: int = 0
+
+    def text(self) -> str:
+        """'step 2 of 4 (fold-right): part 3 of 12', or what the loop does now."""
+        if self.step is None:
+            return f"planning decision {self.decision + 1}"
+        where = f"step {self.index} of {self.steps}" if self.index else "recovery move"
+        what = {"executing": f"part {self.part} of {self.parts}", "clearing": "arms clearing the view"}
+        return f"{where} ({self.step}): {what.get(self.phase, self.phase)}"
+
+
 FrameHook = Callable[[Observation], None]
 PlanHook = Callable[[RepeatPlan], None]
 DecisionHook = Callable[[int], None]
 FailureHook = Callable[[RepeatPlan], bool]
 StepHook = Callable[[StepReport], None]
+ProgressHook = Callable[[Progress], None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -326,7 +351,8 @@ class Repeater:
     * ``on_plan(plan)``: each decision, before anything moves;
     * ``on_failure(plan)``: the planner needs a recovery; return True when one was taught and
       demonstrated there (the run goes on), False to stop;
-    * ``after_step(report)``: after each decision has run (or was refused).
+    * ``after_step(report)``: after each decision has run (or was refused);
+    * ``on_progress(progress)``: when the loop plans, runs each part of a motion, clears the view.
 
     A recovery taught as several moves is followed in its order: after move k of a failure's
     recovery has run, the next decision chooses between move k + 1 and the taught steps, each
@@ -348,6 +374,7 @@ class Repeater:
         before_plan: DecisionHook | None = None,
         on_failure: FailureHook | None = None,
         after_step: StepHook | None = None,
+        on_progress: ProgressHook | None = None,
     ):
         self.station = station
         self.library = library
@@ -359,6 +386,8 @@ class Repeater:
         self.before_plan = before_plan
         self.on_failure = on_failure
         self.after_step = after_step
+        self.on_progress = on_progress
+        self._decision = 0
         self._stop = threading.Event()
         self.after: str | None = None  # the recovery move that ran last (None: no recovery under way)
         self.recovery_moves = 0
@@ -500,6 +529,7 @@ class Repeater:
         started = time.monotonic()
         outcome: Outcome | None = None
         for j, part in enumerate(parts):
+            self._progress(rp.plan.task, "executing", rp, j + 1, len(parts))
             if self._stop.is_set():
                 return StepReport(
                     status="stopped",
@@ -536,10 +566,31 @@ class Repeater:
             status="done", plan=rp, outcome=outcome, detail=f"{rp.plan.step} done in {took:.1f} s"
         )
 
+    def _progress(
+        self, task: str, phase: str, rp: RepeatPlan | None = None, part: int = 0, parts: int = 0
+    ) -> None:
+        if self.on_progress is None:
+            return
+        names = [s.name for s in self.library.task(task).steps]
+        step = None if rp is None else rp.step
+        self.on_progress(
+            Progress(
+                phase=phase,
+                decision=self._decision,
+                steps=len(names),
+                step=step,
+                index=names.index(step) + 1 if step in names else None,
+                part=part,
+                parts=parts,
+            )
+        )
+
     def decide(self, task: str, k: int = 0) -> StepReport:
         """One decision of the loop: plan on the tracked rope; when it needs a recovery, ask
         ``on_failure``; else run it (unless capped) and clear the view after it."""
         t0 = time.perf_counter()
+        self._decision = k
+        self._progress(task, "planning")
         if self.before_plan is not None:
             self.before_plan(k)
         rp = self.plan(task)
@@ -555,6 +606,7 @@ class Repeater:
         else:
             report = self.execute(rp)
             if report.status != "stopped":
+                self._progress(task, "clearing", rp)
                 self.clear_view()
         report = replace(report, seconds=time.perf_counter() - t0)
         if self.after_step is not None:

@@ -48,8 +48,9 @@ import ropecpd
 from app.loop import AT_WAYPOINT, FRAME_EVERY, clear_view, settle
 from app.scenes import to_table
 from app.teaching import Station, TeachSession, tool_down
+from ropecpd import topology
 from ropecpd.topology import crossings
-from server.library import Library
+from server.library import Library, Task
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -243,12 +244,14 @@ def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: floa
 
 @dataclass(frozen=True)
 class Verdict:
-    """Whether a repeat reached the goal: success, the shape distance, whether a loop is closed."""
+    """Whether a repeat reached the goal: success, the shape distance, whether a loop is closed
+    (None: the goal has none), the knot tied (None: the goal ties none), and why, in a sentence."""
 
     success: bool
     distance: float
     loop: bool | None
     detail: str
+    knot: str | None = None
 
 
 def tolerance(goal: np.ndarray, states: list[np.ndarray]) -> float:
@@ -256,16 +259,63 @@ def tolerance(goal: np.ndarray, states: list[np.ndarray]) -> float:
     return 0.5 * min(shape_distance(goal, X) for X in states)
 
 
+@dataclass(frozen=True)
+class Judge:
+    """A task's judge, from its goal shape (N, 3) and the states it passes through (the taught
+    starts): the final rope must be within ``tol`` of the goal in shape distance; where the goal
+    closes a loop (``closed_loop``), the final rope must too; where the goal ties a knot
+    (``ropecpd.topology.knot_type`` after the standard closure), the final rope must tie the same
+    one. The same judge serves ``ropecpd repeat`` and the console's verdict."""
+
+    goal: np.ndarray
+    tol: float
+    loop: bool
+    knot: str | None
+
+    @staticmethod
+    def of(goal: np.ndarray, tol: float, loop: bool = False) -> Judge:
+        """The judge of a goal with shape tolerance ``tol`` (``tolerance``; loop: a closed loop is
+        asked for even where the goal's own is not seen, as for a shipped task that says so)."""
+        knot = topology.knot_type(goal)
+        return Judge(
+            goal=np.asarray(goal, dtype=np.float64),
+            tol=tol,
+            loop=loop or closed_loop(goal),
+            knot=None if knot == "unknot" else knot,
+        )
+
+    @staticmethod
+    def of_task(task: Task) -> Judge:
+        """The judge of a task of the library, from its goal and its taught steps' states."""
+        if task.goal is None:
+            raise ValueError(f"task {task.name!r} has no goal shape to judge against: set one first")
+        return Judge.of(task.goal, tolerance(task.goal, [s.state for s in task.steps]))
+
+    def verdict(self, final: np.ndarray) -> Verdict:
+        """Success of a repeat whose rope ended as ``final`` (N, 3)."""
+        d = shape_distance(self.goal, final)
+        loop = closed_loop(final) if self.loop else None
+        knot = topology.knot_type(final) if self.knot is not None else None
+        ok = d <= self.tol and (loop is None or loop) and (knot is None or knot == self.knot)
+        why = f"shape distance {d:.3f} (tolerance {self.tol:.3f})"
+        if loop is not None:
+            why += ", closed loop" if loop else ", no closed loop"
+        if knot is not None:
+            why += f", {knot}" + ("" if knot == self.knot else f" (the goal ties a {self.knot})")
+        return Verdict(success=bool(ok), distance=d, loop=loop, detail=why, knot=knot)
+
+
 def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Verdict:
-    """Success of a repeat whose rope ended as ``final`` (N, 3), against the goal (N, 3), with
-    shape tolerance ``tol`` (see ``tolerance``)."""
-    d = shape_distance(goal, final)
-    loop = closed_loop(final) if task.loop else None
-    ok = d <= tol and (loop is None or loop)
-    why = f"shape distance {d:.3f} (tolerance {tol:.3f})"
-    if loop is not None:
-        why += ", closed loop" if loop else ", no closed loop"
-    return Verdict(success=bool(ok), distance=d, loop=loop, detail=why)
+    """Success of a repeat of a shipped task whose rope ended as ``final`` (N, 3), against the
+    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`."""
+    knot = topology.knot_type(goal)
+    judged = Judge(
+        goal=np.asarray(goal, float),
+        tol=tol,
+        loop=task.loop or closed_loop(goal),
+        knot=None if knot == "unknot" else knot,
+    )
+    return judged.verdict(final)
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,6 +90,24 @@ class Draft:
     waits: list[bool] = field(default_factory=list)
     index: int | None = None
     failure: str | None = None
+    undone: list[tuple[tuple[ropecpd.Waypoint, ...], tuple[bool, ...]]] = field(default_factory=list)
+    redone: list[tuple[tuple[ropecpd.Waypoint, ...], tuple[bool, ...]]] = field(default_factory=list)
+
+    def snapshot(self) -> tuple[tuple[ropecpd.Waypoint, ...], tuple[bool, ...]]:
+        return tuple(self.waypoints), tuple(self.waits)
+
+    def restore(self, snap: tuple[tuple[ropecpd.Waypoint, ...], tuple[bool, ...]]) -> int | None:
+        """Put the waypoints back as ``snap`` has them; returns the first place that changed."""
+        old = self.waypoints
+        self.waypoints, self.waits = list(snap[0]), list(snap[1])
+        return next(
+            (
+                i
+                for i in range(max(len(old), len(self.waypoints)))
+                if i >= len(old) or i >= len(self.waypoints) or old[i] != self.waypoints[i]
+            ),
+            None,
+        )
 
     def insert(self, i: int, waypoint: ropecpd.Waypoint, wait: bool = False) -> int:
         """Put a waypoint at place ``i``; returns ``i``."""
@@ -141,6 +159,7 @@ class TeachSession:
         self.library = library
         self.draft: Draft | None = None
         self._lock = threading.RLock()
+        self._editing: int | None = None  # the waypoint a drag is moving (one undo step for it)
 
     # ---- starting
 
@@ -251,6 +270,7 @@ class TeachSession:
                         return Result(
                             False, None, f"{arm} arm: no IK solution at {_fmt(p)}; no waypoint added"
                         )
+            self._remember()
             i = d.insert(len(d.waypoints), ropecpd.Waypoint(arm, p, r, gripper))
         if wait:
             self.wait_arms()
@@ -273,6 +293,9 @@ class TeachSession:
                 return Result(
                     False, i, f"{w.arm} arm cannot reach {_fmt(p)} (no IK solution): waypoint {i} stays put"
                 )
+            if self._editing != i:  # the moves of one drag are one step to undo
+                self._remember()
+                self._editing = i
             self._need_draft().waypoints[i] = replace(w, position=p, rotation=r)
             return Result(True, i, f"waypoint {i} ({w.arm}) at {_fmt(p)}")
 
@@ -297,7 +320,9 @@ class TeachSession:
         if gripper not in ("open", "closed"):
             raise ValueError(f"gripper must be 'open' or 'closed', got {gripper!r}")
         with self._lock:
-            self._need_draft().waypoints[i] = replace(self._waypoint(i), gripper=gripper)
+            w = self._waypoint(i)
+            self._remember()
+            self._need_draft().waypoints[i] = replace(w, gripper=gripper)
         return Result(True, i, f"waypoint {i}: gripper {gripper}; " + self._actuate(i))
 
     def set_wait(self, i: int, wait: bool = True) -> Result:
@@ -311,6 +336,7 @@ class TeachSession:
             if wait and d.awaited(i) is None:
                 other = "right" if w.arm == "left" else "left"
                 return Result(False, i, f"the {other} arm has no waypoint before waypoint {i} to wait for")
+            self._remember()
             d.waits[i] = bool(wait)
             if not wait:
                 return Result(True, i, f"waypoint {i} ({w.arm}) no longer waits")
@@ -334,6 +360,7 @@ class TeachSession:
     def delete_waypoint(self, i: int) -> Result:
         with self._lock:
             w = self._waypoint(i)
+            self._remember()
             self._need_draft().remove(i)
             return Result(True, None, f"waypoint {i} ({w.arm}) deleted")
 
@@ -344,8 +371,49 @@ class TeachSession:
             self._waypoint(i)
             if not (0 <= j < len(d.waypoints)):
                 raise ValueError(f"no place {j}: the draft has {len(d.waypoints)} waypoints")
+            self._remember()
             d.insert(j, *d.remove(i))
             return Result(True, j, f"waypoint {i} is now waypoint {j}")
+
+    # ---- undo
+
+    def _remember(self) -> None:
+        """Keep the waypoints as they are now, before an edit (a new edit forgets what was undone)."""
+        d = self._need_draft()
+        d.undone.append(d.snapshot())
+        d.redone.clear()
+        self._editing = None
+
+    def end_edit(self) -> None:
+        """A drag of a waypoint has ended: its next move is a new step to undo."""
+        with self._lock:
+            self._editing = None
+
+    def undo(self) -> Result:
+        """Take back the last edit of the draft's waypoints (added, moved, gripper, wait, deleted,
+        reordered); the arm of the waypoint it concerns follows back to it."""
+        return self._step_back(redo=False)
+
+    def redo(self) -> Result:
+        """Do again the last edit taken back by ``undo``."""
+        return self._step_back(redo=True)
+
+    def _step_back(self, redo: bool) -> Result:
+        with self._lock:
+            d = self._need_draft()
+            source, target = (d.redone, d.undone) if redo else (d.undone, d.redone)
+            what = "redo" if redo else "undo"
+            if not source:
+                return Result(False, None, f"nothing to {what}")
+            target.append(d.snapshot())
+            i = d.restore(source.pop())
+            self._editing = None
+        if i is not None and i < len(d.waypoints):
+            w = d.waypoints[i]
+            with self.station.lock:
+                self.station.cell.follow(w.arm, w.position, w.rotation)
+            return Result(True, i, f"{what}: waypoint {i} ({w.arm}) at {_fmt(w.position)}")
+        return Result(True, None, f"{what}: {len(d.waypoints)} waypoint(s)")
 
     def wait_arms(self, timeout: float = 10.0, tick: float = 0.05) -> bool:
         """Step the cell until every arm is within ``AT_WAYPOINT`` of its last waypoint (simulated

@@ -88,3 +88,21 @@ def test_teaching_refuses_a_waypoint_moved_under_the_table_and_keeps_it_where_it
     r = teach.add_waypoint("left", node + [0, 0, -0.03], R)
     assert not r.ok and len(teach.draft.waypoints) == 1
     assert teach.move_waypoint(0, node + [0, 0, 0.004]).ok  # down to the rope, to grasp it
+
+
+def test_a_planned_motion_shows_where_the_arms_are_and_where_grippers_act_before_anything_moves(
+    cell: SimCell,
+) -> None:
+    cell.reset(2, "straight")
+    node = cell.ground_truth()[12]
+    q = cell.joints("left").positions.copy()
+    motion = cell.plan_motion({"left": _grasp(node)})
+    assert motion.refusal is None and set(motion.arms) == {"left", "right"}
+    left = motion.arms["left"]
+    assert left.joints.shape == (len(left.waypoint), 7) and motion.duration > 1.0
+    (event,) = motion.events  # the gripper closes once, at waypoint 1, on the rope
+    assert event.arm == "left" and event.waypoint == 1 and event.gripper == "closed"
+    np.testing.assert_allclose(event.position, node + [0, 0, 0.004])
+    tool, _ = cell.kinematics("left").fk(left.joints[int(round(event.time / motion.dt))])
+    assert np.linalg.norm(tool - event.position) < 0.005  # the ghost arm is at the grasp then
+    assert np.array_equal(cell.joints("left").positions, q)  # nothing moved

@@ -56,7 +56,10 @@ def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(tria
     repeat.lay_trial_rope(cell, seed)
     station.restart_tracking()
     frames: list = []
-    reports = Repeater(station, trial.library, on_frame=frames.append).run_task("z_shape")
+    progress: list = []
+    reports = Repeater(station, trial.library, on_frame=frames.append, on_progress=progress.append).run_task(
+        "z_shape"
+    )
     assert [r.status for r in reports] == ["done", "done"], [r.detail for r in reports]
     assert [r.step for r in reports] == [s.name for s in trial.task.steps]
     console_final = cell.ground_truth()
@@ -67,6 +70,10 @@ def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(tria
     tol = tasks.tolerance(goal, [s.state for s in trial.task.steps])
     assert tasks.judge(trial.spec, goal, console_final, tol).success
     assert frames  # the console draws every tracked frame
+    said = [p.text() for p in progress]
+    assert said[0] == "planning decision 1" and "step 1 of 2 (fold-left): part 1 of" in said[1]
+    assert any(t.startswith("step 2 of 2 (fold-right): part") for t in said)
+    assert said[-1] == "step 2 of 2 (fold-right): arms clearing the view"
 
 
 def test_a_preview_records_no_failure_until_the_operator_keeps_it(trial: repeat.Trial) -> None:

@@ -290,3 +290,30 @@ def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell:
         down = b.rotation[:, 2]  # the tool's approach direction (its z axis)
         assert down[2] < -0.5 and np.dot(down[:2], base[:2] - b.position[:2]) > 0.0  # tipped back
     assert cell.execute({"right": fitted}).ok
+
+
+def test_undo_and_redo_take_back_waypoint_edits_a_drag_at_a_time(fresh: tuple[Station, Library]) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    teach.start_step("demo", "undo")
+    R = tool_down("left")
+    start = station.cell.pose("left").position
+    assert teach.add_waypoint("left", start + [0.0, 0.0, -0.05], R, wait=True).ok
+    placed = teach.draft.waypoints[0].position.copy()
+    for k in range(1, 4):  # one drag: three moves
+        assert teach.move_waypoint(0, placed + [0.01 * k, 0.0, 0.0]).ok
+    teach.end_edit()
+    assert teach.set_gripper(0, "closed").ok
+    assert teach.undo().ok  # the gripper
+    assert teach.draft.waypoints[0].gripper == "open"
+    r = teach.undo()  # the whole drag
+    assert r.ok and r.index == 0
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, placed)
+    teach.wait_arms()
+    assert np.linalg.norm(station.cell.pose("left").position - placed) < 0.01  # the arm followed back
+    assert teach.redo().ok
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, placed + [0.03, 0.0, 0.0])
+    assert teach.undo().ok and teach.undo().ok  # the drag, then the waypoint itself
+    assert teach.draft.waypoints == [] and not teach.undo().ok
+    assert teach.redo().ok and len(teach.draft.waypoints) == 1
+    assert teach.add_waypoint("left").ok and not teach.redo().ok  # a new edit forgets the undone

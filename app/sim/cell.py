@@ -44,10 +44,13 @@ from scipy.spatial.transform import Rotation, Slerp
 from app.cell import (
     ARMS,
     Arm,
+    ArmMotion,
     Cloud,
     GraspEvent,
     Gripper,
     JointState,
+    Motion,
+    MotionEvent,
     Outcome,
     Pose,
     Refusal,
@@ -59,7 +62,7 @@ from app.cell import (
 )
 from app.sim.camera import CameraModel, render, rope_cloud
 from app.sim.kinematics import HOME, PANDA_URDF, REST, PandaKinematics
-from app.sim.limits import ArmSweep, Limits, MotionChecker, stack
+from app.sim.limits import Limits, MotionChecker, stack
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 from ropecpd.task import check_syncs, settle_syncs
 from ropecpd.tracker import DepthImage
@@ -847,11 +850,10 @@ class SimCell:
         return plan.bad, plan.error
 
     @_locked
-    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
-        """The first workspace limit (``app.sim.limits``: grippers above the table top, the arms
-        apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
-        run it from where the arms are now, both arms together in time; None when it breaks none.
-        Implements ``app.cell.LimitedCell``; nothing moves."""
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """The motion ``execute`` would run from where the arms are now, both arms on one clock
+        (syncs applied), every control step's joints, and where the grippers act; nothing moves.
+        Implements ``app.cell.LimitedCell``."""
         plans: dict[Arm, _ArmPlan] = {}
         for arm, wps in trajectories.items():
             self._arm(arm)
@@ -860,18 +862,49 @@ class SimCell:
                 continue
             plan = self._plan_arm(arm, wps)
             if plan.bad is not None:
-                return Refusal(limit="reach", by=0.0, arm=arm, waypoint=plan.bad, time=0.0, detail=plan.error)
+                refusal = Refusal(
+                    limit="reach", by=0.0, arm=arm, waypoint=plan.bad, time=0.0, detail=plan.error
+                )
+                return Motion(dt=self.config.time_step, arms={}, refusal=refusal)
             plans[arm] = plan
         _hold_for(plans, check_syncs({arm: len(p.starts) for arm, p in plans.items()}, syncs))
         length = max((len(p.samples) for p in plans.values()), default=1)
-        sweeps = {arm: self._sweep(arm, plans.get(arm), trajectories.get(arm, ()), length) for arm in ARMS}
+        dt = self.config.time_step
+        arms = {arm: self._sweep(arm, plans.get(arm), trajectories.get(arm, ()), length) for arm in ARMS}
+        events = sorted(
+            (
+                MotionEvent(
+                    time=i * dt,
+                    arm=arm,
+                    waypoint=k,
+                    gripper=trajectories[arm][k].gripper,
+                    position=tuple(float(v) for v in trajectories[arm][k].position),
+                )
+                for arm, p in plans.items()
+                for i, k in p.events.items()
+            ),
+            key=lambda e: e.time,
+        )
+        return Motion(dt=dt, arms=arms, events=tuple(events))
+
+    @_locked
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """The worst workspace limit (``app.sim.limits``: grippers above the table top, the arms
+        apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
+        run it from where the arms are now, both arms together in time; None when it breaks none.
+        Implements ``app.cell.LimitedCell``; nothing moves."""
+        motion = self.plan_motion(trajectories, syncs)
+        if motion.refusal is not None:
+            return motion.refusal
         if self._checker is None:
             bases = {arm: self._kin[arm].base for arm in ARMS}
             urdf = coarse_panda_urdf() if self.config.coarse_visuals else PANDA_URDF
             self._checker = MotionChecker(urdf, bases, self.config.table, self.config.limits)
-        return self._checker.check(sweeps, self.config.time_step)
+        return self._checker.check(motion.arms, motion.dt)
 
-    def _sweep(self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int) -> ArmSweep:
+    def _sweep(
+        self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int
+    ) -> ArmMotion:
         """One arm's joints and finger opening at every control step of a planned motion, and the
         waypoint each step heads to (an arm with no plan holds where it is)."""
         s = self._arms[arm]
@@ -879,7 +912,7 @@ class SimCell:
         if plan is None:
             q = np.repeat(s.q_cmd[None], length, axis=0)
             width = shut if s.gripper == "closed" else 0.08
-            return ArmSweep(q, np.full(length, width), np.zeros(length, dtype=int))
+            return ArmMotion(q, np.full(length, width), np.zeros(length, dtype=int))
         toward = np.zeros(length, dtype=int)
         for k, start in enumerate(plan.starts):
             end = plan.starts[k + 1] if k + 1 < len(plan.starts) else length
@@ -887,7 +920,7 @@ class SimCell:
         closed = np.full(length, s.gripper == "closed")
         for i, k in sorted(plan.events.items()):  # each gripper event changes it from then on
             closed[i:] = waypoints[k].gripper == "closed"
-        return ArmSweep(stack(plan.samples, length), np.where(closed, shut, 0.08), toward)
+        return ArmMotion(stack(plan.samples, length), np.where(closed, shut, 0.08), toward)
 
     @_locked
     def execute(

@@ -25,7 +25,7 @@ import numpy.typing as npt
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from app.cell import Refusal, Table
+from app.cell import ArmMotion, Refusal, Table
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -44,16 +44,6 @@ class Limits:
     fingertips: float = 0.0005
     arms: float = 0.03
     every: int = 1
-
-
-@dataclass(frozen=True)
-class ArmSweep:
-    """One arm's motion at every control step: joint angles (T, 7), radians; finger opening (T,),
-    metres between the fingers; the waypoint each step is heading to (T,)."""
-
-    joints: FloatArray
-    fingers: FloatArray
-    waypoint: npt.NDArray[np.int_]
 
 
 class MotionChecker:
@@ -91,7 +81,7 @@ class MotionChecker:
         pts = pb.getClosestPoints(body_a, body_b, reach, physicsClientId=self._client, **kw)
         return min((p[8] for p in pts), default=np.inf)
 
-    def check(self, sweeps: Mapping[str, ArmSweep], dt: float) -> Refusal | None:
+    def check(self, sweeps: Mapping[str, ArmMotion], dt: float) -> Refusal | None:
         """The worst break of a limit over the whole motion, the arms posed as ``sweeps`` say at
         every step (each arm's last pose held once its motion ends); None when there is none.
         ``dt``: seconds per step."""
