@@ -8,8 +8,9 @@ larger z there is on top. That is the rope's crossing diagram:
   two segments, where along them, which is on top, the height between the strands and the sign
   (the handedness of the crossing, +1 right-handed: looking from above, the upper strand turns
   counterclockwise onto the lower one's direction);
-* :func:`gauss_code` is the sequence of crossings met walking the chain from node 0 (the crossing
-  sequence the planner compares), each signed + where the walk passes over and - under;
+* :func:`gauss_code` is the sequence of crossings met walking the chain from node 0, each signed
+  + where the walk passes over and - under; :func:`crossing_code` makes it independent of the
+  chain's direction, the crossing sequence the planner compares (:func:`same_crossings`);
 * :func:`closed` joins a rope's ends far away from the knot, above everything (the standard
   closure of an open knot: every arc that joins the two ends while passing over the whole rope is
   isotopic to every other, so the knot type does not depend on how it is drawn);
@@ -38,6 +39,8 @@ __all__ = [
     "Crossing",
     "crossings",
     "gauss_code",
+    "crossing_code",
+    "same_crossings",
     "closed",
     "pd_code",
     "alexander",
@@ -151,6 +154,33 @@ def gauss_code(nodes: np.ndarray, *, loop: bool = False) -> list[int]:
         label = number.setdefault(k, len(number) + 1)
         code.append(label if over else -label)
     return code
+
+
+def crossing_code(nodes: np.ndarray) -> tuple[tuple[int, int], ...]:
+    """The rope's crossings as a value that does not depend on which end the chain starts from:
+    walking from either end, each passage as (+k over crossing k, or -k under it; the crossing's
+    handedness), crossings numbered in the order first met, and the smaller of the two walks.
+    Two states whose strands cross in the same order with the same strand on top have the same
+    code; a crossing the other way round (the same plan view) gives another: its strand on top
+    changes and so does its handedness, which walking the chain the other way does not change.
+    () for a rope that does not cross itself."""
+    X = as_points("nodes", nodes, dims=(3,), min_points=2)
+
+    def walk(Z: np.ndarray) -> tuple[tuple[int, int], ...]:
+        found = crossings(Z)
+        number: dict[int, int] = {}
+        code = []
+        for _, k, over in _passages(found):
+            label = number.setdefault(k, len(number) + 1)
+            code.append((label if over else -label, found[k].sign))
+        return tuple(code)
+
+    return min(walk(X), walk(X[::-1]))
+
+
+def same_crossings(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two rope states (each (N, 3)) cross themselves the same way (:func:`crossing_code`)."""
+    return crossing_code(a) == crossing_code(b)
 
 
 def closed(nodes: np.ndarray, lift: float | None = None) -> np.ndarray:

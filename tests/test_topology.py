@@ -88,3 +88,19 @@ def test_pd_codes_match_a_knot_library_reading_of_the_same_diagram():
         pd = topology.pd_code(turned(X, 1))
         got = hfk.pd_to_hfk([list(x) for x in pd])
         assert (got["seifert_genus"], got["L_space_knot"]) == (genus, lspace)
+
+
+def test_the_crossing_code_tells_a_crossing_the_other_way_round_and_ignores_the_chain_direction():
+    u = np.linspace(-3.0, 3.0, 120)
+    curl = np.c_[u - 2 * np.sin(u), -2 * np.cos(u), np.zeros_like(u)]
+    (c,) = topology.crossings(curl)
+    over = curl.copy()
+    over[c.j - 3 : c.j + 4, 2] += 0.3  # the later strand on top
+    under = curl.copy()
+    under[c.i - 3 : c.i + 4, 2] += 0.3  # the earlier strand on top: the same plan view
+    assert topology.crossing_code(over) != topology.crossing_code(under)
+    assert not topology.same_crossings(over, under)
+    assert topology.same_crossings(over, over[::-1])  # which end the chain starts from
+    moved = over + [5.0, -2.0, 0.1]
+    assert topology.same_crossings(over, moved)
+    assert topology.crossing_code(np.c_[u, np.zeros_like(u), np.zeros_like(u)]) == ()
