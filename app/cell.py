@@ -27,6 +27,7 @@ frame is the grasp point between the fingertips, z along the approach direction.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
@@ -41,7 +42,7 @@ from ropecpd.tracker import DepthImage
 Arm = Literal["left", "right"]
 ARMS: tuple[Arm, Arm] = ("left", "right")
 Gripper = Literal["open", "closed"]
-Status = Literal["reached", "ik_failed", "timed_out"]
+Status = Literal["reached", "ik_failed", "timed_out", "stopped"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -87,8 +88,9 @@ class Outcome:
     """What became of ``Cell.execute``.
 
     status: ``reached`` (every arm reached its last waypoint), ``ik_failed`` (some waypoint or
-    interpolated pose has no IK solution; nothing moved), or ``timed_out`` (an arm did not reach
-    its last waypoint in time, for example when blocked).
+    interpolated pose has no IK solution; nothing moved), ``timed_out`` (an arm did not reach
+    its last waypoint in time, for example when blocked), or ``stopped`` (asked to stop: the arms
+    hold where they were).
     detail: a sentence for the operator. arm / waypoint: where it failed, when it did.
     events: the gripper events that happened, in order. duration: simulated seconds spent.
     """
@@ -171,12 +173,17 @@ class Cell(Protocol):
         ...
 
     def execute(
-        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
     ) -> Outcome:
         """Run a waypoint trajectory per arm, interpolating positions linearly and rotations by
         slerp, with gripper events at their waypoints. The arms run at once, each on its own
         time, except where ``syncs`` make one wait for the other (``ropecpd.Sync``: indices into
-        these lists). Returns when done."""
+        these lists). Returns when done, or within a control step of ``stop`` being set (from any
+        thread; the arms then hold where they are)."""
         ...
 
     def close_gripper(self, arm: Arm) -> bool:
@@ -340,9 +347,52 @@ class Refusal:
     detail: str
 
 
+@dataclass(frozen=True, eq=False)
+class ArmMotion:
+    """One arm's planned motion at every control step: ``joints`` (T, 7) radians, ``fingers`` (T,)
+    metres between the fingers, and the ``waypoint`` (T,) each step heads to."""
+
+    joints: FloatArray
+    fingers: FloatArray
+    waypoint: npt.NDArray[np.int_]
+
+
+@dataclass(frozen=True)
+class MotionEvent:
+    """A gripper acting during a planned motion: ``time`` seconds in, which ``arm``, at which
+    ``waypoint``, to what ``gripper`` state, with the tool at ``position`` (3,) metres."""
+
+    time: float
+    arm: str
+    waypoint: int
+    gripper: Gripper
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """A two-arm motion as the cell will run it, before it runs: each arm's :class:`ArmMotion`
+    on one clock (``dt`` seconds a step; syncs applied), the gripper events in time order, and
+    ``refusal`` when a pose cannot be reached (the arms are then empty)."""
+
+    dt: float
+    arms: Mapping[str, ArmMotion]
+    events: tuple[MotionEvent, ...] = ()
+    refusal: Refusal | None = None
+
+    @property
+    def duration(self) -> float:
+        return self.dt * max((len(a.joints) for a in self.arms.values()), default=0)
+
+
 @runtime_checkable
 class LimitedCell(Protocol):
-    """A cell that checks a whole two-arm motion against its workspace limits before it runs."""
+    """A cell that plans a whole two-arm motion before it runs (to preview it: where each arm is
+    at any moment, where grippers close and open) and checks it against its workspace limits."""
+
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """The motion ``execute`` would run from where the arms are now; nothing moves."""
+        ...
 
     def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
         """The first limit the motion would break, over its whole sweep (every control step,

@@ -56,7 +56,10 @@ def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(tria
     repeat.lay_trial_rope(cell, seed)
     station.restart_tracking()
     frames: list = []
-    reports = Repeater(station, trial.library, on_frame=frames.append).run_task("z_shape")
+    progress: list = []
+    reports = Repeater(station, trial.library, on_frame=frames.append, on_progress=progress.append).run_task(
+        "z_shape"
+    )
     assert [r.status for r in reports] == ["done", "done"], [r.detail for r in reports]
     assert [r.step for r in reports] == [s.name for s in trial.task.steps]
     console_final = cell.ground_truth()
@@ -67,6 +70,10 @@ def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(tria
     tol = tasks.tolerance(goal, [s.state for s in trial.task.steps])
     assert tasks.judge(trial.spec, goal, console_final, tol).success
     assert frames  # the console draws every tracked frame
+    said = [p.text() for p in progress]
+    assert said[0] == "planning decision 1" and "step 1 of 2 (fold-left): part 1 of" in said[1]
+    assert any(t.startswith("step 2 of 2 (fold-right): part") for t in said)
+    assert said[-1] == "step 2 of 2 (fold-right): arms clearing the view"
 
 
 def test_a_preview_records_no_failure_until_the_operator_keeps_it(trial: repeat.Trial) -> None:
@@ -96,3 +103,48 @@ def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: rep
     kept = library.failure("z_shape", report.failure)
     assert kept.kind == "execution" and rp.plan.step in kept.detail
     assert report.failure_id == report.failure
+
+
+def test_the_loop_refuses_a_step_that_would_break_a_limit_before_anything_moves(trial: repeat.Trial) -> None:
+    from dataclasses import replace
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 6)
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    rp = repeater.plan("z_shape")
+    arm = next(iter(rp.trajectories))
+    sunk = [replace(w, position=w.position - [0, 0, 0.05]) for w in rp.trajectories[arm]]  # into the table
+    q = cell.joints(arm).positions.copy()
+    report = repeater.execute(replace(rp, trajectories={arm: sunk}))
+    assert report.status == "refused" and report.refusal is not None and report.refusal.limit == "table"
+    assert np.allclose(cell.joints(arm).positions, q)  # nothing moved
+    kept = library.failure("z_shape", report.failure)
+    assert kept.kind == "execution" and "refused" in kept.detail
+
+
+def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Trial) -> None:
+    import threading
+    import time
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 8)
+    station.restart_tracking()
+    repeater = Repeater(station, library, chunk=None)  # one long part: stopping between parts is not enough
+    rp = repeater.plan("z_shape")
+    start = cell.time
+    done: list = []
+    worker = threading.Thread(target=lambda: done.append(repeater.execute(rp)))
+    worker.start()
+    while cell.time < start + 1.0:  # well into the motion
+        time.sleep(0.001)
+    asked = cell.time
+    repeater.stop()
+    worker.join(30)
+    (report,) = done
+    assert report.status == "stopped", report.detail
+    assert report.outcome.duration - (asked - start) < 0.1  # simulated seconds after the stop
+    arm = next(iter(rp.trajectories))
+    q = cell.joints(arm).positions.copy()
+    cell.step(0.5)
+    assert np.abs(cell.joints(arm).positions - q).max() < 0.01  # and they stay where they stopped

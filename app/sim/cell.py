@@ -44,11 +44,14 @@ from scipy.spatial.transform import Rotation, Slerp
 from app.cell import (
     ARMS,
     Arm,
+    ArmMotion,
     CameraImage,
     Cloud,
     GraspEvent,
     Gripper,
     JointState,
+    Motion,
+    MotionEvent,
     Outcome,
     Pose,
     Refusal,
@@ -59,8 +62,8 @@ from app.cell import (
     Waypoint,
 )
 from app.sim.camera import CameraModel, render, rope_cloud
-from app.sim.kinematics import HOME, PANDA_URDF, PandaKinematics
-from app.sim.limits import ArmSweep, Limits, MotionChecker, stack
+from app.sim.kinematics import HOME, PANDA_URDF, REST, PandaKinematics
+from app.sim.limits import Limits, MotionChecker, stack
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 from ropecpd.task import check_syncs, settle_syncs
 from ropecpd.tracker import DepthImage
@@ -526,9 +529,9 @@ class SimCell:
         return gaps
 
     def rest_pose(self, arm: Arm) -> Pose:
-        """The tool pose at the home posture, where the arms start: above the table, out of the
-        camera's view of the rope (``app.cell.RestingCell``)."""
-        return Pose(*self.kinematics(arm).fk(HOME))
+        """The tool pose at the rest posture (``app.sim.kinematics.REST``): above the arm's base,
+        out of the camera's view of the rope and of the other arm's way (``app.cell.RestingCell``)."""
+        return Pose(*self.kinematics(arm).fk(REST))
 
     @_locked
     def sweep_rope(self, nodes: npt.ArrayLike, velocities: npt.ArrayLike, seconds: float) -> None:
@@ -851,11 +854,10 @@ class SimCell:
         return plan.bad, plan.error
 
     @_locked
-    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
-        """The first workspace limit (``app.sim.limits``: grippers above the table top, the arms
-        apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
-        run it from where the arms are now, both arms together in time; None when it breaks none.
-        Implements ``app.cell.LimitedCell``; nothing moves."""
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """The motion ``execute`` would run from where the arms are now, both arms on one clock
+        (syncs applied), every control step's joints, and where the grippers act; nothing moves.
+        Implements ``app.cell.LimitedCell``."""
         plans: dict[Arm, _ArmPlan] = {}
         for arm, wps in trajectories.items():
             self._arm(arm)
@@ -864,42 +866,73 @@ class SimCell:
                 continue
             plan = self._plan_arm(arm, wps)
             if plan.bad is not None:
-                return Refusal(limit="reach", by=0.0, arm=arm, waypoint=plan.bad, time=0.0, detail=plan.error)
+                refusal = Refusal(
+                    limit="reach", by=0.0, arm=arm, waypoint=plan.bad, time=0.0, detail=plan.error
+                )
+                return Motion(dt=self.config.time_step, arms={}, refusal=refusal)
             plans[arm] = plan
         _hold_for(plans, check_syncs({arm: len(p.starts) for arm, p in plans.items()}, syncs))
         length = max((len(p.samples) for p in plans.values()), default=1)
-        sweeps = {arm: self._sweep(arm, plans.get(arm), trajectories.get(arm, ()), length) for arm in ARMS}
+        dt = self.config.time_step
+        arms = {arm: self._sweep(arm, plans.get(arm), trajectories.get(arm, ()), length) for arm in ARMS}
+        events = sorted(
+            (
+                MotionEvent(
+                    time=i * dt,
+                    arm=arm,
+                    waypoint=k,
+                    gripper=trajectories[arm][k].gripper,
+                    position=tuple(float(v) for v in trajectories[arm][k].position),
+                )
+                for arm, p in plans.items()
+                for i, k in p.events.items()
+            ),
+            key=lambda e: e.time,
+        )
+        return Motion(dt=dt, arms=arms, events=tuple(events))
+
+    @_locked
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """The worst workspace limit (``app.sim.limits``: grippers above the table top, the arms
+        apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
+        run it from where the arms are now, both arms together in time; None when it breaks none.
+        Implements ``app.cell.LimitedCell``; nothing moves."""
+        motion = self.plan_motion(trajectories, syncs)
+        if motion.refusal is not None:
+            return motion.refusal
         if self._checker is None:
             bases = {arm: self._kin[arm].base for arm in ARMS}
             urdf = coarse_panda_urdf() if self.config.coarse_visuals else PANDA_URDF
             self._checker = MotionChecker(urdf, bases, self.config.table, self.config.limits)
-        return self._checker.check(sweeps, self.config.time_step)
+        return self._checker.check(motion.arms, motion.dt)
 
-    def _sweep(self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int) -> ArmSweep:
-        """One arm's joints, finger opening and whether its fingertips may be at the rope's height,
-        at every control step of a planned motion (an arm with no plan holds where it is)."""
+    def _sweep(
+        self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int
+    ) -> ArmMotion:
+        """One arm's joints and finger opening at every control step of a planned motion, and the
+        waypoint each step heads to (an arm with no plan holds where it is)."""
         s = self._arms[arm]
-        closed = s.gripper == "closed"
+        shut = 2.0 * self.config.rope_radius  # fingers closed on the rope
         if plan is None:
             q = np.repeat(s.q_cmd[None], length, axis=0)
-            grip = np.full(length, closed)
-            return ArmSweep(q, np.where(grip, 0.0, 0.08), grip, np.zeros(length, dtype=int))
+            width = shut if s.gripper == "closed" else 0.08
+            return ArmMotion(q, np.full(length, width), np.zeros(length, dtype=int))
         toward = np.zeros(length, dtype=int)
         for k, start in enumerate(plan.starts):
             end = plan.starts[k + 1] if k + 1 < len(plan.starts) else length
             toward[start:end] = k
-        # the fingertips are at the rope's height on the way to a grasp, while holding, and on the
-        # way up from where the gripper acted: a segment is gripping when its own waypoint's
-        # gripper is closed, the one before it was, or the gripper acted at the one before it
-        g = [closed] + [w.gripper == "closed" for w in waypoints]  # g[k + 1]: at waypoint k
-        seg = [g[k + 1] or g[k] or (k >= 1 and g[k] != g[k - 1]) for k in range(len(waypoints))]
-        grip = np.asarray(seg, dtype=bool)[toward]
-        opening = np.where(grip, 2.0 * self.config.rope_radius, 0.08)
-        return ArmSweep(stack(plan.samples, length), opening, grip, toward)
+        closed = np.full(length, s.gripper == "closed")
+        for i, k in sorted(plan.events.items()):  # each gripper event changes it from then on
+            closed[i:] = waypoints[k].gripper == "closed"
+        return ArmMotion(stack(plan.samples, length), np.where(closed, shut, 0.08), toward)
 
     @_locked
     def execute(
-        self, trajectories: Trajectories, timeout: float = 60.0, syncs: Sequence[Sync] = ()
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
     ) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
@@ -912,7 +945,8 @@ class SimCell:
         (``ropecpd.Sync``: indices into these lists) stays where it is until the other arm has
         reached the awaited waypoint and acted its gripper there. ``timed_out`` when an arm is not
         within ``reach_tol`` of its last waypoint by ``timeout`` simulated seconds (blocked, or a
-        trajectory longer than the timeout).
+        trajectory longer than the timeout). ``stopped`` within a control step of ``stop`` being
+        set (from any thread: it is read without the cell's lock); the arms hold where they are.
         """
         cfg = self.config
         plans: dict[Arm, _ArmPlan] = {}
@@ -940,6 +974,18 @@ class SimCell:
         limit = int(round(timeout / cfg.time_step))
         dt = cfg.time_step
         for i in range(min(length, limit)):
+            if stop is not None and stop.is_set():
+                for arm in plans:
+                    s = self._arms[arm]
+                    p, r = s.kin.fk(s.q_cmd)
+                    s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+                    self._command(arm)
+                return Outcome(
+                    status="stopped",
+                    detail=f"stopped {i * dt:.2f} s into the motion",
+                    events=tuple(log),
+                    duration=self.time - start,
+                )
             for arm, plan in plans.items():
                 samples, events = plan.samples, plan.events
                 if i >= len(samples):
