@@ -139,6 +139,11 @@ class LiveClient:
             (self.server_time,) = struct.unpack_from("<Q", frame, 1)
         return None
 
+    def poll(self, timeout: float) -> Message | None:
+        """Read one frame from the server (``TimeoutError`` when none comes in ``timeout``
+        seconds): a message of a subscribed channel, or None for a control message."""
+        return self._handle(self.ws.recv(timeout=timeout))
+
     def wait_for(self, topics: Iterable[str], timeout: float | None = None) -> dict[str, Channel]:
         """The channels of ``topics`` once all are advertised; ``TimeoutError`` otherwise."""
         wanted = set(topics)
@@ -219,3 +224,51 @@ class LiveClient:
             except KeyError:
                 pool.Add(fd)
         return message_factory.GetMessageClass(pool.FindMessageTypeByName(ch.schema_name))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m server.live_client [URL] [--seconds S]``: subscribe to every topic of a live
+    stream (and to topics advertised later), read for S seconds (or until interrupted) and print
+    messages and megabytes per topic. Prints ``subscribed`` on its own line once subscribed."""
+    import argparse
+    import contextlib
+    import sys
+    from collections import Counter
+
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0] if main.__doc__ else None)
+    ap.add_argument("url", nargs="?", default="ws://127.0.0.1:8765")
+    ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--wait", type=float, default=10.0, help="seconds to wait for channels to appear")
+    args = ap.parse_args(argv)
+    counts: Counter[str] = Counter()
+    sizes: Counter[str] = Counter()
+    with LiveClient(args.url) as client:
+        deadline = time.monotonic() + args.wait
+        while not client.channels and time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                client.poll(max(0.0, deadline - time.monotonic()))
+        client.subscribe_all()
+        print("subscribed", flush=True)
+        t0 = time.monotonic()
+        end = None if args.seconds is None else t0 + args.seconds
+        try:
+            while end is None or time.monotonic() < end:
+                try:
+                    msg = client.receive(1.0 if end is None else max(1e-3, min(1.0, end - time.monotonic())))
+                except TimeoutError:
+                    pass
+                else:
+                    counts[msg.channel.topic] += 1
+                    sizes[msg.channel.topic] += len(msg.data)
+                client.subscribe_all()  # topics advertised meanwhile
+        except KeyboardInterrupt:
+            pass
+        seconds = time.monotonic() - t0
+    for topic in sorted(counts):
+        print(f"{topic:<36} {counts[topic] / seconds:8.1f} msg/s {sizes[topic] / seconds / 1e6:8.2f} MB/s")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
