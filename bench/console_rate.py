@@ -10,7 +10,7 @@ how old they were when drawn (from reading the cell's state for the render to th
 being set).
 
 1. **live, console camera (pipelined)**: the console's own loop (step the cell by the wall-clock
-   time, take a cloud of the camera at 680 x 510 through ``app.sim.camera.MirrorCamera``, track,
+   time, take a cloud of the camera at 680 x 510 through ``app.sim.mirror.MirrorCamera``, track,
    draw) while the left arm, holding the rope's end, sweeps it 20 cm back and forth by
    lead-through. The loop reads the cell's poses and a child process renders and segments them
    while the loop tracks, draws and steps; a cloud's age counts from the reading of its poses.
@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from app.cell import Waypoint
-from app.console import CAMERA, HEADLESS_CHROMIUM_ARGS, Console
+from app.console import CAMERA, HEADLESS_CHROMIUM_ARGS, CameraCell, Console
 from app.sim.cell import SimCell, SimConfig
 from app.teaching import Observation, tool_down
 
@@ -133,10 +133,9 @@ def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = T
             end = time.monotonic() + 60
             while not console.server.get_clients() and time.monotonic() < end:
                 time.sleep(0.1)
-        console._busy.set()  # hold the loop while the arm grasps the rope
-        time.sleep(0.3)
-        end = _grasp_end(console)
-        console._busy.clear()
+        with console.live.hold():  # the loop waits while the arm grasps the rope
+            time.sleep(0.3)
+            end = _grasp_end(console)
         stop = threading.Event()
 
         def sweep() -> None:  # the operator dragging the rope's end by lead-through
@@ -150,7 +149,8 @@ def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = T
         driver = threading.Thread(target=sweep, daemon=True)
         driver.start()
         time.sleep(1.0)
-        camera = getattr(console.station.cell, "camera", None)
+        seen = console.station.cell
+        camera = seen.camera if isinstance(seen, CameraCell) else None
 
         def frames() -> int:  # rendered here, and delivered by the render process
             return camera.renderer.rendered + camera.streamed
@@ -167,7 +167,7 @@ def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = T
         stop.set()
         driver.join()
         stack.close()
-        ups = _counted(list(console.updates), t0, t1)
+        ups = _counted(list(console.scene.updates), t0, t1)
         ages = np.array([u.age for u in ups if u.age is not None])
         pts = np.array([u.points for u in ups])
         return {
@@ -203,19 +203,19 @@ def track_and_draw(seconds: float) -> dict[str, float]:
     cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
     console = _start(cell)
     try:
-        console._busy.set()  # pause the background loop: this figure drives the scene itself
-        time.sleep(0.3)
-        frames = _drag_frames(console, 60)
-        tracker = console.station.tracker
-        load0 = os.getloadavg()[0]
-        count, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            cloud, q = frames[count % len(frames)]
-            nodes = tracker.update(cloud.points)
-            console._arm_drawing["left"].update(q)  # the arm as it stood for that frame
-            console.draw_observation(Observation(cloud, nodes, cloud.time, tracker.quality))
-            count += 1
-        rate = count / (time.perf_counter() - start)
+        with console.live.hold():  # the loop waits: this figure drives the scene itself
+            time.sleep(0.3)
+            frames = _drag_frames(console, 60)
+            tracker = console.station.tracker
+            load0 = os.getloadavg()[0]
+            count, start = 0, time.perf_counter()
+            while time.perf_counter() - start < seconds:
+                cloud, q = frames[count % len(frames)]
+                nodes = tracker.update(cloud.points)
+                console.scene.arms["left"].update(q)  # the arm as it stood for that frame
+                console.draw_observation(Observation(cloud, nodes, cloud.time, tracker.quality))
+                count += 1
+            rate = count / (time.perf_counter() - start)
         pts = np.array([len(f.points) for f, _ in frames])
         return {
             "rate": rate,

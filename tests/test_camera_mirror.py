@@ -1,4 +1,4 @@
-"""The console's camera path (app/sim/camera.py): the mirror renderer gives the tiny renderer's
+"""The console's camera path (app/sim/mirror.py): the mirror renderer gives the tiny renderer's
 image and the same rope cloud as the cell's own camera, and the pinhole model matches the
 renderer's pixels."""
 
@@ -11,9 +11,19 @@ import pybullet as pb
 import pytest
 from scipy.spatial import cKDTree
 
-from app.cell import Waypoint
-from app.sim.camera import CameraModel, MirrorCamera, MirrorRenderer, RopeColour, render, rope_cloud
+from app.cell import (
+    Cell,
+    CheckingCell,
+    DepthCell,
+    GraspCell,
+    HintedCell,
+    KinematicCell,
+    TableCell,
+    Waypoint,
+)
+from app.sim.camera import CameraModel, RopeColour, render, rope_cloud
 from app.sim.cell import SimCell
+from app.sim.mirror import MirrorCamera, MirrorRenderer
 from app.teaching import tool_down
 
 
@@ -145,7 +155,7 @@ def test_the_pipeline_returns_the_previous_calls_frame_rendered_in_a_child(cell:
 
 def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(cell: SimCell) -> None:
     from app.console import CameraCell
-    from app.sim.camera import VIEW_STEP
+    from app.sim.mirror import VIEW_STEP
     from app.teaching import Station
 
     cell.reset(3, "bent")
@@ -172,7 +182,10 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
                 cell.step(0.02)
                 _, streamed = wrapped.cloud_and_view(None)
         assert (streamed.visibility(cell.ground_truth(), margin) < 0.5).sum() >= 2
-        station = Station(wrapped)  # type: ignore[arg-type]
+        # it says what it offers as its cell does, the depth image being its own
+        for protocol in (Cell, DepthCell, GraspCell, HintedCell, KinematicCell, CheckingCell, TableCell):
+            assert isinstance(wrapped, protocol) and isinstance(cell, protocol), protocol.__name__
+        station = Station(wrapped)
         calls: list[int] = []
         original = wrapped.cloud_and_view
         wrapped.cloud_and_view = lambda target=200: calls.append(1) or original(target)  # type: ignore[method-assign]

@@ -180,9 +180,10 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     page.get_by_role("tab", name="Repeat").click()
     page.get_by_role("button", name="Plan (show warped trajectory)").click()
     page.locator(".ropecpd-similarities").first.wait_for(timeout=30_000)
-    _until("the warped trajectory to be drawn", lambda: console.warped_handle.visible)
-    _until("the planning to finish", lambda: "Planning" in console.finished)
-    assert console._last_plan is not None and not console._last_plan.plan.needs_recovery
+    _until("the warped trajectory to be drawn", lambda: console.scene.warped.visible)
+    _until("the planning to finish", lambda: "Planning" in console.actions.finished)
+    plan = console.repeat_panel.last_plan
+    assert plan is not None and not plan.plan.needs_recovery
     time.sleep(1.0)  # let the software renderer draw a frame for the picture
     shot = _save_screenshot(page.screenshot(), tmp_path)
     assert shot.stat().st_size > 10_000  # a rendered page, not a blank one
@@ -190,7 +191,7 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     # a rope the step does not match: Repeat stops and the recovery modal opens
     page.get_by_text("Rope", exact=True).click()
     page.get_by_role("button", name="Reset rope and arms").click()
-    _until("the reset to finish", lambda: "Resetting" in console.finished)
+    _until("the reset to finish", lambda: "Resetting" in console.actions.finished)
     page.get_by_role("button", name="Repeat one step").click()
     page.get_by_text("Recovery needed").wait_for(timeout=60_000)
     page.get_by_text("Teach recovery now").wait_for(timeout=5_000)
@@ -209,10 +210,11 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until("the recovery in the library", lambda: console.library.failure("demo", fid).recovery is not None)
     page.get_by_role("tab", name="Review").click()
     page.get_by_role("button", name="replay").click()
-    _until("the replay to end", lambda: "Replaying the recovery" in console.finished)
-    assert console.replaying is not None and console.replay_frame == len(console.replaying.times) - 1
+    _until("the replay to end", lambda: "Replaying the recovery" in console.actions.finished)
+    review = console.review_panel
+    assert review.replaying is not None and review.replay_frame == len(review.replaying.times) - 1
     _text_input(page, "Recovery name").fill("loosen")
-    _until("the name typed", lambda: console.relabel.value == "loosen")
+    _until("the name typed", lambda: review.relabel.value == "loosen")
     page.get_by_role("button", name="relabel").click()
     _until("the recovery renamed", lambda: console.library.failure("demo", fid).recovery == "loosen")
     assert SCREENSHOT.stat().st_size < 300_000

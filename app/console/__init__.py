@@ -1,0 +1,348 @@
+"""The operator console: the cell, the service and a viser UI in one process (``ropecpd console``).
+
+::
+
+    console = Console.start(host="127.0.0.1", port=8080, service_port=8081, task=None)
+    console.url        # the address to open
+    console.rate       # scene updates per second over the last second
+    console.close()
+
+Grouped the way viser groups its own API (``server.scene``, ``server.gui``), a file per concern:
+
+- ``scene.py``: the 3D scene, every handle built once and updated in place (``arms.py``: the
+  arms' URDF drawing); ``live.py``: the loop that keeps it live (step the cell, take a cloud,
+  track, draw);
+- ``teach.py``, ``repeat.py`` (with the recovery modal), ``review.py`` (with the replay): the
+  three panels, over :mod:`app.teaching` (state) and ``server.library`` (files);
+- ``actions.py``: every click checked and its errors shown, long actions one at a time on a
+  worker thread (one lock, taken without waiting); ``notices.py``: notifications;
+  ``auth.py``: the token;
+- ``camera.py``: the console's camera (the cell's clouds through the mirror renderer).
+
+This module starts them and composes them: :class:`Console` and :func:`run`. The service
+(FastAPI, OpenAPI at ``/docs``) runs in a uvicorn thread on ``service_port`` and shares the
+console's task library. What the cell offers beyond ``app.cell.Cell`` is read from the Protocols
+of ``app.cell`` (``TableCell``, ``KinematicCell``, ``ClosableCell``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from app.cell import ARMS, TABLE, Cell, ClosableCell, JointState, KinematicCell, TableCell
+from app.console.actions import Actions
+from app.console.auth import Auth, console_token
+from app.console.camera import CameraCell
+from app.console.live import LiveView
+from app.console.notices import Notices
+from app.console.repeat import RepeatPanel, similarity_html
+from app.console.review import ReplayFrames, ReviewPanel, replay_frames
+from app.console.scene import GIZMO_SCALE, Scene, SceneUpdate
+from app.console.teach import TeachPanel
+from app.sim.camera import CameraModel
+from app.sim.cell import SimCell, SimConfig
+from app.teaching import Observation, Repeater, Station, TeachSession
+from server.security import check_name
+from server.settings import Settings
+
+if TYPE_CHECKING:
+    from server.service import Service
+
+__all__ = [
+    "CAMERA",
+    "GIZMO_SCALE",
+    "HEADLESS_CHROMIUM_ARGS",
+    "CameraCell",
+    "Console",
+    "ReplayFrames",
+    "SceneUpdate",
+    "replay_frames",
+    "run",
+    "similarity_html",
+]
+
+log = logging.getLogger("ropecpd.console")
+
+DEFAULT_TASK = "demo"
+CAMERA = CameraModel(width=680, height=510)
+"""The console's simulated camera: about 5,000 rope points per cloud (the cell's default 320 x 240
+gives about 1,200)."""
+HEADLESS_CHROMIUM_ARGS = [  # a headless Chromium showing the console: software WebGL, no background traffic
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+class Console:
+    """The viser console over one station (cell + tracker), one task library and the service.
+
+    Its parts: ``scene`` (:class:`~app.console.scene.Scene`), ``live`` (the scene loop),
+    ``actions``, ``notices``, ``auth``, and the panels ``teach_panel``, ``repeat_panel`` and
+    ``review_panel``; the state they drive is ``teach`` (``app.teaching.TeachSession``) and
+    ``repeater`` (``app.teaching.Repeater``) over ``station`` and ``library``."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        station: Station,
+        service: Service,
+        *,
+        task: str | None = None,
+        token: str = "",
+        url: str = "",
+    ):
+        self.server = server
+        self.station = station
+        self.service = service
+        self.library = service.library
+        self.url = url
+        self.service_url = ""
+        self._api: Any = None  # the service's uvicorn server, when started here
+        self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
+        """The task the panels teach, repeat and review."""
+        cell = station.cell
+        self.auth = Auth(token)
+        self.notices = Notices(server)
+        self.scene = Scene(server, cell.table if isinstance(cell, TableCell) else TABLE, _bases(cell))
+        self.teach = TeachSession(station, self.library)
+        self.repeater = Repeater(
+            station,
+            self.library,
+            on_frame=self.draw_observation,
+            on_plan=lambda rp: self.repeat_panel.show_plan(rp),
+        )
+        gui = server.gui
+        gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.status = gui.add_markdown("**RopeCPD** starting…")
+        self.task_dropdown = gui.add_dropdown(
+            "Task", options=sorted(set(self.library.tasks) | {self.task}), initial_value=self.task
+        )
+        self.new_task = gui.add_text("New task", initial_value="")
+        self.actions = Actions(
+            self.auth, self.notices, gui.add_progress_bar(0.0, visible=False, animated=True)
+        )
+        guard = self.actions.guard
+        self.task_dropdown.on_update(guard(lambda _: self.choose_task(self.task_dropdown.value)))
+        self.new_task.on_update(guard(lambda _: self._on_new_task()))
+
+        def task_now() -> str:
+            return self.task
+
+        self.tabs = gui.add_tab_group()
+        with self.tabs.add_tab("Teach"):
+            self.teach_panel = TeachPanel(
+                gui, self.scene, self.actions, self.teach, self.library, task_now, self._on_saved
+            )
+        with self.tabs.add_tab("Repeat"):
+            self.repeat_panel = RepeatPanel(
+                gui,
+                self.scene,
+                self.actions,
+                station,
+                self.repeater,
+                task_now,
+                start_recovery=self.start_recovery,
+                on_failure=lambda: self.review_panel.refresh(),
+                redraw=self.redraw,
+            )
+        with self.tabs.add_tab("Review"):
+            self.review_panel = ReviewPanel(
+                gui, self.scene, self.actions, station, self.library, task_now, self.start_recovery
+            )
+        self.scene.draw_goal(self._goal())
+        self.scene.draw_arms(self._joints(), force=True)
+        server.on_client_connect(self._on_connect)
+        self.live = LiveView(
+            station,
+            self.draw_observation,
+            self._show_status,
+            lambda: self.scene.rate,
+            self.actions.driving,
+            self.notices.error,
+        )
+        self.live.start()
+
+    # ---- life cycle
+
+    @classmethod
+    def start(
+        cls,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        service_port: int | None = None,
+        task: str | None = None,
+        recordings: Path | None = None,
+        cell: Cell | None = None,
+        seed: int = 0,
+        shape: str = "bent",
+        mirror_camera: bool = True,
+        camera_pipeline: bool = True,
+    ) -> Console:
+        """Start the cell, the service (uvicorn thread) and the viser server; raises
+        ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``.
+
+        cell: default a ``SimCell`` with the console's camera (``CAMERA``). mirror_camera: take a
+        ``SimCell``'s clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself);
+        camera_pipeline: the scene loop's clouds rendered in a child process meanwhile."""
+        import uvicorn
+
+        from server.app import create_app
+        from server.service import Service
+
+        token = console_token(host)
+        service_port = port + 1 if service_port is None else service_port
+        settings = Settings.from_env(host=host, port=service_port, recordings_dir=recordings)
+        service = Service.start(settings)
+        if task is not None and task not in service.library.tasks:
+            log.warning("task %r is not in the library yet: teaching it creates it", task)
+        config = uvicorn.Config(
+            create_app(settings, service),
+            host=host,
+            port=service_port,
+            log_level="warning",
+            ws="websockets-sansio",
+        )
+        api = uvicorn.Server(config)
+        api.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+        threading.Thread(target=api.run, name="service", daemon=True).start()
+        cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
+        if mirror_camera and isinstance(cell, SimCell):
+            cell = CameraCell(cell, pipeline=camera_pipeline)
+        station = Station(cell)
+        station.observe()
+        server = viser.ViserServer(host=host, port=port, label="RopeCPD", verbose=False)
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        console = cls(server, station, service, task=task, token=token, url=f"http://{shown}:{port}")
+        console._api = api
+        console.service_url = f"http://{shown}:{service_port}"
+        return console
+
+    def close(self) -> None:
+        """Stop the loop, any action, the service and the viser server; close the cell."""
+        self.live.stopped.set()
+        self.repeater.stop()
+        self.actions.close()
+        self.live.close()
+        if self._api is not None:
+            self._api.should_exit = True
+        self.server.stop()
+        self.service.close()
+        cell = self.station.cell
+        if isinstance(cell, ClosableCell):
+            with self.station.lock:
+                cell.close()
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        self.scene.place_camera(client)
+        self.auth.greet(client)
+
+    # ---- the live frame
+
+    def _joints(self) -> dict[str, JointState]:
+        with self.station.lock:
+            return {arm: self.station.cell.joints(arm) for arm in ARMS}
+
+    def draw_observation(self, obs: Observation) -> None:
+        """Put a frame in the scene: its cloud, the rope tracked in it, the arms as they stand."""
+        cell = self.station.cell
+        captured = cell.captured(obs.cloud.time) if isinstance(cell, CameraCell) else None
+        self.scene.draw(obs, self._joints(), captured)
+
+    def redraw(self) -> None:
+        """The station's latest frame and the arms, drawn afresh (after a reset)."""
+        self.scene.draw_arms(self._joints(), force=True)
+        if self.station.latest is not None:
+            self.draw_observation(self.station.latest)
+
+    @property
+    def rate(self) -> float:
+        """Scene updates per second over the last second."""
+        return self.scene.rate
+
+    def _show_status(self, obs: Observation) -> None:
+        q = obs.quality
+        fit = "" if q is None else (" · fit ok" if q.ok else f" · fit poor: {q.reason}")
+        self.status.content = (
+            f"**Task** `{self.task}` · {self.rate:.0f} updates/s · cloud {len(obs.cloud.points)} pts"
+            f" · t = {obs.time:.1f} s{fit}"
+        )
+
+    # ---- the task, shared by the panels
+
+    def _goal(self) -> np.ndarray | None:
+        task = self.library.tasks.get(self.task)
+        return None if task is None else task.goal
+
+    def choose_task(self, name: str) -> None:
+        """Teach, repeat and review ``name`` from now on (a new name is a new task)."""
+        check_name(name, "task name")
+        if name not in self.task_dropdown.options:
+            self.task_dropdown.options = [*self.task_dropdown.options, name]
+        if self.task_dropdown.value != name:
+            self.task_dropdown.value = name
+        self.task = name
+        self.teach_panel.step_name.value = self.teach_panel.next_step_name()
+        self.scene.draw_goal(self._goal())
+        self.review_panel.refresh()
+
+    def _on_new_task(self) -> None:
+        name = self.new_task.value.strip()
+        if name:
+            self.choose_task(name)
+
+    def _on_saved(self, task: str) -> None:
+        if task not in self.task_dropdown.options:
+            self.task_dropdown.options = [*self.task_dropdown.options, task]
+        self.review_panel.refresh()
+
+    def start_recovery(self, failure_id: str) -> None:
+        """Begin teaching a recovery move for a failure, its rope and cloud shown (the recovery
+        modal's button, and Review's)."""
+        self.teach_panel.start_recovery(failure_id)
+        self.review_panel.show_failure(failure_id)
+
+
+def _bases(cell: object) -> dict[str, np.ndarray]:
+    """{arm: (4, 4) world from base} (the identity where the cell gives no kinematics)."""
+    if isinstance(cell, KinematicCell):
+        return {arm: np.asarray(cell.kinematics(arm).base, float) for arm in ARMS}
+    return {arm: np.eye(4) for arm in ARMS}
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ropecpd console``: start everything, print the address, serve until interrupted."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    try:
+        console = Console.start(host=args.host, port=args.port, task=args.task)
+    except (ValueError, OSError) as exc:
+        print(f"ropecpd console: {exc}", file=sys.stderr)
+        return 2
+    tasks = ", ".join(sorted(console.library.tasks)) or "none yet (teach one)"
+    print(
+        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks})",
+        flush=True,
+    )
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        console.close()
+    return 0

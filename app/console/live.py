@@ -1,0 +1,105 @@
+"""The live view: one background thread steps the cell by the wall clock, takes a cloud, tracks
+the rope in it and draws the frame, for as long as no action drives the cell."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+from app.console.camera import CameraCell
+from app.teaching import Observation, Station
+
+log = logging.getLogger("ropecpd.console")
+
+RATE_LOG_SECONDS = 5.0
+"""How often the loop logs its update rate, seconds."""
+STATUS_SECONDS = 1.0
+"""How often the status line changes, seconds (a steady line for people, not a flicker)."""
+MAX_STEP = 0.1
+"""The most simulated time one turn of the loop advances the cell by, seconds."""
+
+
+class LiveView:
+    """The scene loop over ``station``. draw(obs) puts a frame in the scene; status(obs) writes
+    the status line; rate() gives the updates of the last second. The loop waits while
+    ``paused`` is set, and ends when ``stopped`` is (or at :meth:`close`)."""
+
+    def __init__(
+        self,
+        station: Station,
+        draw: Callable[[Observation], None],
+        status: Callable[[Observation], None],
+        rate: Callable[[], float],
+        paused: threading.Event,
+        on_error: Callable[[str, BaseException], None],
+    ):
+        self.station = station
+        self.draw = draw
+        self.status = status
+        self.rate = rate
+        self.paused = paused
+        self.on_error = on_error
+        self.stopped = threading.Event()
+        cell = station.cell
+        self._camera = cell if isinstance(cell, CameraCell) else None
+        self._thread = threading.Thread(target=self._run, name="console-loop", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self, timeout: float = 5.0) -> None:
+        self.stopped.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=timeout)
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """Pause the loop in this block (a script or a benchmark driving the cell itself)."""
+        self.paused.set()
+        try:
+            yield
+        finally:
+            self.paused.clear()
+
+    def _observe(self, dt: float) -> Observation | None:
+        """Step the cell by dt and track a frame of the camera's pipeline (None: the cell is busy)."""
+        lock = self.station.lock
+        if not lock.acquire(timeout=0.2):
+            return None
+        try:
+            self.station.cell.step(dt)
+            with self._camera.streaming() if self._camera is not None else contextlib.nullcontext():
+                return self.station.observe()
+        finally:
+            lock.release()
+
+    def _run(self) -> None:
+        last_log = last_status = last = time.monotonic()
+        while not self.stopped.is_set():
+            now = time.monotonic()
+            dt, last = min(now - last, MAX_STEP), now
+            if self.paused.is_set():  # an action drives the cell and draws its own frames
+                time.sleep(0.02)
+                continue
+            try:
+                obs = self._observe(dt)
+                if obs is None:
+                    continue
+                self.draw(obs)
+                if now - last_status >= STATUS_SECONDS:
+                    self.status(obs)
+                    last_status = now
+            except Exception as exc:  # noqa: BLE001 - the loop must live on
+                self.on_error("Scene update failed", exc)
+                time.sleep(0.5)
+            if now - last_log > RATE_LOG_SECONDS:
+                latest = self.station.latest
+                log.info(
+                    "scene updates: %.1f /s (cloud %d points)",
+                    self.rate(),
+                    0 if latest is None else len(latest.cloud.points),
+                )
+                last_log = now

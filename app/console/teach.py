@@ -1,0 +1,225 @@
+"""The Teach panel: start a step (or a recovery), add, drag, reorder and delete its waypoints, set
+their grippers, save it. The state is ``app.teaching.TeachSession``'s; this is its GUI and the
+gizmos of its waypoints."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import viser
+
+from app.cell import ARMS
+from app.console.actions import Actions
+from app.console.arms import from_wxyz, to_wxyz
+from app.console.scene import Scene, WaypointMarker
+from app.teaching import TeachSession
+from server.library import Library
+
+
+class TeachPanel:
+    """The Teach tab's controls, built where the caller opened the tab. task() names the task
+    being taught; on_saved(task) is called after a step or recovery of ``task`` is saved."""
+
+    def __init__(
+        self,
+        gui: viser.GuiApi,
+        scene: Scene,
+        actions: Actions,
+        session: TeachSession,
+        library: Library,
+        task: Callable[[], str],
+        on_saved: Callable[[str], None],
+    ):
+        self.scene = scene
+        self.actions = actions
+        self.session = session
+        self.library = library
+        self.task = task
+        self.on_saved = on_saved
+        guard = actions.guard
+        self.step_name = gui.add_text("Step name", initial_value=self.next_step_name())
+        gui.add_button("Start step").on_click(guard(lambda _: self.start_step()))
+        with gui.add_folder("Waypoints"):
+            gui.add_button("Add left waypoint").on_click(guard(lambda _: self.add_waypoint("left")))
+            gui.add_button("Add right waypoint").on_click(guard(lambda _: self.add_waypoint("right")))
+            self.waypoint_pick = gui.add_dropdown("Waypoint", options=["-"], initial_value="-")
+            self.offset = gui.add_vector3("Offset (m)", initial_value=(0.0, 0.0, -0.05), step=0.01)
+            gui.add_button("Move by offset").on_click(guard(lambda _: self.nudge_waypoint()))
+            grippers = gui.add_button_group("Gripper", options=["open", "closed"])
+            grippers.on_click(guard(lambda e: self.set_gripper(e.target.value)))
+            order = gui.add_button_group("Order", options=["up", "down", "go to", "delete"])
+            order.on_click(guard(lambda e: self.edit_waypoint(e.target.value)))
+        self.waypoint_list = gui.add_markdown("No step being taught.")
+        gui.add_button("Save step", color="green").on_click(guard(lambda _: self.save()))
+        gui.add_button("Discard draft").on_click(guard(lambda _: self.discard()))
+        self.refresh()
+
+    def notify(self, title: str, body: str, seconds: float = 5.0) -> None:
+        self.actions.notices.notify(title, body, seconds=seconds)
+
+    def next_step_name(self) -> str:
+        """``step-<k>`` for the task's k-th step."""
+        task = self.library.tasks.get(self.task())
+        return f"step-{1 + (0 if task is None else len(task.steps))}"
+
+    # ---- starting and ending a draft
+
+    def start_step(self) -> None:
+        name, task = self.step_name.value.strip(), self.task()
+        self.session.start_step(task, name)
+        self.notify("Teaching", f"step {name!r} of {task!r}: rope state recorded. Add waypoints.")
+        self.draw_draft()
+
+    def start_recovery(self, failure_id: str) -> None:
+        """Begin teaching the next recovery move for a failure of the task."""
+        task = self.task()
+        draft = self.session.start_recovery(task, failure_id)
+        self.draw_draft()
+        moves = len(self.library.failure(task, failure_id).recoveries)
+        where = "from the failure's rope" if not moves else f"move {moves + 1}, from the rope as it lies now"
+        self.notify(
+            "Teaching a recovery",
+            f"{draft.name} for {failure_id} ({where}): add waypoints, then Save step. Teach one "
+            "grasp-and-place per recovery move; the next move is taught from where it leaves the rope.",
+        )
+
+    def save(self) -> None:
+        draft = self.session.draft
+        scenario = self.session.save()
+        kind = "recovery" if scenario.kind == "recovery" else "step"
+        task = draft.task if draft is not None else self.task()
+        self.notify("Saved", f"{kind} {scenario.name!r} of {task!r} is in the library and planning with it.")
+        self.step_name.value = self.next_step_name()
+        self.draw_draft()
+        self.on_saved(task)
+
+    def discard(self) -> None:
+        self.session.cancel()
+        self.draw_draft()
+
+    # ---- waypoints
+
+    def add_waypoint(self, arm: str) -> None:
+        r = self.session.add_waypoint(arm)
+        self.draw_draft()
+        if r.index is not None:
+            self.waypoint_pick.value = str(r.index)
+        self.notify("Waypoint added", r.detail, seconds=3.0)
+
+    def picked(self) -> int:
+        """The waypoint the panel acts on (the last one when none is picked)."""
+        d = self.session.draft
+        if d is None or not d.waypoints:
+            raise ValueError("no waypoint to act on: start a step and add one")
+        v = self.waypoint_pick.value
+        return int(v) if v.isdigit() else len(d.waypoints) - 1
+
+    def drag_waypoint(self, i: int, position: np.ndarray, wxyz: np.ndarray, phase: str = "end") -> bool:
+        """The path of a gizmo drag (phase 'start', 'update', 'end'): the arm follows; an
+        unreachable pose is refused visibly and the gizmo snaps back to the last reachable pose.
+        Returns whether the pose was accepted. The gizmos are not rebuilt here (a rebuilt gizmo
+        would end the operator's drag): the path line and the list follow."""
+        d = self.session.draft
+        if d is None or i >= len(d.waypoints):
+            return False
+        if phase == "start":  # grabbed: nothing has moved yet
+            return True
+        r = self.session.move_waypoint(i, position, from_wxyz(wxyz))
+        w = d.waypoints[i]
+        self.scene.move_gizmo(i, w.position, w.rotation)  # where the arm goes (back, when refused)
+        if not r.ok:
+            if phase != "update":
+                self.actions.notices.error("Out of reach", r.detail)
+            self.waypoint_list.content = self.waypoint_text(refused=r.detail)
+            return False
+        self.scene.draw_path(self.paths())
+        if phase != "update":
+            self.refresh()
+        return True
+
+    def _on_drag(self, i: int) -> Callable[[Any], None]:
+        def on_drag(event: Any) -> None:
+            # callbacks run in a thread pool, perhaps out of order: each reads the gizmo's pose
+            # as it is now (the latest the browser sent), so the last to run applies the last pose
+            pose = event.target
+            self.drag_waypoint(i, np.asarray(pose.position), np.asarray(pose.wxyz), event.phase)
+
+        return self.actions.guard(on_drag)
+
+    def nudge_waypoint(self) -> None:
+        """Move the picked waypoint by the panel's offset."""
+        i = self.picked()
+        w = self.session.draft.waypoints[i]  # type: ignore[union-attr]
+        self.drag_waypoint(i, w.position + np.asarray(self.offset.value), to_wxyz(w.rotation))
+
+    def set_gripper(self, gripper: str) -> None:
+        r = self.session.set_gripper(self.picked(), gripper)
+        self.draw_draft()
+        self.notify("Gripper", r.detail, seconds=3.0)
+
+    def edit_waypoint(self, what: str) -> None:
+        """'up', 'down', 'go to' or 'delete' the picked waypoint."""
+        i = self.picked()
+        n = len(self.session.draft.waypoints)  # type: ignore[union-attr]
+        if what == "delete":
+            self.session.delete_waypoint(i)
+        elif what == "up" and i > 0:
+            self.session.reorder(i, i - 1)
+            self.waypoint_pick.value = str(i - 1)
+        elif what == "down" and i < n - 1:
+            self.session.reorder(i, i + 1)
+            self.waypoint_pick.value = str(i + 1)
+        elif what == "go to":
+            r = self.session.go_to(i)
+            if not r.ok:
+                self.actions.notices.error("Out of reach", r.detail)
+        self.draw_draft()
+
+    # ---- drawing
+
+    def paths(self) -> list[np.ndarray]:
+        """The draft's taught path: its waypoints' positions (K, 3) per arm."""
+        d = self.session.draft
+        if d is None:
+            return []
+        return [np.array([w.position for w in d.waypoints if w.arm == arm]).reshape(-1, 3) for arm in ARMS]
+
+    def draw_draft(self) -> None:
+        """Gizmos and the taught path for the draft's waypoints, and the list (the gizmos are
+        rebuilt: call when the list changes, not while one is dragged)."""
+        d = self.session.draft
+        markers = (
+            []
+            if d is None
+            else [
+                WaypointMarker(w.position, w.rotation, f"{i} {w.arm} {w.gripper}")
+                for i, w in enumerate(d.waypoints)
+            ]
+        )
+        self.scene.show_waypoints(markers, self._on_drag)
+        self.scene.draw_path(self.paths())
+        self.refresh()
+
+    def waypoint_text(self, refused: str = "") -> str:
+        d = self.session.draft
+        if d is None:
+            return "No step being taught."
+        head = f"**Teaching {d.kind} `{d.name}`** of `{d.task}` · {len(d.waypoints)} waypoint(s)"
+        rows = [
+            f"{i}. {w.arm} · ({w.position[0]:+.2f}, {w.position[1]:+.2f}, {w.position[2]:+.2f}) · {w.gripper}"
+            for i, w in enumerate(d.waypoints)
+        ]
+        warn = f"\n\n**Refused:** {refused}" if refused else ""
+        return head + ("\n\n" + "\n".join(rows) if rows else "") + warn
+
+    def refresh(self) -> None:
+        """The waypoint picker and the list, from the draft."""
+        d = self.session.draft
+        n = 0 if d is None else len(d.waypoints)
+        options = [str(i) for i in range(n)] or ["-"]
+        current = self.waypoint_pick.value
+        self.waypoint_pick.options = options
+        self.waypoint_pick.value = current if current in options else options[-1]
+        self.waypoint_list.content = self.waypoint_text()
