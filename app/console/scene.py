@@ -147,7 +147,7 @@ class Scene:
         """The draft's waypoints, in order (rebuilt by :meth:`show_waypoints`)."""
         self._labels: list[viser.LabelHandle] = []
         self._gizmo_lock = threading.RLock()
-        self._draw_lock = threading.Lock()
+        self._draw_lock = threading.RLock()
         self._drawn_q: dict[str, np.ndarray] = {}
         self.updates: deque[SceneUpdate] = deque(maxlen=2000)
         """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
@@ -185,12 +185,13 @@ class Scene:
 
     def draw_arms(self, joints: Mapping[str, JointState], *, force: bool = False) -> None:
         """Pose each arm that moved by more than ``ARM_MOVED`` since it was drawn (force: every arm)."""
-        for arm, js in joints.items():
-            q = joint_vector(js)
-            last = self._drawn_q.get(arm)
-            if force or last is None or np.abs(q - last).max() > ARM_MOVED:
-                self.arms[arm].update(q)
-                self._drawn_q[arm] = q
+        with self._draw_lock:
+            for arm, js in joints.items():
+                q = joint_vector(js)
+                last = self._drawn_q.get(arm)
+                if force or last is None or np.abs(q - last).max() > ARM_MOVED:
+                    self.arms[arm].update(q)
+                    self._drawn_q[arm] = q
 
     @property
     def rate(self) -> float:
