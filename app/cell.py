@@ -13,8 +13,10 @@ with ``isinstance`` (never by probing attributes), and do without where the cell
   :class:`TrackingHints`);
 * what lets a motion be checked or drawn before it runs: each arm's kinematics
   (:class:`KinematicCell`, giving :class:`Kinematics`), a check of a waypoint list against
-  everything ``execute`` would refuse (:class:`CheckingCell`), and the table
+  everything ``execute`` would refuse (:class:`CheckingCell`), a check of a whole two-arm motion
+  against the workspace limits (:class:`LimitedCell`, giving a :class:`Refusal`), and the table
   (:class:`TableCell`, giving :class:`Table`);
+* where each arm waits out of the camera's view between steps (:class:`RestingCell`);
 * resources to let go of (:class:`ClosableCell`).
 
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
@@ -23,6 +25,7 @@ frame is the grasp point between the fingertips, z along the approach direction.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
@@ -31,12 +34,13 @@ import numpy as np
 import numpy.typing as npt
 
 from ropecpd.checks import non_negative, positive
+from ropecpd.task import Sync, Waypoint  # the one waypoint and sync of the project
 from ropecpd.tracker import DepthImage
 
 Arm = Literal["left", "right"]
 ARMS: tuple[Arm, Arm] = ("left", "right")
 Gripper = Literal["open", "closed"]
-Status = Literal["reached", "ik_failed", "timed_out"]
+Status = Literal["reached", "ik_failed", "timed_out", "stopped"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -67,23 +71,6 @@ class Pose:
 
 
 @dataclass(frozen=True)
-class Waypoint:
-    """One waypoint of an arm's trajectory: the tool pose to pass through and the gripper state
-    to have once there (a change of state is a gripper event at this waypoint)."""
-
-    position: FloatArray
-    rotation: FloatArray
-    gripper: Gripper = "open"
-
-    def __post_init__(self) -> None:
-        p, r = _pose_arrays(self.position, self.rotation)
-        object.__setattr__(self, "position", p)
-        object.__setattr__(self, "rotation", r)
-        if self.gripper not in ("open", "closed"):
-            raise ValueError(f"gripper must be 'open' or 'closed', got {self.gripper!r}")
-
-
-@dataclass(frozen=True)
 class GraspEvent:
     """A gripper event during execution: which arm, at which waypoint, and what it did."""
 
@@ -99,8 +86,9 @@ class Outcome:
     """What became of ``Cell.execute``.
 
     status: ``reached`` (every arm reached its last waypoint), ``ik_failed`` (some waypoint or
-    interpolated pose has no IK solution; nothing moved), or ``timed_out`` (an arm did not reach
-    its last waypoint in time, for example when blocked).
+    interpolated pose has no IK solution; nothing moved), ``timed_out`` (an arm did not reach
+    its last waypoint in time, for example when blocked), or ``stopped`` (asked to stop: the arms
+    hold where they were).
     detail: a sentence for the operator. arm / waypoint: where it failed, when it did.
     events: the gripper events that happened, in order. duration: simulated seconds spent.
     """
@@ -142,6 +130,7 @@ class JointState:
 
 
 Trajectories = Mapping[Arm, Sequence[Waypoint]]
+"""Per arm, the ``ropecpd.Waypoint`` list to run (each waypoint's ``arm`` is its key)."""
 
 
 @runtime_checkable
@@ -181,9 +170,18 @@ class Cell(Protocol):
         target when the pose has no IK solution."""
         ...
 
-    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
-        """Run a waypoint trajectory per arm (arms run at once), interpolating positions linearly
-        and rotations by slerp, with gripper events at their waypoints. Returns when done."""
+    def execute(
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
+    ) -> Outcome:
+        """Run a waypoint trajectory per arm, interpolating positions linearly and rotations by
+        slerp, with gripper events at their waypoints. The arms run at once, each on its own
+        time, except where ``syncs`` make one wait for the other (``ropecpd.Sync``: indices into
+        these lists). Returns when done, or within a control step of ``stop`` being set (from any
+        thread; the arms then hold where they are)."""
         ...
 
     def close_gripper(self, arm: Arm) -> bool:
@@ -331,12 +329,91 @@ class CheckingCell(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class Refusal:
+    """Why a motion may not run, found before anything moves: the ``limit`` it breaks
+    (``table``: a gripper too near the table top; ``arms``: the arms too near each other;
+    ``reach``: a pose without an IK solution within the joint limits), ``by`` how much (metres;
+    0 for reach), the ``arm`` and its ``waypoint`` the motion was heading to, ``time`` seconds into
+    the motion, and a sentence for the operator."""
+
+    limit: str
+    by: float
+    arm: str | None
+    waypoint: int | None
+    time: float
+    detail: str
+
+
+@dataclass(frozen=True, eq=False)
+class ArmMotion:
+    """One arm's planned motion at every control step: ``joints`` (T, 7) radians, ``fingers`` (T,)
+    metres between the fingers, and the ``waypoint`` (T,) each step heads to."""
+
+    joints: FloatArray
+    fingers: FloatArray
+    waypoint: npt.NDArray[np.int_]
+
+
+@dataclass(frozen=True)
+class MotionEvent:
+    """A gripper acting during a planned motion: ``time`` seconds in, which ``arm``, at which
+    ``waypoint``, to what ``gripper`` state, with the tool at ``position`` (3,) metres."""
+
+    time: float
+    arm: str
+    waypoint: int
+    gripper: Gripper
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """A two-arm motion as the cell will run it, before it runs: each arm's :class:`ArmMotion`
+    on one clock (``dt`` seconds a step; syncs applied), the gripper events in time order, and
+    ``refusal`` when a pose cannot be reached (the arms are then empty)."""
+
+    dt: float
+    arms: Mapping[str, ArmMotion]
+    events: tuple[MotionEvent, ...] = ()
+    refusal: Refusal | None = None
+
+    @property
+    def duration(self) -> float:
+        return self.dt * max((len(a.joints) for a in self.arms.values()), default=0)
+
+
+@runtime_checkable
+class LimitedCell(Protocol):
+    """A cell that plans a whole two-arm motion before it runs (to preview it: where each arm is
+    at any moment, where grippers close and open) and checks it against its workspace limits."""
+
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """The motion ``execute`` would run from where the arms are now; nothing moves."""
+        ...
+
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """The first limit the motion would break, over its whole sweep (every control step,
+        every link of both arms, the arms together in time), as ``execute`` would run it from
+        where the arms are now; None when it breaks none."""
+        ...
+
+
 @runtime_checkable
 class HintedCell(Protocol):
     """A cell that knows its rope's and camera's geometry."""
 
     def tracking_hints(self) -> TrackingHints:
         """What a tracker can use (see :class:`TrackingHints`)."""
+        ...
+
+
+@runtime_checkable
+class RestingCell(Protocol):
+    """A cell that knows where its arms wait between steps, out of the camera's view."""
+
+    def rest_pose(self, arm: Arm) -> Pose:
+        """The arm's rest pose: above the table and clear of the camera's view of the rope."""
         ...
 
 

@@ -38,20 +38,19 @@ import math
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 import ropecpd
-from app.cell import Cell, Pose
+from app.loop import AT_WAYPOINT, FRAME_EVERY, clear_view, settle
 from app.scenes import to_table
-from app.sim.kinematics import HOME
-from app.teaching import AT_WAYPOINT, Observation, Station, TeachSession, tool_down
-from server.library import Library
+from app.teaching import Station, TeachSession, tool_down
+from ropecpd import topology
+from ropecpd.topology import crossings
+from server.library import Library, Task
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -61,11 +60,6 @@ GRASP_DZ = 0.004
 """The tool comes down this far above a tracked node's centre to grasp it, metres."""
 APPROACH = 0.08
 """Height above the grasp and the place point at which the tool arrives and leaves, metres."""
-FRAME_EVERY = 0.1
-"""While teaching, the camera frame is tracked this often (simulated seconds)."""
-CLEAR_FRAMES = 6
-"""Frames tracked with the arms out of the camera's view after each step (the tracker loses the
-parts an arm hides and finds them again once they are seen)."""
 
 
 @dataclass(frozen=True)
@@ -200,96 +194,6 @@ def demonstrate(teach: TeachSession, arm: str, waypoints: list[tuple[np.ndarray,
     clear_view(station)
 
 
-def clear_view(
-    station: Station,
-    rest: dict[str, Pose] | None = None,
-    on_frame: Callable[[Observation], None] | None = None,
-) -> None:
-    """Send the arms back to their rest poses (out of the camera's view; not part of any taught
-    trajectory, since a rest pose has nothing to do with the rope), tracking the rope meanwhile,
-    then let the rope settle (``settle``). rest: {arm: pose}, default ``rest_poses(cell)``."""
-    cell = station.cell
-    rest = rest or rest_poses(cell)
-    for arm, pose in rest.items():
-        cell.follow(arm, pose.position, pose.rotation)
-    for _ in range(int(10.0 / FRAME_EVERY)):
-        if all(np.linalg.norm(cell.pose(a).position - p.position) <= AT_WAYPOINT for a, p in rest.items()):
-            break
-        station.step(FRAME_EVERY)
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-    settle(station, on_frame=on_frame)
-
-
-def rest_poses(cell: Cell) -> dict[str, Pose]:
-    """Each arm's rest pose: where a simulated cell's arms start (home), above the table."""
-    kin = getattr(cell, "kinematics", None)
-    if kin is None:
-        raise ValueError("the cell has no kinematics: give the rest poses")
-    return {arm: Pose(*kin(arm).fk(HOME)) for arm in cell.arms}
-
-
-def settle(
-    station: Station, frames: int = CLEAR_FRAMES, on_frame: Callable[[Observation], None] | None = None
-) -> None:
-    """Let the rope come to rest with the arms out of view, tracking it meanwhile; then make sure
-    the estimate covers the whole rope the camera sees (``reacquire``)."""
-    for _ in range(frames):
-        station.step(FRAME_EVERY)
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-    if reacquire(station):
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
-
-
-UNEXPLAINED = 0.015
-"""A cloud point farther than this from the tracked chain is not explained by it, metres."""
-MAX_UNEXPLAINED = 0.02
-"""Share of unexplained points above which the estimate is checked against a fresh chain."""
-
-
-def unexplained(cloud: np.ndarray, nodes: np.ndarray, far: float = UNEXPLAINED) -> float:
-    """Share of the cloud's points (M, 3) farther than ``far`` metres from the chain (N, 3)."""
-    if len(cloud) == 0:
-        return 0.0
-    u = np.linspace(0.0, 1.0, 5, endpoint=False)
-    X = np.asarray(nodes, dtype=np.float64)
-    dense = (X[:-1, None] + u[None, :, None] * (X[1:] - X[:-1])[:, None]).reshape(-1, 3)
-    d, _ = cKDTree(np.vstack([dense, X[-1:]])).query(np.asarray(cloud, dtype=np.float64))
-    return float(np.mean(d > far))
-
-
-def reacquire(station: Station) -> bool:
-    """With the arms out of view, a tracker can be left with part of the rope it lost while an
-    arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
-    back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
-    the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
-    if it explains the cloud better. Uses the camera only; True when the tracker was reset."""
-    obs = station.latest
-    if obs is None:
-        return False
-    cloud = obs.cloud.points
-    before = unexplained(cloud, obs.nodes)
-    if before <= MAX_UNEXPLAINED:
-        return False
-    tracker = station.tracker
-    old, rest = tracker.nodes, tracker.rest_length
-    try:
-        found = tracker.initialize(cloud)  # as the first frame: find_chain, seen-half corrected
-    except ValueError:
-        tracker.reset(old, rest)
-        return False
-    if unexplained(cloud, found) >= before:
-        tracker.reset(old, rest)
-        return False
-    tracker.reset(found, rest)
-    return True
-
-
 def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropecpd.Scenario]:
     """Teach every step of ``task`` once on the rope the station's cell holds now, then record the
     goal shape (the tracked rope after the last step). Returns the taught scenarios."""
@@ -330,40 +234,6 @@ def shape_distance(a: np.ndarray, b: np.ndarray) -> float:
     return best
 
 
-@dataclass(frozen=True)
-class Crossing:
-    """Segments i and j (i < j) of a chain cross in the table plane; ``over`` says which is on top
-    (``"i"`` or ``"j"``); ``height`` is how far apart the strands are there, metres."""
-
-    i: int
-    j: int
-    over: str
-    height: float
-
-
-def crossings(nodes: np.ndarray) -> list[Crossing]:
-    """Where the chain (N, 3) crosses itself seen from above: pairs of non-neighbouring segments
-    whose xy projections intersect."""
-    X = np.asarray(nodes, dtype=np.float64)
-    P, Q = X[:-1], X[1:]
-    out = []
-    for i in range(len(P)):
-        for j in range(i + 2, len(P)):
-            a, b, c, d = P[i, :2], Q[i, :2], P[j, :2], Q[j, :2]
-            r, s = b - a, d - c
-            den = r[0] * s[1] - r[1] * s[0]
-            if abs(den) < 1e-12:
-                continue
-            w = c - a
-            u = (w[0] * s[1] - w[1] * s[0]) / den
-            v = (w[0] * r[1] - w[1] * r[0]) / den
-            if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
-                zi = P[i, 2] + u * (Q[i, 2] - P[i, 2])
-                zj = P[j, 2] + v * (Q[j, 2] - P[j, 2])
-                out.append(Crossing(i, j, "i" if zi > zj else "j", float(abs(zi - zj))))
-    return out
-
-
 def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: float = 0.008) -> bool:
     """The chain crosses itself with one strand lying on the other and at least ``min_nodes``
     nodes in the loop between them. Lying on it means the strands' centres are at least half a
@@ -374,12 +244,14 @@ def closed_loop(nodes: np.ndarray, min_nodes: int = LOOP_MIN_NODES, radius: floa
 
 @dataclass(frozen=True)
 class Verdict:
-    """Whether a repeat reached the goal: success, the shape distance, whether a loop is closed."""
+    """Whether a repeat reached the goal: success, the shape distance, whether a loop is closed
+    (None: the goal has none), the knot tied (None: the goal ties none), and why, in a sentence."""
 
     success: bool
     distance: float
     loop: bool | None
     detail: str
+    knot: str | None = None
 
 
 def tolerance(goal: np.ndarray, states: list[np.ndarray]) -> float:
@@ -387,16 +259,63 @@ def tolerance(goal: np.ndarray, states: list[np.ndarray]) -> float:
     return 0.5 * min(shape_distance(goal, X) for X in states)
 
 
+@dataclass(frozen=True)
+class Judge:
+    """A task's judge, from its goal shape (N, 3) and the states it passes through (the taught
+    starts): the final rope must be within ``tol`` of the goal in shape distance; where the goal
+    closes a loop (``closed_loop``), the final rope must too; where the goal ties a knot
+    (``ropecpd.topology.knot_type`` after the standard closure), the final rope must tie the same
+    one. The same judge serves ``ropecpd repeat`` and the console's verdict."""
+
+    goal: np.ndarray
+    tol: float
+    loop: bool
+    knot: str | None
+
+    @staticmethod
+    def of(goal: np.ndarray, tol: float, loop: bool = False) -> Judge:
+        """The judge of a goal with shape tolerance ``tol`` (``tolerance``; loop: a closed loop is
+        asked for even where the goal's own is not seen, as for a shipped task that says so)."""
+        knot = topology.knot_type(goal)
+        return Judge(
+            goal=np.asarray(goal, dtype=np.float64),
+            tol=tol,
+            loop=loop or closed_loop(goal),
+            knot=None if knot == "unknot" else knot,
+        )
+
+    @staticmethod
+    def of_task(task: Task) -> Judge:
+        """The judge of a task of the library, from its goal and its taught steps' states."""
+        if task.goal is None:
+            raise ValueError(f"task {task.name!r} has no goal shape to judge against: set one first")
+        return Judge.of(task.goal, tolerance(task.goal, [s.state for s in task.steps]))
+
+    def verdict(self, final: np.ndarray) -> Verdict:
+        """Success of a repeat whose rope ended as ``final`` (N, 3)."""
+        d = shape_distance(self.goal, final)
+        loop = closed_loop(final) if self.loop else None
+        knot = topology.knot_type(final) if self.knot is not None else None
+        ok = d <= self.tol and (loop is None or loop) and (knot is None or knot == self.knot)
+        why = f"shape distance {d:.3f} (tolerance {self.tol:.3f})"
+        if loop is not None:
+            why += ", closed loop" if loop else ", no closed loop"
+        if knot is not None:
+            why += f", {knot}" + ("" if knot == self.knot else f" (the goal ties a {self.knot})")
+        return Verdict(success=bool(ok), distance=d, loop=loop, detail=why, knot=knot)
+
+
 def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Verdict:
-    """Success of a repeat whose rope ended as ``final`` (N, 3), against the goal (N, 3), with
-    shape tolerance ``tol`` (see ``tolerance``)."""
-    d = shape_distance(goal, final)
-    loop = closed_loop(final) if task.loop else None
-    ok = d <= tol and (loop is None or loop)
-    why = f"shape distance {d:.3f} (tolerance {tol:.3f})"
-    if loop is not None:
-        why += ", closed loop" if loop else ", no closed loop"
-    return Verdict(bool(ok), d, loop, why)
+    """Success of a repeat of a shipped task whose rope ended as ``final`` (N, 3), against the
+    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`."""
+    knot = topology.knot_type(goal)
+    judged = Judge(
+        goal=np.asarray(goal, float),
+        tol=tol,
+        loop=task.loop or closed_loop(goal),
+        knot=None if knot == "unknot" else knot,
+    )
+    return judged.verdict(final)
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,22 +5,15 @@ renderer's pixels."""
 from __future__ import annotations
 
 import time
+import typing
 
 import numpy as np
 import pybullet as pb
 import pytest
 from scipy.spatial import cKDTree
 
-from app.cell import (
-    Cell,
-    CheckingCell,
-    DepthCell,
-    GraspCell,
-    HintedCell,
-    KinematicCell,
-    TableCell,
-    Waypoint,
-)
+import app.cell
+from app.cell import Waypoint
 from app.sim.camera import CameraModel, RopeColour, render, rope_cloud
 from app.sim.cell import SimCell
 from app.sim.mirror import MirrorCamera, MirrorRenderer
@@ -32,6 +25,19 @@ def cell() -> SimCell:
     c = SimCell(seed=3, shape="bent")
     yield c
     c.close()
+
+
+def _protocols() -> list[type]:
+    """app.cell's runtime-checkable Protocols (the cell's capabilities)."""
+    out = []
+    for value in vars(app.cell).values():
+        if isinstance(value, type) and typing.Protocol in value.__bases__:
+            try:
+                isinstance(None, value)
+            except TypeError:  # not runtime-checkable (IKSolution, Kinematics)
+                continue
+            out.append(value)
+    return out
 
 
 def _same_cloud(cell: SimCell, camera: MirrorCamera) -> int:
@@ -70,7 +76,9 @@ def test_mirror_camera_cloud_is_the_cells_while_an_arm_hides_the_rope(cell: SimC
         # the arm comes down over the middle of the rope: fewer points, the same in both
         node = cell.ground_truth()[25]
         R = tool_down("left")
-        out = cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]})
+        out = cell.execute(
+            {"left": [Waypoint("left", node + [0, 0, 0.12], R), Waypoint("left", node + [0, 0, 0.03], R)]}
+        )
         assert out.ok
         hidden = _same_cloud(cell, camera)
         assert hidden < free - 50
@@ -161,7 +169,9 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
     cell.reset(3, "bent")
     node = cell.ground_truth()[25]
     R = tool_down("left")
-    assert cell.execute({"left": [Waypoint(node + [0, 0, 0.12], R), Waypoint(node + [0, 0, 0.03], R)]}).ok
+    assert cell.execute(
+        {"left": [Waypoint("left", node + [0, 0, 0.12], R), Waypoint("left", node + [0, 0, 0.03], R)]}
+    ).ok
     truth = cell.ground_truth()
     margin = cell.config.rope_radius + 0.005
     _, full = cell.cloud_and_view(None)
@@ -182,9 +192,10 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
                 cell.step(0.02)
                 _, streamed = wrapped.cloud_and_view(None)
         assert (streamed.visibility(cell.ground_truth(), margin) < 0.5).sum() >= 2
-        # it says what it offers as its cell does, the depth image being its own
-        for protocol in (Cell, DepthCell, GraspCell, HintedCell, KinematicCell, CheckingCell, TableCell):
-            assert isinstance(wrapped, protocol) and isinstance(cell, protocol), protocol.__name__
+        # it offers what its cell offers, each of app.cell's Protocols, the depth image its own
+        offered = [p for p in _protocols() if isinstance(cell, p)]
+        assert {p.__name__ for p in offered} >= {"Cell", "DepthCell", "GraspCell", "LimitedCell"}
+        assert [p for p in _protocols() if isinstance(wrapped, p)] == offered
         station = Station(wrapped)
         calls: list[int] = []
         original = wrapped.cloud_and_view

@@ -206,6 +206,13 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     page.get_by_role("tab", name="Teach").click()
     page.get_by_role("button", name="Add left waypoint").click()
     _until("the recovery's waypoint", lambda: len(console.teach.draft.waypoints) == 1)
+    # a recovery is kept only when it leaves the rope nearer a taught step: the rope laid again as
+    # the step was taught stands in for the demonstration that would straighten it
+    page.get_by_role("tab", name="Repeat").click()
+    console.repeat_panel.shape.value, console.repeat_panel.seed.value = "bent", 2
+    page.get_by_role("button", name="Reset rope and arms").click()
+    _until("the second reset to finish", lambda: console.actions.finished.count("Resetting") == 2)
+    page.get_by_role("tab", name="Teach").click()
     page.get_by_role("button", name="Save step").click()
     _until("the recovery in the library", lambda: console.library.failure("demo", fid).recovery is not None)
     page.get_by_role("tab", name="Review").click()

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+import ropecpd
 from server.library import LibraryError
 from tests.test_console_browser import _free_port, _until
 
@@ -104,6 +105,27 @@ def test_an_arm_posed_at_any_configuration_is_drawn_where_the_kinematics_put_it(
             np.testing.assert_allclose(drawing.link_pose(link), expected, atol=1e-5)
         gap = drawing.link_pose("panda_leftfinger")[:3, 3] - drawing.link_pose("panda_rightfinger")[:3, 3]
         assert abs(np.linalg.norm(gap) - 2 * q[7]) < 1e-6  # each finger slides by q[7]
+
+
+def test_the_teach_panel_makes_a_waypoint_wait_for_the_other_arm_and_undoes_it(console) -> None:
+    panel, session = console.teach_panel, console.teach
+    session.start_step("demo", "two-arms")
+    try:
+        panel.add_waypoint("right")
+        panel.add_waypoint("left")
+        panel.waypoint_pick.value = "0"
+        with pytest.raises(ValueError, match="no waypoint before"):  # the left arm has none before it
+            panel.edit("wait")
+        panel.waypoint_pick.value = "1"
+        panel.edit("wait")
+        assert session.draft.syncs() == (ropecpd.Sync("left", 0, "right", 0),)  # as it will be saved
+        assert "waits for 0" in panel.waypoint_list.content
+        panel.edit("undo")
+        assert session.draft.syncs() == () and "waits" not in panel.waypoint_list.content
+        panel.edit("redo")
+        assert "waits for 0" in panel.waypoint_list.content
+    finally:
+        panel.discard()
 
 
 @pytest.fixture
@@ -207,7 +229,7 @@ def test_a_recovery_is_replayed_by_the_arms_in_the_scene(console, failure) -> No
     reached = np.array([kin.fk(q[:7])[0] for q in frames.joints["left"]])
     assert np.abs(reached - frames.tools["left"]).max() < 2e-3  # the arm follows the trajectory
     step = console.library.recovery("demo", "untangle")
-    P = step.waypoints["left"][0]
+    P = step.trajectories["left"].positions
     assert np.linalg.norm(reached[-1] - P[-1]) < 2e-3  # and ends at the last waypoint
     assert min(np.linalg.norm(reached - P[0], axis=1)) < 5e-3  # through the first
     assert frames.joints["left"][0, 7] > 0 and frames.joints["left"][-1, 7] == 0  # closes at the end

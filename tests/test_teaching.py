@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import ropecpd
 from app.sim import SimCell
 from app.teaching import MAX_RECOVERY_MOVES, Repeater, Station, TeachSession, tool_down
 from server.library import Library, read_task
@@ -151,17 +152,35 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     draft = teach.start_recovery("demo", failure)
     assert draft.kind == "recovery"
     assert np.allclose(draft.state, library.failure("demo", failure).state)
+    # a "recovery" that teaches nothing (one waypoint in the air, no grasp) is refused, the draft kept
     assert teach.add_waypoint("right", cell.pose("right").position + [0, 0, -0.05], tool_down("right")).ok
+    with pytest.raises(ValueError, match="must raise that by 5%"):
+        teach.save()
+    assert teach.draft is draft and len(draft.waypoints) == 1
+    teach.delete_waypoint(0)
+    # one that drags the end back where the step found it is kept
+    taught, moved = library.task("demo").steps[0].state, library.failure("demo", failure).state
+    k = int(np.argmin(np.linalg.norm(moved[:, :2] - (taught[0, :2] + [0.1, 0.1]), axis=1)))
+    grab, home, R = moved[k] + [0, 0, 0.004], taught[0] + [0, 0, 0.004], tool_down("left")
+    for p, g in (
+        (grab + [0, 0, 0.08], "open"),
+        (grab, "closed"),
+        (grab + [0, 0, 0.05], "closed"),
+        (home + [0, 0, 0.05], "closed"),
+        (home, "open"),
+        (home + [0, 0, 0.08], "open"),
+    ):
+        assert teach.add_waypoint("left", p, R, g, wait=True).ok
     recovery = teach.save()
-    assert recovery.kind == "recovery" and recovery.metadata["failure"] == failure
-    # it joins the planner at once: the same state now plans to the recovery
-    again = repeat.plan("demo")
-    assert again.plan.step == recovery.name and not again.plan.needs_recovery
+    assert recovery.kind == "recovery" and recovery.failure == failure
+    # it joins the planner at once: the failure's state now plans to the recovery
+    again = library.plan("demo", moved, record_failure=False)
+    assert again.step == recovery.name and not again.needs_recovery
     assert library.failure("demo", failure).recovery == recovery.name
 
     library.rename_recovery("demo", recovery.name, "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries[0].name == "lift-right"
-    assert repeat.plan("demo").plan.step == "lift-right"
+    assert library.plan("demo", moved, record_failure=False).step == "lift-right"
     library.delete_recovery("demo", "lift-right")
     assert read_task(library.root / "demo.mcap").recoveries == []
     assert library.failure("demo", failure).recovery is None
@@ -195,11 +214,15 @@ def test_a_run_that_keeps_choosing_recoveries_stops_at_the_cap_as_a_failure(
     plan = library.plan("demo", rope)
     assert plan.needs_recovery and plan.failure is not None
     here = station.cell.pose("left").position
-    wps = {"left": (np.array([here + [0.02, 0.0, 0.0]]), tool_down("left")[None], ["open"])}
+    wps = {
+        "left": ropecpd.Trajectory.from_poses(
+            "left", [here + [0.02, 0.0, 0.0]], tool_down("left")[None], ["open"]
+        )
+    }
     library.teach_recovery("demo", plan.failure, wps, name="hover")
     reports = Repeater(station, library).run_task("demo")
     assert [r.plan.plan.step for r in reports] == ["hover"] * (MAX_RECOVERY_MOVES + 1)
-    assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["failed"]
+    assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["capped"]
     assert reports[-1].outcome is None  # refused before anything moved
     assert f"after {MAX_RECOVERY_MOVES} recovery moves" in reports[-1].detail
 
@@ -218,7 +241,9 @@ def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Stati
     assert fid is not None
     bent = rope.copy()
     bent[:, 1] += 0.03 * np.exp(-0.5 * ((np.arange(len(rope)) - 25) / 5.0) ** 2)
-    wps = {"left": (np.array([[0.3, 0.2, 0.2]]), tool_down("left")[None], ["open"])}
+    wps = {
+        "left": ropecpd.Trajectory.from_poses("left", [[0.3, 0.2, 0.2]], tool_down("left")[None], ["open"])
+    }
     library.teach_recovery("demo", fid, wps, name="first")
     library.teach_recovery("demo", fid, wps, name="second", state=bent)
     repeat = Repeater(station, library)
@@ -236,7 +261,7 @@ def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Stati
 
 def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell: SimCell) -> None:
     from app.cell import Waypoint
-    from app.teaching import fit_reach
+    from app.reach import fit_reach
 
     cell.reset(seed=2, shape="bent")
     R = tool_down("right")
@@ -245,7 +270,11 @@ def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell:
     def grasp(x: float, y: float) -> list[Waypoint]:
         p = np.array([x, y, 0.013])
         up, lift = p + [0, 0, 0.08], p + [0, 0, 0.05]
-        return [Waypoint(up, R), Waypoint(p, R, "closed"), Waypoint(lift, R, "closed")]
+        return [
+            Waypoint("right", up, R),
+            Waypoint("right", p, R, "closed"),
+            Waypoint("right", lift, R, "closed"),
+        ]
 
     easy = grasp(0.0, -0.05)  # half a metre from the right arm's base: straight down is fine
     assert cell.check("right", easy)[0] is None
@@ -261,3 +290,30 @@ def test_fit_reach_tilts_the_tool_where_the_arm_cannot_reach_straight_down(cell:
         down = b.rotation[:, 2]  # the tool's approach direction (its z axis)
         assert down[2] < -0.5 and np.dot(down[:2], base[:2] - b.position[:2]) > 0.0  # tipped back
     assert cell.execute({"right": fitted}).ok
+
+
+def test_undo_and_redo_take_back_waypoint_edits_a_drag_at_a_time(fresh: tuple[Station, Library]) -> None:
+    station, library = fresh
+    teach = TeachSession(station, library)
+    teach.start_step("demo", "undo")
+    R = tool_down("left")
+    start = station.cell.pose("left").position
+    assert teach.add_waypoint("left", start + [0.0, 0.0, -0.05], R, wait=True).ok
+    placed = teach.draft.waypoints[0].position.copy()
+    for k in range(1, 4):  # one drag: three moves
+        assert teach.move_waypoint(0, placed + [0.01 * k, 0.0, 0.0]).ok
+    teach.end_edit()
+    assert teach.set_gripper(0, "closed").ok
+    assert teach.undo().ok  # the gripper
+    assert teach.draft.waypoints[0].gripper == "open"
+    r = teach.undo()  # the whole drag
+    assert r.ok and r.index == 0
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, placed)
+    teach.wait_arms()
+    assert np.linalg.norm(station.cell.pose("left").position - placed) < 0.01  # the arm followed back
+    assert teach.redo().ok
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, placed + [0.03, 0.0, 0.0])
+    assert teach.undo().ok and teach.undo().ok  # the drag, then the waypoint itself
+    assert teach.draft.waypoints == [] and not teach.undo().ok
+    assert teach.redo().ok and len(teach.draft.waypoints) == 1
+    assert teach.add_waypoint("left").ok and not teach.redo().ok  # a new edit forgets the undone

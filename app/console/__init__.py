@@ -124,6 +124,7 @@ class Console:
             self.library,
             on_frame=self.draw_observation,
             on_plan=lambda rp: self.repeat_panel.show_plan(rp),
+            on_progress=lambda p: self.repeat_panel.show_progress(p),
         )
         gui = server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
@@ -277,9 +278,9 @@ class Console:
     def _show_status(self, obs: Observation) -> None:
         q = obs.quality
         fit = "" if q is None else (" · fit ok" if q.ok else f" · fit poor: {q.reason}")
+        points = len(obs.cloud.points)
         self.status.content = (
-            f"**Task** `{self.task}` · {self.rate:.0f} updates/s · cloud {len(obs.cloud.points)} pts"
-            f" · t = {obs.time:.1f} s{fit}"
+            f"`{self.task}` · {self.rate:.0f} updates/s · {points} points · t = {obs.time:.0f} s{fit}"
         )
 
     # ---- the task, shared by the panels

@@ -7,7 +7,8 @@ only the window around the rope is rendered, the table once). It implements the 
 ``isinstance(camera_cell, SomeProtocol)`` says what it really offers: :class:`~app.cell.Cell`,
 :class:`~app.cell.DepthCell` (its own: the depth image of its own cloud),
 :class:`~app.cell.GraspCell`, :class:`~app.cell.HintedCell`, :class:`~app.cell.KinematicCell`,
-:class:`~app.cell.CheckingCell`, :class:`~app.cell.TableCell` and :class:`~app.cell.ClosableCell`.
+:class:`~app.cell.CheckingCell`, :class:`~app.cell.LimitedCell`, :class:`~app.cell.RestingCell`,
+:class:`~app.cell.TableCell` and :class:`~app.cell.ClosableCell`.
 Anything else of the simulator is ``camera_cell.cell``'s.
 """
 
@@ -20,7 +21,20 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from app.cell import Arm, Cloud, JointState, Outcome, Pose, Table, TrackingHints, Trajectories, Waypoint
+from app.cell import (
+    Arm,
+    Cloud,
+    JointState,
+    Motion,
+    Outcome,
+    Pose,
+    Refusal,
+    Sync,
+    Table,
+    TrackingHints,
+    Trajectories,
+    Waypoint,
+)
 from app.sim.cell import SimCell
 from app.sim.kinematics import PandaKinematics
 from app.sim.mirror import MirrorCamera
@@ -118,8 +132,14 @@ class CameraCell:
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
         return self.cell.follow(arm, position, rotation)
 
-    def execute(self, trajectories: Trajectories, timeout: float = 60.0) -> Outcome:
-        return self.cell.execute(trajectories, timeout)
+    def execute(
+        self,
+        trajectories: Trajectories,
+        timeout: float = 60.0,
+        syncs: Sequence[Sync] = (),
+        stop: threading.Event | None = None,
+    ) -> Outcome:
+        return self.cell.execute(trajectories, timeout, syncs, stop)
 
     def close_gripper(self, arm: Arm) -> bool:
         return self.cell.close_gripper(arm)
@@ -150,6 +170,18 @@ class CameraCell:
     def check(self, arm: Arm, waypoints: Sequence[Waypoint]) -> tuple[int | None, str]:
         """``app.cell.CheckingCell``."""
         return self.cell.check(arm, list(waypoints))
+
+    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+        """``app.cell.LimitedCell``."""
+        return self.cell.plan_motion(trajectories, syncs)
+
+    def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
+        """``app.cell.LimitedCell``."""
+        return self.cell.check_motion(trajectories, syncs)
+
+    def rest_pose(self, arm: Arm) -> Pose:
+        """``app.cell.RestingCell``."""
+        return self.cell.rest_pose(arm)
 
     @property
     def table(self) -> Table:

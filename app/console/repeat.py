@@ -13,6 +13,7 @@ import viser
 
 from app.console.actions import Actions
 from app.console.scene import Scene
+from app.loop import Progress
 from app.sim.shapes import SHAPES
 from app.teaching import Repeater, RepeatPlan, Station, StepReport
 
@@ -59,7 +60,7 @@ class RepeatPanel:
     repeated; start_recovery(failure_id) begins teaching a recovery (the modal's button);
     on_failure() is called when a decision recorded a failure; redraw() puts the station's
     latest frame in the scene (after a reset). Give :meth:`show_plan` to the repeater as its
-    ``on_plan``."""
+    ``on_plan`` and :meth:`show_progress` as its ``on_progress``."""
 
     def __init__(
         self,
@@ -99,6 +100,7 @@ class RepeatPanel:
         gui.add_markdown("**Similarity to each step**")
         self.similarities = gui.add_html(similarity_html({}, THRESHOLD))
         self.text = gui.add_markdown("")
+        self.progress = gui.add_markdown("")
         with gui.add_folder("Rope", expand_by_default=False):
             self.shape = gui.add_dropdown("Shape", options=list(SHAPES), initial_value="random")
             self.seed = gui.add_number("Seed", initial_value=1, step=1)
@@ -139,7 +141,7 @@ class RepeatPanel:
         if report.status == "needs_recovery":
             self.open_recovery(report.plan)
             self.on_failure()
-        elif report.status == "failed":
+        elif report.status in ("failed", "capped"):
             raise RuntimeError(report.detail)
         return f"{count} decision(s); last: {report.plan.plan.step} {report.status}"
 
@@ -153,7 +155,7 @@ class RepeatPanel:
         self.last_plan = None
         self.scene.hide_plan()
         self.similarities.content = similarity_html({}, THRESHOLD)
-        self.text.content = ""
+        self.text.content = self.progress.content = ""
         return f"{shape} rope, seed {seed}"
 
     def stop(self) -> None:
@@ -175,6 +177,13 @@ class RepeatPanel:
         )
         self.similarities.content = similarity_html(p.similarities, p.threshold, p.step)
         self.text.content = plan_text(rp)
+
+    def show_progress(self, progress: Progress) -> None:
+        """Where the loop is (the repeater's ``on_progress``): a line under the decision, and the
+        progress bar through the parts of a motion."""
+        self.progress.content = progress.text()
+        if progress.parts:
+            self.actions.show_progress(100.0 * progress.part / progress.parts)
 
     def _toggle_grid(self) -> None:
         self.scene.grid.visible = bool(self.show_grid.value and self.last_plan is not None)

@@ -7,7 +7,7 @@ trajectories as the cell would run them (:func:`replay_frames`), the cell stands
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 
@@ -20,7 +20,7 @@ from app.console.actions import Actions
 from app.console.arms import FINGER_OPEN
 from app.console.scene import Scene
 from app.teaching import Station
-from server.library import Library, LibraryError, PerArm
+from server.library import Library, LibraryError
 from server.security import check_name
 
 REPLAY_SPEED = 0.25
@@ -48,7 +48,7 @@ class ReplayFrames:
 
 
 def replay_frames(
-    waypoints: PerArm,
+    trajectories: Mapping[str, ropecpd.Trajectory],
     kinematics: Callable[[str], Kinematics],
     start: dict[str, np.ndarray],
     *,
@@ -56,19 +56,19 @@ def replay_frames(
     fps: float = REPLAY_FPS,
     spacing: float = 0.005,
 ) -> ReplayFrames:
-    """Frames of both arms moving along their waypoints at once, as the cell runs a scenario:
+    """Frames of both arms moving along their trajectories at once, each arm on its own time:
     positions interpolated linearly and rotations slerped between waypoints
     (``ropecpd.Trajectory.sample``), the tool at ``speed`` m/s, gripper commands from the
     waypoint on; joint angles by inverse kinematics from ``start`` {arm: (7,)} on.
 
-    waypoints: {arm: ((K, 3) positions, (K, 3, 3) rotations, K grippers)}; kinematics(arm): the
-    arm's ``app.cell.Kinematics``."""
-    arms = {arm: w for arm, w in waypoints.items() if len(w[0])}
+    trajectories: a scenario's {arm: ropecpd.Trajectory}; kinematics(arm): the arm's
+    ``app.cell.Kinematics``."""
+    arms = {arm: tr for arm, tr in trajectories.items() if len(tr)}
     if not arms:
         raise ValueError("the scenario has no waypoints to replay")
     samples, lengths = {}, {}
-    for arm, (P, R, grippers) in arms.items():
-        s = ropecpd.Trajectory.from_poses(arm, P, R, grippers).sample(spacing=spacing)
+    for arm, tr in arms.items():
+        s = tr.sample(spacing=spacing)
         along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(s.positions, axis=0), axis=1))])
         samples[arm], lengths[arm] = s, along
     duration = max(max(a[-1] for a in lengths.values()) / speed, 0.5)
@@ -196,12 +196,12 @@ class ReviewPanel:
         for step in moves:
             if self.actions.stopping.is_set():
                 break
-            waypoints = step.waypoints  # {arm: ((K, 3) positions, (K, 3, 3) rotations, K grippers)}
-            frames = replay_frames(waypoints, cell.kinematics, start, speed=speed)
-            self.play([P for P, _, _ in waypoints.values()], frames)
+            trajectories = step.trajectories  # {arm: ropecpd.Trajectory}
+            frames = replay_frames(trajectories, cell.kinematics, start, speed=speed)
+            self.play([tr.positions for tr in trajectories.values()], frames)
             start.update({arm: q[-1][:7] for arm, q in frames.joints.items()})
             missed = sum(frames.missed.values())
-            arms = ", ".join(f"{arm} {len(waypoints[arm][0])}" for arm in frames.joints)
+            arms = ", ".join(f"{arm} {len(trajectories[arm])}" for arm in frames.joints)
             note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
             said.append(f"{step.name!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}")
         return "recovery " + "; then ".join(said)

@@ -1,6 +1,6 @@
 """The Teach panel: start a step (or a recovery), add, drag, reorder and delete its waypoints, set
-their grippers, save it. The state is ``app.teaching.TeachSession``'s; this is its GUI and the
-gizmos of its waypoints."""
+their grippers, make one arm wait for the other, undo and redo, save it. The state is
+``app.teaching.TeachSession``'s; this is its GUI and the gizmos of its waypoints."""
 
 from __future__ import annotations
 
@@ -51,8 +51,13 @@ class TeachPanel:
             grippers.on_click(guard(lambda e: self.set_gripper(e.target.value)))
             order = gui.add_button_group("Order", options=["up", "down", "go to", "delete"])
             order.on_click(guard(lambda e: self.edit_waypoint(e.target.value)))
+            # wait: the picked waypoint waits for the other arm (two arms in time)
+            edits = gui.add_button_group("Edit", options=["undo", "redo", "wait", "no wait"])
+            edits.on_click(guard(lambda e: self.edit(e.target.value)))
         self.waypoint_list = gui.add_markdown("No step being taught.")
-        gui.add_button("Save step", color="green").on_click(guard(lambda _: self.save()))
+        gui.add_button("Save step", color="green").on_click(
+            guard(lambda _: actions.start("Saving", self.save))
+        )
         gui.add_button("Discard draft").on_click(guard(lambda _: self.discard()))
         self.refresh()
 
@@ -85,15 +90,18 @@ class TeachPanel:
             "grasp-and-place per recovery move; the next move is taught from where it leaves the rope.",
         )
 
-    def save(self) -> None:
+    def save(self) -> str:
+        """Write the draft to the library (a recovery only when it helps: the arms clear the
+        camera's view and the rope is tracked first, ``TeachSession.save``); run by Save as an
+        action."""
         draft = self.session.draft
         scenario = self.session.save()
         kind = "recovery" if scenario.kind == "recovery" else "step"
         task = draft.task if draft is not None else self.task()
-        self.notify("Saved", f"{kind} {scenario.name!r} of {task!r} is in the library and planning with it.")
         self.step_name.value = self.next_step_name()
         self.draw_draft()
         self.on_saved(task)
+        return f"{kind} {scenario.name!r} of {task!r} is in the library and planning with it."
 
     def discard(self) -> None:
         self.session.cancel()
@@ -129,6 +137,8 @@ class TeachPanel:
         r = self.session.move_waypoint(i, position, from_wxyz(wxyz))
         w = d.waypoints[i]
         self.scene.move_gizmo(i, w.position, w.rotation)  # where the arm goes (back, when refused)
+        if phase == "end":  # the next move of this waypoint is another edit to undo
+            self.session.end_edit()
         if not r.ok:
             if phase != "update":
                 self.actions.notices.error("Out of reach", r.detail)
@@ -158,6 +168,30 @@ class TeachPanel:
         r = self.session.set_gripper(self.picked(), gripper)
         self.draw_draft()
         self.notify("Gripper", r.detail, seconds=3.0)
+
+    def edit(self, what: str) -> None:
+        """'undo', 'redo', 'wait' (the picked waypoint waits for the other arm) or 'no wait'."""
+        if what in ("undo", "redo"):
+            self.undo(redo=what == "redo")
+        else:
+            self.set_wait(what == "wait")
+
+    def set_wait(self, wait: bool) -> None:
+        """The picked waypoint waits (or no longer waits) for the other arm's latest waypoint
+        before it, when the step is repeated (a ``ropecpd.Sync``)."""
+        r = self.session.set_wait(self.picked(), wait)
+        if not r.ok:
+            raise ValueError(r.detail)
+        self.refresh()
+        self.notify("Other arm", r.detail, seconds=3.0)
+
+    def undo(self, redo: bool = False) -> None:
+        """Take back (or do again) the last edit of the draft's waypoints; the arm follows."""
+        r = self.session.redo() if redo else self.session.undo()
+        self.draw_draft()
+        if r.index is not None:
+            self.waypoint_pick.value = str(r.index)
+        self.notify("Redo" if redo else "Undo", r.detail, seconds=3.0)
 
     def edit_waypoint(self, what: str) -> None:
         """'up', 'down', 'go to' or 'delete' the picked waypoint."""
@@ -207,10 +241,12 @@ class TeachPanel:
         if d is None:
             return "No step being taught."
         head = f"**Teaching {d.kind} `{d.name}`** of `{d.task}` · {len(d.waypoints)} waypoint(s)"
-        rows = [
-            f"{i}. {w.arm} · ({w.position[0]:+.2f}, {w.position[1]:+.2f}, {w.position[2]:+.2f}) · {w.gripper}"
-            for i, w in enumerate(d.waypoints)
-        ]
+        rows = []
+        for i, w in enumerate(d.waypoints):
+            j = d.awaited(i) if d.waits[i] else None
+            waits = "" if j is None else f" · waits for {j}"
+            x, y, z = w.position
+            rows.append(f"{i}. {w.arm} · ({x:+.2f}, {y:+.2f}, {z:+.2f}) · {w.gripper}{waits}")
         warn = f"\n\n**Refused:** {refused}" if refused else ""
         return head + ("\n\n" + "\n".join(rows) if rows else "") + warn
 

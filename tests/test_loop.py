@@ -1,0 +1,150 @@
+"""The one task loop (app.loop.Repeater): what the console's buttons and ``ropecpd repeat`` run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import repeat, tasks
+from app.cell import Waypoint
+from app.loop import AT_WAYPOINT, Repeater, clear_view, rest_poses
+from app.teaching import tool_down
+
+SHIPPED = Path(__file__).resolve().parent.parent / "recordings"
+
+
+@pytest.fixture(scope="module")
+def trial(tmp_path_factory: pytest.TempPathFactory) -> repeat.Trial:
+    t = repeat.new_trial("z_shape", SHIPPED, tmp_path_factory.mktemp("sessions"))
+    yield t
+    t.cell.close()
+
+
+def test_clearing_the_view_leaves_an_arm_that_holds_the_rope_where_it_is(trial: repeat.Trial) -> None:
+    cell, station = trial.cell, trial.station
+    repeat.lay_trial_rope(cell, 3)
+    station.restart_tracking()
+    station.observe()
+    node = cell.ground_truth()[5]
+    R = tool_down("right")
+    grasp = [
+        Waypoint("right", node + [0, 0, 0.08], R),
+        Waypoint("right", node + [0, 0, 0.004], R, "closed"),
+        Waypoint("right", node + [0, 0, 0.05], R, "closed"),
+    ]
+    assert cell.execute({"right": grasp}).ok and cell.holding("right")
+    assert cell.follow("left", [0.1, 0.1, 0.25], tool_down("left"))
+    cell.step(2.0)
+    held = cell.pose("right").position.copy()
+    clear_view(station)
+    rest = rest_poses(cell)
+    assert np.linalg.norm(cell.pose("left").position - rest["left"].position) <= AT_WAYPOINT
+    assert cell.holding("right")
+    assert np.linalg.norm(cell.pose("right").position - held) < 0.01  # still holding the rope up
+    cell.open_gripper("right")
+
+
+def test_the_consoles_whole_task_repeat_is_the_loop_ropecpd_repeat_measures(trial: repeat.Trial) -> None:
+    """'Repeat whole task' after 'Reset rope' (``Repeater.run_task`` on the station, as the
+    console calls it) ends the task on a trial rope as ``ropecpd repeat``'s trial does: the arms
+    clear the camera's view between steps in both, so the second step is planned on the whole
+    rope, not on one half hidden under the arm that made the first fold."""
+    cell, station = trial.cell, trial.station
+    seed = 1
+    repeat.lay_trial_rope(cell, seed)
+    station.restart_tracking()
+    frames: list = []
+    progress: list = []
+    reports = Repeater(station, trial.library, on_frame=frames.append, on_progress=progress.append).run_task(
+        "z_shape"
+    )
+    assert [r.status for r in reports] == ["done", "done"], [r.detail for r in reports]
+    assert [r.step for r in reports] == [s.name for s in trial.task.steps]
+    console_final = cell.ground_truth()
+    result = repeat.run_trial(trial, 0, seed)
+    assert result.success, result.reason
+    assert [s.status for s in result.steps] == ["done", "done"]
+    goal = trial.task.goal
+    tol = tasks.tolerance(goal, [s.state for s in trial.task.steps])
+    assert tasks.judge(trial.spec, goal, console_final, tol).success
+    assert frames  # the console draws every tracked frame
+    said = [p.text() for p in progress]
+    assert said[0] == "planning decision 1" and "step 1 of 2 (fold-left): part 1 of" in said[1]
+    assert any(t.startswith("step 2 of 2 (fold-right): part") for t in said)
+    assert said[-1] == "step 2 of 2 (fold-right): arms clearing the view"
+
+
+def test_a_preview_records_no_failure_until_the_operator_keeps_it(trial: repeat.Trial) -> None:
+    cell, station, library = trial.cell, trial.station, trial.library
+    cell.reset(2, "random")  # a rope no step of z_shape starts from
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    before = set(trial.task.failures)
+    rp = repeater.plan("z_shape", record=False)
+    assert rp.plan.needs_recovery and rp.plan.failure is None
+    assert set(trial.task.failures) == before
+    fid = repeater.record_failure(rp)
+    kept = library.failure("z_shape", fid)
+    assert kept.kind == "planning" and np.array_equal(kept.state, rp.observation.nodes)
+    library.delete_failure("z_shape", fid)
+
+
+def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: repeat.Trial) -> None:
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 5)
+    station.restart_tracking()
+    repeater = Repeater(station, library, chunk=None)
+    rp = repeater.plan("z_shape")
+    assert not rp.plan.needs_recovery
+    report = repeater.execute(rp, timeout=0.5)  # the arm cannot get there in time
+    assert report.status == "failed" and report.failure is not None
+    kept = library.failure("z_shape", report.failure)
+    assert kept.kind == "execution" and rp.plan.step in kept.detail
+    assert report.failure_id == report.failure
+
+
+def test_the_loop_refuses_a_step_that_would_break_a_limit_before_anything_moves(trial: repeat.Trial) -> None:
+    from dataclasses import replace
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 6)
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    rp = repeater.plan("z_shape")
+    arm = next(iter(rp.trajectories))
+    sunk = [replace(w, position=w.position - [0, 0, 0.05]) for w in rp.trajectories[arm]]  # into the table
+    q = cell.joints(arm).positions.copy()
+    report = repeater.execute(replace(rp, trajectories={arm: sunk}))
+    assert report.status == "refused" and report.refusal is not None and report.refusal.limit == "table"
+    assert np.allclose(cell.joints(arm).positions, q)  # nothing moved
+    kept = library.failure("z_shape", report.failure)
+    assert kept.kind == "execution" and "refused" in kept.detail
+
+
+def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Trial) -> None:
+    import threading
+    import time
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 8)
+    station.restart_tracking()
+    repeater = Repeater(station, library, chunk=None)  # one long part: stopping between parts is not enough
+    rp = repeater.plan("z_shape")
+    start = cell.time
+    done: list = []
+    worker = threading.Thread(target=lambda: done.append(repeater.execute(rp)))
+    worker.start()
+    while cell.time < start + 1.0:  # well into the motion
+        time.sleep(0.001)
+    asked = cell.time
+    repeater.stop()
+    worker.join(30)
+    (report,) = done
+    assert report.status == "stopped", report.detail
+    assert report.outcome.duration - (asked - start) < 0.1  # simulated seconds after the stop
+    arm = next(iter(rp.trajectories))
+    q = cell.joints(arm).positions.copy()
+    cell.step(0.5)
+    assert np.abs(cell.joints(arm).positions - q).max() < 0.01  # and they stay where they stopped
