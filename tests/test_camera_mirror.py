@@ -1,19 +1,22 @@
-"""The console's camera path (app/sim/camera.py): the mirror renderer gives the tiny renderer's
+"""The console's camera path (app/sim/mirror.py): the mirror renderer gives the tiny renderer's
 image and the same rope cloud as the cell's own camera, and the pinhole model matches the
 renderer's pixels."""
 
 from __future__ import annotations
 
 import time
+import typing
 
 import numpy as np
 import pybullet as pb
 import pytest
 from scipy.spatial import cKDTree
 
+import app.cell
 from app.cell import Waypoint
-from app.sim.camera import CameraModel, MirrorCamera, MirrorRenderer, RopeColour, render, rope_cloud
+from app.sim.camera import CameraModel, RopeColour, render, rope_cloud
 from app.sim.cell import SimCell
+from app.sim.mirror import MirrorCamera, MirrorRenderer
 from app.teaching import tool_down
 
 
@@ -22,6 +25,19 @@ def cell() -> SimCell:
     c = SimCell(seed=3, shape="bent")
     yield c
     c.close()
+
+
+def _protocols() -> list[type]:
+    """app.cell's runtime-checkable Protocols (the cell's capabilities)."""
+    out = []
+    for value in vars(app.cell).values():
+        if isinstance(value, type) and typing.Protocol in value.__bases__:
+            try:
+                isinstance(None, value)
+            except TypeError:  # not runtime-checkable (IKSolution, Kinematics)
+                continue
+            out.append(value)
+    return out
 
 
 def _same_cloud(cell: SimCell, camera: MirrorCamera) -> int:
@@ -147,7 +163,7 @@ def test_the_pipeline_returns_the_previous_calls_frame_rendered_in_a_child(cell:
 
 def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(cell: SimCell) -> None:
     from app.console import CameraCell
-    from app.sim.camera import VIEW_STEP
+    from app.sim.mirror import VIEW_STEP
     from app.teaching import Station
 
     cell.reset(3, "bent")
@@ -176,7 +192,11 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
                 cell.step(0.02)
                 _, streamed = wrapped.cloud_and_view(None)
         assert (streamed.visibility(cell.ground_truth(), margin) < 0.5).sum() >= 2
-        station = Station(wrapped)  # type: ignore[arg-type]
+        # it offers what its cell offers, each of app.cell's Protocols, the depth image its own
+        offered = [p for p in _protocols() if isinstance(cell, p)]
+        assert {p.__name__ for p in offered} >= {"Cell", "DepthCell", "GraspCell", "LimitedCell"}
+        assert [p for p in _protocols() if isinstance(wrapped, p)] == offered
+        station = Station(wrapped)
         calls: list[int] = []
         original = wrapped.cloud_and_view
         wrapped.cloud_and_view = lambda target=200: calls.append(1) or original(target)  # type: ignore[method-assign]

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import importlib
 import re
+import subprocess
+import tomllib
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
 def test_readme_register_example_runs_and_prints():
@@ -20,8 +24,6 @@ def test_readme_register_example_runs_and_prints():
 def test_the_two_commands_set_up_and_then_run_the_console_and_the_tests():
     """``make run`` and ``make test`` (the README's two commands) create the venv, install, then
     start the console / run ruff and pytest: what make would do, read without doing it."""
-    import subprocess
-
     root = README.parent
     for target, runs in (
         ("run", ["ropecpd console"]),
@@ -48,3 +50,30 @@ def test_readme_scripting_example_runs_a_whole_task_as_the_console_does(tmp_path
     reports = namespace["reports"]
     assert [r.step for r in reports] == ["fold-left", "fold-right"]
     assert all(r.status == "done" for r in reports)
+
+
+def _section(title: str) -> str:
+    text = README.read_text()
+    return text[text.index(f"## {title}") :].split("\n## ", 1)[0]
+
+
+def test_the_console_command_takes_the_options_the_readme_gives(monkeypatch):
+    """The console script (pyproject's ``ropecpd``) run with each option the README's console
+    section shows, and its example value, starts the console with them."""
+    from app.console import Console
+
+    script = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]["ropecpd"]
+    module, name = script.split(":")
+    main = getattr(importlib.import_module(module), name)
+    usage = re.search(r"ropecpd console((?: \[--[\w-]+ [^\]]+\])+)", _section("The console")).group(1)
+    options = re.findall(r"\[(--[\w-]+) ([^\]]+)\]", usage)
+    assert [o for o, _ in options] == ["--port", "--task"]
+    asked: list[dict] = []
+
+    def start(cls, **kw):  # where the console would start: note what it was asked, start nothing
+        asked.append(kw)
+        raise OSError("not started by this test")
+
+    monkeypatch.setattr(Console, "start", classmethod(start))
+    assert main(["console", *[x for pair in options for x in pair]]) == 2  # the refusal's exit code
+    assert asked == [{"host": "127.0.0.1", "port": 8080, "task": "NAME"}]
