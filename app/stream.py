@@ -6,7 +6,7 @@ Topics (``server.session``): the frames on ``/trackers/<tracker>/...`` (``tracke
 streams as ``server.live.CONSOLE_TRACKER``); every arm link's frame, each arm's base and the
 camera on ``/cell/tf`` (frames ``<arm>/<link>`` and ``camera``; ``app.urdf``); the arms' meshes
 on ``/cell/arms``, once for a recording and again for each new live viewer of that topic; the
-camera's colour image on ``/cell/camera/image`` (:data:`IMAGE_STEP`); plans on
+camera's colour image on ``/cell/camera/image`` (:data:`MAX_IMAGE_WIDTH`); plans on
 ``/planner/...``; grasps and failures on ``/events/...``.
 
 A live stream is written only where a viewer subscribed (``SessionStream.wants``): with nobody
@@ -34,10 +34,15 @@ from server.trackers import fit_of
 
 CAMERA_FRAME = "camera"
 """The camera's frame on ``/cell/tf`` (x right, y down, z along the view, as an image's)."""
-IMAGE_STEP = 2
-"""The image streamed holds every IMAGE_STEP-th pixel of every IMAGE_STEP-th row: the console's
-680 x 510 camera streams 340 x 255 (260 kB), which with ``server.live.BACKLOG`` bounds what a
-viewer that stops reading can hold up to about 17 MB."""
+MAX_IMAGE_WIDTH = 340
+"""The widest image streamed, pixels: a wider one is streamed as every k-th pixel of every k-th
+row (:func:`image_step`). The console's 680 x 510 camera streams 340 x 255 (260 kB), which with
+``server.live.BACKLOG`` bounds what a viewer that stops reading can hold to about 17 MB."""
+
+
+def image_step(width: int) -> int:
+    """The k that brings an image ``width`` pixels wide to at most :data:`MAX_IMAGE_WIDTH`."""
+    return max(1, -(-int(width) // MAX_IMAGE_WIDTH))
 
 
 class CellStream:
@@ -66,6 +71,12 @@ class CellStream:
         self._mesh_list = [m for arm in ARMS for m in self.model.link_meshes(prefix=arm)]
 
     @property
+    def wants_image(self) -> bool:
+        """Whether the camera's image is streamed now (a live viewer subscribed to it, or a
+        recording): a camera may pass images only then."""
+        return self.out.wants(CAMERA_IMAGE)
+
+    @property
     def world(self) -> str:
         return self.out.out.frame
 
@@ -89,7 +100,8 @@ class CellStream:
             self._meshes_for = viewers
             self.out.arm_meshes(self._mesh_list)
         if image is not None and self.out.wants(CAMERA_IMAGE):
-            self.out.image(image.rgb[::IMAGE_STEP, ::IMAGE_STEP], CAMERA_FRAME)
+            k = image_step(image.rgb.shape[1])
+            self.out.image(image.rgb[::k, ::k], CAMERA_FRAME)
 
     def transforms(
         self, joints: Mapping[str, JointState], camera_to_world: npt.NDArray[np.float64] | None = None

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import trimesh
 import yourdfpy
 
 from app.cell import JointState
@@ -79,12 +80,22 @@ class Joint:
 
 @dataclass(frozen=True)
 class LinkMesh:
-    """A mesh of a link, in the link's frame: vertices (V, 3) metres, faces (F, 3) indices."""
+    """A mesh of a link (named ``name`` in the URDF's scene), placed in the link's frame, metres;
+    ``mesh`` keeps its materials."""
 
     link: str
     name: str
-    vertices: FloatArray
-    faces: npt.NDArray[np.int64]
+    mesh: trimesh.Trimesh
+
+    @property
+    def vertices(self) -> FloatArray:
+        """(V, 3) metres, link frame."""
+        return np.asarray(self.mesh.vertices, float)
+
+    @property
+    def faces(self) -> npt.NDArray[np.int64]:
+        """(F, 3) vertex indices."""
+        return np.asarray(self.mesh.faces, np.int64)
 
 
 @dataclass(frozen=True)
@@ -135,9 +146,7 @@ class ArmModel:
             link = parents[node]
             placed = mesh.copy()
             placed.apply_transform(urdf.get_transform(node, link))
-            meshes.append(
-                LinkMesh(link, node, np.asarray(placed.vertices, float), np.asarray(placed.faces, np.int64))
-            )
+            meshes.append(LinkMesh(link, node, placed))
         return ArmModel(urdf.base_link, tuple(joints), tuple(actuated), tuple(meshes))
 
     @property

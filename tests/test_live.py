@@ -392,7 +392,7 @@ def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_ev
     from app.cell import ARMS
     from app.sim.cell import SimCell
     from app.station import Station
-    from app.stream import IMAGE_STEP, CellStream
+    from app.stream import CellStream, image_step
     from server.recordings import Decoder
 
     with SimCell(seed=2) as cell:
@@ -416,7 +416,8 @@ def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_ev
     assert {e.frame_id for e in meshes} <= set(frames) and all(e.frame_locked for e in meshes)
     assert all(e.models[0].media_type == "model/stl" and len(e.models[0].data) > 84 for e in meshes)
     image = got[CAMERA_IMAGE][0]
-    assert (image.height, image.width, image.encoding) == (-(-h // IMAGE_STEP), -(-w // IMAGE_STEP), "rgb8")
+    k = image_step(w)
+    assert (image.height, image.width, image.encoding) == (-(-h // k), -(-w // k), "rgb8")
     assert len(image.data) == image.height * image.step and image.frame_id == "camera"
 
 

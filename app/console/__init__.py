@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
-from app.cell import ARMS, TABLE, Cell, ClosableCell, JointState, KinematicCell, TableCell
+from app.cell import ARMS, TABLE, Cell, ClosableCell, ImageCell, JointState, KinematicCell, TableCell
 from app.console.actions import Actions
 from app.console.auth import Auth, console_token
 from app.console.camera import CameraCell
@@ -50,7 +50,8 @@ from app.console.scene import GIZMO_SCALE, Scene, SceneUpdate
 from app.console.teach import TeachPanel
 from app.sim.camera import CameraModel
 from app.sim.cell import SimCell, SimConfig
-from app.teaching import Observation, Repeater, Station, TeachSession
+from app.stream import CellStream
+from app.teaching import Observation, Repeater, RepeatPlan, Station, StepReport, TeachSession
 from server.security import check_name
 from server.settings import Settings
 
@@ -104,6 +105,7 @@ class Console:
         task: str | None = None,
         token: str = "",
         url: str = "",
+        stream: CellStream | None = None,
     ):
         self.server = server
         self.station = station
@@ -114,6 +116,9 @@ class Console:
         self._api: Any = None  # the service's uvicorn server, when started here
         self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
         """The task the panels teach, repeat and review."""
+        self.stream = stream
+        """The cell streamed live to Foxglove (``ropecpd console --foxglove``), or None."""
+        self.foxglove_url = ""
         cell = station.cell
         self.auth = Auth(token)
         self.notices = Notices(server)
@@ -123,8 +128,9 @@ class Console:
             station,
             self.library,
             on_frame=self.draw_observation,
-            on_plan=lambda rp: self.repeat_panel.show_plan(rp),
+            on_plan=self._on_plan,
             on_progress=lambda p: self.repeat_panel.show_progress(p),
+            after_step=self._after_step,
         )
         gui = server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
@@ -193,13 +199,20 @@ class Console:
         shape: str = "bent",
         mirror_camera: bool = True,
         camera_pipeline: bool = True,
+        foxglove: int | None = None,
+        foxglove_frame: str = "world",
+        foxglove_clock: str = "wall",
     ) -> Console:
         """Start the cell, the service (uvicorn thread) and the viser server; raises
         ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``.
 
         cell: default a ``SimCell`` with the console's camera (``CAMERA``). mirror_camera: take a
         ``SimCell``'s clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself);
-        camera_pipeline: the scene loop's clouds rendered in a child process meanwhile."""
+        camera_pipeline: the scene loop's clouds rendered in a child process meanwhile.
+        foxglove: stream the cell and the service live to Foxglove on ``ws://127.0.0.1:PORT``
+        (``server.live``, loopback only whatever ``host``; 0: any free port; ``RuntimeError``
+        when it is taken), its world frame named ``foxglove_frame``, its messages stamped with
+        the ``"wall"`` clock or the ``"cell"``'s simulated time."""
         import uvicorn
 
         from server.app import create_app
@@ -208,7 +221,18 @@ class Console:
         token = console_token(host)
         service_port = port + 1 if service_port is None else service_port
         settings = Settings.from_env(host=host, port=service_port, recordings_dir=recordings)
-        service = Service.start(settings)
+        cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
+        if mirror_camera and isinstance(cell, SimCell):
+            cell = CameraCell(cell, pipeline=camera_pipeline)
+        stream = None
+        if foxglove is not None:
+            try:
+                stream = _live_stream(cell, foxglove, foxglove_frame, foxglove_clock)
+            except BaseException:
+                if isinstance(cell, ClosableCell):
+                    cell.close()
+                raise
+        service = Service.start(settings, live=None if stream is None else stream.out)
         if task is not None and task not in service.library.tasks:
             log.warning("task %r is not in the library yet: teaching it creates it", task)
         config = uvicorn.Config(
@@ -221,16 +245,17 @@ class Console:
         api = uvicorn.Server(config)
         api.install_signal_handlers = lambda: None  # type: ignore[method-assign]
         threading.Thread(target=api.run, name="service", daemon=True).start()
-        cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
-        if mirror_camera and isinstance(cell, SimCell):
-            cell = CameraCell(cell, pipeline=camera_pipeline)
         station = Station(cell)
         station.observe()
         server = viser.ViserServer(host=host, port=port, label="RopeCPD", verbose=False)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-        console = cls(server, station, service, task=task, token=token, url=f"http://{shown}:{port}")
+        console = cls(
+            server, station, service, task=task, token=token, url=f"http://{shown}:{port}", stream=stream
+        )
         console._api = api
         console.service_url = f"http://{shown}:{service_port}"
+        if stream is not None:
+            console.foxglove_url = stream.out.url
         return console
 
     def close(self) -> None:
@@ -259,10 +284,27 @@ class Console:
             return {arm: self.station.cell.joints(arm) for arm in ARMS}
 
     def draw_observation(self, obs: Observation) -> None:
-        """Put a frame in the scene: its cloud, the rope tracked in it, the arms as they stand."""
+        """Put a frame in the scene: its cloud, the rope tracked in it, the arms as they stand;
+        and stream it, with the camera's image, when the console streams to Foxglove."""
         cell = self.station.cell
         captured = cell.captured(obs.cloud.time) if isinstance(cell, CameraCell) else None
-        self.scene.draw(obs, self._joints(), captured)
+        joints = self._joints()
+        self.scene.draw(obs, joints, captured)
+        if self.stream is not None:
+            wants_image = self.stream.wants_image
+            if isinstance(cell, CameraCell):
+                cell.stream_images = wants_image  # the camera's pipeline sends images while watched
+            image = cell.last_image() if wants_image and isinstance(cell, ImageCell) else None
+            self.stream.frame(obs, joints, image)
+
+    def _on_plan(self, rp: RepeatPlan) -> None:
+        self.repeat_panel.show_plan(rp)
+        if self.stream is not None:
+            self.stream.plan(rp)
+
+    def _after_step(self, report: StepReport) -> None:
+        if self.stream is not None:
+            self.stream.step(report, self.library, self.task)
 
     def redraw(self) -> None:
         """The station's latest frame and the arms, drawn afresh (after a reset)."""
@@ -325,18 +367,39 @@ def _bases(cell: object) -> dict[str, np.ndarray]:
     return {arm: np.eye(4) for arm in ARMS}
 
 
+def _live_stream(cell: Cell, port: int, frame: str, clock: str) -> CellStream:
+    """The cell's live stream to Foxglove (``server.live.LiveStream``) on ``port``."""
+    from server.live import LiveStream
+    from server.topics import now_ns
+
+    if clock not in ("wall", "cell"):
+        raise ValueError(f"the clock is 'wall' or 'cell', not {clock!r}")
+    stamps = now_ns if clock == "wall" else lambda: round(cell.time * 1e9)
+    return CellStream(LiveStream(port, frame=frame, clock=stamps), cell)
+
+
 def run(args: argparse.Namespace) -> int:
     """``ropecpd console``: start everything, print the address, serve until interrupted."""
+    from app.cli import foxglove_port
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
-        console = Console.start(host=args.host, port=args.port, task=args.task)
-    except (ValueError, OSError) as exc:
+        console = Console.start(
+            host=args.host,
+            port=args.port,
+            task=args.task,
+            foxglove=foxglove_port(args),
+            foxglove_frame=args.foxglove_frame,
+            foxglove_clock=args.foxglove_clock,
+        )
+    except (ValueError, OSError, RuntimeError) as exc:
         print(f"ropecpd console: {exc}", file=sys.stderr)
         return 2
     tasks = ", ".join(sorted(console.library.tasks)) or "none yet (teach one)"
+    live = f"; Foxglove live at {console.foxglove_url}" if console.foxglove_url else ""
     print(
-        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks})",
+        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks}{live})",
         flush=True,
     )
     try:

@@ -6,6 +6,7 @@ only the window around the rope is rendered, the table once). It implements the 
 ``app.cell`` that the cell does, each method written out and handed to the cell, so that
 ``isinstance(camera_cell, SomeProtocol)`` says what it really offers: :class:`~app.cell.Cell`,
 :class:`~app.cell.DepthCell` (its own: the depth image of its own cloud),
+:class:`~app.cell.ImageCell` (its own: the colour image of its own cloud),
 :class:`~app.cell.GraspCell`, :class:`~app.cell.HintedCell`, :class:`~app.cell.KinematicCell`,
 :class:`~app.cell.CheckingCell`, :class:`~app.cell.LimitedCell`, :class:`~app.cell.RestingCell`,
 :class:`~app.cell.TableCell` and :class:`~app.cell.ClosableCell`.
@@ -23,6 +24,7 @@ import numpy.typing as npt
 
 from app.cell import (
     Arm,
+    CameraImage,
     Cloud,
     JointState,
     Motion,
@@ -38,6 +40,7 @@ from app.cell import (
 from app.sim.cell import SimCell
 from app.sim.kinematics import PandaKinematics
 from app.sim.mirror import MirrorCamera
+from app.stream import image_step
 from ropecpd.tracker import DepthImage
 
 CAPTURES_KEPT = 512
@@ -61,6 +64,8 @@ class CameraCell:
             cell.client, cell.config.camera, lambda: cell.time, rng or np.random.default_rng(0)
         )
         self.pipeline = pipeline
+        self._camera_to_world = cell.config.camera.camera_to_world()
+        self._camera_to_world.flags.writeable = False
         self._captured: dict[float, float] = {}
         self._local = threading.local()
 
@@ -98,6 +103,23 @@ class CameraCell:
         if len(self._captured) > CAPTURES_KEPT:
             for k in list(self._captured)[: CAPTURES_KEPT // 2]:
                 del self._captured[k]
+
+    @property
+    def stream_images(self) -> bool:
+        """Whether the camera's pipeline passes each frame's colour image back too (at most
+        ``app.stream.MAX_IMAGE_WIDTH`` wide); off by default, as it costs the loop to read."""
+        return self.camera.image_step > 0
+
+    @stream_images.setter
+    def stream_images(self, on: bool) -> None:
+        self.camera.image_step = image_step(self.camera.camera.width) if on else 0
+
+    def last_image(self) -> CameraImage | None:
+        """The colour image of the last cloud (``app.cell.ImageCell``): whole when it was rendered
+        in this process, smaller when it came through the pipeline (:attr:`stream_images`),
+        None when it came through the pipeline without one."""
+        rgb = self.camera.image
+        return None if rgb is None else CameraImage(rgb, self._camera_to_world)
 
     def captured(self, cell_time: float) -> float | None:
         return self._captured.get(cell_time)

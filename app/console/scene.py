@@ -23,6 +23,7 @@ import viser
 from app.cell import ARMS, JointState, Table
 from app.console.arms import ArmDrawing, to_wxyz
 from app.teaching import Observation
+from app.urdf import configuration
 
 COLOURS = {
     "rope": (230, 40, 40),
@@ -58,11 +59,6 @@ def polyline(points: np.ndarray) -> np.ndarray:
 def segments(lines: Sequence[np.ndarray]) -> np.ndarray:
     """Several (P, 3) polylines as one (S, 2, 3) segment array."""
     return np.concatenate([polyline(x) for x in lines]) if lines else polyline(np.zeros((0, 3)))
-
-
-def joint_vector(js: JointState) -> np.ndarray:
-    """An arm's joint state as the URDF's configuration (8,): 7 joints, then each finger's travel."""
-    return np.concatenate([js.positions, [js.gripper_width / 2]])
 
 
 @dataclass(frozen=True)
@@ -187,7 +183,7 @@ class Scene:
         """Pose each arm that moved by more than ``ARM_MOVED`` since it was drawn (force: every arm)."""
         with self._draw_lock:
             for arm, js in joints.items():
-                q = joint_vector(js)
+                q = configuration(js)
                 last = self._drawn_q.get(arm)
                 if force or last is None or np.abs(q - last).max() > ARM_MOVED:
                     self.arms[arm].update(q)

@@ -452,8 +452,10 @@ def _worker_main(read_fd: int, write_fd: int) -> None:
     """The child process of a pipelined :class:`MirrorCamera` (``python -c``, so that nothing of
     the parent's main module runs again): pickles in, pickles out over two pipes.
 
-    In: (camera, colour, seed) once, then (snapshot, target) per frame, None to stop.
-    Out: ("ready",) once, then ("ok", points, colours, view depth) or ("error", why) per frame."""
+    In: (camera, colour, seed) once, then (snapshot, target, image_step) per frame, None to stop.
+    Out: ("ready",) once, then ("ok", points, colours, view depth, image) or ("error", why) per
+    frame; image: every image_step-th pixel of every image_step-th row of the colour image (None
+    for image_step 0)."""
     try:
         _serve(os.fdopen(read_fd, "rb"), os.fdopen(write_fd, "wb"))
     except (BrokenPipeError, EOFError):  # the parent stopped listening: nothing more to do
@@ -474,11 +476,12 @@ def _serve(inp: Any, out: Any) -> None:
                 return
             if msg is None:
                 return
-            snap, target = msg
+            snap, target, image_step = msg
             try:
                 rgb, depth = renderer.render_snapshot(snap, camera, colour)
                 points, colours = segment.cloud(renderer, rgb, depth, target)
-                reply: tuple[object, ...] = ("ok", points, colours, _view_depth(depth))
+                image = None if not image_step else np.ascontiguousarray(rgb[::image_step, ::image_step])
+                reply: tuple[object, ...] = ("ok", points, colours, _view_depth(depth), image)
             except Exception as exc:  # noqa: BLE001 - reported to the parent, which renders itself
                 reply = ("error", f"{type(exc).__name__}: {exc}")
             pickle.dump(reply, out, protocol=pickle.HIGHEST_PROTOCOL)
@@ -549,6 +552,13 @@ class MirrorCamera:
         """time.monotonic() when the poses of the last returned cloud were read."""
         self.streamed = 0
         """Clouds :meth:`stream` returned from the child process."""
+        self.image_step = 0
+        """0: the pipeline's frames come without their colour image; k: with every k-th pixel of
+        every k-th row of it (what it costs to pass is then paid only while someone looks)."""
+        self.image: npt.NDArray[np.uint8] | None = None
+        """The (H, W, 3) colour image of the last cloud returned (read-only): whole when rendered
+        in this process, as ``image_step`` says when it came through the pipeline, None when it
+        came without one."""
         self._segment = _Segmenter(camera, colour, rng)
         self._lock = threading.RLock()
         self._generation = 0
@@ -601,6 +611,7 @@ class MirrorCamera:
             rgb, depth = self.renderer.render(self.camera, focus=self.colour)
             points, colours = self._segment.cloud(self.renderer, rgb, depth, target)
             self.captured = captured
+            self.image = rgb
             return Cloud(points, colours, t), _view_depth(depth)
 
     def stream(self, target: int | None = 200) -> Cloud:
@@ -629,7 +640,8 @@ class MirrorCamera:
             pending = _Pending(self.clock(), time.monotonic(), self._generation)
             try:
                 out_pipe = self._worker[1]
-                pickle.dump((self.renderer.snapshot(), target), out_pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                request = (self.renderer.snapshot(), target, self.image_step)
+                pickle.dump(request, out_pipe, protocol=pickle.HIGHEST_PROTOCOL)
                 out_pipe.flush()  # type: ignore[attr-defined]
                 self._pending = pending
             except (OSError, ValueError) as exc:
@@ -697,6 +709,7 @@ class MirrorCamera:
             return None
         self.captured = pending.captured
         self.streamed += 1
+        self.image = msg[4]
         return Cloud(msg[1], msg[2], pending.time), msg[3]
 
     def _fail(self, why: str) -> None:
