@@ -21,6 +21,14 @@ being set).
    arm's joints; each update tracks one and draws it and the arm as it stood (the console's own
    cost, as with a real camera's frames; nothing simulated or rendered).
 
+4. **streaming to Foxglove**: the live row with ``--foxglove``, in alternating windows (ABBA per
+   round, ``--foxglove-rounds``): no viewer, and a viewer subscribed to every topic (cloud, rope,
+   estimate, arms, link frames, camera image) in a process of its own reading everything
+   (``python -m server.live_client``, as Foxglove would). Target (issue 18): within 10 % of the
+   updates without. Then a viewer that subscribes to every topic and stops reading (SIGSTOP) for
+   ``--stalled-seconds`` (120): how much the console's memory (this process) grows, target at
+   most 50 MB, and its update rate meanwhile (the cell must not wait for it).
+
 With no browser connected viser serialises but sends nothing; the row "Chromium connected" has a
 headless Chromium (software WebGL, on the same 2 cores) showing the console while it is measured
 (skipped without Chromium, or with --no-browser). "renders/s": frames the mirror renderer drew
@@ -32,11 +40,16 @@ Nothing here gates CI.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +59,7 @@ from app.console import CAMERA, HEADLESS_CHROMIUM_ARGS, CameraCell, Console
 from app.sim.cell import SimCell, SimConfig
 from app.teaching import Observation, tool_down
 
+ROOT = Path(__file__).resolve().parent.parent
 SWEEP = 0.2  # metres either way
 SWEEP_PERIOD = 4.0  # seconds
 
@@ -56,7 +70,7 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _start(cell: SimCell, mirror: bool = True, pipeline: bool = True) -> Console:
+def _start(cell: SimCell, mirror: bool = True, pipeline: bool = True, foxglove: int | None = None) -> Console:
     return Console.start(
         port=_port(),
         service_port=_port(),
@@ -64,6 +78,7 @@ def _start(cell: SimCell, mirror: bool = True, pipeline: bool = True) -> Console
         cell=cell,
         mirror_camera=mirror,
         camera_pipeline=pipeline,
+        foxglove=foxglove,
     )
 
 
@@ -119,9 +134,66 @@ def _browser(url: str):  # -> a context manager holding a headless Chromium on t
     return run()
 
 
-def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = True) -> dict[str, float]:
-    import contextlib
+@contextlib.contextmanager
+def _sweeping(console: Console) -> Iterator[None]:
+    """The left arm grasps the rope's end and sweeps it +-SWEEP by lead-through (the operator
+    dragging the rope), for as long as the block runs."""
+    cell = console.station.cell
+    with console.live.hold():  # the loop waits while the arm grasps the rope
+        time.sleep(0.3)
+        end = _grasp_end(console)
+    stop = threading.Event()
 
+    def sweep() -> None:
+        R, t_start = tool_down("left"), time.monotonic()
+        while not stop.is_set():
+            phase = 2 * np.pi * (time.monotonic() - t_start) / SWEEP_PERIOD
+            with console.station.lock:
+                cell.follow("left", end + [SWEEP * np.sin(phase), 0.0, 0.04], R)
+            time.sleep(0.05)
+
+    driver = threading.Thread(target=sweep, daemon=True)
+    driver.start()
+    time.sleep(1.0)
+    try:
+        yield
+    finally:
+        stop.set()
+        driver.join()
+
+
+def _window(console: Console, seconds: float) -> dict[str, float]:
+    """The scene's updates over the next ``seconds``: rate, points, cloud ages, renders, load."""
+    seen = console.station.cell
+    camera = seen.camera if isinstance(seen, CameraCell) else None
+
+    def frames() -> int:  # rendered here, and delivered by the render process
+        return camera.renderer.rendered + camera.streamed if camera is not None else 0
+
+    rendered0 = frames()
+    load0 = os.getloadavg()[0]
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    t1 = time.monotonic()
+    load1 = os.getloadavg()[0]
+    rendered = (frames() - rendered0) if camera is not None else float("nan")
+    if camera is not None and camera.broken:
+        print(f"  (the camera pipeline was off: {camera.broken})")
+    ups = _counted(list(console.scene.updates), t0, t1)
+    ages = np.array([u.age for u in ups if u.age is not None])
+    pts = np.array([u.points for u in ups])
+    return {
+        "rate": len(ups) / (t1 - t0),
+        "points_median": float(np.median(pts)) if len(pts) else 0.0,
+        "points_min": float(pts.min()) if len(pts) else 0.0,
+        "age_median": float(np.median(ages)) if len(ages) else float("nan"),
+        "age_p90": float(np.percentile(ages, 90)) if len(ages) else float("nan"),
+        "load": 0.5 * (load0 + load1),
+        "rendered": rendered / (t1 - t0),
+    }
+
+
+def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = True) -> dict[str, float]:
     cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
     console = _start(cell, mirror, pipeline)
     viewer = _browser(console.url) if browser else None
@@ -129,60 +201,99 @@ def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = T
         console.close()
         return {}
     try:
-        stack = contextlib.ExitStack()
-        if viewer is not None:
-            stack.enter_context(viewer)
-            end = time.monotonic() + 60
-            while not console.server.get_clients() and time.monotonic() < end:
-                time.sleep(0.1)
-        with console.live.hold():  # the loop waits while the arm grasps the rope
-            time.sleep(0.3)
-            end = _grasp_end(console)
-        stop = threading.Event()
-
-        def sweep() -> None:  # the operator dragging the rope's end by lead-through
-            R, t_start = tool_down("left"), time.monotonic()
-            while not stop.is_set():
-                phase = 2 * np.pi * (time.monotonic() - t_start) / SWEEP_PERIOD
-                with console.station.lock:
-                    cell.follow("left", end + [SWEEP * np.sin(phase), 0.0, 0.04], R)
-                time.sleep(0.05)
-
-        driver = threading.Thread(target=sweep, daemon=True)
-        driver.start()
-        time.sleep(1.0)
-        seen = console.station.cell
-        camera = seen.camera if isinstance(seen, CameraCell) else None
-
-        def frames() -> int:  # rendered here, and delivered by the render process
-            return camera.renderer.rendered + camera.streamed
-
-        rendered0 = frames() if camera is not None else 0
-        load0 = os.getloadavg()[0]
-        t0 = time.monotonic()
-        time.sleep(seconds)
-        t1 = time.monotonic()
-        load1 = os.getloadavg()[0]
-        rendered = (frames() - rendered0) if camera is not None else float("nan")
-        if camera is not None and camera.broken:
-            print(f"  (the camera pipeline was off: {camera.broken})")
-        stop.set()
-        driver.join()
-        stack.close()
-        ups = _counted(list(console.scene.updates), t0, t1)
-        ages = np.array([u.age for u in ups if u.age is not None])
-        pts = np.array([u.points for u in ups])
-        return {
-            "rate": len(ups) / (t1 - t0),
-            "points_median": float(np.median(pts)) if len(pts) else 0.0,
-            "points_min": float(pts.min()) if len(pts) else 0.0,
-            "age_median": float(np.median(ages)) if len(ages) else float("nan"),
-            "age_p90": float(np.percentile(ages, 90)) if len(ages) else float("nan"),
-            "load": 0.5 * (load0 + load1),
-            "rendered": rendered / (t1 - t0),
-        }
+        with contextlib.ExitStack() as stack:
+            if viewer is not None:
+                stack.enter_context(viewer)
+                end = time.monotonic() + 60
+                while not console.server.get_clients() and time.monotonic() < end:
+                    time.sleep(0.1)
+            with _sweeping(console):
+                return _window(console, seconds)
     finally:
         console.close()
+
+
+@contextlib.contextmanager
+def _foxglove_viewer(url: str, *, stalled: bool = False) -> Iterator[subprocess.Popen]:
+    """A Foxglove viewer in a process of its own (``python -m server.live_client``: subscribed to
+    every topic, image included, reading everything, as Foxglove itself would). stalled: once
+    subscribed it is stopped (SIGSTOP) and reads nothing more."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.live_client", url], stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
+    try:
+        assert proc.stdout is not None
+        if proc.stdout.readline().strip() != "subscribed":
+            raise RuntimeError("the viewer did not subscribe")
+        time.sleep(1.0)  # every channel advertised and subscribed (images, arms) by now
+        if stalled:
+            os.kill(proc.pid, signal.SIGSTOP)
+        yield proc
+    finally:
+        if stalled:
+            os.kill(proc.pid, signal.SIGCONT)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+
+
+def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
+    """The live row with the console streaming to Foxglove (``--foxglove``), in alternating
+    windows of ``seconds``: no viewer, then a viewer subscribed to every topic, and back (ABBA
+    each round, so that a drift of the machine's load weighs on both alike)."""
+    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    console = _start(cell, foxglove=0)
+    windows: dict[bool, list[dict[str, float]]] = {False: [], True: []}
+    try:
+        with _sweeping(console):
+            for r in range(rounds):
+                for watched in (False, True, True, False) if r % 2 == 0 else (True, False, False, True):
+                    with _foxglove_viewer(console.foxglove_url) if watched else contextlib.nullcontext():
+                        windows[watched].append(_window(console, seconds))
+    finally:
+        console.close()
+
+    def mean(rows: list[dict[str, float]]) -> dict[str, float]:
+        return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+
+    return [
+        (f"  no viewer ({len(windows[False])} windows)", mean(windows[False])),
+        (f"  viewer on every topic ({len(windows[True])} windows)", mean(windows[True])),
+    ]
+
+
+def stalled_viewer(seconds: float) -> dict[str, float]:
+    """A viewer that subscribes to every topic and then stops reading, for ``seconds``: the
+    console's memory (this process's resident set) and its update rate meanwhile."""
+    import psutil
+
+    me = psutil.Process()
+    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    console = _start(cell, foxglove=0)
+    try:
+        with _sweeping(console):
+            before = _window(console, 8.0)
+            with _foxglove_viewer(console.foxglove_url, stalled=True):
+                rss0 = peak = me.memory_info().rss
+                t0 = time.monotonic()
+                rates = []
+                while time.monotonic() - t0 < seconds:
+                    rates.append(_window(console, 5.0)["rate"])
+                    peak = max(peak, me.memory_info().rss)
+                rss1 = me.memory_info().rss
+    finally:
+        console.close()
+    return {
+        "rate_before": before["rate"],
+        "rate_stalled": float(np.mean(rates)),
+        "rate_stalled_min": float(np.min(rates)),
+        "grown_peak_mb": (peak - rss0) / 1e6,
+        "grown_end_mb": (rss1 - rss0) / 1e6,
+        "seconds": time.monotonic() - t0,
+    }
 
 
 def _drag_frames(console: Console, n: int) -> list:
@@ -232,36 +343,59 @@ def track_and_draw(seconds: float) -> dict[str, float]:
         console.close()
 
 
+def _print(rows: list[tuple[str, dict[str, float] | None]]) -> None:
+    print(
+        f"  {'':<38} {'updates/s':>9} {'points (median, min)':>21}"
+        f" {'cloud age ms (median, p90)':>27} {'renders/s':>9} {'load':>5}"
+    )
+    for name, r in rows:
+        if r is None:
+            print(f"  {name}")
+            continue
+        age = "-" if np.isnan(r["age_median"]) else f"{1000 * r['age_median']:.0f}, {1000 * r['age_p90']:.0f}"
+        pts = f"{r['points_median']:.0f}, {r['points_min']:.0f}"
+        renders = "-" if np.isnan(r["rendered"]) else f"{r['rendered']:.1f}"
+        print(f"  {name:<40} {r['rate']:9.1f} {pts:>21} {age:>27} {renders:>9} {r['load']:5.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument(
         "--no-browser", action="store_true", help="skip the row with a headless Chromium connected"
     )
+    ap.add_argument("--foxglove-rounds", type=int, default=3, help="ABBA rounds of the Foxglove rows")
+    ap.add_argument("--stalled-seconds", type=float, default=120.0, help="how long a viewer stalls")
+    ap.add_argument("--only-foxglove", action="store_true", help="only the Foxglove rows")
     args = ap.parse_args()
     print("console scene updates per second (target: >= 10 with 5,000-point clouds while tracking)")
     print(
         f"camera {CAMERA.width} x {CAMERA.height}; the left arm sweeps the rope's end +-{SWEEP * 100:.0f} cm"
     )
-    rows = [
-        ("live, console camera (pipelined)", live(args.seconds, mirror=True)),
-        ("live, console camera, in the loop", live(args.seconds, mirror=True, pipeline=False)),
-        ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
-        ("track + draw, recorded clouds", track_and_draw(args.seconds)),
-    ]
-    if not args.no_browser:
-        row = live(args.seconds, mirror=True, browser=True)
-        if row:
-            rows.insert(1, ("live, console camera, Chromium connected", row))
+    rows: list[tuple[str, dict[str, float] | None]] = []
+    if not args.only_foxglove:
+        rows = [
+            ("live, console camera (pipelined)", live(args.seconds, mirror=True)),
+            ("live, console camera, in the loop", live(args.seconds, mirror=True, pipeline=False)),
+            ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
+            ("track + draw, recorded clouds", track_and_draw(args.seconds)),
+        ]
+        if not args.no_browser:
+            row = live(args.seconds, mirror=True, browser=True)
+            if row:
+                rows.insert(1, ("live, console camera, Chromium connected", row))
+    fox = foxglove(args.seconds, args.foxglove_rounds)
+    rows += [("live, console camera, streaming to Foxglove (--foxglove), alternating:", None), *fox]
+    _print(rows)
+    ratio = fox[1][1]["rate"] / fox[0][1]["rate"]
+    print(f"  a Foxglove viewer on every topic: {ratio:.2f} x the updates without (target: >= 0.90)")
+    st = stalled_viewer(args.stalled_seconds)
     print(
-        f"  {'':<38} {'updates/s':>9} {'points (median, min)':>21}"
-        f" {'cloud age ms (median, p90)':>27} {'renders/s':>9} {'load':>5}"
+        f"  a viewer that stops reading, {st['seconds']:.0f} s: the console's memory grew "
+        f"{st['grown_peak_mb']:.1f} MB at most ({st['grown_end_mb']:.1f} MB at the end; target: <= 50); "
+        f"{st['rate_stalled']:.1f} updates/s meanwhile (slowest 5 s: {st['rate_stalled_min']:.1f}), "
+        f"{st['rate_before']:.1f} before"
     )
-    for name, r in rows:
-        age = "-" if np.isnan(r["age_median"]) else f"{1000 * r['age_median']:.0f}, {1000 * r['age_p90']:.0f}"
-        pts = f"{r['points_median']:.0f}, {r['points_min']:.0f}"
-        renders = "-" if np.isnan(r["rendered"]) else f"{r['rendered']:.1f}"
-        print(f"  {name:<40} {r['rate']:9.1f} {pts:>21} {age:>27} {renders:>9} {r['load']:5.2f}")
 
 
 if __name__ == "__main__":

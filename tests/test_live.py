@@ -440,3 +440,38 @@ def test_each_new_viewer_of_the_arms_gets_their_meshes():
                 stream.frame(obs, joints)
                 scene = viewer.decode(viewer.receive_topic(CELL_ARMS))
                 assert len(scene.entities) == sum(len(stream.model.link_meshes(prefix=a)) for a in ARMS)
+
+
+def test_the_console_streams_its_cell_on_loopback_only_even_when_it_serves_every_interface(
+    tmp_path, monkeypatch
+):
+    from app.console import Console
+
+    monkeypatch.setenv("ROPECPD_TOKEN", "s3cret")
+    live = free_port()
+    console = Console.start(
+        host="0.0.0.0", port=free_port(), service_port=free_port(), recordings=tmp_path, foxglove=live
+    )
+    try:
+        assert console.foxglove_url == f"ws://127.0.0.1:{live}"
+        assert _listening(str(os.getpid()), live) == {"127.0.0.1"}
+        topics = [tracker_topic(CONSOLE_TRACKER, k) for k in ("cloud", "rope", "estimate")]
+        topics += [CELL_TF, CELL_ARMS, CAMERA_IMAGE]
+        with LiveClient(console.foxglove_url) as viewer:
+            viewer.subscribe(viewer.wait_for(topics, timeout=30).values())
+            got = {}
+            deadline = time.monotonic() + 30
+            while len(got) < len(topics) and time.monotonic() < deadline:
+                m = viewer.receive(30)
+                got.setdefault(m.channel.topic, viewer.decode(m))
+        assert set(got) == set(topics)
+        frames = {t.child_frame_id for t in got[CELL_TF].transforms}
+        assert {"left/panda_hand", "right/panda_hand", "camera"} <= frames
+        assert {e.frame_id for e in got[CELL_ARMS].entities} <= frames
+        image = got[CAMERA_IMAGE]
+        assert (
+            image.encoding == "rgb8" and image.width <= 340 and len(image.data) == image.height * image.step
+        )
+        assert len(got[tracker_topic(CONSOLE_TRACKER, "estimate")]["nodes"]) == 50
+    finally:
+        console.close()

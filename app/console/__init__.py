@@ -384,22 +384,21 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
+    live = foxglove_port(args)
+    streaming = (
+        {}
+        if live is None
+        else {"foxglove": live, "foxglove_frame": args.foxglove_frame, "foxglove_clock": args.foxglove_clock}
+    )
     try:
-        console = Console.start(
-            host=args.host,
-            port=args.port,
-            task=args.task,
-            foxglove=foxglove_port(args),
-            foxglove_frame=args.foxglove_frame,
-            foxglove_clock=args.foxglove_clock,
-        )
+        console = Console.start(host=args.host, port=args.port, task=args.task, **streaming)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"ropecpd console: {exc}", file=sys.stderr)
         return 2
     tasks = ", ".join(sorted(console.library.tasks)) or "none yet (teach one)"
-    live = f"; Foxglove live at {console.foxglove_url}" if console.foxglove_url else ""
+    watch = f"; Foxglove live at {console.foxglove_url}" if console.foxglove_url else ""
     print(
-        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks}{live})",
+        f"RopeCPD console: open {console.url}  (service {console.service_url}/docs; tasks: {tasks}{watch})",
         flush=True,
     )
     try:
