@@ -259,6 +259,9 @@ def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
     def mean(rows: list[dict[str, float]]) -> dict[str, float]:
         return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
 
+    for watched, rows in windows.items():
+        rates = ", ".join(f"{r['rate']:.1f}" for r in rows)
+        print(f"  ({'a viewer' if watched else 'no viewer'}: {rates} updates/s, window by window)")
     return [
         (f"  no viewer ({len(windows[False])} windows)", mean(windows[False])),
         (f"  viewer on every topic ({len(windows[True])} windows)", mean(windows[True])),
