@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
+from typing import Any
 
 import foxglove
 from foxglove.websocket import Capability, ChannelView, Client, ServerListener
@@ -111,18 +112,12 @@ class LiveServer(Publisher):
 
 
 class LiveStream(SessionStream):
-    """The session topics (``server.session``) streamed live by a :class:`LiveServer`; the
-    arguments are the server's. ``server`` is that server."""
+    """The session topics (``server.session``) streamed live by a :class:`LiveServer` on
+    ``port``; ``options`` are the server's (frame, clock, backlog, name). ``server`` is that
+    server."""
 
-    def __init__(
-        self,
-        port: int = DEFAULT_PORT,
-        *,
-        frame: str = WORLD,
-        clock: Clock = now_ns,
-        backlog: int = BACKLOG,
-    ):
-        self.server = LiveServer(port, frame=frame, clock=clock, backlog=backlog)
+    def __init__(self, port: int = DEFAULT_PORT, **options: Any):
+        self.server = LiveServer(port, **options)
         super().__init__(self.server, id="live")
 
     @property
