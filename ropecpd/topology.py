@@ -156,18 +156,20 @@ def gauss_code(nodes: np.ndarray, *, loop: bool = False) -> list[int]:
     return code
 
 
-def crossing_code(nodes: np.ndarray) -> tuple[tuple[int, int], ...]:
+def crossing_code(nodes: np.ndarray, min_height: float = 0.0) -> tuple[tuple[int, int], ...]:
     """The rope's crossings as a value that does not depend on which end the chain starts from:
     walking from either end, each passage as (+k over crossing k, or -k under it; the crossing's
     handedness), crossings numbered in the order first met, and the smaller of the two walks.
     Two states whose strands cross in the same order with the same strand on top have the same
     code; a crossing the other way round (the same plan view) gives another: its strand on top
     changes and so does its handedness, which walking the chain the other way does not change.
-    () for a rope that does not cross itself."""
+    () for a rope that does not cross itself. min_height: crossings whose strands are less than
+    this far apart in height are left out (strands lying side by side, seen crossing where a
+    tracked chain wavers, are not one on the other)."""
     X = as_points("nodes", nodes, dims=(3,), min_points=2)
 
     def walk(Z: np.ndarray) -> tuple[tuple[int, int], ...]:
-        found = crossings(Z)
+        found = [c for c in crossings(Z) if c.height >= min_height]
         number: dict[int, int] = {}
         code = []
         for _, k, over in _passages(found):
@@ -178,9 +180,9 @@ def crossing_code(nodes: np.ndarray) -> tuple[tuple[int, int], ...]:
     return min(walk(X), walk(X[::-1]))
 
 
-def same_crossings(a: np.ndarray, b: np.ndarray) -> bool:
+def same_crossings(a: np.ndarray, b: np.ndarray, min_height: float = 0.0) -> bool:
     """Whether two rope states (each (N, 3)) cross themselves the same way (:func:`crossing_code`)."""
-    return crossing_code(a) == crossing_code(b)
+    return crossing_code(a, min_height) == crossing_code(b, min_height)
 
 
 def closed(nodes: np.ndarray, lift: float | None = None) -> np.ndarray:
