@@ -40,6 +40,13 @@ row (:func:`image_step`). The console's 680 x 510 camera streams 340 x 255 (260 
 ``server.live.BACKLOG`` bounds what a viewer that stops reading can hold to about 17 MB."""
 
 
+MOVED = 1e-5
+"""An arm's frames are streamed again when one of its joints moved more than this (radians or
+metres) since they were last sent."""
+REFRESH = 1.0
+"""Every frame on ``/cell/tf`` is sent at least this often, seconds."""
+
+
 def image_step(width: int) -> int:
     """The k that brings an image ``width`` pixels wide to at most :data:`MAX_IMAGE_WIDTH`."""
     return max(1, -(-int(width) // MAX_IMAGE_WIDTH))
@@ -68,6 +75,9 @@ class CellStream:
         }
         self.frames = 0
         self._meshes_for = -1  # the subscription count the arms' meshes were last sent for
+        self._tf_for = -1  # and the arms' whole set of frames
+        self._tf_full = -np.inf  # time.monotonic() when they were
+        self._tf_q: dict[str, npt.NDArray[np.float64]] = {}  # each arm's configuration as last sent
         self._mesh_list = [m for arm in ARMS for m in self.model.link_meshes(prefix=arm)]
 
     @property
@@ -94,7 +104,7 @@ class CellStream:
         self.out.frame(self.tracker, self.frames, obs.cloud.points, obs.nodes, fit, timing)
         self.frames += 1
         if self.out.wants(CELL_TF):
-            self.out.cell(self.transforms(joints, None if image is None else image.camera_to_world))
+            self._stream_frames(joints, None if image is None else image.camera_to_world)
         viewers = self.out.out.subscriptions(CELL_ARMS)
         if viewers != self._meshes_for:
             self._meshes_for = viewers
@@ -102,6 +112,26 @@ class CellStream:
         if image is not None and self.out.wants(CAMERA_IMAGE):
             k = image_step(image.rgb.shape[1])
             self.out.image(image.rgb[::k, ::k], CAMERA_FRAME)
+
+    def _stream_frames(
+        self, joints: Mapping[str, JointState], camera: npt.NDArray[np.float64] | None
+    ) -> None:
+        """The frames of the arms that moved (by more than :data:`MOVED`); every frame, the
+        camera's too, for a new viewer of ``/cell/tf`` and at least every :data:`REFRESH`
+        seconds (a transform is good until the next one; a latecomer has all of them soon)."""
+        now, viewers = time.monotonic(), self.out.out.subscriptions(CELL_TF)
+        full = viewers != self._tf_for or now - self._tf_full >= REFRESH
+        q = {arm: configuration(js) for arm, js in joints.items()}
+        moved = {
+            arm: js
+            for arm, js in joints.items()
+            if full or arm not in self._tf_q or np.abs(q[arm] - self._tf_q[arm]).max() > MOVED
+        }
+        if full:
+            self._tf_for, self._tf_full = viewers, now
+        if moved:
+            self.out.cell(self.transforms(moved, camera if full else None))
+            self._tf_q.update({arm: q[arm] for arm in moved})
 
     def transforms(
         self, joints: Mapping[str, JointState], camera_to_world: npt.NDArray[np.float64] | None = None

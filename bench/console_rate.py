@@ -240,19 +240,48 @@ def _foxglove_viewer(url: str, *, stalled: bool = False) -> Iterator[subprocess.
             proc.communicate()
 
 
+def _thread_cpu(native_id: int | None) -> float:
+    """CPU seconds (user + system) the thread ``native_id`` of this process has used."""
+    import psutil
+
+    for t in psutil.Process().threads():
+        if t.id == native_id:
+            return t.user_time + t.system_time
+    return float("nan")
+
+
 def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
     """The live row with the console streaming to Foxglove (``--foxglove``), in alternating
     windows of ``seconds``: no viewer, then a viewer subscribed to every topic, and back (ABBA
-    each round, so that a drift of the machine's load weighs on both alike)."""
+    each round, so that a drift of the machine's load weighs on both alike). Besides the rate,
+    the CPU time the scene loop's thread spends per update, and how much of it went into
+    streaming (``CellStream.frame``): figures the machine's load bends less than wall time."""
     cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
     console = _start(cell, foxglove=0)
+    stream = console.stream
+    assert stream is not None
+    spent = [0.0]
+    frame = stream.frame
+
+    def timed(*args: object, **kw: object) -> None:
+        t = time.thread_time()
+        frame(*args, **kw)  # type: ignore[arg-type]
+        spent[0] += time.thread_time() - t
+
+    stream.frame = timed  # type: ignore[method-assign]
+    loop = next(t.native_id for t in threading.enumerate() if t.name == "console-loop")  # the scene loop
     windows: dict[bool, list[dict[str, float]]] = {False: [], True: []}
     try:
         with _sweeping(console):
             for r in range(rounds):
                 for watched in (False, True, True, False) if r % 2 == 0 else (True, False, False, True):
                     with _foxglove_viewer(console.foxglove_url) if watched else contextlib.nullcontext():
-                        windows[watched].append(_window(console, seconds))
+                        cpu0, spent0, n0 = _thread_cpu(loop), spent[0], len(console.scene.updates)
+                        row = _window(console, seconds)
+                        drawn = max(1, len(console.scene.updates) - n0)
+                        row["loop_ms"] = 1e3 * (_thread_cpu(loop) - cpu0) / drawn
+                        row["stream_ms"] = 1e3 * (spent[0] - spent0) / drawn
+                        windows[watched].append(row)
     finally:
         console.close()
 
@@ -261,7 +290,11 @@ def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
 
     for watched, rows in windows.items():
         rates = ", ".join(f"{r['rate']:.1f}" for r in rows)
-        print(f"  ({'a viewer' if watched else 'no viewer'}: {rates} updates/s, window by window)")
+        m = mean(rows)
+        print(
+            f"  ({'a viewer' if watched else 'no viewer'}: {rates} updates/s, window by window; the loop's "
+            f"CPU {m['loop_ms']:.1f} ms an update, {m['stream_ms']:.2f} ms of it streaming)"
+        )
     return [
         (f"  no viewer ({len(windows[False])} windows)", mean(windows[False])),
         (f"  viewer on every topic ({len(windows[True])} windows)", mean(windows[True])),

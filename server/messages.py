@@ -8,14 +8,13 @@ tool plus scalar-last quaternions, times in seconds since the epoch.
 
 from __future__ import annotations
 
-import json
 from functools import cache
 from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from .models import FailureBase, Fit, Gripper, Name, Points, StepBase, Timing
-from .recordings import McapFile
+from .topics import Publisher
 
 FORMAT = "2"
 """Version of our files' content: "2" adds the syncs of two-arm steps; files of format "1" (no
@@ -123,10 +122,10 @@ def json_schema(model: type[AppMessage]) -> dict[str, Any]:
     return schema
 
 
-def log(f: McapFile, topic: str, record: AppMessage, t_ns: int) -> None:
-    """Write ``record`` on ``topic`` under its own JSON schema."""
+def log(out: Publisher, topic: str, record: AppMessage, t_ns: int) -> None:
+    """Write ``record`` on ``topic`` under its own JSON schema (pydantic's compact JSON)."""
     model = type(record)
-    f.json(topic, model.schema_name, json_schema(model), json.loads(record.model_dump_json()), t_ns)
+    out.json(topic, model.schema_name, json_schema(model), record.model_dump_json().encode(), t_ns)
 
 
 def parse(schema_name: str, payload: Any) -> AppMessage | None:

@@ -332,15 +332,17 @@ class Publisher:
         self._typed(topic, RawImageChannel).log(msg, log_time=t_ns)
 
     def json(
-        self, topic: str, schema_name: str, schema: dict[str, Any], message: dict[str, Any], t_ns: int
+        self, topic: str, schema_name: str, schema: dict[str, Any], message: dict[str, Any] | bytes, t_ns: int
     ) -> None:
-        """Log an app message as JSON under our own named JSON schema."""
+        """Log an app message as JSON under our own named JSON schema (``message``: a dict, or
+        its JSON text already encoded)."""
 
         def make() -> foxglove.Channel:
             fs = foxglove.Schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
             return foxglove.Channel(topic, schema=fs, message_encoding="json", context=self.context)
 
-        self._channel(topic, make).log(json.dumps(message, separators=(",", ":")).encode(), log_time=t_ns)
+        data = message if isinstance(message, bytes) else json.dumps(message, separators=(",", ":")).encode()
+        self._channel(topic, make).log(data, log_time=t_ns)
 
     def close_channels(self) -> None:
         """Close every channel (a live client sees them unadvertised)."""

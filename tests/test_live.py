@@ -388,7 +388,7 @@ def test_quaternions_agree_with_scipy_on_every_rotation():
         np.testing.assert_allclose(np.abs(got @ ref.T).diagonal(), 1.0, atol=1e-12)  # the same rotation
 
 
-def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_every_frame(tmp_path):
+def test_a_cell_stream_records_the_arms_meshes_once_the_frames_of_arms_that_moved_and_every_image(tmp_path):
     from app.cell import ARMS
     from app.sim.cell import SimCell
     from app.station import Station
@@ -399,7 +399,9 @@ def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_ev
         station = Station(cell)
         with SessionRecorder(tmp_path / "s.mcap") as recorder:
             stream = CellStream(recorder, cell)
-            for _ in range(3):
+            for k in range(3):
+                if k == 1:  # only the left arm moves, once
+                    cell.teleport("left", [0.3, -0.4, 0.2, -2.0, 0.1, 1.8, 0.5])
                 obs = station.observe()
                 stream.frame(obs, {arm: cell.joints(arm) for arm in ARMS}, cell.last_image())
         h, w = cell.config.camera.height, cell.config.camera.width
@@ -408,7 +410,11 @@ def test_a_cell_stream_records_the_arms_meshes_once_and_the_camera_image_with_ev
     got: dict[str, list] = {}
     for m in reader.messages():
         got.setdefault(m.topic, []).append(decode(m))
-    assert {len(v) for k, v in got.items() if k != CELL_ARMS} == {3} and len(got[CELL_ARMS]) == 1
+    assert {len(v) for k, v in got.items() if k not in (CELL_ARMS, CELL_TF)} == {3} and len(
+        got[CELL_ARMS]
+    ) == 1
+    assert len(got[CELL_TF]) == 2  # all frames, then the left arm's when it moved, then none
+    assert {t.child_frame_id.split("/")[0] for t in got[CELL_TF][1].transforms} == {"left"}
     frames = {t.child_frame_id: t.parent_frame_id for t in got[CELL_TF][0].transforms}
     assert frames["left/panda_link0"] == frames["right/panda_link0"] == frames["camera"] == "world"
     assert frames["left/panda_hand"] == "left/panda_link8"
