@@ -456,7 +456,13 @@ def test_the_console_streams_its_cell_on_loopback_only_even_when_it_serves_every
     monkeypatch.setenv("ROPECPD_TOKEN", "s3cret")
     live = free_port()
     console = Console.start(
-        host="0.0.0.0", port=free_port(), service_port=free_port(), recordings=tmp_path, foxglove=live
+        host="0.0.0.0",
+        port=free_port(),
+        service_port=free_port(),
+        recordings=tmp_path,
+        foxglove=live,
+        foxglove_frame="base",  # the user's own world frame
+        foxglove_clock="cell",  # stamped with the simulated time
     )
     try:
         assert console.foxglove_url == f"ws://127.0.0.1:{live}"
@@ -467,12 +473,18 @@ def test_the_console_streams_its_cell_on_loopback_only_even_when_it_serves_every
             viewer.subscribe(viewer.wait_for(topics, timeout=30).values())
             got = {}
             deadline = time.monotonic() + 30
+            stamps = []
             while len(got) < len(topics) and time.monotonic() < deadline:
                 m = viewer.receive(30)
                 got.setdefault(m.channel.topic, viewer.decode(m))
+                stamps.append((m.log_time, console.station.cell.time))
         assert set(got) == set(topics)
-        frames = {t.child_frame_id for t in got[CELL_TF].transforms}
+        assert all(0 <= cell_t - t / 1e9 < 5.0 for t, cell_t in stamps)  # the cell's clock, not the wall's
+        parents = {t.child_frame_id: t.parent_frame_id for t in got[CELL_TF].transforms}
+        frames = set(parents)
         assert {"left/panda_hand", "right/panda_hand", "camera"} <= frames
+        assert parents["left/panda_link0"] == parents["camera"] == "base"
+        assert got[tracker_topic(CONSOLE_TRACKER, "cloud")].frame_id == "base"
         assert {e.frame_id for e in got[CELL_ARMS].entities} <= frames
         image = got[CAMERA_IMAGE]
         assert (
