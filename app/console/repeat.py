@@ -124,11 +124,17 @@ class RepeatPanel:
 
     def repeat_one(self) -> str:
         """Plan, draw the decision, and run it."""
-        return self.after(self.repeater.run_step(self.task()))
+        try:
+            return self.after(self.repeater.run_step(self.task()))
+        finally:
+            self.progress.content = ""  # the loop's progress line: only while it runs
 
     def repeat_all(self) -> str:
         """Step after step until the task's last step (``Repeater.run_task``)."""
-        reports = self.repeater.run_task(self.task())
+        try:
+            reports = self.repeater.run_task(self.task())
+        finally:
+            self.progress.content = ""
         if not reports:
             return "nothing ran"
         for r in reports[:-1]:
