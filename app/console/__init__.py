@@ -44,6 +44,7 @@ from app.console.auth import Auth, console_token
 from app.console.camera import CameraCell
 from app.console.live import LiveView
 from app.console.notices import Notices
+from app.console.panel import Desk
 from app.console.repeat import RepeatPanel, similarity_html
 from app.console.review import ReplayFrames, ReviewPanel, replay_frames
 from app.console.scene import GIZMO_SCALE, Scene, SceneUpdate
@@ -143,27 +144,20 @@ class Console:
         def task_now() -> str:
             return self.task
 
+        desk = Desk(gui, self.scene, self.actions, station, self.library, task_now)
         self.tabs = gui.add_tab_group()
         with self.tabs.add_tab("Teach"):
-            self.teach_panel = TeachPanel(
-                gui, self.scene, self.actions, self.teach, self.library, task_now, self._on_saved
-            )
+            self.teach_panel = TeachPanel(desk, self.teach, self._on_saved)
         with self.tabs.add_tab("Repeat"):
             self.repeat_panel = RepeatPanel(
-                gui,
-                self.scene,
-                self.actions,
-                station,
+                desk,
                 self.repeater,
-                task_now,
                 start_recovery=self.start_recovery,
                 on_failure=lambda: self.review_panel.refresh(),
                 redraw=self.redraw,
             )
         with self.tabs.add_tab("Review"):
-            self.review_panel = ReviewPanel(
-                gui, self.scene, self.actions, station, self.library, task_now, self.start_recovery
-            )
+            self.review_panel = ReviewPanel(desk, self.start_recovery)
         self.scene.draw_goal(self._goal())
         self.scene.draw_arms(self._joints(), force=True)
         server.on_client_connect(self._on_connect)

@@ -11,11 +11,10 @@ from typing import Any
 
 import viser
 
-from app.console.actions import Actions
-from app.console.scene import Scene
+from app.console.panel import Desk, Panel
 from app.loop import Progress
 from app.sim.shapes import SHAPES
-from app.teaching import Repeater, RepeatPlan, Station, StepReport
+from app.teaching import Repeater, RepeatPlan, StepReport
 
 log = logging.getLogger("ropecpd.console")
 
@@ -55,38 +54,30 @@ def plan_text(rp: RepeatPlan) -> str:
     return f"Chose **{p.step}** ({p.kind}) at {p.similarity:.0%} · {verdict} · {took}"
 
 
-class RepeatPanel:
-    """The Repeat tab's controls, built where the caller opened the tab. task() names the task
-    repeated; start_recovery(failure_id) begins teaching a recovery (the modal's button);
-    on_failure() is called when a decision recorded a failure; redraw() puts the station's
-    latest frame in the scene (after a reset). Give :meth:`show_plan` to the repeater as its
-    ``on_plan`` and :meth:`show_progress` as its ``on_progress``."""
+class RepeatPanel(Panel):
+    """The Repeat tab's controls over ``repeater``: start_recovery(failure_id) begins teaching a
+    recovery (the modal's button); on_failure() is called when a decision recorded a failure;
+    redraw() puts the station's latest frame in the scene (after a reset). Give
+    :meth:`show_plan` to the repeater as its ``on_plan`` and :meth:`show_progress` as its
+    ``on_progress``."""
 
     def __init__(
         self,
-        gui: viser.GuiApi,
-        scene: Scene,
-        actions: Actions,
-        station: Station,
+        desk: Desk,
         repeater: Repeater,
-        task: Callable[[], str],
         start_recovery: Callable[[str], None],
         on_failure: Callable[[], None],
         redraw: Callable[[], None],
     ):
-        self.gui = gui
-        self.scene = scene
-        self.actions = actions
-        self.station = station
+        super().__init__(desk)
         self.repeater = repeater
-        self.task = task
         self.start_recovery = start_recovery
         self.on_failure = on_failure
         self.redraw = redraw
         self.last_plan: RepeatPlan | None = None
         """The decision drawn last (None: none since the last reset)."""
         self.recovery_modal: viser.GuiModalHandle | None = None
-        guard, start = actions.guard, actions.start
+        gui, guard, start = desk.gui, desk.actions.guard, desk.actions.start
         gui.add_button("Plan (show warped trajectory)").on_click(
             guard(lambda _: start("Planning", self.plan))
         )

@@ -12,15 +12,12 @@ from dataclasses import dataclass
 from datetime import datetime
 
 import numpy as np
-import viser
 
 import ropecpd
 from app.cell import ARMS, KinematicCell, Kinematics
-from app.console.actions import Actions
 from app.console.arms import FINGER_OPEN
-from app.console.scene import Scene
-from app.teaching import Station
-from server.library import Library, LibraryError
+from app.console.panel import Desk, Panel
+from server.library import LibraryError
 from server.security import check_name
 
 REPLAY_SPEED = 0.25
@@ -97,31 +94,18 @@ def replay_frames(
     return ReplayFrames(times, joints, tools, missed)
 
 
-class ReviewPanel:
-    """The Review tab's controls, built where the caller opened the tab. task() names the task
-    reviewed; start_recovery(failure_id) begins teaching a recovery for it."""
+class ReviewPanel(Panel):
+    """The Review tab's controls; start_recovery(failure_id) begins teaching a recovery for a
+    failure."""
 
-    def __init__(
-        self,
-        gui: viser.GuiApi,
-        scene: Scene,
-        actions: Actions,
-        station: Station,
-        library: Library,
-        task: Callable[[], str],
-        start_recovery: Callable[[str], None],
-    ):
-        self.scene = scene
-        self.actions = actions
-        self.station = station
-        self.library = library
-        self.task = task
+    def __init__(self, desk: Desk, start_recovery: Callable[[str], None]):
+        super().__init__(desk)
         self.start_recovery = start_recovery
         self.replaying: ReplayFrames | None = None
         """The frames of the last move replayed."""
         self.replay_frame = -1
         """The last frame of it drawn."""
-        guard = actions.guard
+        gui, guard = desk.gui, desk.actions.guard
         self.failure_pick = gui.add_dropdown("Failure", options=["-"], initial_value="-")
         self.failure_pick.on_update(guard(lambda _: self.show_failure()))
         self.failure_text = gui.add_markdown("No failures.")

@@ -8,36 +8,23 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import viser
 
 from app.cell import ARMS
-from app.console.actions import Actions
 from app.console.arms import from_wxyz, to_wxyz
-from app.console.scene import Scene, WaypointMarker
+from app.console.panel import Desk, Panel
+from app.console.scene import WaypointMarker
 from app.teaching import TeachSession
-from server.library import Library
 
 
-class TeachPanel:
-    """The Teach tab's controls, built where the caller opened the tab. task() names the task
-    being taught; on_saved(task) is called after a step or recovery of ``task`` is saved."""
+class TeachPanel(Panel):
+    """The Teach tab's controls over ``session``; on_saved(task) is called after a step or
+    recovery of ``task`` is saved."""
 
-    def __init__(
-        self,
-        gui: viser.GuiApi,
-        scene: Scene,
-        actions: Actions,
-        session: TeachSession,
-        library: Library,
-        task: Callable[[], str],
-        on_saved: Callable[[str], None],
-    ):
-        self.scene = scene
-        self.actions = actions
+    def __init__(self, desk: Desk, session: TeachSession, on_saved: Callable[[str], None]):
+        super().__init__(desk)
         self.session = session
-        self.library = library
-        self.task = task
         self.on_saved = on_saved
+        gui, actions = desk.gui, desk.actions
         guard = actions.guard
         self.step_name = gui.add_text("Step name", initial_value=self.next_step_name())
         gui.add_button("Start step").on_click(guard(lambda _: self.start_step()))
