@@ -71,6 +71,9 @@ def page(console: object) -> Iterator[object]:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=HEADLESS_CHROMIUM_ARGS, headless=True)
         pg = browser.new_page(viewport={"width": 1100, "height": 680})
+        # software WebGL on a loaded 2-core machine can hold the page's frames for over 30 s
+        # (Playwright's default wait for an element to be stable before a click)
+        pg.set_default_timeout(120_000)
         pg.goto(console.url)
         yield pg
         browser.close()
