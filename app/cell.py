@@ -16,7 +16,7 @@ with ``isinstance`` (never by probing attributes), and do without where the cell
   everything ``execute`` would refuse (:class:`CheckingCell`), a check of a whole two-arm motion
   against the workspace limits (:class:`LimitedCell`, giving a :class:`Refusal`), and the table
   (:class:`TableCell`, giving :class:`Table`);
-* where each arm waits out of the camera's view between steps (:class:`RestingCell`);
+* where each arm waits out of the camera's view and of the other arm's way (:class:`RestingCell`);
 * resources to let go of (:class:`ClosableCell`).
 
 Conventions: world frame, metres, z up; rotations are 3x3 matrices (world from tool); the tool
@@ -410,10 +410,22 @@ class HintedCell(Protocol):
 
 @runtime_checkable
 class RestingCell(Protocol):
-    """A cell that knows where its arms wait between steps, out of the camera's view."""
+    """A cell that can put its arms out of the way between steps: out of the camera's view of the
+    rope and of the other arm's reach."""
 
     def rest_pose(self, arm: Arm) -> Pose:
-        """The arm's rest pose: above the table and clear of the camera's view of the rope."""
+        """The arm's rest pose: ready to work (where it comes back to from its park), above the
+        table and clear of the camera's view of the rope."""
+        ...
+
+    def park(self, arms: Sequence[Arm]) -> None:
+        """Move these arms (those that hold nothing) out of the way, along a path the cell chooses,
+        and return when they are there. An arm asked to move afterwards (``follow``, ``execute``)
+        first comes back to its rest pose the same way."""
+        ...
+
+    def parked(self, arm: Arm) -> bool:
+        """Whether the arm is parked."""
         ...
 
 

@@ -8,13 +8,15 @@ benchmark all run :class:`Repeater`, so what a benchmark measures is what an ope
     reports[-1].status, reports[-1].step                   # 'done', 'fold-right'
 
 Each decision is made on the rope as the camera sees it (the tracker, never the simulator), with
-the arms out of the camera's view: the loop sends them to their rest poses after every step
-(``clear_view``; an arm that still holds the rope stays where it is), lets the rope settle and
-makes sure the estimate covers the rope the camera sees (``reacquire``). The chosen scenario's
-trajectories are warped onto the tracked rope (eqs. 13-14), sampled densely, tilted where an arm
-cannot hold a pose as warped (``app.reach.fit_reach``, checked by the cell before anything
-moves), and run a few samples at a time with the rope tracked in between; where one arm waits
-for the other (``ropecpd.Sync``), the parts are cut so that the wait holds (``split_in_time``).
+the arms out of the camera's view: the loop parks them after every step (``clear_view``; an arm
+that still holds the rope stays where it is), lets the rope settle and makes sure the estimate
+covers the rope the camera sees (``reacquire``). The chosen scenario's trajectories are warped
+onto the tracked rope (eqs. 13-14), sampled densely, tilted where an arm cannot hold a pose as
+warped (``app.reach.fit_reach``) and raised where a gripper would come too near the table
+(``app.reach.fit_table``); the whole motion is checked against the cell's workspace limits
+before anything moves (``Repeater.check``), then run a few samples at a time with the rope
+tracked in between; where one arm waits for the other (``ropecpd.Sync``), the parts are cut so
+that the wait holds (``split_in_time``).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from app.cell import TABLE, Cell, LimitedCell, Outcome, Pose, Refusal, RestingCell, Sync, TableCell, Waypoint
-from app.reach import fit_reach
+from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.task import settle_syncs
 from server.library import Failure, Library, LibraryError, Plan
@@ -61,8 +63,9 @@ class RepeatPlan:
     plan: the library's decision (step, kind, similarities, needs_recovery, failure id, grid,
     the warped trajectories). taught / warped: {arm: (K, 3) positions} of the chosen scenario's
     waypoints, as taught and warped onto the current state. trajectories: the warped trajectory
-    per arm sampled as the cell runs it (the tool tilted where the arm could not otherwise reach;
-    ``tilts`` says how far, radians). syncs: the scenario's syncs on those samples.
+    per arm sampled as the cell runs it (the tool tilted where the arm could not otherwise reach,
+    ``tilts`` says how far, radians; raised where a gripper would come too near the table,
+    ``lifts`` says how far, metres). syncs: the scenario's syncs on those samples.
     observation: the frame the decision was made on.
     """
 
@@ -73,6 +76,7 @@ class RepeatPlan:
     observation: Observation
     tilts: dict[str, float] = field(default_factory=dict)
     syncs: tuple[Sync, ...] = ()
+    lifts: dict[str, float] = field(default_factory=dict)
 
     @property
     def step(self) -> str:
@@ -220,38 +224,18 @@ def rest_poses(cell: Cell) -> dict[str, Pose]:
 
 
 def clear_view(
-    station: Station,
-    rest: Mapping[str, Pose] | None = None,
-    on_frame: FrameHook | None = None,
-    stop: threading.Event | None = None,
+    station: Station, on_frame: FrameHook | None = None, stop: threading.Event | None = None
 ) -> None:
-    """Send the arms that hold nothing to their rest poses (out of the camera's view; not part of
-    any taught trajectory), tracking the rope meanwhile; an arm that holds the rope stays where
-    it is. Then let the rope settle (``settle``). rest: {arm: pose}, default ``rest_poses``;
-    ``stop`` set: return at once where the arms are."""
+    """Put the arms that hold nothing out of the way (:class:`app.cell.RestingCell`: parked out of
+    the camera's view and of the other arm's reach; not part of any taught trajectory); an arm
+    that holds the rope stays where it is. Then let the rope settle, tracking it (``settle``).
+    ``stop`` set: return at once. A cell that cannot park its arms leaves them where they are."""
     cell = station.cell
-    rest = rest_poses(cell) if rest is None else rest
-    with station.lock:
-        going = {arm: pose for arm, pose in rest.items() if not cell.holding(arm)}
-        for arm, pose in going.items():
-            cell.follow(arm, pose.position, pose.rotation)
-    for _ in range(int(10.0 / FRAME_EVERY)):
-        if stop is not None and stop.is_set():
-            with station.lock:  # hold where they are
-                for arm in going:
-                    here = cell.pose(arm)
-                    cell.follow(arm, here.position, here.rotation)
-            return
+    if stop is not None and stop.is_set():
+        return
+    if isinstance(cell, RestingCell):
         with station.lock:
-            there = all(
-                np.linalg.norm(cell.pose(a).position - p.position) <= AT_WAYPOINT for a, p in going.items()
-            )
-        if there:
-            break
-        station.step(FRAME_EVERY)
-        obs = station.observe()
-        if on_frame is not None:
-            on_frame(obs)
+            cell.park([arm for arm in cell.arms if not cell.holding(arm)])
     settle(station, on_frame=on_frame, stop=stop)
 
 
@@ -448,10 +432,13 @@ class Repeater:
             ]
             at[arm] = np.flatnonzero(s.waypoint >= 0)
         tilts: dict[str, float] = {}
+        lifts: dict[str, float] = {}
+        syncs = sample_syncs(plan.syncs, at)
         if self.reach:
             with self.station.lock:
                 for arm in list(trajectories):
                     trajectories[arm], tilts[arm] = fit_reach(self.station.cell, arm, trajectories[arm])
+                trajectories, lifts = fit_table(self.station.cell, trajectories, syncs)
         rp = RepeatPlan(
             plan=plan,
             taught=taught,
@@ -459,7 +446,8 @@ class Repeater:
             trajectories=trajectories,
             observation=obs,
             tilts=tilts,
-            syncs=sample_syncs(plan.syncs, at),
+            lifts=lifts,
+            syncs=syncs,
         )
         if self.on_plan is not None:
             self.on_plan(rp)

@@ -7,10 +7,12 @@ the cell before anything moves.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.cell import Cell, CheckingCell, KinematicCell, Kinematics, Waypoint
+from app.cell import Cell, CheckingCell, KinematicCell, Kinematics, LimitedCell, Sync, Waypoint
 
 TILTS = np.deg2rad([10.0, 20.0, 30.0, 40.0])
 """Tool tilts tried at a pose the arm cannot reach as warped, radians (towards and away from
@@ -112,3 +114,40 @@ def fit_reach(cell: Cell, arm: str, waypoints: list[Waypoint]) -> tuple[list[Way
         if check(arm, out)[0] is None:
             return out, float(np.max(np.abs(angles)))
     return waypoints, 0.0
+
+
+MAX_LIFT = 0.01
+"""The most a warped waypoint is raised to keep a gripper off the table, metres. A warp carries
+heights over from the tracked rope, which is seen to a few millimetres in z, and the place points
+of a step lie away from the rope, where the warp extrapolates: the fingertips of warped
+``swing-tail`` steps (the ``loop`` task) were seen reaching 0.4-3.9 mm into the table. A breach
+beyond this is not a matter of height noise and is refused."""
+
+
+def fit_table(
+    cell: Cell, trajectories: dict[str, list[Waypoint]], syncs: Sequence[Sync] = (), rounds: int = 8
+) -> tuple[dict[str, list[Waypoint]], dict[str, float]]:
+    """The trajectories with each waypoint the cell finds a gripper too near the table on the
+    way to (``app.cell.LimitedCell``) raised by that breach plus 1 mm, with the one before it, until
+    the motion keeps off the table, at most ``MAX_LIFT`` in all for any waypoint and ``rounds``
+    tries. Returns the trajectories and the largest lift per arm (metres; 0: unchanged). A cell that
+    cannot check, or a motion refused for anything else, is left as it is (``check_motion`` then
+    says why when the loop checks it)."""
+    if not isinstance(cell, LimitedCell):
+        return trajectories, {}
+    out = {arm: list(wps) for arm, wps in trajectories.items()}
+    lifted = {arm: np.zeros(len(wps)) for arm, wps in out.items()}
+    for _ in range(rounds):
+        refusal = cell.check_motion(out, syncs)
+        if refusal is None or refusal.limit != "table" or refusal.arm not in out or refusal.waypoint is None:
+            break
+        arm, k = refusal.arm, refusal.waypoint
+        up = refusal.by + 0.001
+        ks = [j for j in (k - 1, k) if 0 <= j < len(out[arm])]
+        if any(lifted[arm][j] + up > MAX_LIFT for j in ks):
+            break
+        for j in ks:
+            w = out[arm][j]
+            out[arm][j] = Waypoint(arm, w.position + [0.0, 0.0, up], w.rotation, w.gripper)
+            lifted[arm][j] += up
+    return out, {arm: float(v.max(initial=0.0)) for arm, v in lifted.items()}

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import ropecpd
-from app.cell import ARMS, LimitedCell
+from app.cell import ARMS, LimitedCell, RestingCell
 from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, clear_view
 from app.station import Hold, Observation, Station
 from server.library import Library, LibraryError
@@ -253,7 +253,11 @@ class TeachSession:
         with self._lock:
             d = self._need_draft()
             with self.station.lock:
-                here = self.station.cell.pose(arm)
+                cell = self.station.cell
+                if isinstance(cell, RestingCell) and cell.parked(arm):  # back to work from its park
+                    rest = cell.rest_pose(arm)
+                    cell.follow(arm, rest.position, rest.rotation)
+                here = cell.pose(arm)
             p = here.position if position is None else ropecpd.task.as_position("position", position)
             r = here.rotation if rotation is None else ropecpd.task.as_rotation("rotation", rotation)
             if gripper is None:

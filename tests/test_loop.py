@@ -9,7 +9,7 @@ import pytest
 
 from app import repeat, tasks
 from app.cell import Waypoint
-from app.loop import AT_WAYPOINT, Repeater, clear_view, rest_poses
+from app.loop import Repeater, clear_view
 from app.teaching import tool_down
 
 SHIPPED = Path(__file__).resolve().parent.parent / "recordings"
@@ -39,8 +39,8 @@ def test_clearing_the_view_leaves_an_arm_that_holds_the_rope_where_it_is(trial: 
     cell.step(2.0)
     held = cell.pose("right").position.copy()
     clear_view(station)
-    rest = rest_poses(cell)
-    assert np.linalg.norm(cell.pose("left").position - rest["left"].position) <= AT_WAYPOINT
+    assert cell.parked("left") and not cell.parked("right")
+    assert abs(cell.pose("left").position[1]) > cell.table.half[1]  # beyond the table's edge
     assert cell.holding("right")
     assert np.linalg.norm(cell.pose("right").position - held) < 0.01  # still holding the rope up
     cell.open_gripper("right")

@@ -29,8 +29,10 @@ def fresh(cell: SimCell, tmp_path: Path) -> tuple[Station, Library]:
 
 
 def _teach_drag(teach: TeachSession, end: np.ndarray) -> None:
-    """Grasp the rope at ``end`` with the left arm, drag it 10 cm, let go."""
+    """Grasp the rope at ``end`` with the left arm, drag it 10 cm, let go (the tool 4 mm above the
+    tracked node: its fingertips then keep off the table)."""
     R = tool_down("left")
+    end = end + [0, 0, 0.004]
     assert teach.add_waypoint("left", end + [0, 0, 0.08], R, wait=True).ok
     assert teach.add_waypoint("left", end, R, wait=True).ok
     assert "holding the rope" in teach.set_gripper(1, "closed").detail

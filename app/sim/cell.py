@@ -61,7 +61,7 @@ from app.cell import (
     Waypoint,
 )
 from app.sim.camera import CameraModel, render, rope_cloud
-from app.sim.kinematics import HOME, PANDA_URDF, REST, PandaKinematics
+from app.sim.kinematics import HOME, PANDA_URDF, PARK, REST, PandaKinematics
 from app.sim.limits import Limits, MotionChecker, stack
 from app.sim.shapes import SHAPES, Shape, rope_centreline
 from ropecpd.task import check_syncs, settle_syncs
@@ -169,6 +169,7 @@ class _ArmState:
     grasp: int | None = None  # constraint id
     grasped: int | None = None  # capsule index
     grasp_pose: Pose | None = None  # the tool pose when the gripper closed on it
+    parked: bool = False  # at the park posture (it comes back to the rest posture before it moves)
 
 
 def coarse_panda_urdf() -> str:
@@ -483,6 +484,7 @@ class SimCell:
         """Put the arm's joints at q (7,) radians at once, at rest, and hold them there (for
         tests and tools; a real cell cannot do this)."""
         s = self._arm(arm)
+        s.parked = False
         qq = np.asarray(q, dtype=np.float64)
         if qq.shape != (7,) or not np.all(np.isfinite(qq)):
             raise ValueError(f"q must be 7 finite joint angles, got shape {qq.shape}")
@@ -648,10 +650,61 @@ class SimCell:
         s.dirty = False
 
     @_locked
+    def park(self, arms: Sequence[Arm] = ARMS) -> None:
+        """Park the arms that hold nothing (``app.sim.kinematics.PARK``: beside their bases, off the
+        table), in joint space, and return when they are there (``app.cell.RestingCell``)."""
+        goals = {a: PARK for a in arms if not self._arm(a).parked and self._arm(a).grasp is None}
+        self._move_joints(goals)
+        for a in goals:
+            self._arms[a].parked = True
+
+    @_locked
+    def parked(self, arm: Arm) -> bool:
+        return self._arm(arm).parked
+
+    def _unpark(self, arms: Sequence[Arm]) -> None:
+        """Bring parked arms back to the rest posture, in joint space, before they move."""
+        goals = {a: REST for a in arms if self._arms[a].parked}
+        self._move_joints(goals)
+        for a in goals:
+            self._arms[a].parked = False
+
+    def _move_joints(self, goals: dict[Arm, FloatArray]) -> None:
+        """Move arms to joint targets (7,) at once, each along a quintic in joint space at up to
+        half its joint speed limits (they arrive together), holding the cell's lock."""
+        if not goals:
+            return
+        dt = self.config.time_step
+        start = {a: self._arms[a].q_cmd.copy() for a in goals}
+        span = max(
+            float(np.max(1.875 * np.abs(goals[a] - start[a]) / (0.5 * self._arms[a].kin.velocity_limit)))
+            for a in goals
+        )
+        n = max(2, int(np.ceil(span / dt)))
+        for i in range(1, n + 1):
+            u = float(_smoothstep(np.array([i / n]))[0])
+            for a, goal in goals.items():
+                s = self._arms[a]
+                prev = s.q_cmd
+                s.q_cmd = start[a] + u * (goal - start[a])
+                self._command(a, (s.q_cmd - prev) / dt)
+            self._physics_step()
+        for a, goal in goals.items():
+            s = self._arms[a]
+            s.q_cmd = goal.copy()
+            p, r = s.kin.fk(goal)
+            s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+            s.target_pos = s.target_rot = None
+            s.speed = s.turn_rate = 0.0
+            self._command(a)
+
+    @_locked
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
         """Lead-through target. The arm's setpoint moves towards it at up to ``follow_speed`` and
-        ``follow_turn`` while time advances. False (target unchanged) when there is no IK solution."""
+        ``follow_turn`` while time advances. False (target unchanged) when there is no IK solution.
+        A parked arm first comes back to its rest posture (in joint space)."""
         s = self._arm(arm)
+        self._unpark([arm])
         target = Pose(np.asarray(position, dtype=np.float64), np.asarray(rotation, dtype=np.float64))
         sol = s.kin.ik(target.position, target.rotation, q0=s.q_cmd)
         if not sol.success:
@@ -761,12 +814,18 @@ class SimCell:
     def _plan_arm(self, arm: Arm, waypoints: list[Waypoint]) -> _ArmPlan:
         """Joint targets at every physics step, and where each waypoint's segment starts and ends
         (see :class:`_ArmPlan`); ``bad`` is the first waypoint without an IK solution on the way
-        to it or at it (nothing is commanded then)."""
+        to it or at it (nothing is commanded then). A parked arm is planned from its rest
+        posture, where ``execute`` brings it first."""
         cfg = self.config
         s = self._arms[arm]
         dt = cfg.time_step
-        q = s.q_cmd.copy()
-        pos, rot = s.set_pos.copy(), s.set_rot
+        if s.parked:
+            q = REST.copy()
+            p, r = s.kin.fk(REST)
+            pos, rot = p, Rotation.from_matrix(r)
+        else:
+            q = s.q_cmd.copy()
+            pos, rot = s.set_pos.copy(), s.set_rot
         gripper = s.gripper
         plan = _ArmPlan()
         for k, wp in enumerate(waypoints):
@@ -960,6 +1019,7 @@ class SimCell:
             if plan.bad is not None:
                 return Outcome(status="ik_failed", detail=plan.error, arm=arm, waypoint=plan.bad)
             plans[arm] = plan
+        self._unpark(list(plans))  # as planned: parked arms start from their rest posture
         counts = {arm: len(p.starts) for arm, p in plans.items()}
         _hold_for(plans, check_syncs(counts, syncs))
         for arm in plans:

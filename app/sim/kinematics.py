@@ -37,6 +37,14 @@ within 1.1-1.9 cm of the left hand, inside the 3 cm the arms keep apart (``app.s
 seeds 4100 and 4102); from this posture it clears it. Folded further (tool 0.20 m out, 0.40 m
 up) the way back to it from low poses near the base leaves the straight line IK can follow, and
 an arm was seen stuck 16 cm above the table."""
+PARK = REST + np.array([1.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+"""Where an arm is parked while the other works: the rest posture turned beside its base, the tool
+0.5 m from the table's centre line and beyond the table's edge, out of the camera's view and of
+the other arm's reach. Reached from the rest posture, and left for it, in joint space (a turn of
+the first joint): a straight line of the tool between them would pass over the base, where IK
+cannot follow it. From the rest posture, the right arm lifting the rope's end 20 cm over its
+middle towards the left arm's side (the ``loop`` task's last step, seed 9016) came 0.7 cm from the
+left hand."""
 
 
 @dataclass(frozen=True)
