@@ -183,6 +183,14 @@ class CameraCell:
         """``app.cell.RestingCell``."""
         return self.cell.rest_pose(arm)
 
+    def park(self, arms: Sequence[Arm]) -> None:
+        """``app.cell.RestingCell``."""
+        self.cell.park(arms)
+
+    def parked(self, arm: Arm) -> bool:
+        """``app.cell.RestingCell``."""
+        return self.cell.parked(arm)
+
     @property
     def table(self) -> Table:
         """``app.cell.TableCell``."""
