@@ -28,7 +28,7 @@ frame is the grasp point between the fingertips, z along the approach direction.
 from __future__ import annotations
 
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
@@ -178,12 +178,16 @@ class Cell(Protocol):
         timeout: float = 60.0,
         syncs: Sequence[Sync] = (),
         stop: threading.Event | None = None,
+        on_tick: Callable[[], None] | None = None,
+        tick_every: float = 0.1,
     ) -> Outcome:
         """Run a waypoint trajectory per arm, interpolating positions linearly and rotations by
         slerp, with gripper events at their waypoints. The arms run at once, each on its own
         time, except where ``syncs`` make one wait for the other (``ropecpd.Sync``: indices into
         these lists). Returns when done, or within a control step of ``stop`` being set (from any
-        thread; the arms then hold where they are)."""
+        thread; the arms then hold where they are). ``on_tick`` is called every ``tick_every``
+        seconds of the cell's clock while the motion runs, in the caller's thread (to track the
+        rope and draw it meanwhile)."""
         ...
 
     def close_gripper(self, arm: Arm) -> bool:
@@ -390,8 +394,11 @@ class LimitedCell(Protocol):
     """A cell that plans a whole two-arm motion before it runs (to preview it: where each arm is
     at any moment, where grippers close and open) and checks it against its workspace limits."""
 
-    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
-        """The motion ``execute`` would run from where the arms are now; nothing moves."""
+    def plan_motion(
+        self, trajectories: Trajectories, syncs: Sequence[Sync] = (), check: bool = False
+    ) -> Motion:
+        """The motion ``execute`` would run from where the arms are now; nothing moves. ``check``:
+        its ``refusal`` also says the worst workspace limit it would break (``check_motion``)."""
         ...
 
     def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:

@@ -53,7 +53,7 @@ from server.library import Library, step_record
 KINDS = ("slip", "knock")
 SLIP_DISTANCE = 0.25
 """The rope slips once the gripper has carried it this far across the table, metres (checked at
-every tracked frame, i.e. between execution chunks)."""
+every tracked frame, ``app.loop.FRAME_EVERY_MOVING`` apart)."""
 KNOCK_CENTRE = 30
 """Node of the simulated rope (its own numbering) at the middle of the knocked part."""
 KNOCK_NODES = 15

@@ -13,10 +13,10 @@ that still holds the rope stays where it is), lets the rope settle and makes sur
 covers the rope the camera sees (``reacquire``). The chosen scenario's trajectories are warped
 onto the tracked rope (eqs. 13-14), sampled densely, tilted where an arm cannot hold a pose as
 warped (``app.reach.fit_reach``) and raised where a gripper would come too near the table
-(``app.reach.fit_table``); the whole motion is checked against the cell's workspace limits
-before anything moves (``Repeater.check``), then run a few samples at a time with the rope
-tracked in between; where one arm waits for the other (``ropecpd.Sync``), the parts are cut so
-that the wait holds (``split_in_time``).
+(``app.reach.fit_table``); the whole motion of both arms is checked against the cell's workspace
+limits before anything moves (``Repeater.motion``), then run as one, the cell holding an arm
+where it waits for the other (``ropecpd.Sync``), the rope tracked every ``FRAME_EVERY_MOVING``
+seconds of the cell's clock meanwhile.
 """
 
 from __future__ import annotations
@@ -29,10 +29,22 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from app.cell import TABLE, Cell, LimitedCell, Outcome, Pose, Refusal, RestingCell, Sync, TableCell, Waypoint
+from app.cell import (
+    TABLE,
+    Cell,
+    LimitedCell,
+    Motion,
+    Outcome,
+    Pose,
+    Refusal,
+    RestingCell,
+    Sync,
+    TableCell,
+    Waypoint,
+)
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
-from ropecpd.task import settle_syncs
+from ropecpd.checks import positive
 from server.library import Failure, Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
@@ -43,6 +55,11 @@ FRAME_EVERY = 0.1
 CLEAR_FRAMES = 6
 """Frames tracked with the arms out of the camera's view after each step (the tracker loses the
 parts an arm hides and finds them again once they are seen)."""
+FRAME_EVERY_MOVING = 0.1
+"""While a step's motion runs, the rope is tracked every this many seconds of the cell's clock
+(``Cell.execute``'s ``on_tick``): the tool moves at most 2.5 cm a frame at the cell's peak speed of
+0.25 m/s, and a console draws the cloud, the tracked rope and the arms as often as it does with
+the arms still. The same in the console and in ``ropecpd repeat``."""
 GRID_SPACING = 0.06
 """Spacing of the warped grid drawn over the table (the paper's Fig. 10), metres."""
 MAX_RECOVERY_MOVES = 8
@@ -151,55 +168,6 @@ ProgressHook = Callable[[Progress], None]
 
 # --------------------------------------------------------------------------------------------
 # Two arms in time
-
-
-@dataclass(frozen=True)
-class Part:
-    """A piece of a two-arm motion run by one ``cell.execute`` call: each arm's waypoints in it
-    and the syncs between them (indices into these lists)."""
-
-    trajectories: dict[str, list[Waypoint]]
-    syncs: tuple[Sync, ...] = ()
-
-
-def split_in_time(
-    trajectories: Mapping[str, Sequence[Waypoint]], syncs: Sequence[Sync], pieces: int
-) -> list[Part]:
-    """Cut each arm's waypoints into about ``pieces`` consecutive parts (each arm's share in
-    proportion to its length), run one after another, so that every sync still holds: a part
-    ends when every arm has reached its last waypoint in it, so a waypoint waiting for the other
-    arm's waypoint goes into that waypoint's part or a later one. Syncs within a part are
-    passed on to the cell. Parts with no waypoint are dropped."""
-    part: dict[str, np.ndarray] = {}
-    for arm, wps in trajectories.items():
-        n = len(wps)
-        cuts = [round(j * n / pieces) for j in range(pieces + 1)]
-        part[arm] = np.repeat(np.arange(pieces), np.diff(cuts))
-    syncs = [y for y in syncs if y.arm in part and y.after_arm in part]
-
-    def later(y: Sync, by: float) -> None:
-        tail = part[y.arm][y.waypoint :]
-        np.maximum(tail, part[y.arm][y.waypoint] + int(by), out=tail)
-
-    settle_syncs(syncs, lambda y: part[y.after_arm][y.after_waypoint] - part[y.arm][y.waypoint], later)
-    out = []
-    for j in range(pieces):
-        where = {arm: np.flatnonzero(p == j) for arm, p in part.items()}
-        trs = {arm: list(trajectories[arm][w[0] : w[-1] + 1]) for arm, w in where.items() if len(w)}
-        if not trs:
-            continue
-        local = tuple(
-            Sync(
-                y.arm,
-                y.waypoint - int(where[y.arm][0]),
-                y.after_arm,
-                y.after_waypoint - int(where[y.after_arm][0]),
-            )
-            for y in syncs
-            if part[y.arm][y.waypoint] == j and part[y.after_arm][y.after_waypoint] == j
-        )
-        out.append(Part(trs, local))
-    return out
 
 
 def sample_syncs(syncs: Sequence[Sync], at: Mapping[str, np.ndarray]) -> tuple[Sync, ...]:
@@ -322,15 +290,15 @@ def too_many_recoveries(rp: RepeatPlan, made: int, cap: int = MAX_RECOVERY_MOVES
 class Repeater:
     """Plan a step from the tracked rope and run its warped trajectory in the cell: the one loop.
 
-    spacing: the warped trajectory is sampled this densely (metres) and run ``chunk`` samples
-    at a time per arm, the rope tracked between chunks. chunk None runs each step in one
-    ``cell.execute`` call. reach: where the cell would refuse a warped trajectory, tilt the tool
+    spacing: the warped trajectory is sampled this densely (metres) and run as one motion of both
+    arms, the rope tracked every ``frame_every`` seconds of the cell's clock while it runs
+    (``FRAME_EVERY_MOVING``). reach: where the cell would refuse a warped trajectory, tilt the tool
     so that the arm can follow it (``app.reach.fit_reach``; cells that cannot check a trajectory
     beforehand are left alone).
 
     Hooks, each optional, each called in the loop's thread:
 
-    * ``on_frame(observation)``: every tracked frame (between chunks, while clearing the view);
+    * ``on_frame(observation)``: every tracked frame (while a motion runs, while the view clears);
     * ``before_plan(k)``: before decision k of a run (from 0);
     * ``on_plan(plan)``: each decision, before anything moves;
     * ``on_failure(plan)``: the planner needs a recovery; return True when one was taught and
@@ -351,7 +319,7 @@ class Repeater:
         library: Library,
         *,
         spacing: float = 0.04,
-        chunk: int | None = 3,
+        frame_every: float = FRAME_EVERY_MOVING,
         reach: bool = True,
         on_frame: FrameHook | None = None,
         on_plan: PlanHook | None = None,
@@ -364,7 +332,7 @@ class Repeater:
         self.library = library
         self.reach = reach
         self.spacing = spacing
-        self.chunk = chunk
+        self.frame_every = positive("frame_every", frame_every)
         self.on_frame = on_frame
         self.on_plan = on_plan
         self.before_plan = before_plan
@@ -454,14 +422,10 @@ class Repeater:
         return rp
 
     def check(self, rp: RepeatPlan) -> Refusal | None:
-        """The workspace limit the plan's whole motion would break (``app.cell.LimitedCell``: the
-        sweep of both arms together in time, from where they are now); None when it breaks none
-        or the cell cannot say."""
-        cell = self.station.cell
-        if not isinstance(cell, LimitedCell):
-            return None
-        with self.station.lock:
-            return cell.check_motion(rp.trajectories, rp.syncs)
+        """The worst workspace limit the plan's whole motion would break (``motion``); None when
+        it breaks none or the cell cannot say."""
+        m = self.motion(rp)
+        return None if m is None else m.refusal
 
     def record_failure(self, rp: RepeatPlan, kind: str = "planning", detail: str = "") -> str:
         """Keep the decision's rope (its frame's tracked state and cloud) as a failure of the task
@@ -495,13 +459,14 @@ class Repeater:
         return [s.name for s in t.steps] + after
 
     def execute(self, rp: RepeatPlan, timeout: float = 60.0) -> StepReport:
-        """Run the plan's warped trajectories (refused when the plan needs a recovery), a part at
-        a time, the rope tracked after each part (``on_frame``)."""
+        """Run the plan's warped trajectories (refused when the plan needs a recovery, or when the
+        motion would break a workspace limit), both arms in one motion, the rope tracked every
+        ``frame_every`` seconds of the cell's clock meanwhile (``on_frame``) and once at the end."""
         if rp.plan.needs_recovery:
             return StepReport(status="needs_recovery", plan=rp, detail=_needs(rp))
         self.recovery_moves += rp.plan.kind == "recovery"
-        trs = rp.trajectories
-        refusal = self.check(rp)
+        motion = self.motion(rp)
+        refusal = None if motion is None else motion.refusal
         if refusal is not None:
             fid = self.record_failure(rp, "execution", f"{rp.plan.step}: refused: {refusal.detail}")
             return StepReport(
@@ -511,48 +476,54 @@ class Repeater:
                 failure=fid,
                 refusal=refusal,
             )
-        size = max(len(v) for v in trs.values())
-        pieces = 1 if self.chunk is None else max(1, int(np.ceil(size / self.chunk)))
-        parts = split_in_time(trs, rp.syncs, pieces)
+        frames = 0 if motion is None else max(1, int(motion.duration / self.frame_every))
+        seen = [0]
+
+        def tick() -> None:  # in the cell's thread, under its lock: track the rope as it moves
+            seen[0] += 1
+            self._progress(rp.plan.task, "executing", rp, min(seen[0], frames), frames)
+            obs = self.station.observe()
+            if self.on_frame is not None:
+                self.on_frame(obs)
+
         started = time.monotonic()
-        outcome: Outcome | None = None
-        for j, part in enumerate(parts):
-            self._progress(rp.plan.task, "executing", rp, j + 1, len(parts))
-            if self._stop.is_set():
-                return StepReport(
-                    status="stopped",
-                    plan=rp,
-                    outcome=outcome,
-                    detail=f"stopped after {j} of {len(parts)} parts",
-                )
-            with self.station.lock:
-                outcome = self.station.cell.execute(
-                    part.trajectories, timeout=timeout, syncs=part.syncs, stop=self._stop
-                )
-            if outcome.status == "stopped":
-                self.station.observe()
-                return StepReport(
-                    status="stopped",
-                    plan=rp,
-                    outcome=outcome,
-                    detail=f"{outcome.detail} (part {j + 1} of {len(parts)})",
-                )
-            if self.on_frame is not None or j == len(parts) - 1 or not outcome.ok:
-                obs = self.station.observe()
-                if self.on_frame is not None:
-                    self.on_frame(obs)
-            if not outcome.ok:
-                # the rope as the failed step left it (the frame just tracked), kept for Review
-                after = replace(rp, observation=obs)
-                fid = self.record_failure(after, "execution", f"{rp.plan.step}: {outcome.detail}")
-                return StepReport(
-                    status="failed", plan=rp, outcome=outcome, detail=outcome.detail, failure=fid
-                )
+        if self._stop.is_set():
+            return StepReport(status="stopped", plan=rp, detail="stopped before the motion began")
+        with self.station.lock:
+            outcome = self.station.cell.execute(
+                rp.trajectories,
+                timeout=timeout,
+                syncs=rp.syncs,
+                stop=self._stop,
+                on_tick=tick,
+                tick_every=self.frame_every,
+            )
+        obs = self.station.observe()
+        if self.on_frame is not None:
+            self.on_frame(obs)
+        if outcome.status == "stopped":
+            return StepReport(status="stopped", plan=rp, outcome=outcome, detail=outcome.detail)
+        if not outcome.ok:
+            # the rope as the failed step left it (the frame just tracked), kept for Review
+            fid = self.record_failure(
+                replace(rp, observation=obs), "execution", f"{rp.plan.step}: {outcome.detail}"
+            )
+            return StepReport(status="failed", plan=rp, outcome=outcome, detail=outcome.detail, failure=fid)
         took = time.monotonic() - started
         self.after = rp.plan.step if rp.plan.kind == "recovery" else None
         return StepReport(
             status="done", plan=rp, outcome=outcome, detail=f"{rp.plan.step} done in {took:.1f} s"
         )
+
+    def motion(self, rp: RepeatPlan) -> Motion | None:
+        """The plan's whole motion as the cell will run it from where the arms are now, checked
+        against its workspace limits (``app.cell.LimitedCell``: ``refusal`` says the worst break);
+        None for a cell that cannot say."""
+        cell = self.station.cell
+        if not isinstance(cell, LimitedCell):
+            return None
+        with self.station.lock:
+            return cell.plan_motion(rp.trajectories, rp.syncs, check=True)
 
     def _progress(
         self, task: str, phase: str, rp: RepeatPlan | None = None, part: int = 0, parts: int = 0

@@ -4,7 +4,7 @@ Each trial lays a new rope (``app.scenes.trial_rope``: the training rope bent, t
 degrees and shifted up to 5 cm, from the trial's seed) in a fresh simulated cell, then loops the
 console's own repeat path (``app.teaching.Repeater``): camera cloud -> tracker (never the ground
 truth) -> planner (the most similar taught step or recovery, eq. 12) -> its trajectory warped onto
-the tracked rope (eqs. 13-14) -> IK and execution in the cell, tracking between chunks. It stops
+the tracked rope (eqs. 13-14) -> IK and execution in the cell, tracking as it moves. It stops
 when the task's last step has run, when the planner asks for a recovery (best similarity below
 80 %), when the cell refuses a trajectory, or when the planner picks a recovery move after
 ``app.teaching.MAX_RECOVERY_MOVES`` of them have run (the rope is not recovering). The trial is

@@ -95,7 +95,7 @@ def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: rep
     cell, station, library = trial.cell, trial.station, trial.library
     repeat.lay_trial_rope(cell, 5)
     station.restart_tracking()
-    repeater = Repeater(station, library, chunk=None)
+    repeater = Repeater(station, library)
     rp = repeater.plan("z_shape")
     assert not rp.plan.needs_recovery
     report = repeater.execute(rp, timeout=0.5)  # the arm cannot get there in time
@@ -130,7 +130,7 @@ def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Tria
     cell, station, library = trial.cell, trial.station, trial.library
     repeat.lay_trial_rope(cell, 8)
     station.restart_tracking()
-    repeater = Repeater(station, library, chunk=None)  # one long part: stopping between parts is not enough
+    repeater = Repeater(station, library)
     rp = repeater.plan("z_shape")
     start = cell.time
     done: list = []

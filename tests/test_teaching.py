@@ -142,7 +142,7 @@ def test_repeat_recovery_and_review(cell: SimCell, tmp_path: Path) -> None:
     assert np.linalg.norm(plan.warped["left"] - plan.taught["left"], axis=1).max() < 0.03
     report = repeat.execute(plan)
     assert report.status == "done", report.detail
-    assert len(frames) > 1  # tracked between chunks
+    assert len(frames) > 1  # tracked while the motion ran
     end = station.observe().nodes
     assert np.linalg.norm(end[0] - draft.state[0]) > 0.05  # the rope was dragged
 

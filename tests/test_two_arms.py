@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.cell import Sync, Waypoint
-from app.loop import Repeater, split_in_time
+from app.loop import Repeater
 from app.sim import SimCell
 from app.teaching import Station, TeachSession, tool_down
 from server.library import Library, read_task
@@ -63,26 +63,6 @@ def test_the_cell_refuses_syncs_that_name_no_waypoint_or_wait_in_a_circle(cell: 
         cell.execute(_moves(), syncs=[Sync("right", 1, "left", 1), Sync("left", 1, "right", 1)])
 
 
-def test_parts_of_a_synced_motion_keep_every_wait() -> None:
-    trs = {"left": list(range(12)), "right": list(range(12))}
-    syncs = [Sync("right", 2, "left", 9), Sync("left", 11, "right", 10)]
-    parts = split_in_time(trs, syncs, pieces=4)  # type: ignore[arg-type]
-    where: dict[str, dict[int, tuple[int, int]]] = {"left": {}, "right": {}}
-    for j, part in enumerate(parts):
-        for arm, wps in part.trajectories.items():
-            for k, w in enumerate(wps):
-                where[arm][w] = (j, k)  # type: ignore[index]
-    assert sorted(where["left"]) == list(range(12)) and sorted(where["right"]) == list(range(12))
-    for y in syncs:
-        (pa, ka), (pb, kb) = where[y.arm][y.waypoint], where[y.after_arm][y.after_waypoint]
-        assert pa >= pb  # never in a part before the one where the awaited waypoint is reached
-        if pa == pb:  # in the same part, the cell is told
-            assert Sync(y.arm, ka, y.after_arm, kb) in parts[pa].syncs
-    # without syncs: the arms' shares, in proportion, in every part
-    plain = split_in_time(trs, [], pieces=4)  # type: ignore[arg-type]
-    assert [len(p.trajectories["left"]) for p in plain] == [3, 3, 3, 3]
-
-
 def test_a_wait_taught_by_the_operator_is_saved_warped_and_repeated(cell: SimCell, tmp_path: Path) -> None:
     cell.reset(4, "straight")
     station = Station(cell)
@@ -114,7 +94,7 @@ def test_a_wait_taught_by_the_operator_is_saved_warped_and_repeated(cell: SimCel
     np.testing.assert_allclose(
         rp.trajectories["right"][y.waypoint].position, rp.plan.trajectories["right"].positions[1]
     )
-    # run in parts, the rope tracked between them (each part's outcome holds its own events)
+    # run as one motion, the rope tracked as it runs
     events: list = []
     execute = cell.execute
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -160,8 +160,10 @@ class CameraCell:
         timeout: float = 60.0,
         syncs: Sequence[Sync] = (),
         stop: threading.Event | None = None,
+        on_tick: Callable[[], None] | None = None,
+        tick_every: float = 0.1,
     ) -> Outcome:
-        return self.cell.execute(trajectories, timeout, syncs, stop)
+        return self.cell.execute(trajectories, timeout, syncs, stop, on_tick, tick_every)
 
     def close_gripper(self, arm: Arm) -> bool:
         return self.cell.close_gripper(arm)
@@ -193,9 +195,11 @@ class CameraCell:
         """``app.cell.CheckingCell``."""
         return self.cell.check(arm, list(waypoints))
 
-    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+    def plan_motion(
+        self, trajectories: Trajectories, syncs: Sequence[Sync] = (), check: bool = False
+    ) -> Motion:
         """``app.cell.LimitedCell``."""
-        return self.cell.plan_motion(trajectories, syncs)
+        return self.cell.plan_motion(trajectories, syncs, check)
 
     def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
         """``app.cell.LimitedCell``."""

@@ -913,10 +913,13 @@ class SimCell:
         return plan.bad, plan.error
 
     @_locked
-    def plan_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Motion:
+    def plan_motion(
+        self, trajectories: Trajectories, syncs: Sequence[Sync] = (), check: bool = False
+    ) -> Motion:
         """The motion ``execute`` would run from where the arms are now, both arms on one clock
         (syncs applied), every control step's joints, and where the grippers act; nothing moves.
-        Implements ``app.cell.LimitedCell``."""
+        ``check``: its ``refusal`` also says the worst workspace limit it breaks. Implements
+        ``app.cell.LimitedCell``."""
         plans: dict[Arm, _ArmPlan] = {}
         for arm, wps in trajectories.items():
             self._arm(arm)
@@ -948,7 +951,14 @@ class SimCell:
             ),
             key=lambda e: e.time,
         )
-        return Motion(dt=dt, arms=arms, events=tuple(events))
+        refusal = None
+        if check:
+            if self._checker is None:
+                bases = {arm: self._kin[arm].base for arm in ARMS}
+                urdf = coarse_panda_urdf() if self.config.coarse_visuals else PANDA_URDF
+                self._checker = MotionChecker(urdf, bases, self.config.table, self.config.limits)
+            refusal = self._checker.check(arms, dt)
+        return Motion(dt=dt, arms=arms, events=tuple(events), refusal=refusal)
 
     @_locked
     def check_motion(self, trajectories: Trajectories, syncs: Sequence[Sync] = ()) -> Refusal | None:
@@ -956,14 +966,7 @@ class SimCell:
         apart, every pose reachable) the motion would break, planned exactly as ``execute`` would
         run it from where the arms are now, both arms together in time; None when it breaks none.
         Implements ``app.cell.LimitedCell``; nothing moves."""
-        motion = self.plan_motion(trajectories, syncs)
-        if motion.refusal is not None:
-            return motion.refusal
-        if self._checker is None:
-            bases = {arm: self._kin[arm].base for arm in ARMS}
-            urdf = coarse_panda_urdf() if self.config.coarse_visuals else PANDA_URDF
-            self._checker = MotionChecker(urdf, bases, self.config.table, self.config.limits)
-        return self._checker.check(motion.arms, motion.dt)
+        return self.plan_motion(trajectories, syncs, check=True).refusal
 
     def _sweep(
         self, arm: Arm, plan: _ArmPlan | None, waypoints: Sequence[Waypoint], length: int
@@ -992,6 +995,8 @@ class SimCell:
         timeout: float = 60.0,
         syncs: Sequence[Sync] = (),
         stop: threading.Event | None = None,
+        on_tick: Callable[[], None] | None = None,
+        tick_every: float = 0.1,
     ) -> Outcome:
         """Run a waypoint list per arm, both arms at once, and wait until done.
 
@@ -1006,6 +1011,8 @@ class SimCell:
         within ``reach_tol`` of its last waypoint by ``timeout`` simulated seconds (blocked, or a
         trajectory longer than the timeout). ``stopped`` within a control step of ``stop`` being
         set (from any thread: it is read without the cell's lock); the arms hold where they are.
+        ``on_tick()`` runs every ``tick_every`` simulated seconds of the motion and of the settling
+        after it, under the cell's lock (it may read the cell: the lock is re-entrant).
         """
         cfg = self.config
         plans: dict[Arm, _ArmPlan] = {}
@@ -1033,7 +1040,10 @@ class SimCell:
         length = max((len(p.samples) for p in plans.values()), default=0)
         limit = int(round(timeout / cfg.time_step))
         dt = cfg.time_step
+        every = max(1, int(round(tick_every / cfg.time_step)))
         for i in range(min(length, limit)):
+            if on_tick is not None and i % every == every - 1:
+                on_tick()
             if stop is not None and stop.is_set():
                 for arm in plans:
                     s = self._arms[arm]
@@ -1081,6 +1091,7 @@ class SimCell:
             )
         # let the arms settle onto their last waypoint
         pending = set(plans)
+        ticks = 0
         while pending and self.time - start < timeout:
             for arm in list(pending):
                 last = trajectories[arm][len(trajectories[arm]) - 1]
@@ -1088,6 +1099,9 @@ class SimCell:
                     pending.discard(arm)
             if pending:
                 self._tick()
+                ticks += 1
+                if on_tick is not None and ticks % every == 0:
+                    on_tick()
         if pending:
             arm = sorted(pending)[0]
             err = np.linalg.norm(self.pose(arm).position - trajectories[arm][-1].position)
