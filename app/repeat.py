@@ -38,11 +38,12 @@ import numpy as np
 from tqdm import tqdm
 
 from app import tasks
+from app.cell import Cell, ImageCell
 from app.loop import MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, finished
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
 from app.station import Observation, Station
-from server import messages
+from app.stream import CellStream
 from server.library import Library, Task
 from server.session import SessionRecorder
 from server.settings import default_recordings_dir
@@ -110,36 +111,40 @@ class TrialResult:
 
 
 class TrialRecorder:
-    """The session MCAP of one trial: frames, decisions, grasp events, failures."""
+    """The session MCAP of one trial, on the topics and schemas the console streams live
+    (``app.stream.CellStream``): every tracked frame with the arms' link frames (and their meshes
+    once), the camera's image at each decision, the decisions with their warped waypoints and
+    grid, grasp events and failures; the simulator's rope at the end on tracker ``ground_truth``."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, cell: Cell):
         path.unlink(missing_ok=True)  # a trial run again replaces its recording
         self.session = SessionRecorder(path)
-        self.frames = 0
+        self.cell = cell
+        self.stream = CellStream(self.session, cell, tracker=FRAME_TRACKER)
+        self.truth_frames = 0
 
-    def frame(self, obs: Observation, tracker: str = FRAME_TRACKER) -> None:
+    def frame(self, obs: Observation, image: bool = False) -> None:
+        """A tracked frame, the arms as they stand (and the camera's image, with ``image``)."""
+        joints = {arm: self.cell.joints(arm) for arm in self.cell.arms}
+        shot = self.cell.last_image() if image and isinstance(self.cell, ImageCell) else None
+        self.stream.frame(obs, joints, shot)
+
+    def truth(self, obs: Observation) -> None:
+        """The simulator's rope (``obs.nodes``) on tracker ``ground_truth``, for review only."""
         q = obs.quality
         fit = {} if q is None else asdict(q)
-        self.session.frame(
-            tracker, self.frames, obs.cloud.points, obs.nodes, fit, {"update_ms": 0.0, "total_ms": 0.0}
-        )
-        self.frames += 1
+        timing = {"update_ms": 0.0, "total_ms": 0.0}
+        self.session.frame(TRUTH_TRACKER, self.truth_frames, obs.cloud.points, obs.nodes, fit, timing)
+        self.truth_frames += 1
 
     def decision(self, rp: RepeatPlan) -> None:
-        plan = rp.plan
-        self.session.decision(plan.record(), plan.poses(), plan.grid)
+        """A decision (the loop's ``on_plan``): the frame it was made on, with the camera's image."""
+        self.frame(rp.observation, image=True)
+        self.stream.plan(rp)
 
-    def grasps(self, report: StepReport) -> None:
-        outcome = report.outcome
-        for e in () if outcome is None else outcome.events:
-            rec = messages.GraspRecord(
-                arm=e.arm, waypoint=e.waypoint, gripper=e.gripper, grasped=e.grasped, time=time.time()
-            )
-            self.session.event("/events/grasp", rec)
-
-    def failure(self, library: Library, task: str, failure_id: str | None) -> None:
-        if failure_id is not None:
-            self.session.event("/events/failure", library.failure(task, failure_id).record(task))
+    def step(self, report: StepReport, library: Library, task: str) -> None:
+        """What became of a decision (the loop's ``after_step``): grasps and its failure, if any."""
+        self.stream.step(report, library, task)
 
     def close(self) -> None:
         self.session.close()
@@ -188,7 +193,7 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
     lay_trial_rope(cell, seed)
     station.restart_tracking()
     path = trial.out / f"trial-{index:03d}.mcap"
-    rec = TrialRecorder(path)
+    rec = TrialRecorder(path, cell)
     result = TrialResult(index=index, seed=seed, success=False, reason="", recording=str(path))
 
     def frame(obs: Observation) -> None:
@@ -197,7 +202,6 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
             hooks.on_frame(trial, obs)
 
     def failure(rp: RepeatPlan) -> bool:
-        rec.failure(trial.library, spec.name, rp.plan.failure)
         return hooks.on_failure is not None and hooks.on_failure(trial, rp, rec)
 
     def before(k: int) -> None:
@@ -211,7 +215,7 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         on_plan=rec.decision,
         before_plan=before,
         on_failure=failure,
-        after_step=rec.grasps,
+        after_step=lambda report: rec.step(report, trial.library, spec.name),
     )
     try:
         rec.frame(station.observe())
@@ -226,7 +230,7 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         if truth is not None:
             obs = station.latest
             if obs is not None:
-                rec.frame(Observation(cloud=obs.cloud, nodes=truth, time=obs.time), tracker=TRUTH_TRACKER)
+                rec.truth(Observation(cloud=obs.cloud, nodes=truth, time=obs.time))
         goal = trial.task.goal
         if goal is None:
             raise RuntimeError(f"task {spec.name!r} has no goal shape: teach it again")
