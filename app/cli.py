@@ -176,6 +176,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--inject-failures", action="store_true")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="worker processes (default: the machine's cores; 1 with --inject-failures, whose "
+        "trials learn from one another in order)",
+    )
     p.set_defaults(run=_repeat)
     return parser
 

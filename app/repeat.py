@@ -25,16 +25,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import shutil
 import sys
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from app import tasks
@@ -284,12 +288,19 @@ def new_trial(task: str, source: Path | None = None, out: Path | None = None) ->
     """A cell, a station and a working library for repeating ``task``."""
     spec = tasks.spec(task)
     library, _ = open_library(task, source or default_recordings_dir())
+    out = _run_folder(task, out)
+    cell = SimCell(seed=0)
+    return Trial(spec, library, cell, Station(cell), out)
+
+
+def _run_folder(task: str, out: Path | None) -> Path:
+    """Where a run's trial recordings go (made if missing): ``out``, or a new folder under
+    ``recordings/sessions/``."""
     if out is None:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = default_recordings_dir() / "sessions" / f"repeat-{task}-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
-    cell = SimCell(seed=0)
-    return Trial(spec, library, cell, Station(cell), out)
+    return out
 
 
 def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, Any]:
@@ -361,6 +372,26 @@ class Campaign(Protocol):
         ...
 
 
+def default_jobs() -> int:
+    """Worker processes for a run of trials: the cores this process may use."""
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+_worker: Trial | None = None
+"""A worker process's own cell, station and working library (``_worker_start``)."""
+
+
+def _worker_start(task: str, source: Path | None, out: Path) -> None:
+    global _worker
+    threadpool_limits(1)
+    _worker = new_trial(task, source, out)
+
+
+def _worker_trial(index: int, seed: int) -> TrialResult:
+    assert _worker is not None, "the worker was not started"
+    return run_trial(_worker, index, seed)
+
+
 def repeat(
     task: str,
     trials: int,
@@ -370,28 +401,69 @@ def repeat(
     source: Path | None = None,
     out: Path | None = None,
     campaign: Campaign | None = None,
+    jobs: int | None = None,
 ) -> dict[str, Any]:
-    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...) one after another in one cell,
-    each through the one task loop (``run_trial``) with the ``campaign``'s hooks where given;
-    returns the summary (``summary``, plus what the campaign reports)."""
-    trial = new_trial(task, source, out)
-    results: list[TrialResult] = []
+    """Run ``trials`` trials of ``task`` (seeds seed, seed + 1, ...), each through the one task
+    loop (``run_trial``) with the ``campaign``'s hooks where given; returns the summary
+    (``summary``, plus what the campaign reports).
+
+    ``jobs`` worker processes (default: the machine's cores, ``default_jobs``) each run trials in
+    their own cell, one BLAS thread each, as one process does: a trial rebuilds the cell from its
+    seed, so its result does not depend on which process ran it or what ran before. A campaign
+    runs in one process, in order (a recovery taught in one trial is what later trials use), so
+    ``jobs`` is 1 there and more is an error."""
+    if jobs is None:
+        jobs = 1 if campaign is not None else default_jobs()
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    if campaign is not None and jobs > 1:
+        raise ValueError(
+            "a run with injected failures runs its trials in order in one process "
+            "(a recovery taught in one trial is used by the next): use --jobs 1"
+        )
     started = time.perf_counter()
     desc = campaign.desc if campaign is not None else f"repeat {task}"
     bar = tqdm(total=trials, desc=desc, file=sys.stderr, disable=not progress, unit="trial")
+    results: list[TrialResult] = []
+
+    def done(r: TrialResult) -> None:
+        results.append(r)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+
+    jobs = min(jobs, trials)
     try:
-        for i in range(trials):
-            r = run_trial(trial, i, seed + i, None if campaign is None else campaign.hooks(i))
-            if campaign is not None:
-                campaign.after(trial, i, r)
-            results.append(r)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+        if jobs == 1:
+            trial = new_trial(task, source, out)
+            out = trial.out
+            try:
+                with threadpool_limits(1):
+                    for i in range(trials):
+                        r = run_trial(trial, i, seed + i, None if campaign is None else campaign.hooks(i))
+                        if campaign is not None:
+                            campaign.after(trial, i, r)
+                        done(r)
+            finally:
+                trial.cell.close()
+        else:
+            out = _run_folder(task, out)
+            pool = ProcessPoolExecutor(
+                max_workers=jobs,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_start,
+                initargs=(task, source, out),
+            )
+            try:
+                for f in as_completed([pool.submit(_worker_trial, i, seed + i) for i in range(trials)]):
+                    done(f.result())
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
-        trial.cell.close()
+    results.sort(key=lambda r: r.index)
     out_summary = summary(results, task, time.perf_counter() - started)
-    out_summary["recordings"] = str(trial.out)
+    out_summary["recordings"] = str(out)
+    out_summary["jobs"] = jobs
     if campaign is not None:
         out_summary.update(campaign.report(results))
     return out_summary
@@ -433,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
             from app import failures
 
             campaign = failures.Injections(args.task)
-        s = repeat(args.task, args.trials, args.seed, campaign=campaign)
+        s = repeat(args.task, args.trials, args.seed, campaign=campaign, jobs=args.jobs)
     except (ValueError, FileNotFoundError) as exc:
         print(f"ropecpd repeat: {exc}", file=sys.stderr)
         return 2

@@ -85,15 +85,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--task", action="append", choices=sorted(TARGETS))
     p.add_argument("--no-failures", action="store_true")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores)")
     p.add_argument("--json", type=Path, help="write every summary to this file")
     p.add_argument("--picture", type=Path, help="draw a trial (taught vs warped) to this PNG")
     args = p.parse_args(argv)
     out: dict[str, object] = {}
     for task in (args.task or list(TARGETS)) if args.trials > 0 else []:
-        s = repeat.repeat(task, args.trials, args.seed)
+        s = repeat.repeat(task, args.trials, args.seed, jobs=args.jobs)
         out[task] = s
         t = s["seconds_per_trial"]
-        print(f"{task} ({s['trials']} trials, seeds {args.seed}-{args.seed + args.trials - 1})")
+        print(
+            f"{task} ({s['trials']} trials, seeds {args.seed}-{args.seed + args.trials - 1}, "
+            f"{s['jobs']} processes, {s['seconds']:.0f} s in all)"
+        )
         row(
             "success rate",
             f"{s['success_rate']:.0%} ({s['successes']}/{s['trials']})",

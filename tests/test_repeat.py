@@ -104,11 +104,17 @@ def test_shipped_tasks_hold_their_taught_steps_and_goals() -> None:
 
 
 def test_repeat_cli_runs_real_trials_and_records_them(shipped: Path, capsys: pytest.CaptureFixture) -> None:
-    code = cli_main(["repeat", "--task", "z_shape", "--trials", "2", "--seed", "11", "--json"])
+    code = cli_main(["repeat", "--task", "z_shape", "--trials", "2", "--seed", "11", "--json", "--jobs", "2"])
     assert code == 0
     out = capsys.readouterr()
     report = json.loads(out.out)  # one JSON object on stdout; the progress bar went to stderr
-    assert report["trials"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    assert report["trials"] == 2 and report["jobs"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    # a trial's result is its seed's, whichever process ran it and whatever ran before it
+    alone = repeat.repeat("z_shape", 1, 12, progress=False, source=shipped, jobs=1)["per_trial"][0]
+    assert [t["seed"] for t in report["per_trial"]] == [11, 12]
+    twin = report["per_trial"][1]
+    assert alone["success"] == twin["success"] and alone["shape_distance"] == twin["shape_distance"]
+    assert [s["eta"] for s in alone["steps"]] == [s["eta"] for s in twin["steps"]]
     assert "repeat z_shape" in out.err
     assert report["successes"] >= 1
     for t in report["per_trial"]:
