@@ -96,6 +96,17 @@ class Sampling:
     max_angle: float = math.pi / 2
 
 
+def tube_frame(C: np.ndarray, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At each point of the centreline C (K, 3): V (K, 3), the unit normal towards the camera
+    centre ``eye`` (3,), and B (K, 3), the unit binormal across the tube as the camera sees it."""
+    T = np.gradient(C, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    V = eye - C
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    return V, np.cross(T, V)
+
+
 def seen_half_cloud(
     C: np.ndarray,
     eye: np.ndarray,
@@ -109,12 +120,7 @@ def seen_half_cloud(
     sphere: (centre (3,), radius) of a sphere that hides what lies behind it from the camera.
     hidden: (f0, f1) arclength fractions of the rope removed from the cloud.
     """
-    T = np.gradient(C, axis=0)
-    T /= np.linalg.norm(T, axis=1, keepdims=True)
-    V = eye - C
-    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    B = np.cross(T, V)
+    V, B = tube_frame(C, eye)
     r, per = sampling.radius, sampling.per
     if sampling.law == "width":
         u = rng.uniform(-1.0, 1.0, size=(len(C), per))

@@ -75,10 +75,7 @@ marker_fractions = clouds.marker_fractions
 @dataclass(frozen=True)
 class Scene:
     camera: np.ndarray  # (3,)
-    radius: float = 0.008
-    noise: float = 0.003
-    voxel: float = 0.01
-    outliers: float = 0.05
+    sampling: clouds.Sampling = clouds.Sampling()
     sphere_radius: float = 0.06
 
 
@@ -90,16 +87,13 @@ def synth_cloud(
     occluder: arclength fraction of the rope under the sphere's centre, or None.
     """
     C = centreline(markers)
-    sampling = clouds.Sampling(
-        radius=scene.radius, noise=scene.noise, voxel=scene.voxel, outliers=scene.outliers
-    )
     sphere = None
     if occluder is not None:
         sphere = (
-            clouds.sphere_over(C, scene.camera, occluder, scene.sphere_radius, scene.radius),
+            clouds.sphere_over(C, scene.camera, occluder, scene.sphere_radius, scene.sampling.radius),
             scene.sphere_radius,
         )
-    return clouds.seen_half_cloud(C, scene.camera, sampling, rng, sphere=sphere)
+    return clouds.seen_half_cloud(C, scene.camera, scene.sampling, rng, sphere=sphere)
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,7 +193,7 @@ def deform(args: argparse.Namespace) -> dict:
                     frames = clip[idx]
                     top = frames.reshape(-1, 3)
                     camera = np.array([top[:, 0].mean(), top[:, 1].mean(), top[:, 2].max() + 1.0])
-                    scene = Scene(camera=camera, radius=args.radius)
+                    scene = Scene(camera=camera, sampling=clouds.Sampling(radius=args.radius))
                     frac = marker_fractions(frames[0])
                     fr_occ = np.linspace(1 / 3, 2 / 3, len(frames)) if occl else [None] * len(frames)
                     ys = [synth_cloud(m, scene, rng, o) for m, o in zip(frames, fr_occ, strict=True)]

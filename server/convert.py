@@ -6,9 +6,10 @@ Every refusal is an :class:`ApiError` whose ``detail`` names the argument and th
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+from pydantic import BaseModel
 from scipy.spatial.transform import Rotation
 
 import ropecpd
@@ -25,6 +26,15 @@ class ApiError(Exception):
         super().__init__(detail)
         self.status = status
         self.detail = detail
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def model_of(model: type[M], source: object, **given: Any) -> M:
+    """``model`` built from ``source``'s attributes of its fields' names, ``given`` taking the
+    place of those it names (what the edge says of an object it does not copy field by field)."""
+    return model(**{k: given[k] if k in given else getattr(source, k) for k in model.model_fields})
 
 
 def points(

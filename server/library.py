@@ -29,7 +29,7 @@ import numpy as np
 import ropecpd
 
 from . import messages
-from .convert import ARMS, quaternions, syncs_out, waypoints_out
+from .convert import ARMS, model_of, quaternions, syncs_out, waypoints_out
 from .recordings import (
     BadRecording,
     McapFile,
@@ -164,17 +164,7 @@ class Plan:
         return {arm: (tr.positions, quaternions(tr.rotations)) for arm, tr in self.trajectories.items()}
 
     def record(self) -> messages.DecisionRecord:
-        return messages.DecisionRecord(
-            task=self.task,
-            step=self.step,
-            kind=self.kind,
-            similarities=self.similarities,
-            similarity=self.similarity,
-            threshold=self.threshold,
-            needs_recovery=self.needs_recovery,
-            failure=self.failure,
-            time=time.time(),
-        )
+        return model_of(messages.DecisionRecord, self, time=time.time())
 
 
 @dataclass

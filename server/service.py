@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
-from fastapi import Request, WebSocket
+from fastapi import Depends, Request, WebSocket
 
 from .library import Library
 from .session import SessionRegistry, SessionStream
@@ -59,6 +60,10 @@ class Service:
 
 def get_service(request: Request) -> Service:
     return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+"""A route's parameter that receives the app's one ``Service``."""
 
 
 def ws_service(websocket: WebSocket) -> Service:

@@ -22,6 +22,14 @@ def trial(tmp_path_factory: pytest.TempPathFactory) -> repeat.Trial:
     t.cell.close()
 
 
+def _planned(trial: repeat.Trial, seed: int):
+    """The loop on this seed's trial rope, tracked afresh, and its first decision."""
+    repeat.lay_trial_rope(trial.cell, seed)
+    trial.station.restart_tracking()
+    repeater = Repeater(trial.station, trial.library)
+    return repeater, repeater.plan("z_shape")
+
+
 def test_clearing_the_view_leaves_an_arm_that_holds_the_rope_where_it_is(trial: repeat.Trial) -> None:
     cell, station = trial.cell, trial.station
     repeat.lay_trial_rope(cell, 3)
@@ -92,11 +100,8 @@ def test_a_preview_records_no_failure_until_the_operator_keeps_it(trial: repeat.
 
 
 def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: repeat.Trial) -> None:
-    cell, station, library = trial.cell, trial.station, trial.library
-    repeat.lay_trial_rope(cell, 5)
-    station.restart_tracking()
-    repeater = Repeater(station, library)
-    rp = repeater.plan("z_shape")
+    library = trial.library
+    repeater, rp = _planned(trial, 5)
     assert not rp.plan.needs_recovery
     report = repeater.execute(rp, timeout=0.5)  # the arm cannot get there in time
     assert report.status == "failed" and report.failure is not None
@@ -108,11 +113,8 @@ def test_a_step_whose_execution_fails_is_kept_as_an_execution_failure(trial: rep
 def test_the_loop_refuses_a_step_that_would_break_a_limit_before_anything_moves(trial: repeat.Trial) -> None:
     from dataclasses import replace
 
-    cell, station, library = trial.cell, trial.station, trial.library
-    repeat.lay_trial_rope(cell, 6)
-    station.restart_tracking()
-    repeater = Repeater(station, library)
-    rp = repeater.plan("z_shape")
+    cell, library = trial.cell, trial.library
+    repeater, rp = _planned(trial, 6)
     arm = next(iter(rp.trajectories))
     sunk = [replace(w, position=w.position - [0, 0, 0.05]) for w in rp.trajectories[arm]]  # into the table
     q = cell.joints(arm).positions.copy()
@@ -127,11 +129,8 @@ def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Tria
     import threading
     import time
 
-    cell, station, library = trial.cell, trial.station, trial.library
-    repeat.lay_trial_rope(cell, 8)
-    station.restart_tracking()
-    repeater = Repeater(station, library)
-    rp = repeater.plan("z_shape")
+    cell = trial.cell
+    repeater, rp = _planned(trial, 8)
     start = cell.time
     done: list = []
     worker = threading.Thread(target=lambda: done.append(repeater.execute(rp)))

@@ -207,22 +207,24 @@ def test_voxel_functions_reject_bad_clouds() -> None:
         P.voxel_downsample_to_count(np.zeros((5, 3)), 0)
 
 
-def test_statistical_outlier_mask_flags_isolated_points() -> None:
-    rng = np.random.default_rng(7)
+def _rope_and_outliers(seed: int, gap: float, count: int) -> np.ndarray:
+    """2000 points on a tube, then ``count`` points at least ``gap`` from all of them."""
+    rng = np.random.default_rng(seed)
     rope = _tube(2000, rng)
-    outliers = _far_from(rope, rng.uniform(-1.0, 1.0, (80, 3)), 0.2)[:20]
-    pts = np.vstack([rope, outliers])
+    outliers = _far_from(rope, rng.uniform(-1.0, 1.0, (80, 3)), gap)[:count]
+    assert len(outliers) == count
+    return np.vstack([rope, outliers])
+
+
+def test_statistical_outlier_mask_flags_isolated_points() -> None:
+    pts = _rope_and_outliers(7, 0.2, 20)
     keep = P.statistical_outlier_mask(pts, k=16, std_ratio=1.0)
-    assert len(outliers) == 20
     assert keep[:2000].mean() > 0.97
     assert not keep[2000:].any()
 
 
 def test_radius_outlier_mask_flags_points_without_neighbours() -> None:
-    rng = np.random.default_rng(8)
-    rope = _tube(2000, rng)
-    outliers = _far_from(rope, rng.uniform(-1.0, 1.0, (80, 3)), 0.1)[:40]
-    pts = np.vstack([rope, outliers])
+    pts = _rope_and_outliers(8, 0.1, 40)
     keep = P.radius_outlier_mask(pts, radius=0.02, min_neighbors=5)
     assert keep[:2000].all()
     assert not keep[2000:].any()

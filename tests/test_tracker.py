@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,9 @@ import pytest
 import ropecpd
 from ropecpd.initialize import resample_chain
 from ropecpd.tracker import lle_weights, project_inextensible
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from clouds import tube_frame  # noqa: E402  (the benches' tube model: one frame on the tube)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CAMERA = np.array([0.3, 0.0, 1.5])
@@ -33,12 +37,7 @@ def seen_cloud(
     outliers: float = 0.05,
 ) -> np.ndarray:
     """Half tube facing CAMERA (samples uniform across the projected width), 2 mm noise, outliers."""
-    T = np.gradient(curve, axis=0)
-    T /= np.linalg.norm(T, axis=1, keepdims=True)
-    V = CAMERA - curve
-    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    B = np.cross(T, V)
+    V, B = tube_frame(curve, CAMERA)
     u = rng.uniform(-1, 1, size=(len(curve), 2))
     P = curve[:, None] + RADIUS * (u[..., None] * B[:, None] + np.sqrt(1 - u * u)[..., None] * V[:, None])
     s = np.repeat(np.linspace(0, 1, len(curve)), 2)

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -154,16 +155,9 @@ class CameraCell:
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:
         return self.cell.follow(arm, position, rotation)
 
-    def execute(
-        self,
-        trajectories: Trajectories,
-        timeout: float = 60.0,
-        syncs: Sequence[Sync] = (),
-        stop: threading.Event | None = None,
-        on_tick: Callable[[], None] | None = None,
-        tick_every: float = 0.1,
-    ) -> Outcome:
-        return self.cell.execute(trajectories, timeout, syncs, stop, on_tick, tick_every)
+    def execute(self, trajectories: Trajectories, *args: Any, **options: Any) -> Outcome:
+        """``Cell.execute`` on the mirrored cell, with its parameters."""
+        return self.cell.execute(trajectories, *args, **options)
 
     def close_gripper(self, arm: Arm) -> bool:
         return self.cell.close_gripper(arm)

@@ -8,6 +8,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 from app.console.camera import CameraCell
 from app.teaching import Observation, Station
@@ -22,28 +23,22 @@ MAX_STEP = 0.1
 """The most simulated time one turn of the loop advances the cell by, seconds."""
 
 
+@dataclass(eq=False)
 class LiveView:
     """The scene loop over ``station``. draw(obs) puts a frame in the scene; status(obs) writes
     the status line; rate() gives the updates of the last second. The loop waits while
     ``paused`` is set, and ends when ``stopped`` is (or at :meth:`close`)."""
 
-    def __init__(
-        self,
-        station: Station,
-        draw: Callable[[Observation], None],
-        status: Callable[[Observation], None],
-        rate: Callable[[], float],
-        paused: threading.Event,
-        on_error: Callable[[str, BaseException], None],
-    ):
-        self.station = station
-        self.draw = draw
-        self.status = status
-        self.rate = rate
-        self.paused = paused
-        self.on_error = on_error
+    station: Station
+    draw: Callable[[Observation], None]
+    status: Callable[[Observation], None]
+    rate: Callable[[], float]
+    paused: threading.Event
+    on_error: Callable[[str, BaseException], None]
+
+    def __post_init__(self) -> None:
         self.stopped = threading.Event()
-        cell = station.cell
+        cell = self.station.cell
         self._camera = cell if isinstance(cell, CameraCell) else None
         self._thread = threading.Thread(target=self._run, name="console-loop", daemon=True)
 

@@ -494,13 +494,8 @@ class SimCell:
             raise ValueError(f"q must be 7 finite joint angles, got shape {qq.shape}")
         for j, qj in zip(ARM_JOINTS, qq, strict=True):
             pb.resetJointState(s.body, j, float(qj), 0.0, physicsClientId=self._client)
-        s.q_cmd = qq.copy()
         s.bias = np.zeros(7)
-        p, r = s.kin.fk(qq)
-        s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
-        s.target_pos = s.target_rot = None
-        s.speed = s.turn_rate = 0.0
-        self._command(arm)
+        self._hold_joints(arm, qq)
 
     @_locked
     def holding(self, arm: Arm) -> bool:
@@ -694,13 +689,17 @@ class SimCell:
                 self._command(a, (s.q_cmd - prev) / dt)
             self._physics_step()
         for a, goal in goals.items():
-            s = self._arms[a]
-            s.q_cmd = goal.copy()
-            p, r = s.kin.fk(goal)
-            s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
-            s.target_pos = s.target_rot = None
-            s.speed = s.turn_rate = 0.0
-            self._command(a)
+            self._hold_joints(a, goal)
+
+    def _hold_joints(self, arm: Arm, q: np.ndarray) -> None:
+        """Command ``arm`` to stay at joints ``q``: its tool setpoint there, no lead-through target."""
+        s = self._arms[arm]
+        s.q_cmd = q.copy()
+        p, r = s.kin.fk(q)
+        s.set_pos, s.set_rot = p, Rotation.from_matrix(r)
+        s.target_pos = s.target_rot = None
+        s.speed = s.turn_rate = 0.0
+        self._command(arm)
 
     @_locked
     def follow(self, arm: Arm, position: npt.ArrayLike, rotation: npt.ArrayLike) -> bool:

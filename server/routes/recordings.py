@@ -5,32 +5,34 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path as FsPath
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Path, Query, Request
+from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from ..convert import ApiError
 from ..library import read_task
-from ..models import ChannelOut, ErrorOut, Fit, RecordingOut, ReplayEvent, ReplayFrame, ReplayOut, UploadOut
+from ..models import ChannelOut, Fit, RecordingOut, ReplayEvent, ReplayFrame, ReplayOut, UploadOut
 from ..recordings import BadRecording, Limits, inspect_recording
 from ..security import NameError_, check_name, resolve_inside
-from ..service import SESSIONS_DIR, UPLOADS_DIR, Service, get_service
+from ..service import SESSIONS_DIR, UPLOADS_DIR, Service, ServiceDep
 from ..session import SessionFrame, SessionReader
+from . import errors
 
 router = APIRouter(prefix="/recordings", tags=["recordings"])
-ServiceDep = Annotated[Service, Depends(get_service)]
 RecordingName = Annotated[
     str, Path(description="path under recordings/, e.g. 'sessions/run1.mcap'", max_length=210)
 ]
-ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": ErrorOut, "description": "a name that is not allowed"},
-    404: {"model": ErrorOut, "description": "no such recording"},
-    409: {"model": ErrorOut, "description": "a recording of that name exists"},
-    413: {"model": ErrorOut, "description": "the file is too large"},
-    422: {"model": ErrorOut, "description": "the file is refused: the detail says why"},
-}
+ERRORS = errors(
+    {
+        400: "a name that is not allowed",
+        404: "no such recording",
+        409: "a recording of that name exists",
+        413: "the file is too large",
+        422: "the file is refused: the detail says why",
+    }
+)
 MCAP_BODY = {
     "requestBody": {
         "required": True,

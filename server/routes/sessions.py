@@ -3,39 +3,33 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated, Any
+from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter, Path
 
 from .. import messages
-from ..convert import ApiError
-from ..models import ErrorOut, GraspIn, SessionIn, SessionOut
+from ..convert import ApiError, model_of
+from ..models import GraspIn, SessionIn, SessionOut
 from ..security import NameError_, resolve_inside
-from ..service import SESSIONS_DIR, Service, get_service
+from ..service import SESSIONS_DIR, Service, ServiceDep
 from ..session import GRASP, SessionRecorder
+from . import errors
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
-ServiceDep = Annotated[Service, Depends(get_service)]
 SessionId = Annotated[str, Path(description="session id", max_length=64)]
-ERRORS: dict[int | str, dict[str, Any]] = {
-    404: {"model": ErrorOut, "description": "no such open session"},
-    409: {"model": ErrorOut, "description": "a recording of that name exists"},
-    422: {"model": ErrorOut, "description": "malformed input"},
-    429: {"model": ErrorOut, "description": "too many sessions recording"},
-}
+ERRORS = errors(
+    {
+        404: "no such open session",
+        409: "a recording of that name exists",
+        422: "malformed input",
+        429: "too many sessions recording",
+    }
+)
 
 
 def _out(service: Service, rec: SessionRecorder) -> SessionOut:
-    return SessionOut(
-        id=rec.id,
-        recording=rec.path.resolve().relative_to(service.root.resolve()).as_posix(),
-        started=rec.started,
-        frames=rec.frames,
-        events=rec.events,
-        saved_frames=rec.saved_frames,
-        saved_events=rec.saved_events,
-        open=rec.open,
-    )
+    recording = rec.path.resolve().relative_to(service.root.resolve()).as_posix()
+    return model_of(SessionOut, rec, recording=recording)
 
 
 def _get(service: Service, id: str) -> SessionRecorder:

@@ -5,16 +5,15 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Path, Query, Response
+from fastapi import APIRouter, Path, Query, Response
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 import ropecpd
 
-from ..convert import ApiError, points, syncs, syncs_out, trajectories, waypoints_out
+from ..convert import ApiError, model_of, points, syncs, syncs_out, trajectories, waypoints_out
 from ..library import Failure, Task
 from ..models import (
-    ErrorOut,
     FailureOut,
     GoalIn,
     Name,
@@ -28,30 +27,27 @@ from ..models import (
     TaskOut,
 )
 from ..security import NAME_PATTERN
-from ..service import Service, get_service
+from ..service import Service, ServiceDep
 from ..session import FAILURE
+from . import errors
 from .recordings import existing_recording
 
 router = APIRouter(prefix="/tasks", tags=["tasks"])
-ServiceDep = Annotated[Service, Depends(get_service)]
 TaskName = Annotated[str, Path(description="task name", pattern=NAME_PATTERN)]
-ERRORS: dict[int | str, dict[str, Any]] = {
-    404: {"model": ErrorOut, "description": "no such task, step or failure"},
-    409: {"model": ErrorOut, "description": "conflicts with the library (name taken, no steps yet...)"},
-    413: {"model": ErrorOut, "description": "too many points or waypoints"},
-    422: {"model": ErrorOut, "description": "malformed input (the detail names the problem)"},
-}
+ERRORS = errors(
+    {
+        404: "no such task, step or failure",
+        409: "conflicts with the library (name taken, no steps yet...)",
+        413: "too many points or waypoints",
+        422: "malformed input (the detail names the problem)",
+    }
+)
 
 
 def _summary(step: ropecpd.Scenario) -> StepSummary:
-    return StepSummary(
-        name=step.name,
-        index=step.index or 0,
-        kind=step.kind,  # type: ignore[arg-type]
-        failure=step.failure,
-        n_nodes=step.n_nodes,
-        waypoints={arm: step.waypoint_counts().get(arm, 0) for arm in ("left", "right")},
-    )
+    counts = step.waypoint_counts()
+    waypoints = {arm: counts.get(arm, 0) for arm in ("left", "right")}
+    return model_of(StepSummary, step, index=step.index or 0, waypoints=waypoints)
 
 
 def _task_out(service: Service, task: Task) -> TaskOut:
@@ -69,11 +65,10 @@ def _task_out(service: Service, task: Task) -> TaskOut:
 
 
 def _step_out(step: ropecpd.Scenario) -> StepOut:
-    return StepOut(
-        name=step.name,
+    return model_of(
+        StepOut,
+        step,
         index=step.index or 0,
-        kind=step.kind,  # type: ignore[arg-type]
-        failure=step.failure,
         state=step.state.tolist(),
         waypoints=waypoints_out(step.trajectories),
         syncs=syncs_out(step.syncs),

@@ -9,24 +9,26 @@ from typing import Annotated, Any
 
 import anyio
 import numpy as np
-from fastapi import APIRouter, Depends, Header, Path, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Header, Path, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from ..convert import ApiError, points, raw_points
-from ..models import ErrorOut, Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut, TrackerParams
-from ..service import Service, get_service, ws_service
+from ..models import Fit, FrameIn, FrameOut, TrackerCreate, TrackerOut, TrackerParams
+from ..service import Service, ServiceDep, ws_service
 from ..trackers import LiveTracker, NotStarted, TrackerLimit, UnknownTracker
+from . import errors
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/trackers", tags=["trackers"])
-ServiceDep = Annotated[Service, Depends(get_service)]
 TrackerId = Annotated[str, Path(description="tracker id", max_length=64)]
-ERRORS: dict[int | str, dict[str, Any]] = {
-    404: {"model": ErrorOut, "description": "no such tracker"},
-    413: {"model": ErrorOut, "description": "too many points or too large a body"},
-    422: {"model": ErrorOut, "description": "malformed input (the detail names the problem)"},
-}
+ERRORS = errors(
+    {
+        404: "no such tracker",
+        413: "too many points or too large a body",
+        422: "malformed input (the detail names the problem)",
+    }
+)
 RAW_BODY = {
     "requestBody": {
         "required": True,
