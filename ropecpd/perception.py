@@ -32,6 +32,7 @@ __all__ = [
     "voxel_downsample_to_count",
     "statistical_outlier_mask",
     "radius_outlier_mask",
+    "cross_section_spread",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -410,3 +411,34 @@ def radius_outlier_mask(points: npt.ArrayLike, radius: float, min_neighbors: int
         raise ValueError(f"min_neighbors must be >= 0, got {min_neighbors}")
     counts = cKDTree(p).query_ball_point(p, r, return_length=True)
     return np.asarray(counts) - 1 >= int(min_neighbors)
+
+
+def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float = 0.9) -> float:
+    """How far a rope cloud spreads across the rope: the mean squared distance, m^2, of the points
+    from the chain ``nodes`` (N, 3) (the polyline through them), per dimension (divided by 3), over
+    the ``keep`` share of the points nearest to it (the rest taken for outliers, as a tracker with
+    outlier weight mu = 1 - keep would).
+
+    This is what no placement of the nodes can take away: the rope's thickness as the camera saw
+    it (the seen side of the tube) and the sensor's noise. A registration's sigma^2 has no reason
+    to fall below it, so a tracker that is not told the rope's radius takes it as its floor.
+    """
+    X = _as_points(nodes, "nodes")
+    Y = _as_points(points)
+    if len(X) < 2:
+        raise ValueError(f"nodes must hold at least 2 points, got {len(X)}")
+    if not 0.0 < keep <= 1.0:
+        raise ValueError(f"keep must lie in (0, 1], got {keep!r}")
+    A, B = X[:-1], X[1:]
+    AB = B - A
+    L2 = np.maximum(np.einsum("nd,nd->n", AB, AB), 1e-24)
+    # the nearest segment of each point is among those of its few nearest nodes
+    _, near = cKDTree(X).query(Y, k=min(3, len(X)))
+    near = np.atleast_2d(near.T).T
+    best = np.full(len(Y), np.inf)
+    for seg in np.concatenate([np.clip(near - 1, 0, len(A) - 1), np.clip(near, 0, len(A) - 1)], axis=1).T:
+        t = np.clip(np.einsum("md,md->m", Y - A[seg], AB[seg]) / L2[seg], 0.0, 1.0)
+        d = Y - (A[seg] + t[:, None] * AB[seg])
+        np.minimum(best, np.einsum("md,md->m", d, d), out=best)
+    n = max(1, int(np.ceil(keep * len(best))))
+    return float(np.partition(best, n - 1)[:n].mean() / 3.0)

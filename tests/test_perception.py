@@ -232,3 +232,21 @@ def test_radius_outlier_mask_flags_points_without_neighbours() -> None:
         P.radius_outlier_mask(pts, radius=-1.0)
     with pytest.raises(ValueError, match="at least 2"):
         P.statistical_outlier_mask(pts[:1])
+
+
+def test_cross_section_spread_is_the_tubes_thickness_per_dimension() -> None:
+    rng = np.random.default_rng(11)
+    s = np.linspace(0.0, 1.0, 400)
+    axis = np.stack([0.8 * s, 0.1 * np.sin(6 * s), np.zeros_like(s)], 1)
+    nodes = axis[:: len(axis) // 49][:50]
+    for r in (0.004, 0.012):
+        theta = rng.uniform(0.0, np.pi, len(axis))  # the seen half of the tube, points at distance r
+        n = np.stack([np.zeros_like(s), np.cos(theta), np.sin(theta)], 1)
+        tube = axis + r * n
+        far = rng.uniform(-1.0, 1.0, (40, 3))  # outliers: left out with the farthest tenth
+        spread = P.cross_section_spread(nodes, np.vstack([tube, far]))
+        assert np.sqrt(3 * spread) == pytest.approx(r, rel=0.1)
+    with pytest.raises(ValueError, match="nodes"):
+        P.cross_section_spread(nodes[:1], tube)
+    with pytest.raises(ValueError, match="NaN"):
+        P.cross_section_spread(nodes, np.full((5, 3), np.nan))
