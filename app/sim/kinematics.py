@@ -9,7 +9,7 @@ arm's base placement. Rotations are 3x3 matrices.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -135,7 +135,7 @@ class PandaKinematics:
         if float(np.abs(r @ r.T - _EYE3).max()) > 1e-3 or np.linalg.det(r) < 0.0:
             raise ValueError("rotation must be a proper rotation matrix")
         target = self._base_inv * pin.SE3(r, p)
-        best: tuple[float, FloatArray, float, float] | None = None
+        best: tuple[float, IKResult] | None = None
         total = 0
         gen = rng
         for attempt in range(restarts + 1):
@@ -144,15 +144,15 @@ class PandaKinematics:
                 if gen is None:
                     gen = np.random.default_rng(0)
                 q = gen.uniform(self.lower, self.upper)
-            q, pe, re, it = self._solve(target, q, pos_tol, rot_tol, max_iter)
-            total += it
-            score = pe / pos_tol + re / rot_tol
+            sol = self._solve(target, q, pos_tol, rot_tol, max_iter)
+            total += sol.iterations
+            if sol.success:
+                return replace(sol, iterations=total, restarts=attempt)
+            score = sol.position_error / pos_tol + sol.rotation_error / rot_tol
             if best is None or score < best[0]:
-                best = (score, q, pe, re)
-            if pe <= pos_tol and re <= rot_tol:
-                return IKResult(q, True, pe, re, total, attempt)
+                best = (score, sol)
         assert best is not None
-        return IKResult(best[1], False, best[2], best[3], total, restarts)
+        return replace(best[1], iterations=total, restarts=restarts)
 
     def _start(self, attempt: int, target: pin.SE3, q0: npt.ArrayLike | None) -> FloatArray | None:
         """Seeds, in order: the caller's q0, home turned towards the target (joint 1 at its
@@ -178,8 +178,8 @@ class PandaKinematics:
 
     def _solve(
         self, target: pin.SE3, q: FloatArray, pos_tol: float, rot_tol: float, max_iter: int
-    ) -> tuple[FloatArray, float, float, int]:
-        """One damped least-squares descent from q; returns (q, position error, rotation error, its)."""
+    ) -> IKResult:
+        """One damped least-squares descent from q (its iterations, no restarts)."""
         model, data, fid = self.model, self.data, self.frame_id
         lower, upper = self.lower, self.upper
         eye6 = _EYE6
@@ -212,4 +212,11 @@ class PandaKinematics:
             it += 1
         pe = float(np.linalg.norm(err_se3.translation))
         re = float(np.linalg.norm(pin.log3(err_se3.rotation)))
-        return q, pe, re, it
+        return IKResult(
+            q=q,
+            success=pe <= pos_tol and re <= rot_tol,
+            position_error=pe,
+            rotation_error=re,
+            iterations=it,
+            restarts=0,
+        )
