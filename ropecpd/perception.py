@@ -33,6 +33,7 @@ __all__ = [
     "statistical_outlier_mask",
     "radius_outlier_mask",
     "cross_section_spread",
+    "seen_radius",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -413,6 +414,46 @@ def radius_outlier_mask(points: npt.ArrayLike, radius: float, min_neighbors: int
     return np.asarray(counts) - 1 >= int(min_neighbors)
 
 
+def _across(X: FloatArray, Y: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int64]]:
+    """Each point of Y (M, 3) against the chain X (N, 3): its offset (M, 3) from the nearest point
+    of the polyline, that segment's unit tangent (M, 3), and the nearer of its two nodes (M,)."""
+    A, B = X[:-1], X[1:]
+    AB = B - A
+    L2 = np.maximum(np.einsum("nd,nd->n", AB, AB), 1e-24)
+    # the nearest segment of each point is among those of its few nearest nodes
+    _, near = cKDTree(X).query(Y, k=min(3, len(X)))
+    near = near.reshape(len(Y), -1)
+    best = np.full(len(Y), np.inf)
+    off = np.zeros_like(Y)
+    seg_of = np.zeros(len(Y), dtype=np.int64)
+    t_of = np.zeros(len(Y))
+    for seg in np.concatenate([np.clip(near - 1, 0, len(A) - 1), np.clip(near, 0, len(A) - 1)], axis=1).T:
+        t = np.clip(np.einsum("md,md->m", Y - A[seg], AB[seg]) / L2[seg], 0.0, 1.0)
+        d = Y - (A[seg] + t[:, None] * AB[seg])
+        d2 = np.einsum("md,md->m", d, d)
+        better = d2 < best
+        best[better], off[better] = d2[better], d[better]
+        seg_of[better], t_of[better] = seg[better], t[better]
+    T = AB[seg_of] / np.sqrt(L2[seg_of])[:, None]
+    return off, T, seg_of + (t_of > 0.5)
+
+
+def _nearest_share(off: FloatArray, keep: float) -> npt.NDArray[np.bool_]:
+    """The ``keep`` share of the offsets (M, 3) that are shortest (the rest taken for outliers)."""
+    if not 0.0 < keep <= 1.0:
+        raise ValueError(f"keep must lie in (0, 1], got {keep!r}")
+    d2 = np.einsum("md,md->m", off, off)
+    n = max(1, int(np.ceil(keep * len(d2))))
+    return d2 <= np.partition(d2, n - 1)[n - 1]
+
+
+def _chain_and_points(nodes: npt.ArrayLike, points: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    X = _as_points(nodes, "nodes")
+    if len(X) < 2:
+        raise ValueError(f"nodes must hold at least 2 points, got {len(X)}")
+    return X, _as_points(points)
+
+
 def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float = 0.9) -> float:
     """How far a rope cloud spreads across the rope: the mean squared distance, m^2, of the points
     from the chain ``nodes`` (N, 3) (the polyline through them), per dimension (divided by 3), over
@@ -423,22 +464,40 @@ def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: floa
     it (the seen side of the tube) and the sensor's noise. A registration's sigma^2 has no reason
     to fall below it, so a tracker that is not told the rope's radius takes it as its floor.
     """
-    X = _as_points(nodes, "nodes")
-    Y = _as_points(points)
-    if len(X) < 2:
-        raise ValueError(f"nodes must hold at least 2 points, got {len(X)}")
-    if not 0.0 < keep <= 1.0:
-        raise ValueError(f"keep must lie in (0, 1], got {keep!r}")
-    A, B = X[:-1], X[1:]
-    AB = B - A
-    L2 = np.maximum(np.einsum("nd,nd->n", AB, AB), 1e-24)
-    # the nearest segment of each point is among those of its few nearest nodes
-    _, near = cKDTree(X).query(Y, k=min(3, len(X)))
-    near = np.atleast_2d(near.T).T
-    best = np.full(len(Y), np.inf)
-    for seg in np.concatenate([np.clip(near - 1, 0, len(A) - 1), np.clip(near, 0, len(A) - 1)], axis=1).T:
-        t = np.clip(np.einsum("md,md->m", Y - A[seg], AB[seg]) / L2[seg], 0.0, 1.0)
-        d = Y - (A[seg] + t[:, None] * AB[seg])
-        np.minimum(best, np.einsum("md,md->m", d, d), out=best)
-    n = max(1, int(np.ceil(keep * len(best))))
-    return float(np.partition(best, n - 1)[:n].mean() / 3.0)
+    X, Y = _chain_and_points(nodes, points)
+    off, _, _ = _across(X, Y)
+    off = off[_nearest_share(off, keep)]
+    return float(np.einsum("md,md->m", off, off).mean() / 3.0)
+
+
+def seen_radius(
+    nodes: npt.ArrayLike, points: npt.ArrayLike, camera: npt.ArrayLike, keep: float = 0.9
+) -> float:
+    """The rope's radius, m, from a cloud of the side of it a camera at ``camera`` (3,) saw, and
+    the chain ``nodes`` (N, 3) fitted to it.
+
+    Across the rope and across the line of sight, a depth camera samples the tube evenly in its
+    projected width (one pixel after another), so the points' offsets that way spread evenly over
+    (-r, r): their variance is r^2 / 3 whatever the depth noise, which lies along the line of
+    sight. Offsets are taken about each node's own points (the fitted chain sits on the seen
+    surface's centroid, not on the axis), over the ``keep`` share nearest to the chain.
+    """
+    X, Y = _chain_and_points(nodes, points)
+    eye = np.asarray(camera, dtype=np.float64)
+    if eye.shape != (3,) or not np.isfinite(eye).all():
+        raise ValueError(f"camera must be a finite (3,) position, got {camera!r}")
+    off, T, node = _across(X, Y)
+    keep_mask = _nearest_share(off, keep)
+    off, T, node, Y = off[keep_mask], T[keep_mask], node[keep_mask], Y[keep_mask]
+    view = eye - Y
+    side = np.cross(T, view)
+    norm = np.sqrt(np.einsum("md,md->m", side, side))
+    ok = norm > 1e-9
+    s = np.einsum("md,md->m", off[ok], side[ok]) / norm[ok]
+    node = node[ok]
+    if len(s) < 2:
+        raise ValueError("too few points across the rope to measure its radius")
+    count = np.bincount(node, minlength=len(X))
+    mean = np.bincount(node, s, minlength=len(X)) / np.maximum(count, 1)
+    s = s - mean[node]
+    return float(np.sqrt(3.0 * np.mean(s * s)))

@@ -250,3 +250,26 @@ def test_cross_section_spread_is_the_tubes_thickness_per_dimension() -> None:
         P.cross_section_spread(nodes[:1], tube)
     with pytest.raises(ValueError, match="NaN"):
         P.cross_section_spread(nodes, np.full((5, 3), np.nan))
+
+
+def test_seen_radius_reads_the_radius_off_the_seen_width_whatever_the_depth_noise() -> None:
+    rng = np.random.default_rng(12)
+    s = np.linspace(0.0, 1.0, 2000)
+    axis = np.stack([0.8 * s, 0.15 * np.sin(5 * s), np.zeros_like(s)], 1)
+    eye = np.array([0.3, -0.2, 1.0])
+    T = np.gradient(axis, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    V = eye - axis
+    V -= np.einsum("nd,nd->n", V, T)[:, None] * T
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    B = np.cross(T, V)
+    for r, noise in ((0.005, 0.001), (0.012, 0.004)):
+        u = rng.uniform(-1.0, 1.0, len(axis))  # even in the projected width, as pixels are
+        cloud = axis + r * (u[:, None] * B + np.sqrt(1 - u * u)[:, None] * V)
+        ray = (cloud - eye) / np.linalg.norm(cloud - eye, axis=1, keepdims=True)
+        cloud += rng.normal(0.0, noise, (len(cloud), 1)) * ray  # depth noise along the line of sight
+        # the chain a tracker fits lies on the seen surface's centroid, off the axis towards the camera
+        nodes = axis[:: len(axis) // 50][:50] + np.pi / 4 * r * V[:: len(axis) // 50][:50]
+        assert P.seen_radius(nodes, cloud, eye) == pytest.approx(r, rel=0.15)
+    with pytest.raises(ValueError, match="camera"):
+        P.seen_radius(nodes, cloud, [0.0, np.nan, 1.0])
