@@ -3,7 +3,7 @@
 ::
 
     ropecpd serve [--host 127.0.0.1] [--port 8000] [--recordings DIR] [--foxglove [PORT]]
-    ropecpd track INPUT.mcap [--topic T] [-o OUT.mcap] [--nodes 50]
+    ropecpd track INPUT.mcap [--topic T] [-o OUT.mcap] [--nodes 50] [--camera X,Y,Z | --camera-frame F]
     ropecpd console [--host 127.0.0.1] [--port 8080] [--task NAME] [--foxglove [PORT]]
     ropecpd repeat --task NAME --trials K [--seed S] [--json] [--inject-failures]
 
@@ -22,6 +22,7 @@ cell's own.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -74,6 +75,9 @@ def _track(args: argparse.Namespace) -> int:
             output=None if args.output is None else Path(args.output),
             n_nodes=args.nodes,
             progress=not args.quiet,
+            tracker_options={} if args.radius is None else {"radius": args.radius},
+            camera=args.camera,
+            camera_frame=args.camera_frame,
         )
     except TrackError as exc:
         print(f"ropecpd track: {exc}", file=sys.stderr)
@@ -105,6 +109,16 @@ def foxglove_port(args: argparse.Namespace) -> int | None:
 
         return DEFAULT_PORT
     return args.foxglove
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not X,Y,Z (three numbers, metres)") from None
+    if not all(map(math.isfinite, (x, y, z))):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite point")
+    return x, y, z
 
 
 def _port(text: str) -> int:
@@ -161,6 +175,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="OUT.mcap", help="default: INPUT.tracked.mcap beside the input")
     p.add_argument("--nodes", type=int, default=50, help="nodes along the rope")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--camera",
+        type=_point,
+        metavar="X,Y,Z",
+        help="the camera's centre in the clouds' frame, m (default: from the recording's transforms)",
+    )
+    p.add_argument("--camera-frame", metavar="NAME", help="the camera's frame in the recording's transforms")
+    p.add_argument("--radius", type=float, help="the rope's radius, m (default: read off the clouds)")
     p.set_defaults(run=_track)
 
     p = sub.add_parser("console", help="the operator console: cell + service + browser UI")

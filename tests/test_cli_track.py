@@ -62,10 +62,60 @@ def cloud_at(i: int, m: int = 500) -> np.ndarray:
     return np.stack([u, np.full(m, 0.005 * i), np.full(m, 0.01)], axis=1) + rng.normal(0.0, 0.002, (m, 3))
 
 
-def write_ros2_bag(path, topic: str = "/camera/depth/points") -> None:
-    """A ROS 2 bag of organized PointCloud2 messages: x y z float32 plus rgb, with NaN holes."""
+TFMESSAGE = """\
+geometry_msgs/TransformStamped[] transforms
+================================================================================
+MSG: geometry_msgs/TransformStamped
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/Transform transform
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+================================================================================
+MSG: geometry_msgs/Transform
+geometry_msgs/Vector3 translation
+geometry_msgs/Quaternion rotation
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+"""
+
+
+def _tf(parent: str, child: str, xyz: tuple[float, float, float], quat=(0.0, 0.0, 0.0, 1.0)) -> dict:
+    return {
+        "header": {"stamp": {"sec": 1_700_000_000, "nanosec": 0}, "frame_id": parent},
+        "child_frame_id": child,
+        "transform": {
+            "translation": dict(zip("xyz", xyz, strict=True)),
+            "rotation": dict(zip("xyzw", quat, strict=True)),
+        },
+    }
+
+
+def write_ros2_bag(
+    path, topic: str = "/camera/depth/points", frame: str = "world", tf: list[dict] | None = None
+) -> None:
+    """A ROS 2 bag of organized PointCloud2 messages: x y z float32 plus rgb, with NaN holes, in
+    ``frame``; ``tf``: transforms on /tf_static before the first cloud."""
     with open(path, "wb") as f:
         writer = Ros2Writer(f)
+        if tf:
+            tf_schema = writer.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE)
+            writer.write_message("/tf_static", tf_schema, {"transforms": tf}, log_time=T0 - 1)
         schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2)
         for i in range(FRAMES):
             pts = cloud_at(i)
@@ -78,7 +128,7 @@ def write_ros2_bag(path, topic: str = "/camera/depth/points") -> None:
                 for k, n in enumerate(("x", "y", "z", "rgb"))
             ]
             msg = {
-                "header": {"stamp": {"sec": 1_700_000_000 + i, "nanosec": 0}, "frame_id": "world"},
+                "header": {"stamp": {"sec": 1_700_000_000 + i, "nanosec": 0}, "frame_id": frame},
                 "height": 1,
                 "width": len(rec),
                 "fields": fields,
@@ -121,6 +171,39 @@ def test_track_follows_the_rope_through_a_ros2_bag(tmp_path, capsys):
     for i, nodes in enumerate(ropes):
         assert abs(nodes[:, 1].mean() - 0.005 * i) < 0.004, i  # followed the slide
         assert np.ptp(nodes[:, 0]) > 0.9
+
+
+def test_track_finds_the_camera_from_the_bags_frames_or_is_told_it(tmp_path, capsys):
+    bag = tmp_path / "optical.mcap"
+    write_ros2_bag(bag, frame="camera_depth_optical_frame")  # REP 103: the camera's own frame
+    assert main(["track", str(bag), "-q"]) == 0
+    assert "camera at (0.000, 0.000, 0.000) m in the clouds' frame" in capsys.readouterr().err
+
+    bag = tmp_path / "leaf.mcap"  # clouds in a frame the transforms show to be a sensor's (a leaf)
+    write_ros2_bag(
+        bag, frame="depth", tf=[_tf("world", "base", (0, 0, 0)), _tf("base", "depth", (0.1, 0, 1.0))]
+    )
+    assert main(["track", str(bag), "-q"]) == 0
+    assert "camera at (0.000, 0.000, 0.000)" in capsys.readouterr().err
+
+    bag = tmp_path / "world.mcap"  # clouds in the world frame, the camera a frame of its own
+    turned = (0.0, 1.0, 0.0, 0.0)  # half a turn about y: the camera looks down
+    tf = [_tf("world", "table", (0.2, 0.0, 0.0)), _tf("table", "cam", (0.1, -0.2, 1.2), turned)]
+    write_ros2_bag(bag, tf=tf)
+    assert main(["track", str(bag), "-q"]) == 0
+    assert "camera not known" in capsys.readouterr().err
+    assert main(["track", str(bag), "-q", "--camera-frame", "cam"]) == 0
+    assert (
+        "camera at (0.300, -0.200, 1.200) m in the clouds' frame: origin of frame 'cam'"
+        in capsys.readouterr().err
+    )
+    assert main(["track", str(bag), "-q", "--camera-frame", "nowhere"]) == 2
+    assert "do not connect frame 'nowhere'" in capsys.readouterr().err
+    assert main(["track", str(bag), "-q", "--camera", "0.5,0,2"]) == 0
+    assert "camera at (0.500, 0.000, 2.000) m in the clouds' frame: given" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["track", str(bag), "--camera", "1,2"])
+    assert "is not X,Y,Z" in capsys.readouterr().err
 
 
 def test_track_reads_our_own_recordings_and_writes_beside_them(tmp_path):
