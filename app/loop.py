@@ -604,11 +604,7 @@ class Repeater:
 
 
 def _needs(rp: RepeatPlan) -> str:
-    p = rp.plan
-    return (
-        f"best match {p.step!r} at {p.similarity:.0%} is below the {p.threshold:.0%} threshold: "
-        "teach a recovery"
-    )
+    return f"{rp.plan.reason}: teach a recovery"
 
 
 def finished(reports: Sequence[StepReport], last: str) -> bool:

@@ -256,11 +256,7 @@ def _why_not(reports: list[StepReport], limit: int) -> str:
     if last is None or last.status in ("done", "recovered"):
         return f"the last step did not run within {limit} decisions"
     if last.status == "needs_recovery":
-        p = last.plan.plan
-        return (
-            f"the planner asked for a recovery: best match {p.step} at {p.similarity:.0%} "
-            f"is below {p.threshold:.0%}"
-        )
+        return f"the planner asked for a recovery: {last.plan.plan.reason}"
     if last.status == "capped":
         return last.detail
     return f"{last.step}: {last.detail}"

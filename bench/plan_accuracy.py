@@ -32,6 +32,7 @@ import ropecpd  # noqa: E402
 from ropecpd import Planner, Scenario, warp_poses  # noqa: E402
 from ropecpd.planner import register_chain  # noqa: E402
 from ropecpd.similarity import SIGMA_FRACTION, TemplateSet  # noqa: E402
+from ropecpd.topology import crossings  # noqa: E402
 
 N = 50
 LENGTH = 1.0
@@ -65,13 +66,23 @@ def smooth_turn(total: float, a: float, b: float) -> np.ndarray:
     return total * (u - np.sin(2 * np.pi * u) / (2 * np.pi))
 
 
-def lift_crossings(P: np.ndarray, height: float = 0.012) -> np.ndarray:
-    """Raise the later strand where the chain passes within 2 cm of an earlier part (over-crossing)."""
-    P = P.copy()
+def lift_crossings(P: np.ndarray, height: float = 0.012, earlier: bool = False) -> np.ndarray:
+    """Lay one strand over the other at each plan-view crossing of P (``ropecpd.topology.crossings``)
+    and where the chain passes within 2 cm of an earlier part: the later strand raised (its nodes
+    there and one either side: a rope laid over another rises before it and falls after);
+    ``earlier``: the earlier strand instead (the same plan view, each crossing the other way round)."""
+    lift = np.zeros(N, dtype=bool)
+    for c in crossings(P):
+        seg = c.i if earlier else c.j
+        lift[seg : seg + 2] = True
     for i in range(N):
-        near = np.linalg.norm(P[: max(0, i - 5), :2] - P[i, :2], axis=1) < 0.02
-        if near.any():
-            P[i, 2] = max(P[i, 2], height)
+        near = np.flatnonzero(np.linalg.norm(P[: max(0, i - 5), :2] - P[i, :2], axis=1) < 0.02)
+        if len(near):
+            lift[near if earlier else i] = True
+    lift[1:] |= lift[:-1].copy()
+    lift[:-1] |= lift[1:].copy()
+    P = P.copy()
+    P[lift, 2] = np.maximum(P[lift, 2], height)
     return P
 
 
@@ -105,7 +116,8 @@ def test_state(X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The taught state X placed a little differently, bent a little, stretched, with noise."""
     theta = tangent_of(X) + perturb_tangent(rng, 10.0)
     Y = from_tangent(theta, length=LENGTH * rng.uniform(0.99, 1.01))
-    Y[:, 2] = X[:, 2]  # keep the over-crossing heights
+    if X[:, 2].max() > 0:  # the same strand on top, where the crossing now is
+        Y = lift_crossings(Y)
     yaw = rng.uniform(-20.0, 20.0)
     shift = np.array([*rng.uniform(-0.05, 0.05, 2), 0.0])
     Y = Rotation.from_euler("z", yaw, degrees=True).apply(Y) + shift
@@ -132,6 +144,11 @@ def failure_state(kind: str, rng: np.random.Generator) -> np.ndarray:
         th = np.cumsum(kappa) / len(S_FINE)
         th = th / max(np.ptp(th), 1e-9) * np.radians(rng.uniform(400, 800))
         P = lift_crossings(from_tangent(th))
+    elif kind == "mirrored":
+        # a taught crossing the other way round: the same plan view, the other strand on top
+        turn = (np.radians(360), 0.25, 0.75) if rng.random() < 0.5 else (np.radians(250), 0.1, 0.9)
+        flat = from_tangent(smooth_turn(*turn) + perturb_tangent(rng, 10.0))
+        P = lift_crossings(flat, earlier=True)
     elif kind == "pile":
         steps = rng.normal(0, 1, (N - 1, 3))
         steps[:, 2] *= 0.3
@@ -150,7 +167,7 @@ def failure_state(kind: str, rng: np.random.Generator) -> np.ndarray:
     return P + rng.normal(0.0, 0.003, P.shape)
 
 
-FAILURE_KINDS = ("zigzag", "spiral", "hairpin", "figure8", "tangle", "pile")
+FAILURE_KINDS = ("zigzag", "spiral", "hairpin", "figure8", "tangle", "pile", "mirrored")
 
 
 # ------------------------------------------------------------------------------------------
@@ -211,6 +228,8 @@ def main() -> None:
 
     taught = taught_states()
     planner = Planner([Scenario(name, X, index=i) for i, (name, X) in enumerate(taught.items())])
+    # eq. (12) alone, crossings not compared: what the crossing rule adds
+    plain = Planner(planner.scenarios, crossing_height=None)
     print(
         f"RopeCPD plan accuracy: {len(taught)} taught steps, N = {N} nodes, {LENGTH:.0f} m rope, "
         f"threshold {planner.threshold}, reference sigma = {SIGMA_FRACTION} x rope length"
@@ -227,9 +246,13 @@ def main() -> None:
     eta_other: list[float] = []
     eta_fail: list[float] = []
     fail_by_kind: dict[str, list[bool]] = {k: [] for k in FAILURE_KINDS}
+    plain_kind: dict[str, list[bool]] = {k: [] for k in FAILURE_KINDS}
+    plain_alarms = 0
     for name in STEPS:
         for _ in range(args.per_step):
-            d = planner.plan(test_state(taught[name], rng))
+            Y = test_state(taught[name], rng)
+            d = planner.plan(Y)
+            plain_alarms += plain.plan(Y).needs_recovery
             confusion[name]["recovery" if d.needs_recovery else d.step] += 1
             eta_true.append(d.similarities[name])
             eta_other.append(max(v for k, v in d.similarities.items() if k != name))
@@ -237,7 +260,9 @@ def main() -> None:
                 print(f"  wrong step: {name} planned as {d.step} ({dict(d.similarities)})")
     for i in range(args.failures):
         kind = FAILURE_KINDS[i % len(FAILURE_KINDS)]
-        d = planner.plan(failure_state(kind, rng))
+        Y = failure_state(kind, rng)
+        d = planner.plan(Y)
+        plain_kind[kind].append(plain.plan(Y).needs_recovery)
         confusion["failure"]["recovery" if d.needs_recovery else d.step] += 1
         eta_fail.append(d.eta)
         fail_by_kind[kind].append(d.needs_recovery)
@@ -261,6 +286,12 @@ def main() -> None:
         f"{100 * flagged / args.failures:.2f} %   target >= 95 %"
     )
     print("  by family: " + ", ".join(f"{k} {sum(v)}/{len(v)}" for k, v in fail_by_kind.items()))
+    plain_flagged = sum(sum(v) for v in plain_kind.values())
+    print(
+        f"without the crossing rule (eq. 12 alone): failures flagged {plain_flagged}/{args.failures} = "
+        f"{100 * plain_flagged / args.failures:.2f} %, false alarms {plain_alarms}/{n_test}"
+    )
+    print("  by family: " + ", ".join(f"{k} {sum(v)}/{len(v)}" for k, v in plain_kind.items()))
 
     print("\nsimilarity distributions (percentiles 0, 1, 5, 50, 95, 99, 100):")
     print(f"  test state vs its own step:      {percentiles(eta_true)}")

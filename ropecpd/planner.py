@@ -38,6 +38,7 @@ from .similarity import (
     register_on_table,
 )
 from .task import Scenario, Trajectory
+from .topology import crossing_code
 from .warp import warp_trajectory
 
 THRESHOLD = 0.8
@@ -50,6 +51,31 @@ lambda sigma^2 no longer regularises W, which grows to hundreds, and waypoints 5
 rope moved by up to 3 cm over trial ropes. At 300 the same registrations fit the nodes within
 4 mm on average and move those waypoints by 1-2 mm at most; a rigid motion is warped exactly at
 any lambda (measured in the repeat runs of issue 8)."""
+CROSSING_HEIGHT = 0.004
+"""How far apart in height (m, z up) two strands crossing in plan view must be for the planner to
+count one as lying on the other (``topology.crossing_code``'s min_height), heights taken over
+three nodes (``crossings_of``): half a diameter of the thinnest rope the cell handles (4 mm in
+radius), so that a strand on another (a diameter above it) counts with a tracked chain's height
+error of a few millimetres."""
+CROSSING_ANGLE = float(np.radians(30.0))
+"""The shallowest plan-view angle at which the planner counts two strands as crossing
+(``topology.crossing_angle``, over chords of five nodes). Strands lying side by side cross where a
+tracked chain wavers, at a few degrees (3 mm of noise over a 10 cm chord: 2-5 degrees); a strand
+laid over another crosses it steeply (a loop's crossing is 60-90 degrees)."""
+
+
+def crossings_of(X: np.ndarray, min_height: float, min_angle: float = CROSSING_ANGLE) -> tuple:
+    """The crossing code the planner compares for a rope state X (N, 3)
+    (``topology.crossing_code``): crossings whose strands are at least ``min_height`` apart and
+    cross at ``min_angle`` or steeper, each node's height taken as the mean over it and its chain
+    neighbours (a strand laid over another is raised over several nodes; a tracked chain's height
+    errs node by node, by a share sqrt(3) less over three)."""
+    Z = X.copy()
+    z = np.concatenate([[X[0, 2]], X[:, 2], [X[-1, 2]]])
+    Z[:, 2] = (z[:-2] + z[1:-1] + z[2:]) / 3.0
+    return crossing_code(Z, min_height, min_angle)
+
+
 ORDER_WEIGHT = 1.0
 """kappa of the chain-order prior in the planner's nonrigid registration (``register_chain``):
 node n of the placed template is also drawn towards node n of the current state (both are node
@@ -69,10 +95,12 @@ class Decision:
     step: str  # name of the most similar scenario
     scenario: Scenario
     similarities: Mapping[str, float]  # {name: eta}, every scenario, in pool order
-    needs_recovery: bool  # max eta < threshold
+    needs_recovery: bool  # max eta < threshold, or no scenario crosses the rope the way it does
     alignment: TableAlignment  # its table-plane placement and eta
     threshold: float
     _register: Callable[[], TableRegistration] = field(repr=False)
+    reason: str = ""  # why a recovery is needed ("" when a scenario was chosen)
+    crossed_otherwise: tuple[str, ...] = ()  # scenarios left out: their crossings are ordered differently
 
     @cached_property
     def registration(self) -> TableRegistration:
@@ -206,6 +234,13 @@ class Planner:
     max_iter: the nonrigid CPD of the chosen scenario (beta in units of the current state's RMS
     radius, as ``register(normalize="shared")``). order_weight: kappa of its chain-order prior
     (``ORDER_WEIGHT``; 0 registers with plain CPD, ``register_on_table``).
+
+    crossing_height: a scenario whose rope crosses itself otherwise than the current one (other
+    crossings, in another order along the rope, or a strand on top that is below in the other:
+    ``topology.crossing_code`` with this min_height, ``CROSSING_HEIGHT``) is never chosen, however
+    similar its plan view: a crossing the wrong way round leads to another knot, or none. When
+    no scenario is left, or the best left is below the threshold, the decision asks for a
+    recovery and says why. None: plain eq. (12), crossings not compared.
     """
 
     def __init__(
@@ -220,6 +255,7 @@ class Planner:
         cpd_mu: float = 0.1,
         max_iter: int = 60,
         order_weight: float = ORDER_WEIGHT,
+        crossing_height: float | None = CROSSING_HEIGHT,
     ) -> None:
         pool = tuple(scenarios)
         if not pool:
@@ -235,9 +271,19 @@ class Planner:
         self.cpd_mu = unit_interval("cpd_mu", cpd_mu)
         self.max_iter = positive_int("max_iter", max_iter)
         self.order_weight = non_negative("order_weight", order_weight)
+        self.crossing_height = (
+            None if crossing_height is None else non_negative("crossing_height", crossing_height)
+        )
         self._check_pool(pool)
-        # (scenarios, templates) swapped as one tuple, so a concurrent plan() sees either pool
-        self._state = (pool, TemplateSet.from_states([s.state for s in pool]))
+        # (scenarios, templates, crossing codes) swapped as one tuple, so a concurrent plan()
+        # sees either pool
+        self._state = (pool, TemplateSet.from_states([s.state for s in pool]), self._codes(pool))
+
+    def _codes(self, pool: tuple[Scenario, ...]) -> tuple[object, ...]:
+        """Each scenario's crossing code (None each when crossings are not compared)."""
+        if self.crossing_height is None:
+            return (None,) * len(pool)
+        return tuple(crossings_of(s.state, self.crossing_height) for s in pool)
 
     @staticmethod
     def _check_pool(pool: tuple[Scenario, ...]) -> None:
@@ -266,14 +312,14 @@ class Planner:
 
     def add(self, scenario: Scenario) -> None:
         """Add a scenario (typically a recovery); it takes part in the next ``plan``."""
-        pool, templates = self._state
+        pool, templates, codes = self._state
         new = (*pool, scenario)
         self._check_pool(new)
-        self._state = (new, templates.extended(scenario.state))
+        self._state = (new, templates.extended(scenario.state), (*codes, *self._codes((scenario,))))
 
     def similarities(self, current: np.ndarray) -> dict[str, float]:
         """{name: eta} for the current state (N, 3) metres, without registering."""
-        pool, templates = self._state
+        pool, templates, _ = self._state
         als = templates.compare(self._current(current), sigma_fraction=self.sigma_fraction, mu=self.mu)
         return {s.name: a.eta for s, a in zip(pool, als, strict=True)}
 
@@ -290,7 +336,7 @@ class Planner:
         are still given for every scenario. ``ValueError`` for a name the pool does not hold or
         an empty ``among``."""
         Y = self._current(current)
-        pool, templates = self._state
+        pool, templates, codes = self._state
         allowed = np.ones(len(pool), dtype=bool)
         if among is not None:
             names = [s.name for s in pool]
@@ -300,8 +346,24 @@ class Planner:
             allowed = np.isin(names, list(among))
         als = templates.compare(Y, sigma_fraction=self.sigma_fraction, mu=self.mu)
         etas = np.array([a.eta for a in als])
-        best = int(np.argmax(np.where(allowed, etas, -np.inf)))
+        otherwise: tuple[str, ...] = ()
+        same = allowed
+        if self.crossing_height is not None:
+            now = crossings_of(Y, self.crossing_height)
+            crossed = np.array([c == now for c in codes])
+            otherwise = tuple(s.name for s, a, c in zip(pool, allowed, crossed, strict=True) if a and not c)
+            if (allowed & crossed).any():
+                same = allowed & crossed
+        best = int(np.argmax(np.where(same, etas, -np.inf)))
         chosen = pool[best]
+        reason = ""
+        if chosen.name in otherwise:
+            reason = (
+                f"no step crosses itself as the rope does now ({len(now) // 2} crossing(s)): the most "
+                f"similar, {chosen.name} at {etas[best]:.0%}, crosses otherwise"
+            )
+        elif etas[best] < self.threshold:
+            reason = f"best similarity {chosen.name} at {etas[best]:.0%} is below {self.threshold:.0%}"
 
         def register() -> TableRegistration:
             kw = {"beta": self.beta, "lam": self.lam, "mu": self.cpd_mu, "max_iter": self.max_iter}
@@ -314,10 +376,12 @@ class Planner:
             step=chosen.name,
             scenario=chosen,
             similarities=sims,
-            needs_recovery=bool(etas[best] < self.threshold),
+            needs_recovery=bool(reason),
             alignment=als[best],
             threshold=self.threshold,
             _register=register,
+            reason=reason,
+            crossed_otherwise=otherwise,
         )
         if not decision.needs_recovery:
             decision.registration  # noqa: B018 - a step that will be executed is registered now

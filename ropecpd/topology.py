@@ -39,6 +39,7 @@ __all__ = [
     "Crossing",
     "crossings",
     "gauss_code",
+    "crossing_angle",
     "crossing_code",
     "same_crossings",
     "closed",
@@ -156,7 +157,24 @@ def gauss_code(nodes: np.ndarray, *, loop: bool = False) -> list[int]:
     return code
 
 
-def crossing_code(nodes: np.ndarray, min_height: float = 0.0) -> tuple[tuple[int, int], ...]:
+def crossing_angle(nodes: np.ndarray, c: Crossing, span: int = 2) -> float:
+    """The angle, radians in [0, pi / 2], at which the two strands of crossing ``c`` cross in plan
+    view, each strand's direction taken over ``span`` nodes either side of its segment (a chord
+    of a few nodes: one segment's direction is as noisy as its two nodes)."""
+    X = np.asarray(nodes, dtype=np.float64)
+    n = len(X) - 1
+
+    def chord(k: int) -> np.ndarray:
+        return X[min(k + 1 + span, n), :2] - X[max(k - span, 0), :2]
+
+    a, b = chord(c.i), chord(c.j)
+    cos = abs(float(a @ b)) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-300)
+    return float(np.arccos(min(cos, 1.0)))
+
+
+def crossing_code(
+    nodes: np.ndarray, min_height: float = 0.0, min_angle: float = 0.0
+) -> tuple[tuple[int, int], ...]:
     """The rope's crossings as a value that does not depend on which end the chain starts from:
     walking from either end, each passage as (+k over crossing k, or -k under it; the crossing's
     handedness), crossings numbered in the order first met, and the smaller of the two walks.
@@ -165,11 +183,17 @@ def crossing_code(nodes: np.ndarray, min_height: float = 0.0) -> tuple[tuple[int
     changes and so does its handedness, which walking the chain the other way does not change.
     () for a rope that does not cross itself. min_height: crossings whose strands are less than
     this far apart in height are left out (strands lying side by side, seen crossing where a
-    tracked chain wavers, are not one on the other)."""
+    tracked chain wavers, are not one on the other); min_angle: so are crossings at a shallower
+    plan-view angle than this, radians (:func:`crossing_angle`): strands side by side cross at a
+    grazing angle where a chain wavers, a strand laid over another crosses it steeply."""
     X = as_points("nodes", nodes, dims=(3,), min_points=2)
 
     def walk(Z: np.ndarray) -> tuple[tuple[int, int], ...]:
-        found = [c for c in crossings(Z) if c.height >= min_height]
+        found = [
+            c
+            for c in crossings(Z)
+            if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(Z, c) >= min_angle)
+        ]
         number: dict[int, int] = {}
         code = []
         for _, k, over in _passages(found):

@@ -153,6 +153,7 @@ class Plan:
     grid: list[np.ndarray] | None
     failure: str | None
     seconds: float
+    reason: str = ""  # why a recovery is needed ("" when the step can run)
 
     @property
     def syncs(self) -> tuple[ropecpd.Sync, ...]:
@@ -530,7 +531,7 @@ class Library:
                         similarities=similarities,
                         best_step=chosen.name,
                         best_similarity=best,
-                        detail=f"best match {chosen.name!r} at {best:.0%}, below {task.threshold:.0%}",
+                        detail=decision.reason,
                     ),
                 )
             return Plan(
@@ -546,6 +547,7 @@ class Library:
                 grid=lines,
                 failure=failure_id,
                 seconds=time.perf_counter() - t0,
+                reason=decision.reason,
             )
 
     def record_failure(self, task_name: str, failure: Failure) -> str:

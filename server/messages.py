@@ -73,6 +73,7 @@ class DecisionRecord(AppMessage):
     similarity: float
     threshold: float
     needs_recovery: bool
+    reason: str = ""
     failure: str | None = None
     time: float
 

@@ -276,8 +276,10 @@ class PlanOut(BaseModel):
     similarity: float = Field(description="eta of the chosen scenario")
     threshold: float
     needs_recovery: bool = Field(
-        description="the best eta is below the threshold: do not act, teach a recovery"
+        description="the best eta is below the threshold, or no scenario crosses the rope the way it "
+        "does: do not act, teach a recovery"
     )
+    reason: str = Field("", description="why a recovery is needed ('' when a scenario was chosen)")
     waypoints: ArmWaypointsOut = Field(
         description="the chosen scenario's waypoints warped onto the current state"
     )

@@ -6,8 +6,9 @@ from scipy.spatial.transform import Rotation
 from test_similarity import HOOK, LOOP, STRAIGHT, chain, smooth_turn
 
 from ropecpd import Planner, Scenario, Trajectory, Waypoint
+from ropecpd.topology import crossings
 
-ZIGZAG = chain(lambda s: np.radians(140) * np.sin(2 * np.pi * 2.5 * s))
+ZIGZAG = chain(lambda s: np.radians(110) * np.sin(2 * np.pi * 2.5 * s))  # lobes 4 cm apart: a rope can lie so
 CROSSING = chain(smooth_turn(np.radians(250), 0.1, 0.9))
 
 
@@ -107,3 +108,50 @@ def test_among_restricts_the_choice_but_not_the_similarities():
         planner.plan(Y, among=["bend", "nope"])
     with pytest.raises(ValueError, match="empty"):
         planner.plan(Y, among=[])
+
+
+def _lifted(X: np.ndarray, later: bool, height: float = 0.012) -> np.ndarray:
+    """X with one strand of each of its plan-view crossings lying on the other: the strand met
+    later along the chain (``later``) or the earlier one."""
+    Z = X.copy()
+    Z[:, 2] = 0.0
+    for c in crossings(Z):
+        seg = c.j if later else c.i
+        Z[max(seg - 1, 0) : seg + 3, 2] = height
+    return Z
+
+
+def test_the_planner_never_picks_a_step_whose_crossing_is_the_other_way_round():
+    over, under = _lifted(LOOP, later=True), _lifted(LOOP, later=False)
+    planner = Planner([Scenario("straight", STRAIGHT), Scenario("loop over", over)])
+    from ropecpd import similarity
+
+    assert similarity(over, under) > 0.95  # the same plan view
+    d = planner.plan(moved(over, 10, [0.02, 0.0, 0.0], noise=0.002))
+    assert d.step == "loop over" and not d.needs_recovery and d.reason == ""
+    mirrored = planner.plan(moved(under, 10, [0.02, 0.0, 0.0], noise=0.002))
+    assert mirrored.needs_recovery and mirrored.step == "loop over"  # the most similar, not chosen
+    assert "crosses otherwise" in mirrored.reason and "loop over" in mirrored.crossed_otherwise
+    planner.add(Scenario("loop under", under, kind="recovery"))
+    again = planner.plan(moved(under, -5, [0.0, 0.03, 0.0], noise=0.002, seed=3))
+    assert again.step == "loop under" and not again.needs_recovery
+    # without the rule, plain eq. (12): the plan view alone
+    plain = Planner([Scenario("straight", STRAIGHT), Scenario("loop over", over)], crossing_height=None)
+    assert not plain.plan(moved(under, 10, [0.02, 0.0, 0.0], noise=0.002)).needs_recovery
+
+
+def test_strands_side_by_side_are_not_a_crossing():
+    # a hairpin: the rope folded back on itself, its two strands 6 mm apart (a tracked chain of a
+    # thin rope pressed together), so that 3 mm of noise per node makes the chains cross in plan view
+    u = np.linspace(0.0, 1.0, 50)
+    x = np.where(u < 0.5, u, 1.0 - u) * 0.9
+    y = np.where(u < 0.5, 0.0, 0.006)
+    fold = np.stack([x, y, np.zeros(50)], axis=1)
+    planner = Planner([Scenario("fold", fold)])
+    spurious = 0
+    for seed in range(20):
+        seen = moved(fold, -20, [0.05, 0.0, 0.0], seed=seed)
+        d = planner.plan(seen)
+        assert not d.needs_recovery, (seed, d.reason)
+        spurious += bool(crossings(seen))
+    assert spurious >= 5  # the noisy chains do cross in plan view
