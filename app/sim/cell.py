@@ -322,19 +322,30 @@ class SimCell:
         """The pybullet client id (for tests and tools inside app/sim)."""
         return self._client
 
+    @property
+    def rope_bodies(self) -> tuple[int, ...]:
+        """The pybullet body ids of the rope's capsules, end to end (for tests and tools)."""
+        return tuple(self._rope)
+
     @_locked
     def reset(self, seed: int = 0, shape: str = "random", nodes: npt.ArrayLike | None = None) -> None:
         """Rebuild the world: arms at home, grippers open, a fresh rope of ``shape`` from ``seed``,
         settled on the table. ``nodes`` (rope_nodes, 2), metres, lays the rope along the given
-        table positions instead (``shape`` is then ignored; ``seed`` still drives camera noise)."""
+        table positions instead (``shape`` is then ignored; ``seed`` still drives camera noise);
+        (rope_nodes, 3) gives the capsule centres in the world frame (a rope laid over itself,
+        e.g. a knot: the upper strand at least a rope diameter above the lower one where they
+        cross)."""
         if shape not in SHAPES:
             raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
         cfg, c = self.config, self._client
         xy = None
         if nodes is not None:
             xy = np.array(nodes, dtype=np.float64)
-            if xy.shape != (cfg.rope_nodes, 2) or not np.all(np.isfinite(xy)):
-                raise ValueError(f"nodes must be ({cfg.rope_nodes}, 2) finite metres, got shape {xy.shape}")
+            if xy.shape not in ((cfg.rope_nodes, 2), (cfg.rope_nodes, 3)) or not np.all(np.isfinite(xy)):
+                raise ValueError(
+                    f"nodes must be ({cfg.rope_nodes}, 2) or ({cfg.rope_nodes}, 3) finite metres, "
+                    f"got shape {xy.shape}"
+                )
             if np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) < 1e-4):
                 raise ValueError("nodes must be distinct neighbours")
         self._seed = int(seed)
@@ -414,7 +425,7 @@ class SimCell:
         vis = pb.createVisualShape(
             pb.GEOM_CAPSULE, radius=r, length=seg - r, rgbaColor=[0.8, 0.05, 0.05, 1.0], physicsClientId=c
         )
-        centres = np.column_stack([xy, np.full(n, r + 5e-4)])
+        centres = xy if xy.shape[1] == 3 else np.column_stack([xy, np.full(n, r + 5e-4)])
         tangent = np.gradient(centres, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
         self._rope = []
