@@ -210,7 +210,8 @@ SETTINGS = {
     "1/60 s step": {"time_step": 1.0 / 60.0},
     "10 solver iterations": {"solver_iterations": 10},
     "capsules, not spheres": {"rope_spheres": False},
-    "5 mm radius": {"rope_radius": 0.005},
+    "1/30 s step": {"time_step": 1.0 / 30.0},
+    "4 mm radius (12 mm gaps)": {"rope_radius": 0.004},
 }
 
 

@@ -7,9 +7,10 @@ pinocchio (``app.sim.kinematics``); the camera cloud goes through ``ropecpd.perc
 World frame: origin at the middle of the table top, z up. The left arm stands at +y and looks
 towards -y, the right arm at -y. Everything random comes from the seed given to ``reset``.
 
-Simplifications, stated: the fingers and the hand do not collide with the rope (a grasp is a
-fixed constraint between the hand and the nearest capsule, created when the gripper closes
-within ``grasp_radius`` of a capsule centre); the other arm links do collide with it. Each
+Simplifications, stated: a grasp is a fixed constraint between the hand and the nearest capsule,
+created when the gripper closes within ``grasp_radius`` of a capsule centre. By default the
+fingers and the hand do not collide with the rope (``SimConfig.gripper_contact`` makes them, but
+for the capsules a gripper holds and their neighbours); the other arm links do collide with it. Each
 capsule collides as the sphere at its centre. Neighbouring capsules do not collide; bending
 beyond ``kink_angle`` per link meets a torque, so the rope curves freely but does not fold into
 hairpins.
@@ -100,6 +101,9 @@ class SimConfig:
     kink_angle, kink_stiffness: neighbouring capsules bent by more than kink_angle (rad) feel a
     torque kink_stiffness (N m / rad) per radian beyond it (0 turns this off).
     grasp_radius: a closing gripper grasps the nearest capsule if its centre is this close.
+    gripper_contact: the hands and fingers collide with the rope too, except the capsule a gripper
+    holds and ``grasp_clear`` capsules either side of it while it holds them (off: they pass
+    through the rope, as the shipped tasks were taught).
     follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s;
     follow_accel, follow_turn_accel: and on its acceleration, m/s^2 and rad/s^2.
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
@@ -134,6 +138,8 @@ class SimConfig:
     kink_angle: float = np.deg2rad(25.0)
     kink_stiffness: float = 0.01
     grasp_radius: float = 0.03
+    gripper_contact: bool = False
+    grasp_clear: int = 2
     follow_speed: float = 0.5
     follow_turn: float = 2.0
     follow_accel: float = 2.0
@@ -270,6 +276,7 @@ class SimCell:
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
         self._kink_torques: list[tuple[int, list[float]]] = []
+        self._regrip: list[tuple[int, Arm, int]] = []  # (step, arm, capsule): contact back then
         self._checker: MotionChecker | None = None  # made on the first check_motion
         self._steps = 0
         self._frames = 0
@@ -364,6 +371,7 @@ class SimCell:
         self._steps = 0
         self._frames = 0
         self._kink_torques = []
+        self._regrip = []
         self._build_table()
         self._build_arms()
         if xy is None:
@@ -462,7 +470,26 @@ class SimCell:
         for state in self._arms.values():
             for link in NO_ROPE_CONTACT_LINKS:
                 for body in self._rope:
-                    pb.setCollisionFilterPair(state.body, body, link, -1, 0, physicsClientId=c)
+                    self._rope_contact(state.body, link, body, False)
+
+    def _rope_contact(self, arm_body: int, link: int, capsule: int, held: bool) -> None:
+        """Whether a gripper link collides with a capsule: never without ``gripper_contact``, and
+        not while the gripper holds the capsule or one of its neighbours (``held``)."""
+        on = self.config.gripper_contact and not held
+        pb.setCollisionFilterPair(arm_body, capsule, link, -1, int(on), physicsClientId=self._client)
+
+    def _clear_grasp(self, arm: Arm, node: int, held: bool) -> None:
+        """Let the gripper's links pass through the held capsule and its neighbours (``held``),
+        or collide with them again (a gripper that let go, once its fingers are open)."""
+        if not self.config.gripper_contact:
+            return
+        k = self.config.grasp_clear
+        body, now = self._arms[arm].body, self._arms[arm].grasped
+        for i in range(max(0, node - k), min(len(self._rope), node + k + 1)):
+            if not held and now is not None and abs(i - now) <= k:
+                continue  # held again meanwhile
+            for link in NO_ROPE_CONTACT_LINKS:
+                self._rope_contact(body, link, self._rope[i], held)
 
     def _to_local(self, body: int, point: FloatArray) -> list[float]:
         pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
@@ -609,6 +636,7 @@ class SimCell:
         )
         pb.changeConstraint(cid, maxForce=100.0, physicsClientId=c)
         s.grasp, s.grasped, s.grasp_pose = cid, i, self.pose(arm)
+        self._clear_grasp(arm, i, True)
         return True
 
     @_locked
@@ -624,6 +652,10 @@ class SimCell:
         self._command_fingers(arm)
         if s.grasp is not None:
             pb.removeConstraint(s.grasp, physicsClientId=self._client)
+            if s.grasped is not None and self.config.gripper_contact:
+                # collide again once the fingers have opened off the capsule
+                later = self._steps + int(np.ceil(self.config.gripper_time / self.config.time_step))
+                self._regrip.append((later, arm, s.grasped))
             s.grasp, s.grasped, s.grasp_pose = None, None, None
 
     # ----------------------------------------------------------------- motion
@@ -786,6 +818,9 @@ class SimCell:
             pb.applyExternalTorque(body, -1, torque, pb.WORLD_FRAME, physicsClientId=c)
         pb.stepSimulation(physicsClientId=c)
         self._steps += 1
+        if self._regrip and self._regrip[0][0] <= self._steps:
+            _, arm, node = self._regrip.pop(0)
+            self._clear_grasp(arm, node, False)
 
     def _bend_rope(self) -> None:
         """Resist sharp kinks: a torque k (theta - theta0) between neighbouring capsules whose axes
