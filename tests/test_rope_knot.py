@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from app.cell import Sync, Waypoint
 from app.sim import SimCell, SimConfig
 from app.sim.shapes import overhand_knot
 from app.teaching import tool_down
@@ -107,3 +109,109 @@ def test_a_strand_dragged_into_a_gripper_does_not_pass_through_it() -> None:
     assert rope[middle, 1].max() < fingers_y  # caught behind the fingers
     ghost, _ = _into_fingers(gripper_contact=False)  # the shipped tasks' setting: fingers pass through
     assert ghost[np.abs(ghost[:, 0]) < 0.03, 1].min() > fingers_y
+
+
+# --------------------------------------------------------------------------------------------
+# The moves a knot needs: grasp, lift, place, and one arm holding a strand up while the other
+# passes the free end under it, through cell.execute with syncs.
+
+HOLD, END = 19, 47  # the node the left arm holds up, the node near the free end the right arm takes
+LIFT = 0.25  # how high the left arm holds its strand, metres
+
+
+def _corner_rope(n: int = 50) -> np.ndarray:
+    """(n, 2) a rope along +x at y = 0.2, turning down along -y at x = -0.1, then along +x at
+    y = -0.2 to its free end: the strand along y is the one held up."""
+    pts = np.array([[-0.42, 0.2], [-0.15, 0.2], [-0.1, 0.15], [-0.1, -0.15], [-0.05, -0.2], [0.5, -0.2]])
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    at = (np.arange(n) + 0.5) / n
+    return np.column_stack([np.interp(at, s, pts[:, 0]), np.interp(at, s, pts[:, 1])])
+
+
+def _pass_under(cell: SimCell, place_x: float = -0.25) -> tuple[dict[str, list[Waypoint]], list[Sync]]:
+    """The left arm grasps node HOLD and lifts it LIFT; once it is up, the right arm, holding node
+    END 3 cm up, passes it along -x under the lifted strand (2 cm on the table's -y side of the
+    grasp) to ``place_x``, lays it down, lets go and slides back out the way it came (its fingers
+    turned to straddle the strand it drags); then the left arm lays its strand down over it."""
+    X = cell.ground_truth()
+    down_l = tool_down("left")
+    down_r = tool_down("right") @ Rotation.from_euler("z", np.pi / 2).as_matrix()
+    g, e = X[HOLD] + [0, 0, 0.004], X[END] + [0, 0, 0.004]
+    low, y, start = 0.03, -0.02, 0.05
+
+    def left(p: np.ndarray, gripper: str = "closed") -> Waypoint:
+        return Waypoint("left", p, down_l, gripper)
+
+    def right(p: np.ndarray | list[float], gripper: str = "closed") -> Waypoint:
+        return Waypoint("right", np.asarray(p, dtype=float), down_r, gripper)
+
+    moves = {
+        "left": [
+            left(g + [0, 0, 0.08], "open"),
+            left(g, "open"),
+            left(g),  # 2: grasp
+            left(g + [0, 0, LIFT]),  # 3: lift, and hold
+            left(g + [0, 0, 0.02]),  # 4: lower (waits for the right arm to be out)
+            left(g, "open"),  # 5: place
+            left(g + [0, 0, 0.15], "open"),
+        ],
+        "right": [
+            right(e + [0, 0, 0.08], "open"),
+            right(e, "open"),
+            right(e),  # 2: grasp
+            right(e + [0, 0, low]),  # 3: lift
+            right([start, y, low]),  # 4: beside the lifted strand (waits for the lift)
+            right([place_x, y, low]),  # 5: under it, beyond
+            right([place_x, y, e[2]]),
+            right([place_x, y, e[2]], "open"),  # 7: place
+            right([start, y, low], "open"),  # 8: back out
+            right([start, y - 0.05, 0.2], "open"),
+        ],
+    }
+    syncs = [Sync("right", 4, "left", 3), Sync("left", 4, "right", 8)]
+    return moves, syncs
+
+
+def test_one_arm_holds_a_strand_up_while_the_other_passes_the_free_end_under_it() -> None:
+    with SimCell(SimConfig(gripper_contact=True)) as cell:
+        cell.reset(1, nodes=_corner_rope())
+        moves, syncs = _pass_under(cell)
+        assert cell.check_motion(moves, syncs) is None  # within reach, the arms apart, above the table
+        lifted = cell.ground_truth()[HOLD, 2] + 0.004 + LIFT
+        watch, early = CrossingWatch(), []
+
+        def tick() -> None:
+            watch.see(cell.ground_truth())
+            tool = cell.pose("right").position
+            passing = tool[0] < 0.04 and tool[1] > -0.1 and tool[2] < 0.1
+            if passing and cell.pose("left").position[2] < lifted - 0.01:
+                early.append(cell.time)  # the right arm went under before the strand was up
+
+        out = cell.execute(moves, syncs=syncs, on_tick=tick, tick_every=cell.config.time_step)
+        final = cell.ground_truth()
+    assert out.status == "reached", out.detail
+    grasps = [(e.arm, e.grasped) for e in out.events if e.gripper == "closed"]
+    assert grasps == [("left", True), ("right", True)]
+    assert not early
+    assert watch.flips == 0  # nothing passed through anything on the way
+    # the strand the right arm dragged now lies under the one the left arm held up
+    under = [c for c in topology.crossings(final) if abs(c.over - HOLD) <= 8 and c.under >= HOLD + 12]
+    assert under, topology.crossings(final)
+
+
+def test_a_two_arm_move_out_of_reach_is_refused_before_anything_moves() -> None:
+    with SimCell(SimConfig(gripper_contact=True)) as cell:
+        cell.reset(1, nodes=_corner_rope())
+        moves, syncs = _pass_under(cell, place_x=-0.95)  # the right arm cannot reach that far
+        refusal = cell.check_motion(moves, syncs)
+        assert refusal is not None and refusal.limit == "reach"
+        assert (refusal.arm, refusal.waypoint) == ("right", 5)
+        rope, time = cell.ground_truth(), cell.time
+        joints = {arm: cell.joints(arm).positions for arm in cell.arms}
+        out = cell.execute(moves, syncs=syncs)
+        assert (out.status, out.arm, out.waypoint) == ("ik_failed", "right", 5)
+        assert "waypoint 5" in out.detail
+        assert cell.time == time and not out.events
+        np.testing.assert_array_equal(cell.ground_truth(), rope)
+        for arm in cell.arms:
+            np.testing.assert_array_equal(cell.joints(arm).positions, joints[arm])

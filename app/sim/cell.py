@@ -276,7 +276,7 @@ class SimCell:
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
         self._kink_torques: list[tuple[int, list[float]]] = []
-        self._regrip: list[tuple[int, Arm, int]] = []  # (step, arm, capsule): contact back then
+        self._regrip: list[tuple[int, Arm, int]] = []  # (step, arm, capsule): contact again from then
         self._checker: MotionChecker | None = None  # made on the first check_motion
         self._steps = 0
         self._frames = 0
@@ -478,18 +478,35 @@ class SimCell:
         on = self.config.gripper_contact and not held
         pb.setCollisionFilterPair(arm_body, capsule, link, -1, int(on), physicsClientId=self._client)
 
-    def _clear_grasp(self, arm: Arm, node: int, held: bool) -> None:
-        """Let the gripper's links pass through the held capsule and its neighbours (``held``),
-        or collide with them again (a gripper that let go, once its fingers are open)."""
+    def _clear_grasp(self, arm: Arm, node: int) -> None:
+        """Let the gripper's links pass through the held capsule and its neighbours."""
         if not self.config.gripper_contact:
             return
-        k = self.config.grasp_clear
-        body, now = self._arms[arm].body, self._arms[arm].grasped
+        k, body = self.config.grasp_clear, self._arms[arm].body
         for i in range(max(0, node - k), min(len(self._rope), node + k + 1)):
-            if not held and now is not None and abs(i - now) <= k:
-                continue  # held again meanwhile
             for link in NO_ROPE_CONTACT_LINKS:
-                self._rope_contact(body, link, self._rope[i], held)
+                self._rope_contact(body, link, self._rope[i], True)
+
+    def _touch_again(self) -> None:
+        """Capsules a gripper let go of collide with it again once its links are off them (each
+        is tried ``gripper_time`` after the release, then every control step); not those it holds
+        again meanwhile."""
+        cfg, c = self.config, self._client
+        due = [r for r in self._regrip if r[0] <= self._steps]
+        self._regrip = [r for r in self._regrip if r[0] > self._steps]
+        for _, arm, i in due:
+            s = self._arms[arm]
+            if s.grasped is not None and abs(i - s.grasped) <= cfg.grasp_clear:
+                continue
+            capsule = self._rope[i]
+            if any(
+                pb.getClosestPoints(s.body, capsule, 0.0, linkIndexA=link, physicsClientId=c)
+                for link in NO_ROPE_CONTACT_LINKS
+            ):
+                self._regrip.append((self._steps + cfg.control_every, arm, i))
+                continue
+            for link in NO_ROPE_CONTACT_LINKS:
+                self._rope_contact(s.body, link, capsule, False)
 
     def _to_local(self, body: int, point: FloatArray) -> list[float]:
         pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
@@ -636,7 +653,7 @@ class SimCell:
         )
         pb.changeConstraint(cid, maxForce=100.0, physicsClientId=c)
         s.grasp, s.grasped, s.grasp_pose = cid, i, self.pose(arm)
-        self._clear_grasp(arm, i, True)
+        self._clear_grasp(arm, i)
         return True
 
     @_locked
@@ -653,9 +670,10 @@ class SimCell:
         if s.grasp is not None:
             pb.removeConstraint(s.grasp, physicsClientId=self._client)
             if s.grasped is not None and self.config.gripper_contact:
-                # collide again once the fingers have opened off the capsule
-                later = self._steps + int(np.ceil(self.config.gripper_time / self.config.time_step))
-                self._regrip.append((later, arm, s.grasped))
+                cfg, k = self.config, self.config.grasp_clear
+                later = self._steps + int(np.ceil(cfg.gripper_time / cfg.time_step))
+                near = range(max(0, s.grasped - k), min(len(self._rope), s.grasped + k + 1))
+                self._regrip += [(later, arm, i) for i in near]
             s.grasp, s.grasped, s.grasp_pose = None, None, None
 
     # ----------------------------------------------------------------- motion
@@ -818,9 +836,8 @@ class SimCell:
             pb.applyExternalTorque(body, -1, torque, pb.WORLD_FRAME, physicsClientId=c)
         pb.stepSimulation(physicsClientId=c)
         self._steps += 1
-        if self._regrip and self._regrip[0][0] <= self._steps:
-            _, arm, node = self._regrip.pop(0)
-            self._clear_grasp(arm, node, False)
+        if self._regrip:
+            self._touch_again()
 
     def _bend_rope(self) -> None:
         """Resist sharp kinks: a torque k (theta - theta0) between neighbouring capsules whose axes
