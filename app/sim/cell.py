@@ -7,9 +7,10 @@ pinocchio (``app.sim.kinematics``); the camera cloud goes through ``ropecpd.perc
 World frame: origin at the middle of the table top, z up. The left arm stands at +y and looks
 towards -y, the right arm at -y. Everything random comes from the seed given to ``reset``.
 
-Simplifications, stated: the fingers and the hand do not collide with the rope (a grasp is a
-fixed constraint between the hand and the nearest capsule, created when the gripper closes
-within ``grasp_radius`` of a capsule centre); the other arm links do collide with it. Each
+Simplifications, stated: a grasp is a fixed constraint between the hand and the nearest capsule,
+created when the gripper closes within ``grasp_radius`` of a capsule centre. By default the
+fingers and the hand do not collide with the rope (``SimConfig.gripper_contact`` makes them, but
+for the capsules a gripper holds and their neighbours); the other arm links do collide with it. Each
 capsule collides as the sphere at its centre. Neighbouring capsules do not collide; bending
 beyond ``kink_angle`` per link meets a torque, so the rope curves freely but does not fold into
 hairpins.
@@ -100,6 +101,9 @@ class SimConfig:
     kink_angle, kink_stiffness: neighbouring capsules bent by more than kink_angle (rad) feel a
     torque kink_stiffness (N m / rad) per radian beyond it (0 turns this off).
     grasp_radius: a closing gripper grasps the nearest capsule if its centre is this close.
+    gripper_contact: the hands and fingers collide with the rope too, except the capsule a gripper
+    holds and ``grasp_clear`` capsules either side of it while it holds them (off: they pass
+    through the rope, as the shipped tasks were taught).
     follow_speed, follow_turn: lead-through limits on the tool, m/s and rad/s;
     follow_accel, follow_turn_accel: and on its acceleration, m/s^2 and rad/s^2.
     move_speed, move_turn: peak tool speeds along executed trajectories, m/s and rad/s.
@@ -134,6 +138,8 @@ class SimConfig:
     kink_angle: float = np.deg2rad(25.0)
     kink_stiffness: float = 0.01
     grasp_radius: float = 0.03
+    gripper_contact: bool = False
+    grasp_clear: int = 2
     follow_speed: float = 0.5
     follow_turn: float = 2.0
     follow_accel: float = 2.0
@@ -270,6 +276,7 @@ class SimCell:
         self._arms: dict[Arm, _ArmState] = {}
         self._rope: list[int] = []
         self._kink_torques: list[tuple[int, list[float]]] = []
+        self._regrip: list[tuple[int, Arm, int]] = []  # (step, arm, capsule): contact again from then
         self._checker: MotionChecker | None = None  # made on the first check_motion
         self._steps = 0
         self._frames = 0
@@ -322,19 +329,30 @@ class SimCell:
         """The pybullet client id (for tests and tools inside app/sim)."""
         return self._client
 
+    @property
+    def rope_bodies(self) -> tuple[int, ...]:
+        """The pybullet body ids of the rope's capsules, end to end (for tests and tools)."""
+        return tuple(self._rope)
+
     @_locked
     def reset(self, seed: int = 0, shape: str = "random", nodes: npt.ArrayLike | None = None) -> None:
         """Rebuild the world: arms at home, grippers open, a fresh rope of ``shape`` from ``seed``,
         settled on the table. ``nodes`` (rope_nodes, 2), metres, lays the rope along the given
-        table positions instead (``shape`` is then ignored; ``seed`` still drives camera noise)."""
+        table positions instead (``shape`` is then ignored; ``seed`` still drives camera noise);
+        (rope_nodes, 3) gives the capsule centres in the world frame (a rope laid over itself,
+        e.g. a knot: the upper strand at least a rope diameter above the lower one where they
+        cross)."""
         if shape not in SHAPES:
             raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
         cfg, c = self.config, self._client
         xy = None
         if nodes is not None:
             xy = np.array(nodes, dtype=np.float64)
-            if xy.shape != (cfg.rope_nodes, 2) or not np.all(np.isfinite(xy)):
-                raise ValueError(f"nodes must be ({cfg.rope_nodes}, 2) finite metres, got shape {xy.shape}")
+            if xy.shape not in ((cfg.rope_nodes, 2), (cfg.rope_nodes, 3)) or not np.all(np.isfinite(xy)):
+                raise ValueError(
+                    f"nodes must be ({cfg.rope_nodes}, 2) or ({cfg.rope_nodes}, 3) finite metres, "
+                    f"got shape {xy.shape}"
+                )
             if np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) < 1e-4):
                 raise ValueError("nodes must be distinct neighbours")
         self._seed = int(seed)
@@ -353,6 +371,7 @@ class SimCell:
         self._steps = 0
         self._frames = 0
         self._kink_torques = []
+        self._regrip = []
         self._build_table()
         self._build_arms()
         if xy is None:
@@ -414,7 +433,7 @@ class SimCell:
         vis = pb.createVisualShape(
             pb.GEOM_CAPSULE, radius=r, length=seg - r, rgbaColor=[0.8, 0.05, 0.05, 1.0], physicsClientId=c
         )
-        centres = np.column_stack([xy, np.full(n, r + 5e-4)])
+        centres = xy if xy.shape[1] == 3 else np.column_stack([xy, np.full(n, r + 5e-4)])
         tangent = np.gradient(centres, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
         self._rope = []
@@ -451,7 +470,43 @@ class SimCell:
         for state in self._arms.values():
             for link in NO_ROPE_CONTACT_LINKS:
                 for body in self._rope:
-                    pb.setCollisionFilterPair(state.body, body, link, -1, 0, physicsClientId=c)
+                    self._rope_contact(state.body, link, body, False)
+
+    def _rope_contact(self, arm_body: int, link: int, capsule: int, held: bool) -> None:
+        """Whether a gripper link collides with a capsule: never without ``gripper_contact``, and
+        not while the gripper holds the capsule or one of its neighbours (``held``)."""
+        on = self.config.gripper_contact and not held
+        pb.setCollisionFilterPair(arm_body, capsule, link, -1, int(on), physicsClientId=self._client)
+
+    def _clear_grasp(self, arm: Arm, node: int) -> None:
+        """Let the gripper's links pass through the held capsule and its neighbours."""
+        if not self.config.gripper_contact:
+            return
+        k, body = self.config.grasp_clear, self._arms[arm].body
+        for i in range(max(0, node - k), min(len(self._rope), node + k + 1)):
+            for link in NO_ROPE_CONTACT_LINKS:
+                self._rope_contact(body, link, self._rope[i], True)
+
+    def _touch_again(self) -> None:
+        """Capsules a gripper let go of collide with it again once its links are off them (each
+        is tried ``gripper_time`` after the release, then every control step); not those it holds
+        again meanwhile."""
+        cfg, c = self.config, self._client
+        due = [r for r in self._regrip if r[0] <= self._steps]
+        self._regrip = [r for r in self._regrip if r[0] > self._steps]
+        for _, arm, i in due:
+            s = self._arms[arm]
+            if s.grasped is not None and abs(i - s.grasped) <= cfg.grasp_clear:
+                continue
+            capsule = self._rope[i]
+            if any(
+                pb.getClosestPoints(s.body, capsule, 0.0, linkIndexA=link, physicsClientId=c)
+                for link in NO_ROPE_CONTACT_LINKS
+            ):
+                self._regrip.append((self._steps + cfg.control_every, arm, i))
+                continue
+            for link in NO_ROPE_CONTACT_LINKS:
+                self._rope_contact(s.body, link, capsule, False)
 
     def _to_local(self, body: int, point: FloatArray) -> list[float]:
         pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
@@ -598,6 +653,7 @@ class SimCell:
         )
         pb.changeConstraint(cid, maxForce=100.0, physicsClientId=c)
         s.grasp, s.grasped, s.grasp_pose = cid, i, self.pose(arm)
+        self._clear_grasp(arm, i)
         return True
 
     @_locked
@@ -613,6 +669,11 @@ class SimCell:
         self._command_fingers(arm)
         if s.grasp is not None:
             pb.removeConstraint(s.grasp, physicsClientId=self._client)
+            if s.grasped is not None and self.config.gripper_contact:
+                cfg, k = self.config, self.config.grasp_clear
+                later = self._steps + int(np.ceil(cfg.gripper_time / cfg.time_step))
+                near = range(max(0, s.grasped - k), min(len(self._rope), s.grasped + k + 1))
+                self._regrip += [(later, arm, i) for i in near]
             s.grasp, s.grasped, s.grasp_pose = None, None, None
 
     # ----------------------------------------------------------------- motion
@@ -775,6 +836,8 @@ class SimCell:
             pb.applyExternalTorque(body, -1, torque, pb.WORLD_FRAME, physicsClientId=c)
         pb.stepSimulation(physicsClientId=c)
         self._steps += 1
+        if self._regrip:
+            self._touch_again()
 
     def _bend_rope(self) -> None:
         """Resist sharp kinks: a torque k (theta - theta0) between neighbouring capsules whose axes
