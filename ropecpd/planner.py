@@ -16,19 +16,11 @@ from functools import cached_property
 from types import MappingProxyType
 
 import numpy as np
-import scipy.linalg
 
+from . import em
 from .checks import as_points, non_negative, positive, positive_int, unit_interval
-from .cpd import (
-    DenseTarget,
-    Registration,
-    _FinalStats,
-    _log_likelihood,
-    _make_frame,
-    _weighted_sq,
-    estep_dense,
-    gaussian_kernel,
-)
+from .cpd import Frame, Registration
+from .fast import AutoEStep
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -136,62 +128,20 @@ def register_chain(
         raise ValueError(f"template {X0.shape} and current {Y0.shape} must be chains of equal length")
     kappa = non_negative("order_weight", order_weight)
     placed = X0 @ alignment.R.T + alignment.t
-    frame = _make_frame(placed, Y0, "shared")
+    frame = Frame.of(placed, Y0, "shared")
     offset, scale = frame.dst_offset, frame.dst_scale
     X = (placed - offset) / scale
     Y = (Y0 - offset) / scale
-    N, D = X.shape
+    N = X.shape[0]
     rev = float(((X - Y[::-1]) ** 2).sum()) < float(((X - Y) ** 2).sum())
     Ypi = Y[::-1] if rev else Y
-    G = gaussian_kernel(X, X, beta)
-    W = np.zeros_like(X)
+    estep = AutoEStep(Y, N, mu, "dense")  # CPD's exact E-step (eqs. 3-4)
+    order = em.NodeTerms(weight=np.full(N, kappa), target=Ypi)
+    mstep = em.NonrigidMStep(X, em.Kernel(em.gaussian_kernel(X, X, beta)), lam, estep.y2, 1e-12, terms=order)
     sig2 = max(alignment.sigma**2 / scale**2, 1e-12)
-    floor = 1e-12
-    y2 = (Y**2).sum(axis=1)
-    target = DenseTarget(Y, N)  # laid out once for every E-step
-    diag = np.diag_indices(N)
-    T = X.copy()
-    it = 0
-    converged = False
-    while it < max_iter:
-        it += 1
-        post = estep_dense(T, target, sig2, mu)  # CPD's exact E-step (eqs. 3-4)
-        P1, PY = post.P1, post.PY
-        w = P1 + kappa
-        A = np.multiply(G, w[:, None], order="F")  # LAPACK's layout: no copy in dgesv
-        A[diag] += lam * sig2
-        _, _, W, info = scipy.linalg.lapack.dgesv(A, PY + kappa * Ypi - w[:, None] * X, overwrite_a=True)
-        if info != 0:  # cannot happen for lam sigma2 > 0 (similar to an SPD matrix)
-            raise np.linalg.LinAlgError(f"M-step solve failed (dgesv info={info})")
-        T = X + G @ W
-        old = sig2
-        sig2 = max(_weighted_sq(post, y2, T) / max(post.Np * D, 1e-12), floor)
-        if abs(sig2 - old) <= tol:
-            converged = True
-            break
-
-    def final() -> _FinalStats:
-        post = estep_dense(T, target, sig2, mu)
-        q = _log_likelihood(post, sig2, mu, N, N, D, _weighted_sq(post, y2, T))
-        # eq. (9) with the order term: - kappa / (2 sigma^2) sum_n |y_pi(n) - x_bar_n|^2
-        smooth = 0.5 * lam * float(W.ravel() @ (T - X).ravel())  # tr(W^T G W) / 2, G W = T - X
-        order = kappa * float(((Ypi - T) ** 2).sum()) / (2.0 * sig2)
-        return _FinalStats(q, q - smooth - order, post.Np / N, post.P1, post.Pt1, 0.0)
-
-    nonrigid = Registration(
-        points=T * scale + offset,
-        W=W,
-        sigma2=sig2 * scale**2,
-        iterations=it,
-        converged=converged,
-        beta=float(beta),
-        lam=lam,
-        mu=mu,
-        method=f"dense+order(kappa={kappa:g})",
-        _frame=frame,
-        _centers=X,
-        _final=final,
-    )
+    run = em.run(estep, mstep, mstep.start(sig2), max_iter=max_iter, stop=em.Sigma2Stop(tol))
+    method = f"dense+order(kappa={kappa:g})"
+    nonrigid = Registration.from_run(run, estep, mstep, frame, beta=float(beta), mu=mu, method=method)
     return ChainRegistration(alignment.R.copy(), alignment.t.copy(), nonrigid, rev)
 
 

@@ -45,13 +45,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
 import scipy.spatial.distance
 
+from . import em
+from .fast import Float32EStep
+from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 
 __all__ = [
@@ -202,6 +205,22 @@ class FitQuality:
     lost: bool
     reason: str = ""
 
+    @staticmethod
+    def unusable(*, points: int, dropped: int, lost: bool, reason: str) -> FitQuality:
+        """The quality of a frame that was not registered (the estimate is held)."""
+        return FitQuality(
+            sigma2=math.nan,
+            explained=0.0,
+            visible=0.0,
+            iterations=0,
+            points=points,
+            dropped=dropped,
+            stretch=1.0,
+            ok=False,
+            lost=lost,
+            reason=reason,
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class DepthImage:
@@ -277,7 +296,10 @@ class _State:
     bad: int = 0
     lost: bool = False
     quality: FitQuality | None = None
-    extras: dict = field(default_factory=dict)
+    voxel: float | None = None  # voxel size of the last downsampling, metres
+    past_ends_misses: int = (
+        0  # frames in a row in which the quick past-the-ends test did not spare cloud_span
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -456,17 +478,6 @@ def cloud_span(
 # sign of "past the end" along a node's tangent: -1 at the first node, 0 inside, +1 at the last
 # (indexed by min(j, 1) + (j == N - 1): 0 for the first node, 1 inside, 2 for the last)
 _END_SIGN = np.array([-1.0, 0.0, 1.0])
-
-
-def _augmented(Y: np.ndarray, y2: np.ndarray | None = None) -> np.ndarray:
-    """(D + 2, M) float32 [y, 1, -|y|^2 / 2]^T of points Y (M, D): one product with
-    :func:`_half_sq_distances`' node rows gives -|y - x|^2 / 2 for all pairs."""
-    M, D = Y.shape
-    Ya = np.empty((D + 2, M), dtype=np.float32)
-    Ya[:D] = Y.T
-    Ya[D] = 1.0
-    Ya[D + 1] = -0.5 * (np.einsum("md,md->m", Y, Y) if y2 is None else y2)
-    return Ya
 
 
 def _half_sq_distances(X: np.ndarray, Y: np.ndarray, Ya: np.ndarray | None = None) -> np.ndarray:
@@ -748,35 +759,6 @@ def _self_kernel(X: np.ndarray, beta: float) -> np.ndarray:
     return np.exp(G, out=G)
 
 
-def _estep(Xbar: np.ndarray, Ya: np.ndarray, Y1: np.ndarray, sigma2: float, mu: float):
-    """P1 (N,), Pt1 (M,), PY (N, D) of the E-step (see cpd.py) for Xbar (N, D).
-
-    Ya (D + 2, M) float32 is [y, 1, -|y|^2 / 2]^T and Y1 (M, D + 1) float32 is [y, 1]; one
-    product of augmented sets gives -|y - x|^2 / (2 sigma2) for all pairs. The (N, M) block is
-    float32: exp is the cost here, and the posteriors' relative error, about
-    1e-7 (|x|^2 + |y|^2) / sigma2 in working units, stays below 1e-3 for the sigma2 the tracker
-    uses, which moves no node measurably. Columns are never normalised in place:
-    [PY, P1] = K ([y, 1] / den), Pt1 = 1 - c / den. Agrees with :func:`ropecpd.cpd.estep_dense`
-    to within 5e-4 of the largest value (tests/test_tracker.py).
-    """
-    N, D = Xbar.shape
-    M = Y1.shape[0]
-    inv = 1.0 / sigma2
-    Xa = np.empty((N, D + 2), dtype=np.float32)
-    Xa[:, :D] = Xbar * inv
-    Xa[:, D] = -0.5 * inv * np.einsum("nd,nd->n", Xbar, Xbar)
-    Xa[:, D + 1] = inv
-    A = Xa @ Ya  # <= 0 up to round-off of about 1e-7 (|x|^2 + |y|^2) / (2 sigma2)
-    np.exp(A, out=A)
-    c = max((2.0 * math.pi * sigma2) ** (0.5 * D) * mu / (1.0 - mu) * N / M, 1e-30)
-    den = A.sum(axis=0, dtype=np.float64)
-    den += c
-    r = 1.0 / den
-    # one product gives P Y and P 1: Y1 is [y, 1] (M, D + 1) float32
-    R = (A @ (Y1 * r.astype(np.float32)[:, None])).astype(np.float64)
-    return R[:, D], 1.0 - c * r, R[:, :D]
-
-
 def _finite_rows(cloud: object) -> tuple[np.ndarray, int]:
     try:
         Y = np.asarray(cloud, dtype=np.float64)
@@ -919,7 +901,6 @@ class Tracker:
                     nodes = nodes[::-1].copy()
                 self.reset(nodes, fit.length)
                 st = self._state
-                st.extras["reinitialized"] = True
         if len(Y) < cfg.min_points:
             return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
         nodes, q = self._register(Y, dropped, anchors, visible)
@@ -953,7 +934,7 @@ class Tracker:
         st = self._state
         st.bad += 1
         st.lost = st.lost or st.bad >= self.config.lost_after
-        st.quality = FitQuality(math.nan, 0.0, 0.0, 0, points, dropped, 1.0, False, st.lost, reason)
+        st.quality = FitQuality.unusable(points=points, dropped=dropped, lost=st.lost, reason=reason)
         st.previous = st.nodes.copy()  # no velocity through a held frame
         return st.nodes.copy()
 
@@ -1008,9 +989,6 @@ class Tracker:
         off = Xc.sum(axis=0) / N
         X = (Xc - off) / L
         Yw = (Y - off) / L
-        Y1 = np.empty((M, 4), dtype=np.float32)
-        Y1[:, :3] = Yw
-        Y1[:, 3] = 1.0
         y2 = np.einsum("md,md->m", Yw, Yw)
         Ya = _augmented(Yw, y2)
 
@@ -1023,19 +1001,8 @@ class Tracker:
         D2.partition(sorted({(M - 1) // 2, keep - 1}))
         med = math.sqrt(float(D2[(M - 1) // 2])) * L
         if med > max_jump:
-            q = FitQuality(
-                math.nan,
-                0.0,
-                0.0,
-                0,
-                M,
-                dropped,
-                1.0,
-                False,
-                False,
-                f"cloud is far from the rope (median distance {med:.3f} m)",
-            )
-            return st.nodes.copy(), q
+            why = f"cloud is far from the rope (median distance {med:.3f} m)"
+            return st.nodes.copy(), FitQuality.unusable(points=M, dropped=dropped, lost=False, reason=why)
         sig2 = cfg.sigma2_scale * float(D2[:keep].sum()) / (3.0 * keep)
         floor = (
             cfg.sigma2_min
@@ -1049,7 +1016,7 @@ class Tracker:
         if cfg.gamma > 0:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
             Mlle = ImL.T @ ImL
-            lle = (Mlle @ G, Mlle @ X)
+            lle = em.LocalStructure(gamma=cfg.gamma, MG=Mlle @ G, MX=Mlle @ X)
         pins = None
         if anchors:
             ai = np.array(sorted(anchors))
@@ -1057,8 +1024,23 @@ class Tracker:
             if shift is not None:
                 ap = ap + shift[ai]
             # each anchor weighs as much as the points of ten nodes' worth of rope
-            pins = (ai, (ap - off) / L, 10.0 * max(1.0, M / N))
-        Xbar, P1, Np, sig2, it = _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins, prior, tangent)
+            pins = em.NodeTerms.at(N, ai, (ap - off) / L, 10.0 * max(1.0, M / N))
+        # EM of eqs. (5)-(10) from sig2: the float32 E-step with the visibility prior, the M-step
+        # with the anchors as strongly weighted observations of their nodes, and the LLE term;
+        # in the symmetric form (one Cholesky solve) where there is no LLE term
+        estep = Float32EStep(Yw, cfg.mu, prior, y2=y2, Ya=Ya)
+        mstep = em.NonrigidMStep(
+            X, em.Kernel(G, symmetric=True), cfg.lam, None, floor, terms=pins, lle=lle, anneal=cfg.anneal
+        )
+        stop = _AcrossRope(tangent, cfg.tol, floor, cfg.floor_iter)
+        run = em.run(estep, mstep, mstep.start(sig2), max_iter=cfg.max_iter, stop=stop, min_share=1e-9)
+        Xbar, P1, Np, sig2, it = (
+            run.fit.Xbar,
+            run.posterior.P1,
+            run.posterior.Np,
+            run.fit.sigma2,
+            run.iterations,
+        )
 
         out = Xbar * L
         out += off
@@ -1094,7 +1076,18 @@ class Tracker:
         if not 0.7 <= stretch <= 1.3:
             reasons.append(f"fit stretched the rope to {stretch:.2f} of its length")
         why = "; ".join(reasons)
-        q = FitQuality(sigma2, explained, visible, it, M, dropped, stretch, not reasons, False, why)
+        q = FitQuality(
+            sigma2=sigma2,
+            explained=explained,
+            visible=visible,
+            iterations=it,
+            points=M,
+            dropped=dropped,
+            stretch=stretch,
+            ok=not reasons,
+            lost=False,
+            reason=why,
+        )
         return out, q
 
     def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing, out=None, hidden=None) -> float:
@@ -1134,13 +1127,13 @@ class Tracker:
         # extension (nothing to cover); where outliers lie there every frame it spares nothing,
         # so after it failed to in 8 frames running it is tried only every 8th frame (the result
         # is the same either way)
-        ex = self._state.extras
-        misses = ex.get("past_ends_misses", 0)
+        st = self._state
+        misses = st.past_ends_misses
         if start <= 0.0 and (misses < 8 or misses % 8 == 0):
             if not _past_ends(Xw, Yw, -start / L, tube):
-                ex["past_ends_misses"] = 0
+                st.past_ends_misses = 0
                 return start
-        ex["past_ends_misses"] = misses + 1
+        st.past_ends_misses = misses + 1
         span = self._cloud_ends(Xw, Yw, Ya, arc, sig2, L, spacing)
         if span is None:
             return start
@@ -1181,7 +1174,7 @@ class Tracker:
         if not target or len(Y) <= 1.25 * target:
             return Y
         st = self._state
-        v = st.extras.get("voxel") or 0.25 * spacing
+        v = st.voxel or 0.25 * spacing
         for _ in range(4):
             V = _voxel_centroids(Y, v)
             ratio = len(V) / target
@@ -1189,109 +1182,26 @@ class Tracker:
             v *= min(2.0, max(0.5, math.sqrt(ratio)))
             if 0.7 <= ratio <= 1.4:
                 break
-        st.extras["voxel"] = v
+        st.voxel = v
         return V
 
 
-def _em(X, G, lle, Ya, Y1, y2, sig2, floor, cfg, pins=None, prior=None, tangent=None):
-    """EM of eqs. (5)-(10) in working units from sigma2 ``sig2``; returns Xbar, P1, Np, sigma2, iterations.
+class _AcrossRope:
+    """The tracker's stopping rule for :func:`ropecpd.em.run`: once no node moved across the rope
+    by more than ``tol`` in an iteration (the step's component along the unit ``tangent`` (N, D)
+    at that node removed), or after ``floor_iter`` iterations at the sigma2 ``floor``. Nodes are
+    laid out along the result afterwards, so slow sliding along the rope, which dominates the
+    last iterations, does not matter and a loose tol costs little accuracy. The start's tangents
+    stand in for the fit's."""
 
-    prior: (N,) mixture weights of the nodes relative to the uniform 1 / N of eq. (3) (they sum
-    to N; 0: the node takes no points); None is uniform.
+    def __init__(self, tangent: np.ndarray, tol: float, floor: float, floor_iter: int):
+        self.tangent, self.tol, self.floor, self.floor_iter = tangent, tol, floor, floor_iter
+        self.at_floor = 0
 
-    Stops once no node moved across the rope by more than ``tol`` in an iteration (the step's
-    component along the unit ``tangent`` at that node removed), or after ``floor_iter``
-    iterations at the sigma2 floor. Nodes are laid out along the result afterwards, so slow
-    sliding along the rope, which dominates the last iterations, does not matter and a loose tol
-    costs little accuracy.
-
-    The M-step is solved in a symmetric form: (G + lam sigma2 diag(1 / P1)) W =
-    diag(1 / P1) (P Y - diag(P1) X), the stable form of DESIGN.md multiplied by diag(1 / P1)
-    (P1 floored at 1e-12 for that: a node that sees no points gets a huge diagonal and W = 0
-    there, as in the stable form), so one Cholesky solve does and no rescaling is needed.
-    The local-structure term is not symmetric; with gamma > 0 the general solver is used.
-    """
-    N = len(X)
-    M = len(y2)
-    lam = cfg.lam
-    tol = cfg.tol
-    Xbar = X
-    x2 = np.einsum("nd,nd->n", X, X)
-    it = 0
-    P1 = np.zeros(N)
-    Np = 0.0
-    sum_y2 = float(y2.sum())
-    y2f = y2.astype(np.float32)
-    ones = np.ones(N, dtype=np.float32)
-    Xa = np.empty((N, 5), dtype=np.float32)
-    A = np.empty((N, N))
-    diag = A.ravel()[:: N + 1]  # a view: the diagonal of A
-    cst = (2.0 * math.pi) ** 1.5 * cfg.mu / (1.0 - cfg.mu) * N / M
-    # log prior, added to every exponent of its row; exp(-69) is 1e-30: no share of any point
-    logp = None if prior is None else np.log(np.maximum(prior, 1e-30))
-    # convergence is judged on motion across the rope (sliding along it is undone by the layout
-    # afterwards); the start's unit tangents (``tangent``, default from X) stand in for the fit's
-    if tangent is None:
-        tangent = _tangents(X)
-    at_floor = 0
-    for it in range(1, cfg.max_iter + 1):  # noqa: B007
-        # E-step (see _estep): one float32 product for all exponents, one for P1 and P Y
-        inv = 1.0 / sig2
-        Xa[:, :3] = Xbar * inv
-        Xa[:, 3] = x2 * (-0.5 * inv)
-        if logp is not None:
-            Xa[:, 3] += logp
-        Xa[:, 4] = inv
-        K = Xa @ Ya
-        np.exp(K, out=K)
-        c = max(cst * sig2**1.5, 1e-30)
-        r = ones @ K
-        r += c
-        np.reciprocal(r, out=r)
-        R = (K @ (Y1 * r[:, None])).astype(np.float64)
-        P1 = R[:, 3]
-        PY = R[:, :3]
-        Np = float(P1.sum())
-        if Np <= 1e-9 * M:
-            break
-        if pins is not None:  # known node positions as heavily weighted observations
-            ai, ap, w = pins
-            P1m = P1.copy()
-            P1m[ai] += w
-            PYm = PY.copy()
-            PYm[ai] += w * ap
-        else:
-            P1m, PYm = P1, PY
-        F = P1m[:, None] * X
-        np.subtract(PYm, F, out=F)
-        if lle is None:
-            # (G + lam sigma2 diag(1 / P1)) W = diag(1 / P1) F: symmetric positive definite
-            p = P1m + 1e-12
-            np.copyto(A, G)
-            diag += (lam * sig2) / p
-            F /= p[:, None]
-            # A is symmetric: its transpose is the Fortran-ordered array LAPACK takes as is
-            _, W, info = scipy.linalg.lapack.dposv(A.T, F, overwrite_a=True, overwrite_b=True)
-        else:
-            B = G * P1m[:, None]
-            np.einsum("ii->i", B)[:] += lam * sig2
-            B += (cfg.gamma * sig2) * lle[0]
-            F -= (cfg.gamma * sig2) * lle[1]
-            _, _, W, info = scipy.linalg.lapack.dgesv(B, F)
-        if info != 0:
-            break
-        Xnew = G @ W
-        Xnew += X
-        D = Xnew - Xbar
-        D -= np.einsum("nd,nd->n", D, tangent)[:, None] * tangent  # the part across the rope
+    def __call__(self, post: object, before: em.NonrigidFit, after: em.NonrigidFit, exact: bool) -> bool:
+        D = after.Xbar - before.Xbar
+        D -= np.einsum("nd,nd->n", D, self.tangent)[:, None] * self.tangent  # the part across the rope
         moved = float(np.abs(D).max())
-        Xbar = Xnew
-        x2 = np.einsum("nd,nd->n", Xbar, Xbar)
-        Pty2 = sum_y2 - c * float(r @ y2f)
-        wsum = Pty2 - 2.0 * float(np.vdot(PY, Xbar)) + float(P1 @ x2)
-        sig2 = max(min(wsum / (Np * 3.0), cfg.anneal * sig2), floor)
-        if sig2 <= floor:
-            at_floor += 1
-        if moved <= tol or at_floor > cfg.floor_iter:
-            break
-    return Xbar, P1, Np, sig2, it
+        if after.sigma2 <= self.floor:
+            self.at_floor += 1
+        return moved <= self.tol or self.at_floor > self.floor_iter

@@ -8,15 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import ropecpd
-from ropecpd.cpd import (
-    GRID_RATIO,
-    _Cells,
-    _Grid,
-    estep_cells,
-    estep_dense,
-    gaussian_kernel,
-    low_rank_kernel,
-)
+from ropecpd.em import gaussian_kernel
+from ropecpd.estep import estep_dense
+from ropecpd.fast import GRID_RATIO, _Cells, _Grid, estep_cells, low_rank_kernel
 
 # --------------------------------------------------------------------------------------------
 # A dense reference written straight from eqs. (1)-(10) of the paper (and Myronenko's M-step).

@@ -216,20 +216,39 @@ def test_real_depth_clouds_tracked_close_to_the_cloud():
 
 
 def test_tracker_estep_agrees_with_the_reference_estep():
-    from ropecpd.cpd import estep_dense
-    from ropecpd.tracker import _estep
+    from ropecpd.estep import estep_dense
+    from ropecpd.fast import Float32EStep
 
     rng = np.random.default_rng(8)
     X = resample_chain(rope(0.4), 40) - 0.3
     Y = seen_cloud(rope(0.45), rng) - 0.3
-    Ya = np.vstack([Y.T, np.ones(len(Y)), -0.5 * (Y * Y).sum(1)]).astype(np.float32)
-    Y1 = np.column_stack([Y, np.ones(len(Y))]).astype(np.float32)
+    y2 = (Y * Y).sum(1)
+    estep = Float32EStep(Y, 0.1)
     for sigma2 in (1e-2, 1e-4, 2e-5):
-        P1, Pt1, PY = _estep(X, Ya, Y1, sigma2, 0.1)
+        post = estep(X, sigma2)
         ref = estep_dense(X, Y, sigma2, 0.1)
-        assert np.abs(P1 - ref.P1).max() <= 5e-4 * ref.P1.max()
-        assert np.abs(Pt1 - ref.Pt1).max() <= 5e-4
-        assert np.abs(PY - ref.PY).max() <= 5e-4 * np.abs(ref.PY).max()
+        assert np.abs(post.P1 - ref.P1).max() <= 5e-4 * ref.P1.max()
+        assert np.abs(post.PY - ref.PY).max() <= 5e-4 * np.abs(ref.PY).max()
+        assert abs(post.yPy - ref.Pt1 @ y2) <= 5e-4 * (ref.Pt1 @ y2)
+        assert abs(post.Np - ref.Np) <= 5e-4 * ref.Np
+
+
+def test_tracker_estep_gives_hidden_nodes_no_share_of_the_points():
+    # a prior of N / K on K seen nodes and 0 on the others is the mixture over the seen nodes only
+    from ropecpd.estep import estep_dense
+    from ropecpd.fast import Float32EStep
+
+    rng = np.random.default_rng(9)
+    X = resample_chain(rope(0.4), 40) - 0.3
+    Y = seen_cloud(rope(0.45), rng) - 0.3
+    seen = np.ones(40, dtype=bool)
+    seen[10:18] = False
+    prior = seen * (40 / seen.sum())
+    post = Float32EStep(Y, 0.1, prior)(X, 1e-4)
+    ref = estep_dense(X[seen], Y, 1e-4, 0.1)
+    assert np.all(post.P1[~seen] <= 1e-20)
+    assert np.abs(post.P1[seen] - ref.P1).max() <= 5e-4 * ref.P1.max()
+    assert np.abs(post.PY[seen] - ref.PY).max() <= 5e-4 * np.abs(ref.PY).max()
 
 
 def test_resample_to_length_restores_the_rest_length_evenly():
@@ -497,7 +516,7 @@ def test_a_free_side_whose_end_is_seen_is_laid_out_from_that_end():
 
 
 def test_fast_building_blocks_agree_with_their_references():
-    from ropecpd.cpd import gaussian_kernel
+    from ropecpd.em import gaussian_kernel
     from ropecpd.tracker import _half_sq_distances, _self_kernel, resample_span
 
     rng = np.random.default_rng(24)
