@@ -311,7 +311,7 @@ class NonrigidMStep:
             P1 = P1 + self.terms.weight
             PY = PY + self.terms.pull
         sig2 = fit.sigma2
-        F = np.multiply(P1[:, None], self.X, order="F")  # LAPACK's layout: no copy in the solve
+        F = P1[:, None] * self.X
         np.subtract(PY, F, out=F)  # P Y - diag(P1) X
         W = self.kernel.solve(P1, F, self.lam * sig2, None if self.lle is None else (sig2, self.lle))
         if W is None:

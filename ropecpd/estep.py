@@ -22,7 +22,7 @@ The fast E-steps, each with its stated error, live in :mod:`ropecpd.fast`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,10 +41,11 @@ class Posterior:
     log_norm: float  # sum over m of log(sum_n K[n, m] + c); NaN where the E-step does not form it
     max_error: float  # bound on each posterior's relative error (0 for the exact E-step; NaN: not formed)
     yPy: float | None = None  # Pt1 . |y|^2, where the E-step forms it itself (else from Pt1)
-    Np: float = field(init=False)  # sum_n P1: the points' total share not taken as outliers
+    Np: float = math.nan  # sum_n P1: the points' total share not taken as outliers
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "Np", float(self.P1.sum()))
+        if self.Np != self.Np:  # not given: formed here
+            object.__setattr__(self, "Np", float(self.P1.sum()))
 
 
 def _log_c(sigma2: float, mu: float, N: int, M: int, D: int) -> float:

@@ -453,6 +453,7 @@ class Float32EStep:
         self.Y1 = np.empty((M, D + 1), dtype=np.float32)
         self.Y1[:, :D] = Y
         self.Y1[:, D] = 1.0
+        self._Y1r = np.empty_like(self.Y1)  # [y, 1] / den, per E-step
         self.sum_y2 = float(y2.sum())
         self.y2f = y2.astype(np.float32)
         self.mu = mu
@@ -465,15 +466,15 @@ class Float32EStep:
 
     def __call__(self, Xbar: np.ndarray, sigma2: float) -> Posterior:
         N, D = Xbar.shape
-        if self._Xa is None or self._Xa.shape[0] != N:
-            self._Xa = np.empty((N, D + 2), dtype=np.float32)
+        Xa = self._Xa
+        if Xa is None or Xa.shape[0] != N:
+            Xa = self._Xa = np.empty((N, D + 2), dtype=np.float32)
             self._ones = np.ones(N, dtype=np.float32)
             self._cst = (2.0 * math.pi) ** (0.5 * D) * self.mu / (1.0 - self.mu) * N / self.M
-        Xa = self._Xa
-        x2 = np.einsum("nd,nd->n", Xbar, Xbar)
         inv = 1.0 / sigma2
-        Xa[:, :D] = Xbar * inv
-        Xa[:, D] = x2 * (-0.5 * inv)
+        # node rows [x / sigma2, -|x|^2 / (2 sigma2) + log prior, 1 / sigma2], formed in float64
+        np.multiply(Xbar, inv, out=Xa[:, :D], casting="unsafe")
+        np.multiply(np.einsum("nd,nd->n", Xbar, Xbar), -0.5 * inv, out=Xa[:, D], casting="unsafe")
         if self.logp is not None:
             Xa[:, D] += self.logp
         Xa[:, D + 1] = inv
@@ -483,6 +484,7 @@ class Float32EStep:
         r = self._ones @ K
         r += c
         np.reciprocal(r, out=r)
-        R = (K @ (self.Y1 * r[:, None])).astype(np.float64)
+        R = (K @ np.multiply(self.Y1, r[:, None], out=self._Y1r)).astype(np.float64)
         yPy = self.sum_y2 - c * float(r @ self.y2f)
-        return Posterior(R[:, D], None, R[:, :D], math.nan, math.nan, yPy)
+        P1 = R[:, D]
+        return Posterior(P1, None, R[:, :D], math.nan, math.nan, yPy, float(P1.sum()))

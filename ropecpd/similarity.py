@@ -184,7 +184,16 @@ def _search(
     tol: float,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Over-relaxed EM on Q_ts for yaw R (S, 3, 3) and t (S, 3); returns the best visited and the
-    iterations run. Templates whose Q changed by <= tol drop out of the batch."""
+    iterations run. Templates whose Q changed by <= tol drop out of the batch.
+
+    Not :func:`ropecpd.em.run`, and :func:`_estep` is not CPD's E-step, on purpose: this is one
+    search over all S templates at once (one (S, N, M) kernel block per iteration, which is what
+    keeps ``Planner.plan`` with ten scenarios within a few milliseconds), of a different
+    objective at a fixed sigma: the mean of the two directions' per-point log-likelihoods
+    (template under the current state's mixture and back), so the weights are E (a_m + b_n),
+    with no sigma^2 update; the M-step is a yaw-only Procrustes (:func:`_procrustes_z`) and the
+    step is over-relaxed, keeping the best Q visited. What it shares with CPD is the mixture of
+    eqs. (2)-(3) and its notation."""
     S, N, _ = A.shape
     M = Y.shape[0]
     R, t = R.copy(), t.copy()
