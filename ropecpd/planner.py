@@ -117,8 +117,9 @@ def register_chain(
     sum_n |y_pi(n) - x_bar_n|^2, node n of the template drawn towards its partner pi(n) in the
     current chain (the same index, or N - 1 - n when the placed template lies along the current
     chain the other way round). The M-step becomes
-    ``(diag(P1 + kappa) G + lam sigma2 I) W = P Y + kappa Y_pi - diag(P1 + kappa) X``; the
-    E-step and the sigma^2 update are CPD's. kappa = ``order_weight`` (0: plain CPD, which lets
+    ``(diag(P1 + kappa) G + lam sigma2 I) W = P Y + kappa Y_pi - diag(P1 + kappa) X`` (the order
+    prior as extra per-node terms of the one EM driver, :class:`ropecpd.em.NodeTerms`); the
+    E-step (exact) and the sigma^2 update are CPD's. kappa = ``order_weight`` (0: plain CPD, which lets
     the template slide along the rope; see ``ORDER_WEIGHT``). EM stops when sigma^2 changes by
     at most ``tol`` (working units squared) or after ``max_iter`` iterations.
     """
