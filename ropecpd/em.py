@@ -53,7 +53,9 @@ class EStep(Protocol):
 
     M: int
 
-    def __call__(self, Xbar: np.ndarray, sigma2: float) -> Posterior: ...
+    def __call__(self, Xbar: np.ndarray, sigma2: float, x2: np.ndarray | None = None) -> Posterior:
+        """The posteriors for X_bar (N, D) at sigma2 (x2: |x_bar_n|^2 (N,) where known)."""
+        ...
 
     @property
     def exact(self) -> bool:
@@ -68,6 +70,7 @@ class EStep(Protocol):
 class Fit(Protocol):
     Xbar: np.ndarray  # (N, D) the moved source, working units
     sigma2: float
+    x2: np.ndarray | None  # (N,) |x_bar_n|^2 where the M-step formed it (an E-step may reuse it)
 
 
 F = TypeVar("F", bound=Fit)
@@ -100,7 +103,7 @@ def run(
     converged = False
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007
-        post = estep(fit.Xbar, fit.sigma2)
+        post = estep(fit.Xbar, fit.sigma2, fit.x2)
         if post.Np <= min_share * estep.M:  # every point taken as an outlier: nothing to fit
             break
         new = mstep(post, fit)
@@ -147,6 +150,8 @@ class Kernel:
     verified error) of :func:`ropecpd.fast.low_rank_kernel`; W is then kept in span(Q).
     """
 
+    __slots__ = ("G", "symmetric", "_diag", "_A", "_A_diag", "Q", "evals", "error")
+
     def __init__(
         self,
         G: np.ndarray,
@@ -155,7 +160,7 @@ class Kernel:
     ):
         self.G = G
         self.symmetric = symmetric
-        self._diag = np.diag_indices(G.shape[0])
+        self._diag: tuple[np.ndarray, np.ndarray] | None = None  # diagonal indices, on first use
         # the symmetric solve's matrix, reused, and a view of its diagonal
         self._A = np.empty_like(G) if symmetric else None
         self._A_diag = None if self._A is None else self._A.ravel()[:: G.shape[0] + 1]
@@ -194,6 +199,8 @@ class Kernel:
             _, W, info = scipy.linalg.lapack.dposv(A.T, F, overwrite_a=True, overwrite_b=True)
             return W if info == 0 else None
         A = np.multiply(self.G, P1[:, None], order="F")  # LAPACK's layout: no copy in dgesv
+        if self._diag is None:
+            self._diag = np.diag_indices(A.shape[0])
         A[self._diag] += reg
         if lle is not None:
             sigma2, term = lle
@@ -256,13 +263,18 @@ class NonrigidFit:
     W: np.ndarray  # (N, D) kernel weights
     GW: np.ndarray  # (N, D) G W
     sigma2: float
+    x2: np.ndarray | None = None  # (N,) |x_bar_n|^2, as the sigma2 update formed it
 
 
-def weighted_sq(post: Posterior, y2: np.ndarray | None, Xbar: np.ndarray) -> float:
-    """sum_nm P[n, m] |y_m - x_bar_n|^2 = Pt1 . |y|^2 - 2 tr(PY^T X_bar) + P1 . |x_bar|^2."""
+def weighted_sq(
+    post: Posterior, y2: np.ndarray | None, Xbar: np.ndarray, x2: np.ndarray | None = None
+) -> float:
+    """sum_nm P[n, m] |y_m - x_bar_n|^2 = Pt1 . |y|^2 - 2 tr(PY^T X_bar) + P1 . |x_bar|^2.
+
+    y2: |y|^2 (M,) (None where the E-step formed Pt1 . |y|^2); x2: |x_bar|^2 (N,), if formed."""
     yPy = post.Pt1 @ y2 if post.yPy is None else post.yPy
-    xb = Xbar.ravel()
-    return float(yPy - 2.0 * (post.PY.ravel() @ xb) + post.P1 @ (Xbar * Xbar).sum(axis=1))
+    x2 = (Xbar * Xbar).sum(axis=1) if x2 is None else x2
+    return float(yPy - 2.0 * (post.PY.ravel() @ Xbar.ravel()) + post.P1 @ x2)
 
 
 class NonrigidMStep:
@@ -272,6 +284,8 @@ class NonrigidMStep:
     floor: the smallest sigma2. terms, lle: the optional extra terms (module docstring).
     anneal: where given, each iteration lowers sigma2 to at most this share of its value.
     """
+
+    __slots__ = ("X", "kernel", "lam", "y2", "floor", "terms", "lle", "anneal")
 
     def __init__(
         self,
@@ -318,10 +332,11 @@ class NonrigidMStep:
             return None
         GW = self.kernel.apply(W)
         Xbar = self.X + GW
-        new = weighted_sq(post, self.y2, Xbar) / (post.Np * Xbar.shape[1])
+        x2 = (Xbar * Xbar).sum(axis=1)
+        new = weighted_sq(post, self.y2, Xbar, x2) / (post.Np * Xbar.shape[1])
         if self.anneal is not None:
             new = min(new, self.anneal * sig2)
-        return NonrigidFit(Xbar=Xbar, W=W, GW=GW, sigma2=max(new, self.floor))
+        return NonrigidFit(Xbar=Xbar, W=W, GW=GW, sigma2=max(new, self.floor), x2=x2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -337,6 +352,7 @@ class RigidFit:
     s: float
     t: np.ndarray  # (D,)
     sigma2: float
+    x2 = None  # the rigid M-step does not form |x_bar|^2
 
 
 class RigidMStep:

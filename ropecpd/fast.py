@@ -271,7 +271,10 @@ class AutoEStep:
         """Whether the last E-step was exact or bound-checked (not grid or float32)."""
         return not self.last_was_grid
 
-    def __call__(self, Xbar: np.ndarray, sigma2: float, final: bool = False) -> Posterior:
+    def __call__(
+        self, Xbar: np.ndarray, sigma2: float, x2: np.ndarray | None = None, final: bool = False
+    ) -> Posterior:
+        """The posteriors for X_bar (N, D) at sigma2 (x2 is not used: each E-step forms its own)."""
         mu = self.mu
         self.last_was_grid = False
         self._cand = None
@@ -436,6 +439,7 @@ class Float32EStep:
     """
 
     exact = True  # within its stated error at every iteration: EM may stop on any
+    __slots__ = ("M", "Ya", "Y1", "_Y1r", "sum_y2", "y2f", "mu", "logp", "_ones", "_Xa", "_cst")
 
     def __init__(
         self,
@@ -464,7 +468,8 @@ class Float32EStep:
     def settle(self, sigma2_old: float, sigma2_new: float) -> None:
         pass
 
-    def __call__(self, Xbar: np.ndarray, sigma2: float) -> Posterior:
+    def __call__(self, Xbar: np.ndarray, sigma2: float, x2: np.ndarray | None = None) -> Posterior:
+        """The posteriors for X_bar (N, D) at sigma2; x2: |x_bar_n|^2 (N,) where known."""
         N, D = Xbar.shape
         Xa = self._Xa
         if Xa is None or Xa.shape[0] != N:
@@ -473,8 +478,8 @@ class Float32EStep:
             self._cst = (2.0 * math.pi) ** (0.5 * D) * self.mu / (1.0 - self.mu) * N / self.M
         inv = 1.0 / sigma2
         # node rows [x / sigma2, -|x|^2 / (2 sigma2) + log prior, 1 / sigma2], formed in float64
-        np.multiply(Xbar, inv, out=Xa[:, :D], casting="unsafe")
-        np.multiply(np.einsum("nd,nd->n", Xbar, Xbar), -0.5 * inv, out=Xa[:, D], casting="unsafe")
+        Xa[:, :D] = Xbar * inv
+        Xa[:, D] = (np.einsum("nd,nd->n", Xbar, Xbar) if x2 is None else x2) * (-0.5 * inv)
         if self.logp is not None:
             Xa[:, D] += self.logp
         Xa[:, D + 1] = inv

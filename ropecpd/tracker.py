@@ -1194,6 +1194,8 @@ class _AcrossRope:
     last iterations, does not matter and a loose tol costs little accuracy. The start's tangents
     stand in for the fit's."""
 
+    __slots__ = ("tangent", "tol", "floor", "floor_iter", "at_floor")
+
     def __init__(self, tangent: np.ndarray, tol: float, floor: float, floor_iter: int):
         self.tangent, self.tol, self.floor, self.floor_iter = tangent, tol, floor, floor_iter
         self.at_floor = 0
