@@ -76,7 +76,7 @@ class Fit(Protocol):
 F = TypeVar("F", bound=Fit)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class EMRun(Generic[F]):
     """What :func:`run` ends with: the last fit, the posteriors of the last E-step (the one that
     led to that fit, or, where EM stopped on it, the one after), iterations run and whether the
@@ -131,7 +131,7 @@ def gaussian_kernel(A: np.ndarray, B: np.ndarray, beta: float) -> np.ndarray:
     return np.exp(d2, out=d2)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class LocalStructure:
     """The local-structure term (gamma / 2) |(I - L) X_bar|^2 added to -Q~ (times sigma2 in the
     M-step): MG = M G and MX = M X, M = (I - L)^T (I - L) for LLE weights L (N, N)."""
@@ -227,7 +227,7 @@ class Kernel:
         return self.Q @ (self.evals[:, None] * (self.Q.T @ W))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class NodeTerms:
     """Extra per-node terms of the M-step: node n drawn towards ``target`` n with the weight of
     ``weight`` n points, sum_n w_n |t_n - x_bar_n|^2 / (2 sigma2) added to -Q~ of eq. (9); the
@@ -255,7 +255,7 @@ class NodeTerms:
         return float(self.weight @ np.einsum("nd,nd->n", d, d)) / (2.0 * sigma2)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class NonrigidFit:
     """Nonrigid parameters after an M-step, working units: X_bar = X + G W."""
 
@@ -343,7 +343,7 @@ class NonrigidMStep:
 # Rigid M-step
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RigidFit:
     """The map x -> s R x + t after an M-step, and X_bar, the moved source."""
 
@@ -456,7 +456,7 @@ class Sigma2Stop:
 # Statistics at the final parameters
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FinalStats:
     """Likelihoods and posteriors at a run's final parameters, from one more (exact) E-step."""
 

@@ -30,7 +30,7 @@ _EPS = {"d": float(np.finfo(np.float64).eps), "f": float(np.finfo(np.float32).ep
 _BLOCK = 1 << 18  # elements of one dense E-step block (2 MB of float64: stays in cache)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Posterior:
     """Sufficient statistics of the E-step for X_bar (N, D) against Y (M, D)."""
 
