@@ -284,7 +284,7 @@ def deform_clips(per_rope: int = 2):
             frames = data["eval"][ci][idx].astype(np.float64)
             top = frames.reshape(-1, 3)
             camera = np.array([top[:, 0].mean(), top[:, 1].mean(), top[:, 2].max() + 1.0])
-            scene = track_real.Scene(camera=camera, radius=0.008)
+            scene = track_real.Scene(camera=camera, sampling=track_real.clouds.Sampling(radius=0.008))
             occl = np.linspace(1 / 3, 2 / 3, len(frames)) if ci % 2 else [None] * len(frames)
             ys = [track_real.synth_cloud(m, scene, rng, o) for m, o in zip(frames, occl, strict=True)]
             start = track_real.resample_chain(track_real.centreline(frames[0], 0.0005), 50)
