@@ -56,6 +56,7 @@ from . import em
 from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
+from .perception import cross_section_spread, seen_radius
 
 __all__ = [
     "DepthImage",
@@ -98,14 +99,20 @@ class TrackerConfig:
         end to end through markers are. 0.5: each node is the centre of one of n_nodes equal
         pieces of the rope (a chain of n_nodes capsules, nodes at their centres), so the rope
         goes on half a spacing past its end nodes.
-    sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2, or 1e-6 without a radius).
+    sigma2_min: floor of sigma^2 during EM, m^2 (default: (radius / 2)^2; without a radius, how far
+        the cloud spreads across the fitted chain, :func:`ropecpd.perception.cross_section_spread`,
+        read off the first frames, ``LEARN_FRAMES``, the very first against the estimate it
+        starts from).
     respace: resample the result at equal arclength along its own polyline after EM (CPD leaves
         sliding along the rope unconstrained; this keeps nodes at fixed arclength fractions).
     inextensible, max_stretch: project the result onto segments no longer than max_stretch times
         the rest spacing after EM (None: exactly the rest spacing).
     predict: constant-velocity prediction, X_pred = X_t + predict * (X_t - X_{t-1}); 0 is off.
     radius: rope radius; camera: (3,) camera centre in the cloud's frame; with both, the seen-half
-        bias is removed (``view_offset`` * radius). view_offset: pi / 4 for depth cameras.
+        bias is removed (``view_offset`` * radius). Told the camera but not the radius, the
+        tracker reads the radius off the first frames' clouds (:func:`ropecpd.perception.seen_radius`,
+        the median over ``LEARN_FRAMES`` well-fitted frames) and uses it from then on, for the
+        bias as for everything else that needs it. view_offset: pi / 4 for depth cameras.
     occlusion_margin: with a :class:`DepthImage` given to ``update``, a predicted node with a
         surface more than this in front of it (metres along the optical axis) starts to count as
         hidden, and with twice this as hidden (default: 3 radius, or 2 cm without a radius).
@@ -180,6 +187,13 @@ class TrackerConfig:
             raise ValueError(f"target_points must be an integer >= 0, got {self.target_points!r}")
         if int(self.max_iter) < 1 or int(self.lle_k) < 1 or int(self.lost_after) < 1:
             raise ValueError("max_iter, lle_k and lost_after must be >= 1")
+
+
+LEARN_FRAMES = 5
+"""Well-fitted frames from which a tracker not told the rope's radius reads it off the clouds
+(with a camera) or takes how far they spread across the rope as its sigma^2 floor (without):
+the median over these, from the first frames on (the first one read against the estimate the
+tracker starts from, before it is fitted)."""
 
 
 @dataclass(frozen=True)
@@ -787,6 +801,10 @@ class Tracker:
         self.config = TrackerConfig(n_nodes=n_nodes, **config)  # type: ignore[arg-type]
         self._state: _State | None = None
         self._camera = None if self.config.camera is None else np.asarray(self.config.camera, float)
+        # what the clouds say of the rope where the tracker was not told (kept through resets:
+        # the same rope): radii (with a camera) or cross-section spreads (without), m and m^2
+        self._seen_radii: list[float] = []
+        self._spreads: list[float] = []
 
     # ---- state
 
@@ -805,6 +823,38 @@ class Tracker:
     @property
     def lost(self) -> bool:
         return self._state is not None and self._state.lost
+
+    @property
+    def radius(self) -> float | None:
+        """The rope's radius, m: as told, or as read off the clouds (with a camera, after the
+        first well-fitted frame), or None."""
+        if self.config.radius is not None:
+            return self.config.radius
+        return float(np.median(self._seen_radii)) if self._seen_radii else None
+
+    def _floor(self) -> float:
+        """The sigma^2 floor, m^2 (``TrackerConfig.sigma2_min``)."""
+        cfg = self.config
+        if cfg.sigma2_min is not None:
+            return cfg.sigma2_min
+        r = self.radius
+        if r is not None:
+            return (0.5 * r) ** 2
+        return float(np.median(self._spreads)) if self._spreads else 1e-6
+
+    def _learn(self, nodes: np.ndarray, Y: np.ndarray) -> None:
+        """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
+        well-fitted frame, for the first ``LEARN_FRAMES`` of them (``TrackerConfig``)."""
+        if self.config.radius is not None:
+            return
+        try:
+            if self._camera is not None:
+                if len(self._seen_radii) < LEARN_FRAMES:
+                    self._seen_radii.append(seen_radius(nodes, Y, self._camera, keep=1.0 - self.config.mu))
+            elif len(self._spreads) < LEARN_FRAMES:
+                self._spreads.append(cross_section_spread(nodes, Y, keep=1.0 - self.config.mu))
+        except ValueError:  # too few points across the rope to say: another frame will
+            pass
 
     @property
     def rest_length(self) -> float:
@@ -851,8 +901,9 @@ class Tracker:
             length = spacing * (N - 1)
             nodes = resample_span(fit.nodes, N, cfg.end_inset * spacing, length)
             fit = replace(fit, nodes=nodes, length=length, spacing=spacing)
-        if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
-            nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * cfg.radius)
+        r = self.radius
+        if self._camera is not None and r is not None and cfg.view_offset > 0:
+            nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * r)
             fit = replace(fit, nodes=nodes)
         return fit
 
@@ -903,8 +954,13 @@ class Tracker:
                 st = self._state
         if len(Y) < cfg.min_points:
             return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
+        if cfg.radius is None and not (self._seen_radii or self._spreads):
+            self._learn(st.nodes, Y)  # the first frame: from the estimate it starts from
         nodes, q = self._register(Y, dropped, anchors, visible)
-        return self._accept(nodes, q)
+        out = self._accept(nodes, q)
+        if q.ok and not self._state.lost:
+            self._learn(out, Y)
+        return out
 
     def _check_weights(self, visible: object) -> np.ndarray:
         N = self.config.n_nodes
@@ -972,7 +1028,8 @@ class Tracker:
         Xc = st.nodes + cfg.predict * (st.nodes - st.previous) if cfg.predict else st.nodes
         prior = None
         if isinstance(visible, DepthImage):
-            margin = cfg.occlusion_margin or (3.0 * cfg.radius if cfg.radius else 0.02)
+            radius = self.radius
+            margin = cfg.occlusion_margin or (3.0 * radius if radius else 0.02)
             visible = visible.visibility(Xc, margin)
         if visible is not None and float(visible.sum()) > 0 and float(visible.min()) < 1:
             # mixture weights relative to the uniform 1 / N, spread over the seen nodes
@@ -981,8 +1038,9 @@ class Tracker:
         M = len(Y)
         shift = None
         tangent = _tangents(Xc)
-        if self._camera is not None and cfg.radius is not None and cfg.view_offset > 0:
-            shift = _view_shift(Xc, self._camera, cfg.view_offset * cfg.radius, tangent)
+        radius = self.radius
+        if self._camera is not None and radius is not None and cfg.view_offset > 0:
+            shift = _view_shift(Xc, self._camera, cfg.view_offset * radius, tangent)
             Xc = Xc + shift
 
         # working coordinates: centred on the prediction, in rope lengths
@@ -1004,11 +1062,7 @@ class Tracker:
             why = f"cloud is far from the rope (median distance {med:.3f} m)"
             return st.nodes.copy(), FitQuality.unusable(points=M, dropped=dropped, lost=False, reason=why)
         sig2 = cfg.sigma2_scale * float(D2[:keep].sum()) / (3.0 * keep)
-        floor = (
-            cfg.sigma2_min
-            if cfg.sigma2_min is not None
-            else ((0.5 * cfg.radius) ** 2 if cfg.radius else 1e-6)
-        ) / L**2
+        floor = self._floor() / L**2
         sig2 = max(sig2, floor)
 
         G = _self_kernel(X, cfg.beta)
@@ -1049,7 +1103,7 @@ class Tracker:
         arc = _arclength(out)
         stretch = float(arc[2][-1] / L)
         if anchors:
-            tube = 3.0 * math.sqrt(sig2 * L**2) + max(cfg.radius or 0.0, 0.25 * spacing)
+            tube = 3.0 * math.sqrt(sig2 * L**2) + max(radius or 0.0, 0.25 * spacing)
             hid = None if visible is None else visible < 0.5
             inset = cfg.end_inset * spacing
             out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid, inset)
@@ -1121,7 +1175,7 @@ class Tracker:
             if lo > hi:
                 return 0.5 * (lo + hi)
             return min(max(still, lo), hi)
-        r = self.config.radius or 0.0
+        r = self.radius or 0.0
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
         # the quick test spares cloud_span where no point lies past an end by more than the
         # extension (nothing to cover); where outliers lie there every frame it spares nothing,
@@ -1147,7 +1201,7 @@ class Tracker:
         None when the cloud shows no piece of rope (:func:`cloud_span`)."""
         s_un = arc[2]
         Lf = float(s_un[-1])
-        r = self.config.radius or 0.0
+        r = self.radius or 0.0
         tube = 3.0 * math.sqrt(sig2) + max(r, 0.25 * spacing) / L
         arc_w = _arclength(Xw)
         span = cloud_span(Xw, Yw, tube, spacing / L, Ya=Ya, arc=arc_w)

@@ -98,6 +98,37 @@ def test_seen_half_bias_is_removed_when_camera_and_radius_are_known():
     assert abs(errs["aware"]) < 0.002
 
 
+def test_told_the_camera_the_tracker_reads_the_radius_off_the_clouds_and_removes_the_bias():
+    rng = np.random.default_rng(2)
+    truth = resample_chain(rope(0.2), 40)
+    clouds = [seen_cloud(rope(0.2), rng, outliers=0.0) for _ in range(6)]
+    tr = ropecpd.Tracker(40, camera=tuple(CAMERA))
+    assert tr.radius is None
+    tr.reset(truth)
+    for Y in clouds:
+        nodes = tr.update(Y)
+    assert tr.radius == pytest.approx(RADIUS, rel=0.2)
+    assert abs(float(np.mean((nodes - truth)[:, 2]))) < 0.002  # as the told tracker does
+    told = ropecpd.Tracker(40, radius=0.005, camera=tuple(CAMERA))
+    assert told.radius == 0.005  # what it is told stands
+
+
+def test_untold_the_sigma2_floor_comes_from_the_clouds_spread_across_the_rope():
+    # a rope moved fast: with sigma^2 allowed to fall to 1 mm^2 (the old default without a
+    # radius) the fit locks onto noise; the floor read off the cloud keeps it at the rope's width
+    rng = np.random.default_rng(21)
+    ts = np.linspace(0.0, 1.0, 8)
+    clouds = [seen_cloud(rope(t), rng) for t in ts]
+    errs = {}
+    for name, kw in {"default": {}, "old floor": dict(sigma2_min=1e-6), "told": dict(radius=RADIUS)}.items():
+        tr = ropecpd.Tracker(40, **kw)
+        tr.reset(resample_chain(rope(0.0), 40))
+        errs[name] = np.mean([chain_error(tr.update(Y), rope(t)) for Y, t in zip(clouds, ts, strict=True)])
+    assert tr.radius == RADIUS
+    assert errs["default"] <= errs["told"] + 0.002
+    assert errs["default"] < errs["old floor"]
+
+
 def test_occluded_third_follows_its_neighbours():
     rng = np.random.default_rng(3)
     tr = make()
