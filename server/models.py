@@ -91,7 +91,9 @@ class TrackerParams(Strict):
         None, description="rope radius, m"
     )
     camera: Vec3 | None = Field(
-        None, description="camera centre in the world frame, m (with radius: seen-half fix)"
+        None,
+        description="camera centre in the clouds' frame, m: the nodes are placed on the rope's axis, "
+        "not on the side the camera sees (the radius is read off the clouds unless given)",
     )
     reinitialize: bool | None = Field(None, description="find the rope again when the track is lost")
 

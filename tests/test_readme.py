@@ -37,6 +37,17 @@ def test_the_two_commands_set_up_and_then_run_the_console_and_the_tests():
             assert command in plan, f"make {target} does not run {command!r}:\n{plan}"
 
 
+def test_readme_tracking_example_reads_the_radius_off_the_clouds_of_a_camera_it_is_told():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    script = next(b for b in blocks if "ropecpd.Tracker(" in b)
+    namespace: dict = {}
+    exec(compile(script, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
+    tracker = namespace["tracker"]
+    assert tracker.quality.ok and abs(tracker.radius - 0.008) < 0.002
+    # the nodes lie on the rope's axis (z = 0), not on the seen surface 6 mm above it
+    assert abs(float(namespace["nodes"][:, 2].mean())) < 0.002
+
+
 def test_readme_scripting_example_runs_a_whole_task_as_the_console_does(tmp_path, monkeypatch):
     """The scripting section's example, as written: a trial rope, the one task loop, the judge."""
     monkeypatch.setenv("ROPECPD_RECORDINGS", str(tmp_path))  # its session files go here
