@@ -287,7 +287,9 @@ PROTOCOLS = {
     "0-15 %, no return below cos 0.05-0.3 incidence, 1 mm steps, voxels 0.6-1.5 cm, outliers 0-10 %",
 }
 CONDITIONS = ("clear", "sphere", "quarter")
-ESTIMATORS = ("no hints", "told", "pycpd")
+ESTIMATORS = ("no hints", "camera", "told", "pycpd")
+"""Trackers built with no hints, told the camera only (the radius read off the clouds), told the
+camera and the radius; the paper's estimator on pycpd."""
 
 
 @dataclass(frozen=True)
@@ -399,6 +401,7 @@ def protocols(args: argparse.Namespace) -> dict:
                         start = resample_chain(centreline(frames[0], 0.0005), N_NODES)
                         ests = {
                             "no hints": ropecpd.Tracker(N_NODES),
+                            "camera": ropecpd.Tracker(N_NODES, camera=tuple(float(c) for c in scene.eye)),
                             "told": make_tracker(scene.eye, scene.radius),
                         }
                         for tr in ests.values():
@@ -420,9 +423,10 @@ def protocols(args: argparse.Namespace) -> dict:
 
 
 PROTOCOL_HEADER = (
-    f"{'':1} {'':5} {'':>3} {'':7} {'':>6} |{'no hints':^29}|{'told':^29}|{'pycpd (paper)':^24}\n"
+    f"{'':1} {'':5} {'':>3} {'':7} {'':>6} |{'no hints':^29}|{'camera only':^29}|{'told':^29}|"
+    f"{'pycpd (paper)':^24}\n"
     f"{'':1} {'rope':5} {'Hz':>3} {'cond':7} {'frames':>6} |"
-    + "|".join(f" {'mean':>5} {'p95':>5} {'>5cm':>4} {'ms':>6} {'x':>5} " for _ in ESTIMATORS[:2])
+    + "|".join(f" {'mean':>5} {'p95':>5} {'>5cm':>4} {'ms':>6} {'x':>5} " for _ in ESTIMATORS[:3])
     + f"| {'mean':>5} {'p95':>5} {'>5cm':>4} {'ms':>6}"
 )
 
@@ -464,11 +468,13 @@ def print_protocol_summary(protocol: str, results: dict) -> None:
             parts.append(
                 f"{name} {E.mean() * 100:.2f} cm (worst row {worst:.2f}), {over}/{frames} frames > 5 cm"
             )
-        gap = max(results[k]["no hints"].summary()[0] - results[k]["told"].summary()[0] for k in keys)
+        told = {k: results[k]["told"].summary()[0] for k in keys}
+        gap = max(results[k]["no hints"].summary()[0] - told[k] for k in keys)
+        cam_gap = max(results[k]["camera"].summary()[0] - told[k] for k in keys)
         print(
             f"  {protocol} {cond:7}: "
             + "; ".join(parts)
-            + f"; no hints - told, worst row {gap * 100:+.2f} cm"
+            + f"; worst row minus told: no hints {gap * 100:+.2f} cm, camera only {cam_gap * 100:+.2f} cm"
         )
 
 
