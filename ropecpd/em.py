@@ -255,7 +255,7 @@ class NodeTerms:
         return float(self.weight @ np.einsum("nd,nd->n", d, d)) / (2.0 * sigma2)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, eq=False)
 class NonrigidFit:
     """Nonrigid parameters after an M-step, working units: X_bar = X + G W."""
 
@@ -343,7 +343,7 @@ class NonrigidMStep:
 # Rigid M-step
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, eq=False)
 class RigidFit:
     """The map x -> s R x + t after an M-step, and X_bar, the moved source."""
 

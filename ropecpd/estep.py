@@ -30,9 +30,13 @@ _EPS = {"d": float(np.finfo(np.float64).eps), "f": float(np.finfo(np.float32).ep
 _BLOCK = 1 << 18  # elements of one dense E-step block (2 MB of float64: stays in cache)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, eq=False)
 class Posterior:
-    """Sufficient statistics of the E-step for X_bar (N, D) against Y (M, D)."""
+    """Sufficient statistics of the E-step for X_bar (N, D) against Y (M, D).
+
+    Not frozen, as the fits of :mod:`ropecpd.em` are not: one is made every EM iteration, and a
+    frozen dataclass's ``__init__`` (a guarded ``object.__setattr__`` per field) cost the
+    tracker 2-3 % of its frame time. Nothing changes one after it is made."""
 
     P1: np.ndarray  # (N,) sum over m of p(n | y_m)
     Pt1: np.ndarray | None  # (M,) sum over n of p(n | y_m): the share of y_m not taken as an
@@ -45,7 +49,7 @@ class Posterior:
 
     def __post_init__(self) -> None:
         if self.Np != self.Np:  # not given: formed here
-            object.__setattr__(self, "Np", float(self.P1.sum()))
+            self.Np = float(self.P1.sum())
 
 
 def _log_c(sigma2: float, mu: float, N: int, M: int, D: int) -> float:

@@ -958,7 +958,7 @@ class Tracker:
             self._learn(st.nodes, Y)  # the first frame: from the estimate it starts from
         nodes, q = self._register(Y, dropped, anchors, visible)
         out = self._accept(nodes, q)
-        if q.ok and not self._state.lost:
+        if cfg.radius is None and q.ok and not self._state.lost:
             self._learn(out, Y)
         return out
 
