@@ -59,3 +59,18 @@ def positive_int(name: str, value: int) -> int:
     if isinstance(value, bool) or int(value) != value or int(value) < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
+
+
+def finite_rows(cloud: object) -> tuple[np.ndarray, int]:
+    """A cloud (M, 3) as contiguous float64 with its non-finite rows dropped, and how many were
+    dropped; ValueError for anything that is not a numeric (M, 3) array."""
+    try:
+        Y = np.asarray(cloud, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
+    if Y.ndim != 2 or Y.shape[1] != 3:
+        raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
+    if np.isfinite(Y).all():
+        return np.ascontiguousarray(Y), 0
+    good = np.isfinite(Y).all(axis=1)
+    return np.ascontiguousarray(Y[good]), int(len(Y) - good.sum())

@@ -277,6 +277,7 @@ def weighted_sq(
     return float(yPy - 2.0 * (post.PY.ravel() @ Xbar.ravel()) + post.P1 @ x2)
 
 
+@dataclass(slots=True, eq=False)
 class NonrigidMStep:
     """The M-step of eqs. (7)-(10) for the source X (N, D) with ``kernel`` G, lambda ``lam``.
 
@@ -285,27 +286,14 @@ class NonrigidMStep:
     anneal: where given, each iteration lowers sigma2 to at most this share of its value.
     """
 
-    __slots__ = ("X", "kernel", "lam", "y2", "floor", "terms", "lle", "anneal")
-
-    def __init__(
-        self,
-        X: np.ndarray,
-        kernel: Kernel,
-        lam: float,
-        y2: np.ndarray | None,
-        floor: float,
-        terms: NodeTerms | None = None,
-        lle: LocalStructure | None = None,
-        anneal: float | None = None,
-    ):
-        self.X = X
-        self.kernel = kernel
-        self.lam = lam
-        self.y2 = y2
-        self.floor = floor
-        self.terms = terms
-        self.lle = lle
-        self.anneal = anneal
+    X: np.ndarray
+    kernel: Kernel
+    lam: float
+    y2: np.ndarray | None
+    floor: float
+    terms: NodeTerms | None = None
+    lle: LocalStructure | None = None
+    anneal: float | None = None
 
     def start(self, sigma2: float, W: np.ndarray | None = None) -> NonrigidFit:
         """The fit at W (default 0: X_bar = X) and sigma2."""

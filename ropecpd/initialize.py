@@ -27,7 +27,7 @@ from scipy.interpolate import BSpline
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from .checks import positive, positive_int
+from .checks import finite_rows, positive, positive_int
 
 __all__ = ["ChainFit", "find_chain", "resample_chain"]
 
@@ -51,13 +51,7 @@ class ChainFit:
 
 
 def _finite_cloud(cloud: object) -> np.ndarray:
-    try:
-        Y = np.asarray(cloud, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
-    if Y.ndim != 2 or Y.shape[1] != 3:
-        raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
-    return Y[np.isfinite(Y).all(axis=1)]
+    return finite_rows(cloud)[0]
 
 
 def _voxel_centroids(Y: np.ndarray, size: float, return_counts: bool = False):

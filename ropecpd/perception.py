@@ -414,9 +414,13 @@ def radius_outlier_mask(points: npt.ArrayLike, radius: float, min_neighbors: int
     return np.asarray(counts) - 1 >= int(min_neighbors)
 
 
-def _across(X: FloatArray, Y: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int64]]:
+def _across(
+    X: FloatArray, Y: FloatArray
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
     """Each point of Y (M, 3) against the chain X (N, 3): its offset (M, 3) from the nearest point
-    of the polyline, that segment's unit tangent (M, 3), and the nearer of its two nodes (M,)."""
+    of the polyline, that segment's unit tangent (M, 3), the nearer of its two nodes (M,), and
+    whether it lies across the chain (M,): its nearest point is not an end node (a point past
+    an end of the chain is beside no part of it)."""
     A, B = X[:-1], X[1:]
     AB = B - A
     L2 = np.maximum(np.einsum("nd,nd->n", AB, AB), 1e-24)
@@ -435,7 +439,8 @@ def _across(X: FloatArray, Y: FloatArray) -> tuple[FloatArray, FloatArray, npt.N
         best[better], off[better] = d2[better], d[better]
         seg_of[better], t_of[better] = seg[better], t[better]
     T = AB[seg_of] / np.sqrt(L2[seg_of])[:, None]
-    return off, T, seg_of + (t_of > 0.5)
+    across = ~(((seg_of == 0) & (t_of <= 0.0)) | ((seg_of == len(A) - 1) & (t_of >= 1.0)))
+    return off, T, seg_of + (t_of > 0.5), across
 
 
 def _nearest_share(off: FloatArray, keep: float) -> npt.NDArray[np.bool_]:
@@ -457,15 +462,18 @@ def _chain_and_points(nodes: npt.ArrayLike, points: npt.ArrayLike) -> tuple[Floa
 def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float = 0.9) -> float:
     """How far a rope cloud spreads across the rope: the mean squared distance, m^2, of the points
     from the chain ``nodes`` (N, 3) (the polyline through them), per dimension (divided by 3), over
-    the ``keep`` share of the points nearest to it (the rest taken for outliers, as a tracker with
-    outlier weight mu = 1 - keep would).
+    the points beside it (not past its ends) and of those the ``keep`` share nearest to it (the
+    rest taken for outliers, as a tracker with outlier weight mu = 1 - keep would).
 
     This is what no placement of the nodes can take away: the rope's thickness as the camera saw
     it (the seen side of the tube) and the sensor's noise. A registration's sigma^2 has no reason
     to fall below it, so a tracker that is not told the rope's radius takes it as its floor.
     """
     X, Y = _chain_and_points(nodes, points)
-    off, _, _ = _across(X, Y)
+    off, _, _, across = _across(X, Y)
+    off = off[across]
+    if len(off) == 0:
+        raise ValueError("no point lies across the chain")
     off = off[_nearest_share(off, keep)]
     return float(np.einsum("md,md->m", off, off).mean() / 3.0)
 
@@ -486,7 +494,10 @@ def seen_radius(
     eye = np.asarray(camera, dtype=np.float64)
     if eye.shape != (3,) or not np.isfinite(eye).all():
         raise ValueError(f"camera must be a finite (3,) position, got {camera!r}")
-    off, T, node = _across(X, Y)
+    off, T, node, across = _across(X, Y)
+    off, T, node, Y = off[across], T[across], node[across], Y[across]
+    if len(off) < 2:
+        raise ValueError("too few points across the rope to measure its radius")
     keep_mask = _nearest_share(off, keep)
     off, T, node, Y = off[keep_mask], T[keep_mask], node[keep_mask], Y[keep_mask]
     view = eye - Y

@@ -53,6 +53,7 @@ import scipy.linalg.lapack
 import scipy.spatial.distance
 
 from . import em
+from .checks import finite_rows
 from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
@@ -773,19 +774,6 @@ def _self_kernel(X: np.ndarray, beta: float) -> np.ndarray:
     return np.exp(G, out=G)
 
 
-def _finite_rows(cloud: object) -> tuple[np.ndarray, int]:
-    try:
-        Y = np.asarray(cloud, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"cloud must be a numeric (M, 3) array: {exc}") from None
-    if Y.ndim != 2 or Y.shape[1] != 3:
-        raise ValueError(f"cloud must have shape (M, 3), got {Y.shape}")
-    if np.isfinite(Y).all():
-        return np.ascontiguousarray(Y), 0
-    good = np.isfinite(Y).all(axis=1)
-    return np.ascontiguousarray(Y[good]), int(len(Y) - good.sum())
-
-
 # --------------------------------------------------------------------------------------------
 # Tracker
 
@@ -937,7 +925,7 @@ class Tracker:
             visible = self._check_weights(visible)
         if self._state is None:
             raise RuntimeError("the tracker has no estimate yet: call initialize(cloud) or reset(nodes)")
-        Y, dropped = _finite_rows(cloud)
+        Y, dropped = finite_rows(cloud)
         st = self._state
         cfg = self.config
         if st.lost and cfg.reinitialize and len(Y) >= max(cfg.min_points, 8):

@@ -472,11 +472,7 @@ class Library:
         with task.lock:
             self._check_nodes(task, goal, "goal")
             old, task.goal = task.goal, goal
-
-            def undo() -> None:
-                task.goal = old
-
-            self._save(task, undo)
+            self._save(task, lambda: setattr(task, "goal", old))
             return task
 
     def plan(

@@ -12,7 +12,20 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from app.cli import main
 from server.recordings import Decoder, McapFile, RecordingReader, scene_lines
 
-POINTCLOUD2 = """\
+HEADER = """\
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+"""The message definitions of std_msgs/Header, which both messages below hold."""
+
+POINTCLOUD2 = (
+    """\
 std_msgs/Header header
 uint32 height
 uint32 width
@@ -22,15 +35,9 @@ uint32 point_step
 uint32 row_step
 uint8[] data
 bool is_dense
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-================================================================================
+"""
+    + HEADER
+    + """================================================================================
 MSG: sensor_msgs/PointField
 uint8 INT8    = 1
 uint8 UINT8   = 2
@@ -45,6 +52,7 @@ uint32 offset
 uint8  datatype
 uint32 count
 """
+)
 
 FRAMES = 12
 T0 = 1_700_000_000_000_000_000
@@ -62,22 +70,17 @@ def cloud_at(i: int, m: int = 500) -> np.ndarray:
     return np.stack([u, np.full(m, 0.005 * i), np.full(m, 0.01)], axis=1) + rng.normal(0.0, 0.002, (m, 3))
 
 
-TFMESSAGE = """\
+TFMESSAGE = (
+    """\
 geometry_msgs/TransformStamped[] transforms
 ================================================================================
 MSG: geometry_msgs/TransformStamped
 std_msgs/Header header
 string child_frame_id
 geometry_msgs/Transform transform
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-================================================================================
+"""
+    + HEADER
+    + """================================================================================
 MSG: geometry_msgs/Transform
 geometry_msgs/Vector3 translation
 geometry_msgs/Quaternion rotation
@@ -93,6 +96,7 @@ float64 y
 float64 z
 float64 w
 """
+)
 
 
 def _tf(parent: str, child: str, xyz: tuple[float, float, float], quat=(0.0, 0.0, 0.0, 1.0)) -> dict:
