@@ -38,17 +38,28 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
-from app.cell import ARMS, TABLE, Cell, ClosableCell, ImageCell, JointState, KinematicCell, TableCell
+from app.cell import (
+    ARMS,
+    TABLE,
+    Cell,
+    ClosableCell,
+    ImageCell,
+    JointState,
+    KinematicCell,
+    RestingCell,
+    TableCell,
+)
 from app.console.actions import Actions
 from app.console.auth import Auth, console_token
 from app.console.camera import CameraCell
 from app.console.live import LiveView
 from app.console.notices import Notices
 from app.console.panel import Desk
-from app.console.repeat import RepeatPanel, similarity_html
+from app.console.repeat import TRIAL, RepeatPanel, lay_rope, similarity_html
 from app.console.review import ReplayFrames, ReviewPanel, replay_frames
 from app.console.scene import GIZMO_SCALE, Scene, SceneUpdate
 from app.console.teach import TeachPanel
+from app.console.view import HOW_TO, ViewPanel
 from app.sim.camera import CameraModel
 from app.sim.cell import SimCell, SimConfig
 from app.stream import CellStream
@@ -75,6 +86,8 @@ __all__ = [
 log = logging.getLogger("ropecpd.console")
 
 DEFAULT_TASK = "demo"
+ARM_STATUS_SECONDS = 0.25
+"""How often the arms' line (holding the rope, parked) is written, seconds."""
 CAMERA = CameraModel(width=680, height=510)
 """The console's simulated camera: about 5,000 rope points per cloud (the cell's default 320 x 240
 gives about 1,200)."""
@@ -117,6 +130,7 @@ class Console:
         self._api: Any = None  # the service's uvicorn server, when started here
         self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
         """The task the panels teach, repeat and review."""
+        self._arms_shown = 0.0  # when the arms' line was written last (time.monotonic())
         self.stream = stream
         """The cell streamed live to Foxglove (``ropecpd console --foxglove``), or None."""
         self.foxglove_url = ""
@@ -136,22 +150,34 @@ class Console:
         gui = server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.status = gui.add_markdown("**RopeCPD** starting…")
-        self.task_dropdown = gui.add_dropdown(
-            "Task", options=sorted(set(self.library.tasks) | {self.task}), initial_value=self.task
-        )
-        self.new_task = gui.add_text("New task", initial_value="")
+        self.arm_status = gui.add_markdown("")
+        """Each arm: whether it holds the rope, whether it is parked (kept while the arms move)."""
         self.actions = Actions(
             self.auth, self.notices, gui.add_progress_bar(0.0, visible=False, animated=True)
         )
-        guard = self.actions.guard
-        self.task_dropdown.on_update(guard(lambda _: self.choose_task(self.task_dropdown.value)))
-        self.new_task.on_update(guard(lambda _: self._on_new_task()))
+        actions = self.actions
+        actions.gui = gui
+        self.task_dropdown = actions.control(
+            gui.add_dropdown(
+                "Task", options=sorted(set(self.library.tasks) | {self.task}), initial_value=self.task
+            ),
+            lambda _: self.choose_task(self.task_dropdown.value),
+            click=False,
+        )
+        with gui.add_form(None) as form:  # Enter in the field, or the button, creates the task
+            self.new_task = gui.add_text("New task", initial_value="", hint="type a name, then Enter")
+            create = gui.add_button("Create task")
+        actions.control(create, lambda _: self._on_new_task())
+        actions.control(self.new_task)
+        form.on_submit(actions.idle(lambda _: self._on_new_task()))
 
         def task_now() -> str:
             return self.task
 
         desk = Desk(gui, self.scene, self.actions, station, self.library, task_now)
         self.tabs = gui.add_tab_group()
+        with self.tabs.add_tab("How to"):  # what a first visit sees; one click away afterwards
+            gui.add_markdown(HOW_TO)
         with self.tabs.add_tab("Teach"):
             self.teach_panel = TeachPanel(desk, self.teach, self._on_saved)
         with self.tabs.add_tab("Repeat"):
@@ -164,6 +190,19 @@ class Console:
             )
         with self.tabs.add_tab("Review"):
             self.review_panel = ReviewPanel(desk, self.start_recovery)
+        with gui.add_folder("View", expand_by_default=False):
+            self.view = ViewPanel(desk)
+        # keyboard (viser's command palette): undo and redo of waypoint edits, Escape stops
+        gui.add_command("Undo waypoint edit", hotkey="Z", modifier="cmd/ctrl").on_trigger(
+            actions.idle(lambda _: self.teach_panel.undo())
+        )
+        gui.add_command("Redo waypoint edit", hotkey="Z", modifier="cmd/ctrl+shift").on_trigger(
+            actions.idle(lambda _: self.teach_panel.undo(redo=True))
+        )
+        gui.add_command("Stop the arms", hotkey="escape").on_trigger(
+            actions.guard(lambda _: self.repeat_panel.stop())
+        )
+        actions.on_start.append(self.review_panel.hide_failure)  # a failure's rope: in Review only
         self.scene.draw_goal(self._goal())
         self.scene.draw_arms(self._joints(), force=True)
         server.on_client_connect(self._on_connect)
@@ -190,7 +229,7 @@ class Console:
         recordings: Path | None = None,
         cell: Cell | None = None,
         seed: int = 0,
-        shape: str = "bent",
+        shape: str = TRIAL,
         mirror_camera: bool = True,
         camera_pipeline: bool = True,
         foxglove: int | None = None,
@@ -215,7 +254,11 @@ class Console:
         token = console_token(host)
         service_port = port + 1 if service_port is None else service_port
         settings = Settings.from_env(host=host, port=service_port, recordings_dir=recordings)
-        cell = cell or SimCell(SimConfig(camera=CAMERA), seed=seed, shape=shape)  # type: ignore[arg-type]
+        if cell is None:
+            first = "straight" if shape == TRIAL else shape
+            cell = SimCell(SimConfig(camera=CAMERA), seed=seed, shape=first)  # type: ignore[arg-type]
+            if shape == TRIAL:  # a rope the task's first step can match, as ``ropecpd repeat`` lays
+                lay_rope(cell, seed, TRIAL)
         if mirror_camera and isinstance(cell, SimCell):
             cell = CameraCell(cell, pipeline=camera_pipeline)
         stream = None
@@ -284,6 +327,10 @@ class Console:
         captured = cell.captured(obs.cloud.time) if isinstance(cell, CameraCell) else None
         joints = self._joints()
         self.scene.draw(obs, joints, captured)
+        now = time.monotonic()
+        if now - self._arms_shown >= ARM_STATUS_SECONDS:  # while the arms execute as well
+            self._arms_shown = now
+            self.arm_status.content = self.arms_text()
         if self.stream is not None:
             wants_image = self.stream.wants_image
             if isinstance(cell, CameraCell):
@@ -321,6 +368,17 @@ class Console:
 
     # ---- the task, shared by the panels
 
+    def arms_text(self) -> str:
+        """Each arm in a line's part: whether it holds the rope, whether it is parked."""
+        cell = self.station.cell
+        parts = []
+        with self.station.lock:
+            for arm in ARMS:
+                held = "**holds the rope**" if cell.holding(arm) else "holds nothing"
+                parked = " · parked" if isinstance(cell, RestingCell) and cell.parked(arm) else ""
+                parts.append(f"{arm} arm: {held}{parked}")
+        return " · ".join(parts)
+
     def _goal(self) -> np.ndarray | None:
         task = self.library.tasks.get(self.task)
         return None if task is None else task.goal
@@ -335,23 +393,39 @@ class Console:
         self.task = name
         self.teach_panel.step_name.value = self.teach_panel.next_step_name()
         self.scene.draw_goal(self._goal())
+        self.repeat_panel.clear()  # the last task's decision is not this one's
+        self.review_panel.hide_failure()
         self.review_panel.refresh()
 
     def _on_new_task(self) -> None:
+        """Create the task typed in "New task" (confirmed: Enter or the button), and empty the field."""
         name = self.new_task.value.strip()
-        if name:
-            self.choose_task(name)
+        if not name:
+            raise ValueError("type the new task's name first")
+        self.choose_task(name)
+        self.new_task.value = ""
 
     def _on_saved(self, task: str) -> None:
         if task not in self.task_dropdown.options:
             self.task_dropdown.options = [*self.task_dropdown.options, task]
+        self.review_panel.hide_failure()
         self.review_panel.refresh()
 
     def start_recovery(self, failure_id: str) -> None:
         """Begin teaching a recovery move for a failure, its rope and cloud shown (the recovery
-        modal's button, and Review's)."""
-        self.teach_panel.start_recovery(failure_id)
-        self.review_panel.show_failure(failure_id)
+        modal's button, and Review's); asks first when that drops an unsaved draft."""
+
+        def start() -> None:
+            self.teach_panel.start_recovery(failure_id)
+            self.review_panel.show_failure(failure_id)
+
+        lost = self.teach_panel.unsaved()
+        if not lost:
+            start()
+            return
+        self.actions.confirm(
+            "Replace the draft?", f"Teaching a recovery drops it: {lost}.", "Drop it and teach", start
+        )
 
 
 def _bases(cell: object) -> dict[str, np.ndarray]:

@@ -5,7 +5,10 @@ Every GUI callback goes through :meth:`Actions.guard` (the browser must be let i
 reset, replay) goes through :meth:`Actions.start`: it runs on one worker thread with a progress
 notification, and only while it holds the action lock, taken without waiting, so a second click
 while one runs (from any browser, on any of viser's callback threads) is told "Busy" and nothing
-else starts.
+else starts. Meanwhile every control registered with :meth:`Actions.control` is disabled in the
+browser (Stop is not registered), and a click on one that still arrives (a browser that had not
+heard yet) is refused the same way (:meth:`Actions.idle`). :meth:`Actions.confirm` asks before
+an action that loses work (a modal with the two choices).
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ from app.console.notices import Note, Notices
 
 log = logging.getLogger("ropecpd.console")
 
+FAILED_SECONDS = 20.0
+"""A failed action's red notification closes after this many seconds (or at the next action)."""
+
 
 class Actions:
     """The console's clicks. progress: a progress bar shown while an action runs (None: none)."""
@@ -39,6 +45,15 @@ class Actions:
         """Set by :meth:`stop` (Stop, or the console closing) until the next action starts."""
         self.finished: list[str] = []
         """Titles of the actions that have ended, in order."""
+        self.on_start: list[Callable[[], None]] = []
+        """Called (on the clicking thread) when an action starts."""
+        self._controls: list[Any] = []  # GUI handles disabled while an action runs
+        self._note: Note | None = None  # the last action's notification
+        self.gui: viser.GuiApi | None = None
+        """Where :meth:`confirm` opens its modal (set by the console)."""
+        self.asked: viser.GuiModalHandle | None = None
+        """The confirmation modal open now (None: none)."""
+        self._then: Callable[[], None] | None = None  # what a yes to it does
 
     def guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         """A GUI callback that obeys only a browser let in and shows what goes wrong."""
@@ -53,6 +68,66 @@ class Actions:
 
         return callback
 
+    def idle(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """:meth:`guard`, and refused ("Busy") while an action runs: a control that must not act
+        while the arms move (its button is disabled then too, see :meth:`control`)."""
+
+        def when_idle(event: Any) -> None:
+            if self.running:
+                self._busy()
+                return
+            fn(event)
+
+        return self.guard(when_idle)
+
+    def control(self, handle: Any, fn: Callable[[Any], None] | None = None, *, click: bool = True) -> Any:
+        """Register a GUI control (button, button group, dropdown, text) to be disabled while an
+        action runs; with ``fn``, also its callback (:meth:`idle`): ``on_click`` (click False:
+        ``on_update``). Returns the handle."""
+        self._controls.append(handle)
+        if fn is not None:
+            (handle.on_click if click else handle.on_update)(self.idle(fn))
+        if self.running:
+            handle.disabled = True
+        return handle
+
+    def _enable(self, on: bool) -> None:
+        for h in self._controls:
+            try:
+                h.disabled = not on
+            except Exception:  # noqa: BLE001 - a control that was removed
+                pass
+
+    def _busy(self) -> None:
+        self.notices.notify("Busy", "Another action is running: wait, or press Stop.", color="yellow")
+
+    def confirm(self, title: str, question: str, yes: str, then: Callable[[], None]) -> None:
+        """Ask before doing something that loses work: a modal with ``question``, a red ``yes``
+        button that runs ``then`` (refused while an action runs) and Cancel (:meth:`answer` gives
+        the answer from a script). With no GUI to ask in, ``then`` runs at once."""
+        if self.gui is None:
+            then()
+            return
+        gui = self.gui
+        self.answer(False)  # one question at a time: a new one drops the last
+        with gui.add_modal(title) as modal:
+            gui.add_markdown(question)
+            ok = gui.add_button(yes, color="red")
+            cancel = gui.add_button("Cancel")
+        self.asked, self._then = modal, then
+        ok.on_click(self.idle(lambda _: self.answer(True)))
+        cancel.on_click(self.guard(lambda _: self.answer(False)))
+
+    def answer(self, yes: bool) -> None:
+        """Answer the open question of :meth:`confirm` (none open: nothing happens)."""
+        modal, then = self.asked, self._then
+        self.asked = self._then = None
+        if modal is None:
+            return
+        modal.close()
+        if yes and then is not None:
+            then()
+
     @property
     def running(self) -> bool:
         """Whether an action runs now."""
@@ -66,13 +141,18 @@ class Actions:
         drives_cell: the action steps the cell and draws its own frames, so the scene loop pauses
         meanwhile (False: the loop goes on, e.g. while a recovery is replayed)."""
         if not self._lock.acquire(blocking=False):
-            self.notices.notify("Busy", "Another action is running: wait, or press Stop.", color="yellow")
+            self._busy()
             return None
         try:
             self.stopping.clear()
             if drives_cell:
                 self.driving.set()
-            note = self.notices.notify(title, "working…", loading=True, seconds=None)
+            self._enable(False)
+            for hook in self.on_start:
+                hook()
+            if self._note is not None:  # the last action's word is old news now
+                self._note.close()
+            note = self._note = self.notices.notify(title, "working…", loading=True, seconds=None)
             self.show_progress(100.0)
             return self._worker.submit(self._run, title, fn, note)
         except BaseException:
@@ -97,6 +177,7 @@ class Actions:
                 loading=False,
                 with_close_button=True,
                 color="red",
+                auto_close_seconds=FAILED_SECONDS,
             )
             log.warning("%s failed: %s", title, exc)
         finally:
@@ -107,6 +188,7 @@ class Actions:
         if self.progress is not None:
             self.progress.visible = False
         self.driving.clear()
+        self._enable(True)  # before the lock goes: a next action's disabling is not undone
         self._lock.release()
 
     def show_progress(self, percent: float) -> None:

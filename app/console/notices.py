@@ -25,6 +25,14 @@ class Note:
                 except Exception:  # noqa: BLE001 - a client that left
                     pass
 
+    def close(self) -> None:
+        """Close the notifications (in every browser that still has them)."""
+        for h in self.handles:
+            try:
+                h.remove()
+            except Exception:  # noqa: BLE001 - a client that left, or closed already
+                pass
+
 
 class Notices:
     """Notifications for everyone looking at the console."""

@@ -1,5 +1,7 @@
 """The Review panel: the task's failures (time, step, best similarity, recovery moves), each one's
-rope and cloud in the scene, its recovery replayed by translucent arms, renamed or deleted.
+rope and cloud in the scene while it is selected here (hidden again when any action starts, or
+the task changes), its recovery replayed by translucent arms, renamed or deleted, the failure
+deleted (deleting asks first).
 
 A replay moves only the drawing: the arms of ``Scene.ghosts`` follow each recovery move's
 trajectories as the cell would run them (:func:`replay_frames`), the cell stands still."""
@@ -105,15 +107,16 @@ class ReviewPanel(Panel):
         """The frames of the last move replayed."""
         self.replay_frame = -1
         """The last frame of it drawn."""
-        gui, guard = desk.gui, desk.actions.guard
-        self.failure_pick = gui.add_dropdown("Failure", options=["-"], initial_value="-")
-        self.failure_pick.on_update(guard(lambda _: self.show_failure()))
+        gui, control = desk.gui, desk.actions.control
+        self.failure_pick = control(gui.add_dropdown("Failure", options=["-"], initial_value="-"))
+        self.failure_pick.on_update(desk.actions.guard(lambda _: self.show_failure()))
         self.failure_text = gui.add_markdown("No failures.")
-        buttons = gui.add_button_group("", options=["show", "teach recovery", "replay"])
-        buttons.on_click(guard(lambda e: self.review(e.target.value)))
-        self.relabel = gui.add_text("Recovery name", initial_value="")
+        buttons = gui.add_button_group("", options=["show", "hide", "teach recovery", "replay"])
+        control(buttons, lambda e: self.review(e.target.value))
+        self.relabel = control(gui.add_text("Recovery name", initial_value=""))
         recovery = gui.add_button_group("Recovery", options=["relabel", "delete"])
-        recovery.on_click(guard(lambda e: self.edit_recovery(e.target.value)))
+        control(recovery, lambda e: self.edit_recovery(e.target.value))
+        control(gui.add_button("Delete failure"), lambda _: self.ask_delete_failure())
         self.refresh()
 
     def refresh(self) -> None:
@@ -138,6 +141,10 @@ class ReviewPanel(Panel):
             rows.append(f"| {when} | {f.best_step} | {f.best_similarity:.0%} | {moves} |")
         return f"**{len(failures)} failure(s)** of `{self.task()}`\n\n" + "\n".join(rows)
 
+    def hide_failure(self) -> None:
+        """The failure's rope and cloud out of the scene (what is selected stays selected)."""
+        self.scene.show_failure(None)
+
     def show_failure(self, failure_id: str | None = None) -> None:
         """A failure's rope and cloud in the scene (default: the picked one; '-' hides them)."""
         fid = failure_id or self.failure_pick.value
@@ -154,6 +161,8 @@ class ReviewPanel(Panel):
             raise ValueError("no failure selected")
         if what == "show":
             self.show_failure(fid)
+        elif what == "hide":
+            self.hide_failure()
         elif what == "teach recovery":
             self.start_recovery(fid)
         elif what == "replay":
@@ -227,10 +236,21 @@ class ReviewPanel(Panel):
             raise ValueError("select a failure that has a recovery")
         moves = list(f.recoveries)
         notify = self.actions.notices.notify
-        if what == "delete":  # the whole recovery, last move first
-            for name in reversed(moves):
-                self.library.delete_recovery(task_name, name)
-            notify("Deleted", f"recovery {', '.join(moves)} of {fid}: the failure is open again")
+        if what == "delete":  # the whole recovery, last move first, once the operator says so
+
+            def delete() -> None:
+                for name in reversed(moves):
+                    self.library.delete_recovery(task_name, name)
+                notify("Deleted", f"recovery {', '.join(moves)} of {fid}: the failure is open again")
+                self.refresh()
+
+            self.actions.confirm(
+                "Delete the recovery?",
+                f"Recovery {', '.join(f'`{m}`' for m in moves)} of `{fid}` leaves the library and planning.",
+                "Delete it",
+                delete,
+            )
+            return
         else:
             name = self.relabel.value.strip()
             if not name:
@@ -245,3 +265,21 @@ class ReviewPanel(Panel):
                 self.library.rename_recovery(task_name, old, n)
             notify("Renamed", f"recovery {', '.join(moves)} of {fid} is now {', '.join(new)}")
         self.refresh()
+
+    def ask_delete_failure(self) -> None:
+        """Delete the picked failure (and its recovery, if it has one), once the operator says so."""
+        task_name, fid = self.task(), self.failure_pick.value
+        if fid == "-":
+            raise ValueError("no failure selected")
+        f = self.library.failure(task_name, fid)
+        also = f" and its recovery {', '.join(f'`{m}`' for m in f.recoveries)}" if f.recoveries else ""
+
+        def delete() -> None:
+            self.library.delete_failure(task_name, fid, recoveries=True)
+            self.hide_failure()
+            self.refresh()
+            self.actions.notices.notify("Deleted", f"failure {fid}{also.replace('`', '')}")
+
+        self.actions.confirm(
+            "Delete the failure?", f"Failure `{fid}`{also} leaves the library.", "Delete it", delete
+        )

@@ -1,11 +1,13 @@
 """The console's 3D scene (viser's ``server.scene``): every handle built once, then updated in place.
 
-What is drawn: the table and a floor grid; both arms (:class:`app.console.arms.ArmDrawing`) and,
-for a replayed recovery, a translucent copy of each with its tool marked; the camera's cloud; the
-tracked rope (a line through its nodes, and the nodes); the warped grid of the current
-registration (the paper's Fig. 10); the taught and the warped trajectories; the task's goal; the
-draft's waypoints as transform controls; a failure's rope and cloud (Review). Positions are world
-frame, metres.
+What is drawn: the table and a floor grid; both arms (:class:`app.console.arms.ArmDrawing`), each
+named at its base, and a translucent copy of each (the ghosts: a replayed recovery in Review, a
+previewed motion in Repeat) with its tool marked; the camera's cloud; the tracked rope (a line
+through its nodes, and the nodes); the warped grid of the current registration (the paper's Fig.
+10); the taught and the warped trajectories; the task's goal; the draft's waypoints as transform
+controls, their labels stacked where waypoints lie close; where a previewed motion's grippers
+close and open; a failure's rope and cloud (Review). The cloud, the tracked rope, the warped grid
+and the goal can be hidden (:meth:`Scene.show`). Positions are world frame, metres.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from app.teaching import Observation
 from app.urdf import configuration
 
 COLOURS = {
+    "cloud": (200, 200, 200),
     "rope": (230, 40, 40),
     "nodes": (255, 220, 0),
     "taught": (40, 110, 255),
@@ -34,7 +37,27 @@ COLOURS = {
     "goal": (30, 200, 80),
     "failure": (170, 60, 220),
     "table": (140, 128, 115),
+    "grasp": (20, 160, 60),
+    "release": (230, 120, 0),
 }
+LEGEND = {
+    "cloud": "the camera's point cloud",
+    "rope": "the rope as tracked in it (nodes yellow)",
+    "goal": "the task's goal shape",
+    "taught": "a trajectory as taught (or the draft's path)",
+    "warped": "the trajectory warped onto the rope now",
+    "grid": "the warped space (the registration)",
+    "failure": "a failure's rope (Review) and the ghost arms",
+    "grasp": "a gripper closes here (preview)",
+    "release": "a gripper opens here (preview)",
+}
+"""What each colour of the scene shows (the console's legend)."""
+LAYERS = ("cloud", "rope", "grid", "goal")
+"""What the operator can hide (:meth:`Scene.show`)."""
+LABEL_NEAR = 0.05
+"""Waypoint labels of waypoints nearer than this (metres) are stacked, not drawn over each other."""
+LABEL_STEP = 0.03
+"""Height between stacked waypoint labels, metres."""
 GHOST = (0.67, 0.24, 0.86)
 """Colour (r, g, b in [0, 1]) of the arms of a replayed recovery, drawn at ``GHOST_OPACITY``."""
 GHOST_OPACITY = 0.45
@@ -59,6 +82,23 @@ def polyline(points: np.ndarray) -> np.ndarray:
 def segments(lines: Sequence[np.ndarray]) -> np.ndarray:
     """Several (P, 3) polylines as one (S, 2, 3) segment array."""
     return np.concatenate([polyline(x) for x in lines]) if lines else polyline(np.zeros((0, 3)))
+
+
+def label_heights(
+    positions: Sequence[np.ndarray], near: float = LABEL_NEAR, step: float = LABEL_STEP
+) -> list[float]:
+    """Heights above each waypoint (metres) of its label: ``step``, one ``step`` more for each
+    earlier waypoint within ``near`` of it, so that the labels of waypoints close together are
+    stacked instead of drawn over each other."""
+    out: list[float] = []
+    P = [np.asarray(p, float) for p in positions]
+    for i, p in enumerate(P):
+        below = [out[j] for j in range(i) if np.linalg.norm(P[j] - p) < near]
+        h = step
+        while any(abs(h - b) < 0.5 * step for b in below):
+            h += step
+        out.append(h)
+    return out
 
 
 @dataclass(frozen=True)
@@ -104,6 +144,9 @@ class Scene:
         scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.05), plane="xy")
         self.arms = {arm: ArmDrawing(scene, f"/{arm}", bases[arm]) for arm in ARMS}
         """The cell's arms as they stand."""
+        for arm in ARMS:  # which arm is which, at its base (the robot's left, not the screen's)
+            at = np.asarray(bases[arm], float)[:3, 3] + [0.0, 0.0, 0.02]
+            scene.add_label(f"/names/{arm}", f"{arm} arm", position=tuple(at))
         self.ghosts = {
             arm: ArmDrawing(
                 scene, f"/review/ghost_{arm}", bases[arm], colour=GHOST, opacity=GHOST_OPACITY, visible=False
@@ -120,7 +163,7 @@ class Scene:
         """Where a replayed recovery's tools aim."""
         empty = np.zeros((1, 3), np.float32)
         self.cloud = scene.add_point_cloud(
-            "/cloud", empty, colors=(200, 200, 200), point_size=0.004, precision="float32"
+            "/cloud", empty, colors=COLOURS["cloud"], point_size=0.004, precision="float32"
         )
         self.rope = scene.add_line_segments("/rope", polyline(empty), COLOURS["rope"], thickness=0.008)
         self.nodes = scene.add_point_cloud(
@@ -139,6 +182,19 @@ class Scene:
             precision="float32",
             visible=False,
         )
+        self.marks = scene.add_point_cloud(
+            "/preview/marks",
+            empty,
+            colors=COLOURS["grasp"],
+            point_size=0.03,
+            precision="float32",
+            visible=False,
+        )
+        """Where a previewed motion's grippers close (green) and open (orange)."""
+        self.shown = dict.fromkeys(LAYERS, True)
+        """{layer: whether the operator wants it drawn} (:meth:`show`)."""
+        self._planned = False  # a decision's drawings are up
+        self._goal = False  # the task has a goal
         self.gizmos: list[viser.TransformControlsHandle] = []
         """The draft's waypoints, in order (rebuilt by :meth:`show_waypoints`)."""
         self._labels: list[viser.LabelHandle] = []
@@ -160,6 +216,25 @@ class Scene:
         client.camera.look_at = VIEW["look_at"]
         client.camera.up_direction = VIEW["up_direction"]
 
+    def reset_view(self) -> None:
+        """Every browser's camera back where it started (``VIEW``)."""
+        for client in list(self.server.get_clients().values()):
+            self.place_camera(client)
+
+    def show(self, layer: str, on: bool) -> None:
+        """Draw or hide one of ``LAYERS`` (the grid and the goal only while there is one)."""
+        if layer not in LAYERS:
+            raise ValueError(f"unknown layer {layer!r}; expected one of {LAYERS}")
+        self.shown[layer] = bool(on)
+        handles = {
+            "cloud": [(self.cloud, True)],
+            "rope": [(self.rope, True), (self.nodes, True)],
+            "grid": [(self.grid, self._planned)],
+            "goal": [(self.goal, self._goal)],
+        }
+        for h, present in handles[layer]:
+            h.visible = bool(on) and present
+
     # ---- the live frame
 
     def draw(self, obs: Observation, joints: Mapping[str, JointState], captured: float | None = None) -> None:
@@ -168,7 +243,7 @@ class Scene:
         (``time.monotonic()``; None: unknown)."""
         with self._draw_lock:
             pts = obs.cloud.points.astype(np.float32)
-            self.cloud.points = pts if len(pts) else np.zeros((1, 3), np.float32)
+            self.cloud.points = pts if len(pts) else np.zeros((1, 3), np.float32)  # drawn or not
             if obs.cloud.colours is not None and len(pts):
                 self.cloud.colors = obs.cloud.colours
             nodes = obs.nodes.astype(np.float32)
@@ -202,19 +277,42 @@ class Scene:
         taught: Sequence[np.ndarray],
         warped: Sequence[np.ndarray],
         grid: Sequence[np.ndarray],
-        show_grid: bool,
     ) -> None:
         """A decision's trajectories (polylines (K, 3) per arm, as taught and as warped) and its
-        warped grid (polylines (P, 3) on the table top)."""
-        self.taught.points = segments(taught)
-        self.warped.points = segments(warped)
-        self.grid.points = segments([g + [0.0, 0.0, GRID_LIFT] for g in grid])
-        self.taught.visible = self.warped.visible = True
-        self.grid.visible = bool(grid) and show_grid
+        warped grid (polylines (P, 3) on the table top), replacing the last decision's."""
+        with self.server.atomic():  # drawn together, never half the old and half the new
+            self.taught.points = segments(taught)
+            self.warped.points = segments(warped)
+            self.grid.points = segments([g + [0.0, 0.0, GRID_LIFT] for g in grid])
+            self.taught.visible = self.warped.visible = True
+            self._planned = bool(grid)
+            self.grid.visible = self._planned and self.shown["grid"]
 
     def hide_plan(self) -> None:
-        for h in (self.taught, self.warped, self.grid):
+        """No decision drawn: its trajectories, its grid, the preview's ghosts and marks."""
+        self._planned = False
+        for h in (self.taught, self.warped, self.grid, self.marks):
             h.visible = False
+        self.show_ghosts(None)
+
+    def show_ghosts(self, joints: Mapping[str, np.ndarray] | None) -> None:
+        """The translucent arms posed at {arm: (8,) URDF configuration} (None: hidden)."""
+        for arm, ghost in self.ghosts.items():
+            if joints is None or arm not in joints:
+                ghost.visible = False
+            else:
+                ghost.update(joints[arm])
+                ghost.visible = True
+
+    def draw_marks(self, grasps: np.ndarray, releases: np.ndarray) -> None:
+        """Where grippers close (G, 3) and open (R, 3), metres (none: hidden)."""
+        G, R = np.reshape(grasps, (-1, 3)), np.reshape(releases, (-1, 3))
+        if not len(G) + len(R):
+            self.marks.visible = False
+            return
+        colours = np.array([COLOURS["grasp"]] * len(G) + [COLOURS["release"]] * len(R), np.uint8)
+        self.marks.points, self.marks.colors = np.vstack([G, R]).astype(np.float32), colours
+        self.marks.visible = True
 
     def draw_path(self, lines: Sequence[np.ndarray]) -> None:
         """The taught path: one polyline (K, 3) per arm (none: hidden)."""
@@ -226,7 +324,8 @@ class Scene:
         """The task's goal rope (N, 3), or none."""
         if goal is not None:
             self.goal.points = polyline(goal)
-        self.goal.visible = goal is not None
+        self._goal = goal is not None
+        self.goal.visible = self._goal and self.shown["goal"]
 
     # ---- the draft's waypoints
 
@@ -242,6 +341,7 @@ class Scene:
             for h in self.gizmos:
                 h.remove()
             self.gizmos, self._labels = [], []
+            heights = label_heights([w.position for w in waypoints])
             for i, w in enumerate(waypoints):
                 h = self.server.scene.add_transform_controls(
                     f"/waypoints/{i}",
@@ -251,7 +351,12 @@ class Scene:
                     line_width=4.0,
                     depth_test=False,  # drawn over the arm it sits in
                 )
-                label = self.server.scene.add_label(f"/waypoints/{i}/label", w.label, position=(0, 0, 0.03))
+                up = np.asarray(w.rotation, float).T @ [
+                    0.0,
+                    0.0,
+                    heights[i],
+                ]  # world up, gizmo frame
+                label = self.server.scene.add_label(f"/waypoints/{i}/label", w.label, position=tuple(up))
                 h.on_update(on_drag(i))
                 self.gizmos.append(h)
                 self._labels.append(label)

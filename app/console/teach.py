@@ -25,27 +25,25 @@ class TeachPanel(Panel):
         self.session = session
         self.on_saved = on_saved
         gui, actions = desk.gui, desk.actions
-        guard = actions.guard
-        self.step_name = gui.add_text("Step name", initial_value=self.next_step_name())
-        gui.add_button("Start step").on_click(guard(lambda _: self.start_step()))
+        control = actions.control  # each disabled while an action runs, its clicks refused then
+        self.step_name = control(gui.add_text("Step name", initial_value=self.next_step_name()))
+        control(gui.add_button("Start step"), lambda _: self.ask_start_step())
         with gui.add_folder("Waypoints"):
-            gui.add_button("Add left waypoint").on_click(guard(lambda _: self.add_waypoint("left")))
-            gui.add_button("Add right waypoint").on_click(guard(lambda _: self.add_waypoint("right")))
-            self.waypoint_pick = gui.add_dropdown("Waypoint", options=["-"], initial_value="-")
+            control(gui.add_button("Add left waypoint"), lambda _: self.add_waypoint("left"))
+            control(gui.add_button("Add right waypoint"), lambda _: self.add_waypoint("right"))
+            self.waypoint_pick = control(gui.add_dropdown("Waypoint", options=["-"], initial_value="-"))
             self.offset = gui.add_vector3("Offset (m)", initial_value=(0.0, 0.0, -0.05), step=0.01)
-            gui.add_button("Move by offset").on_click(guard(lambda _: self.nudge_waypoint()))
+            control(gui.add_button("Move by offset"), lambda _: self.nudge_waypoint())
             grippers = gui.add_button_group("Gripper", options=["open", "closed"])
-            grippers.on_click(guard(lambda e: self.set_gripper(e.target.value)))
+            control(grippers, lambda e: self.set_gripper(e.target.value))
             order = gui.add_button_group("Order", options=["up", "down", "go to", "delete"])
-            order.on_click(guard(lambda e: self.edit_waypoint(e.target.value)))
+            control(order, lambda e: self.edit_waypoint(e.target.value))
             # wait: the picked waypoint waits for the other arm (two arms in time)
             edits = gui.add_button_group("Edit", options=["undo", "redo", "wait", "no wait"])
-            edits.on_click(guard(lambda e: self.edit(e.target.value)))
+            control(edits, lambda e: self.edit(e.target.value))
         self.waypoint_list = gui.add_markdown("No step being taught.")
-        gui.add_button("Save step", color="green").on_click(
-            guard(lambda _: actions.start("Saving", self.save))
-        )
-        gui.add_button("Discard draft").on_click(guard(lambda _: self.discard()))
+        control(gui.add_button("Save step", color="green"), lambda _: actions.start("Saving", self.save))
+        control(gui.add_button("Discard draft"), lambda _: self.ask_discard())
         self.refresh()
 
     def notify(self, title: str, body: str, seconds: float = 5.0) -> None:
@@ -57,6 +55,36 @@ class TeachPanel(Panel):
         return f"step-{1 + (0 if task is None else len(task.steps))}"
 
     # ---- starting and ending a draft
+
+    def unsaved(self) -> str:
+        """What an unsaved draft would lose ("" when there is none, or it has no waypoints)."""
+        d = self.session.draft
+        if d is None or not d.waypoints:
+            return ""
+        return f"the draft {d.kind} `{d.name}` with {len(d.waypoints)} waypoint(s) is not saved"
+
+    def ask_start_step(self) -> None:
+        """Start step, asking first when it would replace an unsaved draft."""
+        lost = self.unsaved()
+        if not lost:
+            self.start_step()
+            return
+        self.actions.confirm(
+            "Replace the draft?",
+            f"Starting a new step drops it: {lost}.",
+            "Drop it and start",
+            self.start_step,
+        )
+
+    def ask_discard(self) -> None:
+        """Discard draft, asking first when it has waypoints."""
+        lost = self.unsaved()
+        if not lost:
+            self.discard()
+            return
+        self.actions.confirm(
+            "Discard the draft?", f"{lost[0].upper()}{lost[1:]}.", "Discard it", self.discard
+        )
 
     def start_step(self) -> None:
         name, task = self.step_name.value.strip(), self.task()
@@ -121,6 +149,12 @@ class TeachPanel(Panel):
             return False
         if phase == "start":  # grabbed: nothing has moved yet
             return True
+        if self.actions.running:  # the arms are the action's: back where the waypoint is
+            w = d.waypoints[i]
+            self.scene.move_gizmo(i, w.position, w.rotation)
+            if phase == "end":
+                self.actions.notices.error("Busy", "an action drives the arms: the waypoint stays put")
+            return False
         r = self.session.move_waypoint(i, position, from_wxyz(wxyz))
         w = d.waypoints[i]
         self.scene.move_gizmo(i, w.position, w.rotation)  # where the arm goes (back, when refused)
@@ -128,7 +162,7 @@ class TeachPanel(Panel):
             self.session.end_edit()
         if not r.ok:
             if phase != "update":
-                self.actions.notices.error("Out of reach", r.detail)
+                self.actions.notices.error("Refused", r.detail)
             self.waypoint_list.content = self.waypoint_text(refused=r.detail)
             return False
         self.scene.draw_path(self.paths())
