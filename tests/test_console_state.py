@@ -258,7 +258,14 @@ def test_review_renames_and_deletes_a_recovery_through_the_library(console, fail
     # through the GUI's guard: a notification, never an exception
     console.actions.guard(lambda _: review.edit_recovery("relabel"))(SimpleNamespace(client=None))
     assert "new name" in console.notices.last_error
+    review.edit_recovery("delete")  # asks first: nothing is deleted until the operator says yes
+    assert console.actions.asked is not None
+    assert console.library.failure("demo", failure).recovery == "loosen"
+    console.actions.answer(False)
+    assert console.library.failure("demo", failure).recovery == "loosen"
     review.edit_recovery("delete")
+    console.actions.answer(True)
+    assert console.actions.asked is None
     assert console.library.failure("demo", failure).recovery is None
     assert console.library.task("demo").recoveries == []
     with pytest.raises(ValueError, match="no recovery"):

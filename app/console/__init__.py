@@ -419,12 +419,8 @@ class Console:
             self.teach_panel.start_recovery(failure_id)
             self.review_panel.show_failure(failure_id)
 
-        lost = self.teach_panel.unsaved()
-        if not lost:
-            start()
-            return
-        self.actions.confirm(
-            "Replace the draft?", f"Teaching a recovery drops it: {lost}.", "Drop it and teach", start
+        self.teach_panel.unless_lost(
+            "Replace the draft?", "Teaching a recovery drops it", "Drop it and teach", start
         )
 
 

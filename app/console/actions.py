@@ -47,7 +47,7 @@ class Actions:
         """Titles of the actions that have ended, in order."""
         self.on_start: list[Callable[[], None]] = []
         """Called (on the clicking thread) when an action starts."""
-        self._controls: list[Any] = []  # GUI handles disabled while an action runs
+        self._controls: list[tuple[Any, Any]] = []  # (GUI handle, its stand-in) off while an action runs
         self._note: Note | None = None  # the last action's notification
         self.gui: viser.GuiApi | None = None
         """Where :meth:`confirm` opens its modal (set by the console)."""
@@ -83,20 +83,46 @@ class Actions:
     def control(self, handle: Any, fn: Callable[[Any], None] | None = None, *, click: bool = True) -> Any:
         """Register a GUI control (button, button group, dropdown, text) to be disabled while an
         action runs; with ``fn``, also its callback (:meth:`idle`): ``on_click`` (click False:
-        ``on_update``). Returns the handle."""
-        self._controls.append(handle)
+        ``on_update``). Returns the handle. viser cannot disable a button group: it is swapped
+        meanwhile for a disabled field of the same label in its place (call this right after
+        making the group, in its folder)."""
+        stand_in = None
+        if isinstance(handle, viser.GuiButtonGroupHandle) and self.gui is not None:
+            stand_in = self.gui.add_text(
+                handle.label, "wait, or press Stop", disabled=True, visible=False, order=handle.order + 1e-3
+            )
+        self._controls.append((handle, stand_in))
         if fn is not None:
             (handle.on_click if click else handle.on_update)(self.idle(fn))
         if self.running:
-            handle.disabled = True
+            self._set(handle, stand_in, False)
         return handle
 
+    @staticmethod
+    def _set(handle: Any, stand_in: Any, on: bool) -> None:
+        try:
+            if stand_in is None:
+                handle.disabled = not on
+            else:
+                handle.visible, stand_in.visible = on, not on
+        except Exception:  # noqa: BLE001 - a control that was removed
+            pass
+
+    def usable(self, handle: Any) -> bool:
+        """Whether a registered control can be clicked now (enabled, or its group shown)."""
+        for h, stand_in in self._controls:
+            if h is handle:
+                return bool(h.visible) if stand_in is not None else not h.disabled
+        raise ValueError("not a registered control")
+
+    @property
+    def controls(self) -> list[Any]:
+        """The registered controls, in order."""
+        return [h for h, _ in self._controls]
+
     def _enable(self, on: bool) -> None:
-        for h in self._controls:
-            try:
-                h.disabled = not on
-            except Exception:  # noqa: BLE001 - a control that was removed
-                pass
+        for h, stand_in in self._controls:
+            self._set(h, stand_in, on)
 
     def _busy(self) -> None:
         self.notices.notify("Busy", "Another action is running: wait, or press Stop.", color="yellow")

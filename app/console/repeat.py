@@ -145,7 +145,8 @@ class RepeatPanel(Panel):
         )
         control(gui.add_button("Repeat whole task"), lambda _: start("Repeating the task", self.repeat_all))
         # Stop is the one control never disabled: it is for while an action runs
-        gui.add_button("Stop", color="red").on_click(actions.guard(lambda _: self.stop()))
+        self.stop_button = gui.add_button("Stop", color="red")
+        self.stop_button.on_click(actions.guard(lambda _: self.stop()))
         control(gui.add_button("Send arms home"), lambda _: start("Sending the arms home", self.send_home))
         self.progress = gui.add_markdown("")
         """Where a run is: step k of n, part x of y (empty when none runs)."""
@@ -211,8 +212,8 @@ class RepeatPanel(Panel):
             with self.station.lock:
                 self.last_verdict = verdict(t, self.station.cell, self.station.state())
             ok, why = self.last_verdict
-            mark = {True: "✅", False: "❌", None: "ℹ️"}[ok]
-            self.text.content = plan_text(reports[-1].plan) + f"\n\n**Task done** {mark} {why}"
+            head = {True: "Task done: success", False: "Task done: failure", None: "Task done"}[ok]
+            self.text.content = plan_text(reports[-1].plan) + f"\n\n**{head}**. {why}"
             return f"{len(reports)} decision(s); task done: {why}"
         return self.after(reports[-1], count=len(reports))
 
@@ -308,14 +309,15 @@ class RepeatPanel(Panel):
             lines.append(f"{e.time:.1f} s: {e.arm} {'closes' if e.gripper == 'closed' else 'opens'}")
         refused = "" if motion.refusal is None else f"\n\n**Would be refused:** {motion.refusal.detail}"
         self.scene.draw_marks(np.array(grasps).reshape(-1, 3), np.array(releases).reshape(-1, 3))
+        first = motion.events[0].time if motion.events else 0.0  # where the first gripper acts
         self.scrub.max = max(motion.duration, 0.05)
-        self.scrub.value = 0.0
+        self.scrub.value = round(first, 2)
         self.events.content = (
             f"{motion.duration:.1f} s of motion: drag the slider to see both arms (translucent) "
             "along it. " + ("; ".join(lines) or "no gripper acts") + refused
         )
         self.preview.visible = True
-        self.show_time(0.0)
+        self.show_time(first)
 
     def show_time(self, t: float) -> None:
         """The ghost arms where the previewed motion has them ``t`` seconds in."""
@@ -360,15 +362,21 @@ class RepeatPanel(Panel):
 
             def teach_now(_: Any) -> None:
                 modal.close()
-                fid = p.failure
-                if fid is None:
-                    fid = self.repeater.record_failure(rp)
-                    self.on_failure()
-                self.start_recovery(fid)
+                self.teach_from(rp)
 
             teach.on_click(self.actions.idle(teach_now))
             later.on_click(lambda _: modal.close())
         self.recovery_modal = modal
+
+    def teach_from(self, rp: RepeatPlan) -> str:
+        """Teach a recovery for a decision that needs one (the modal's *Teach recovery now*): its
+        failure, recorded now if the decision was a preview; returns the failure's id."""
+        fid = rp.plan.failure
+        if fid is None:
+            fid = self.repeater.record_failure(rp)
+            self.on_failure()
+        self.start_recovery(fid)
+        return fid
 
     def open_failed(self, report: StepReport) -> None:
         """After an execution failed or was refused: what happened, the failure kept in Review,

@@ -63,28 +63,24 @@ class TeachPanel(Panel):
             return ""
         return f"the draft {d.kind} `{d.name}` with {len(d.waypoints)} waypoint(s) is not saved"
 
-    def ask_start_step(self) -> None:
-        """Start step, asking first when it would replace an unsaved draft."""
+    def unless_lost(self, title: str, lead: str, yes: str, then: Callable[[], None]) -> None:
+        """Run ``then``, asking first (``title``, ``lead`` and what would be lost, a ``yes``
+        button) when it would drop an unsaved draft."""
         lost = self.unsaved()
         if not lost:
-            self.start_step()
+            then()
             return
-        self.actions.confirm(
-            "Replace the draft?",
-            f"Starting a new step drops it: {lost}.",
-            "Drop it and start",
-            self.start_step,
+        self.actions.confirm(title, f"{lead}: {lost}.", yes, then)
+
+    def ask_start_step(self) -> None:
+        """Start step, asking first when it would replace an unsaved draft."""
+        self.unless_lost(
+            "Replace the draft?", "Starting a new step drops it", "Drop it and start", self.start_step
         )
 
     def ask_discard(self) -> None:
         """Discard draft, asking first when it has waypoints."""
-        lost = self.unsaved()
-        if not lost:
-            self.discard()
-            return
-        self.actions.confirm(
-            "Discard the draft?", f"{lost[0].upper()}{lost[1:]}.", "Discard it", self.discard
-        )
+        self.unless_lost("Discard the draft?", "Discarding drops it", "Discard it", self.discard)
 
     def start_step(self) -> None:
         name, task = self.step_name.value.strip(), self.task()
