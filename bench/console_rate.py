@@ -21,7 +21,13 @@ being set).
    arm's joints; each update tracks one and draws it and the arm as it stood (the console's own
    cost, as with a real camera's frames; nothing simulated or rendered).
 
-4. **streaming to Foxglove**: the live row with ``--foxglove``, in alternating windows (ABBA per
+4. **executing**: the console repeating a step of the shipped ``z_shape`` task ("Repeat one
+   step", on the trial rope ``ropecpd repeat`` lays) while it is measured: the cloud, the tracked
+   rope and the arms drawn from the task loop's frames (``app.loop.Repeater``'s ``on_frame``, every
+   ``FRAME_EVERY_MOVING`` of the cell's clock) over the step's motion, in alternation with the
+   console idle (its own loop, the arms still) on the same rope, ``--executing-rounds`` of each.
+   Target (issue 15): at least 90 % of the idle rate.
+5. **streaming to Foxglove**: the live row with ``--foxglove``, in alternating windows (ABBA per
    round, ``--foxglove-rounds``): no viewer, and a viewer subscribed to every topic (cloud, rope,
    estimate, arms, link frames, camera image) in a process of its own reading everything
    (``python -m server.live_client``, as Foxglove would). Target (issue 18): within 10 % of the
@@ -70,11 +76,17 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _start(cell: SimCell, mirror: bool = True, pipeline: bool = True, foxglove: int | None = None) -> Console:
+def _start(
+    cell: SimCell,
+    mirror: bool = True,
+    pipeline: bool = True,
+    foxglove: int | None = None,
+    recordings: Path | None = None,
+) -> Console:
     return Console.start(
         port=_port(),
         service_port=_port(),
-        recordings=Path(tempfile.mkdtemp()),
+        recordings=recordings or Path(tempfile.mkdtemp()),
         cell=cell,
         mirror_camera=mirror,
         camera_pipeline=pipeline,
@@ -379,6 +391,76 @@ def track_and_draw(seconds: float) -> dict[str, float]:
         console.close()
 
 
+def executing(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
+    """The console idle, then repeating a step of ``z_shape`` ("Repeat one step"), ``rounds``
+    times on a new trial rope each: the scene's updates while the arms are still (``seconds``)
+    and over each step's motion (from its first part to its last, as ``on_progress`` says)."""
+    import shutil
+
+    lib = Path(tempfile.mkdtemp())
+    shutil.copy(ROOT / "recordings" / "z_shape.mcap", lib)
+    cell = SimCell(SimConfig(camera=CAMERA), seed=0, shape="straight")
+    console = _start(cell, recordings=lib)
+    panel = console.repeat_panel
+    moving: list[float] = []  # wall-clock times of the motion's parts
+    shown = panel.show_progress
+
+    def progress(p) -> None:  # noqa: ANN001 - app.loop.Progress
+        if p.phase == "executing":
+            moving.append(time.monotonic())
+        shown(p)
+
+    console.repeater.on_progress = progress
+    rows: dict[str, list[dict[str, float]]] = {"idle": [], "executing": []}
+    try:
+        console.choose_task("z_shape")
+        for r in range(rounds):
+            done = console.actions.start("Resetting", lambda r=r: panel.reset(r, "trial"))
+            assert done is not None
+            done.result(timeout=120)
+            time.sleep(1.0)
+            rows["idle"].append(_window(console, seconds))
+            moving.clear()
+            load0 = os.getloadavg()[0]
+            run = console.actions.start("Repeating one step", panel.repeat_one)
+            assert run is not None
+            run.result(timeout=600)
+            if len(moving) < 2:
+                raise RuntimeError(f"round {r}: the step did not move ({panel.text.content})")
+            t0, t1 = moving[0], moving[-1]
+            ups = _counted(list(console.scene.updates), t0, t1)
+            pts = np.array([u.points for u in ups])
+            ages = np.array([u.age for u in ups if u.age is not None])
+            rows["executing"].append(
+                {
+                    "rate": len(ups) / (t1 - t0),
+                    "points_median": float(np.median(pts)) if len(pts) else 0.0,
+                    "points_min": float(pts.min()) if len(pts) else 0.0,
+                    "age_median": float(np.median(ages)) if len(ages) else float("nan"),
+                    "age_p90": float(np.percentile(ages, 90)) if len(ages) else float("nan"),
+                    "load": 0.5 * (load0 + os.getloadavg()[0]),
+                    "rendered": float("nan"),
+                    "seconds": t1 - t0,
+                }
+            )
+    finally:
+        console.close()
+    for kind, rs in rows.items():
+        print(f"  ({kind}: " + ", ".join(f"{x['rate']:.1f}" for x in rs) + " updates/s, round by round)")
+
+    def median(rs: list[dict[str, float]]) -> dict[str, float]:
+        values = {k: np.array([x[k] for x in rs]) for k in rs[0]}
+        return {
+            k: float(np.median(v[~np.isnan(v)])) if (~np.isnan(v)).any() else float("nan")
+            for k, v in values.items()
+        }
+
+    return [
+        (f"  idle, arms still ({rounds} windows, median)", median(rows["idle"])),
+        (f"  executing a z_shape step ({rounds} motions, median)", median(rows["executing"])),
+    ]
+
+
 def _print(rows: list[tuple[str, dict[str, float] | None]]) -> None:
     print(
         f"  {'':<38} {'updates/s':>9} {'points (median, min)':>21}"
@@ -403,6 +485,8 @@ def main() -> None:
     ap.add_argument("--foxglove-rounds", type=int, default=3, help="ABBA rounds of the Foxglove rows")
     ap.add_argument("--stalled-seconds", type=float, default=120.0, help="how long a viewer stalls")
     ap.add_argument("--only-foxglove", action="store_true", help="only the Foxglove rows")
+    ap.add_argument("--executing-rounds", type=int, default=3, help="idle / executing rounds")
+    ap.add_argument("--only-executing", action="store_true", help="only the idle and executing rows")
     args = ap.parse_args()
     print("console scene updates per second (target: >= 10 with 5,000-point clouds while tracking)")
     print(
@@ -410,7 +494,15 @@ def main() -> None:
     )
     rows: list[tuple[str, dict[str, float] | None]] = []
     if not args.only_foxglove:
-        rows = [
+        run = executing(args.seconds, args.executing_rounds)
+        rows += [("the console while the arms execute, alternating with it idle:", None), *run]
+        ratio = run[1][1]["rate"] / run[0][1]["rate"]
+        if args.only_executing:
+            _print(rows)
+            print(f"  executing: {ratio:.2f} x the idle updates (target: >= 0.90)")
+            return
+    if not args.only_foxglove and not args.only_executing:
+        lives: list[tuple[str, dict[str, float] | None]] = [
             ("live, console camera (pipelined)", live(args.seconds, mirror=True)),
             ("live, console camera, in the loop", live(args.seconds, mirror=True, pipeline=False)),
             ("live, SimCell.cloud (whole image)", live(args.seconds, mirror=False)),
@@ -419,12 +511,15 @@ def main() -> None:
         if not args.no_browser:
             row = live(args.seconds, mirror=True, browser=True)
             if row:
-                rows.insert(1, ("live, console camera, Chromium connected", row))
+                lives.insert(1, ("live, console camera, Chromium connected", row))
+        rows = lives + rows
     fox = foxglove(args.seconds, args.foxglove_rounds)
     rows += [("live, console camera, streaming to Foxglove (--foxglove), alternating:", None), *fox]
     _print(rows)
-    ratio = fox[1][1]["rate"] / fox[0][1]["rate"]
-    print(f"  a Foxglove viewer on every topic: {ratio:.2f} x the updates without (target: >= 0.90)")
+    fox_ratio = fox[1][1]["rate"] / fox[0][1]["rate"]
+    if not args.only_foxglove:
+        print(f"  executing: {ratio:.2f} x the idle updates (target: >= 0.90)")
+    print(f"  a Foxglove viewer on every topic: {fox_ratio:.2f} x the updates without (target: >= 0.90)")
     st = stalled_viewer(args.stalled_seconds)
     print(
         f"  a viewer that stops reading, {st['seconds']:.0f} s: the console's memory grew "

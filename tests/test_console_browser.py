@@ -3,13 +3,19 @@
 Opens the console, finds the scene and the panels, teaches a waypoint by dragging its gizmo with
 the mouse (the gizmo's arrow found on screen from the browser's camera) and sees the arm's joints
 change in the cell, repeats on a rope the step does not match and sees the recovery modal, teaches the
-recovery, replays and renames it in Review, and saves the README's screenshot (docs/console.png).
+recovery, replays and renames it in Review. Then what an operator must be able to trust: typing a
+task's name creates no task until Enter; a waypoint pushed under the table is refused and its
+gizmo snaps back; Ctrl+Z and Ctrl+Shift+Z undo and redo a move; discarding a draft asks first;
+while a step of a shipped task repeats, the action buttons are disabled and the status advances
+part by part, and Escape stops it; Plan previews the motion (slider, ghost arms), which is the
+README's screenshot (docs/console.png); ``/docs`` and ``/redoc`` render with no network.
 """
 
 from __future__ import annotations
 
 import io
 import os
+import shutil
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +25,8 @@ import numpy as np
 import pytest
 
 from app.console import HEADLESS_CHROMIUM_ARGS
+
+ROOT = Path(__file__).resolve().parent.parent
 
 CHROMIUM = os.environ.get("ROPECPD_CHROMIUM", "/usr/bin/chromium")
 SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "console.png"
@@ -53,12 +61,10 @@ def _until(what: str, check: Callable[[], object], timeout: float = 30.0) -> obj
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     from app.console import Console
 
+    lib = tmp_path_factory.mktemp("lib")
+    shutil.copy(ROOT / "recordings" / "z_shape.mcap", lib)  # a shipped task to repeat
     c = Console.start(
-        port=_free_port(),
-        service_port=_free_port(),
-        recordings=tmp_path_factory.mktemp("lib"),
-        seed=2,
-        shape="bent",
+        port=_free_port(), service_port=_free_port(), recordings=lib, seed=2, shape="bent", task="demo"
     )
     yield c
     c.close()
@@ -187,13 +193,11 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until("the planning to finish", lambda: "Planning" in console.actions.finished)
     plan = console.repeat_panel.last_plan
     assert plan is not None and not plan.plan.needs_recovery
-    time.sleep(1.0)  # let the software renderer draw a frame for the picture
-    shot = _save_screenshot(page.screenshot(), tmp_path)
-    assert shot.stat().st_size > 10_000  # a rendered page, not a blank one
+    assert not console.library.failures("demo")  # Plan is a preview: nothing recorded
 
     # a rope the step does not match: Repeat stops and the recovery modal opens
     page.get_by_text("Rope", exact=True).click()
-    page.get_by_role("button", name="Reset rope and arms").click()
+    page.get_by_role("button", name="Reset, random rope").click()
     _until("the reset to finish", lambda: "Resetting" in console.actions.finished)
     page.get_by_role("button", name="Repeat one step").click()
     page.get_by_text("Recovery needed").wait_for(timeout=60_000)
@@ -227,4 +231,142 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until("the name typed", lambda: review.relabel.value == "loosen")
     page.get_by_role("button", name="relabel").click()
     _until("the recovery renamed", lambda: console.library.failure("demo", fid).recovery == "loosen")
-    assert SCREENSHOT.stat().st_size < 300_000
+
+
+def test_typing_a_name_creates_no_task_until_it_is_confirmed(console: object, page: object) -> None:
+    field = _text_input(page, "New task")
+    field.click()
+    field.press_sequentially("knot", delay=80)
+    _until("the name typed", lambda: console.new_task.value == "knot")
+    time.sleep(0.5)
+    assert console.task == "demo" and not {"k", "kn", "kno", "knot"} & set(console.task_dropdown.options)
+    field.press("Enter")
+    _until("the task created", lambda: console.task == "knot")
+    _until("the field emptied", lambda: console.new_task.value == "")
+    assert not {"k", "kn", "kno"} & set(console.task_dropdown.options)
+    console.choose_task("demo")
+
+
+def _table_top(console: object) -> float:
+    return console.station.cell.table.top
+
+
+def test_a_waypoint_under_the_table_is_refused_and_undo_restores_a_move(
+    console: object, page: object
+) -> None:
+    teach = console.teach
+    page.get_by_role("tab", name="Teach").click()
+    page.get_by_role("button", name="Start step").click()
+    _until("the draft to start", lambda: teach.draft is not None and not teach.draft.waypoints)
+    page.get_by_role("button", name="Add left waypoint").click()
+    _until("a waypoint", lambda: teach.draft and len(teach.draft.waypoints) == 1)
+    p0 = teach.draft.waypoints[0].position.copy()
+
+    # pushed 2 cm into the table top: refused, named, and the gizmo back where the waypoint is
+    console.teach_panel.offset.value = (0.0, 0.0, _table_top(console) - 0.02 - p0[2])
+    errors = console.notices.last_error
+    page.get_by_role("button", name="Move by offset").click()
+    _until("the refusal", lambda: console.notices.last_error != errors)
+    said = console.notices.last_error
+    assert "table top" in said and "mm past" in said, said
+    page.get_by_text("Refused:").first.wait_for(timeout=30_000)
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, p0)
+    np.testing.assert_allclose(console.scene.gizmos[0].position, p0, atol=1e-6)
+
+    # a move that is allowed, then Ctrl+Z takes it back and Ctrl+Shift+Z does it again
+    console.teach_panel.offset.value = (0.05, 0.0, 0.0)
+    page.get_by_role("button", name="Move by offset").click()
+    moved = p0 + [0.05, 0.0, 0.0]
+    _until("the move", lambda: np.allclose(teach.draft.waypoints[0].position, moved, atol=1e-6))
+    page.keyboard.press("Control+z")
+    _until("the undo", lambda: np.allclose(teach.draft.waypoints[0].position, p0, atol=1e-6))
+    page.keyboard.press("Control+Shift+z")
+    _until("the redo", lambda: np.allclose(teach.draft.waypoints[0].position, moved, atol=1e-6))
+
+    # discarding the draft asks first
+    page.get_by_role("button", name="Discard draft").click()
+    page.get_by_role("button", name="Cancel").click()
+    assert teach.draft is not None
+    page.get_by_role("button", name="Discard draft").click()
+    page.get_by_role("button", name="Discard it").click()
+    _until("the draft discarded", lambda: teach.draft is None)
+
+
+def test_buttons_are_disabled_while_a_step_repeats_and_the_status_advances(
+    console: object, page: object
+) -> None:
+    panel = console.repeat_panel
+    console.choose_task("z_shape")
+    page.get_by_role("tab", name="Repeat").click()
+    panel.shape.value, panel.seed.value = "trial", 0  # a rope the task's first step matches
+    resets = console.actions.finished.count("Resetting")
+    page.get_by_role("button", name="Reset rope and arms").click()
+    _until("the reset", lambda: console.actions.finished.count("Resetting") == resets + 1, timeout=120)
+    seen: list[str] = []
+    shown = panel.show_progress
+    panel_progress = []
+
+    def progress(p: object) -> None:
+        panel_progress.append(p)
+        shown(p)
+
+    console.repeater.on_progress = progress
+    try:
+        page.get_by_role("button", name="Repeat one step").click()
+        plan = page.get_by_role("button", name="Plan (show warped trajectory)")
+        _until("Plan disabled in the browser", plan.is_disabled, timeout=60)
+        assert not page.get_by_role("button", name="Stop").is_disabled()
+        page.get_by_text("step 1 of 2").first.wait_for(timeout=120_000)  # the page says where the loop is
+
+        def parts() -> bool:
+            seen.append(panel.progress.content)
+            done = [p.part for p in panel_progress if p.phase == "executing"]
+            return len(done) >= 2 and done[-1] > done[0]
+
+        _until("the parts to advance", parts, timeout=120)
+        page.keyboard.press("Escape")  # stops the arms
+        _until("the step to stop", lambda: "Repeating one step" in console.actions.finished, timeout=60)
+    finally:
+        console.repeater.on_progress = shown
+    assert "stopped" in panel.text.content
+    _until("Plan enabled again", lambda: not plan.is_disabled(), timeout=60)
+    assert any("part" in s for s in seen)
+
+
+def test_plan_previews_the_motion_with_ghost_arms(console: object, page: object, tmp_path: Path) -> None:
+    panel = console.repeat_panel
+    page.get_by_role("button", name="Send arms home").click()
+    _until("the arms home", lambda: "Sending the arms home" in console.actions.finished, timeout=120)
+    page.get_by_role("button", name="Plan (show warped trajectory)").click()
+    _until("the preview", lambda: panel.motion is not None and panel.preview.visible, timeout=120)
+    page.get_by_text("Time (s)").first.wait_for(timeout=60_000)
+    assert all(g.visible for g in console.scene.ghosts.values()) and console.scene.marks.visible
+    time.sleep(2.0)  # let the software renderer draw a frame for the picture
+    shot = _save_screenshot(page.screenshot(), tmp_path)
+    assert 10_000 < shot.stat().st_size < 300_000  # a rendered page, not a blank one
+
+
+def test_docs_and_redoc_render_with_no_network(console: object, page: object) -> None:
+    context = page.context
+    page2 = context.new_page()
+    outside: list[str] = []
+
+    def local_only(route: object) -> None:
+        url = route.request.url
+        if url.startswith(("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")):
+            route.continue_()
+        else:
+            outside.append(url)
+            route.abort()
+
+    page2.route("**/*", local_only)
+    try:
+        page2.goto(console.service_url + "/docs")
+        page2.locator(".swagger-ui .opblock").first.wait_for(timeout=60_000)
+        assert page2.locator(".swagger-ui .opblock").count() > 5
+        page2.goto(console.service_url + "/redoc")
+        page2.get_by_text("RopeCPD").first.wait_for(timeout=60_000)
+        page2.locator("[data-section-id]").first.wait_for(timeout=60_000)
+    finally:
+        page2.close()
+    assert not outside, outside

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from app.cell import ARMS, Outcome
+from app.console.arms import to_wxyz
 from tests.test_console_browser import _free_port, _until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -254,3 +255,27 @@ def test_the_scene_layers_can_be_hidden(console) -> None:
     assert scene.cloud.visible
     with pytest.raises(ValueError):
         scene.show("arms", False)
+
+
+def test_a_waypoint_into_the_table_is_refused_over_its_sweep_and_stays_put(console) -> None:
+    from app.cell import Waypoint
+
+    console.choose_task("scratch2")
+    teach, cell = console.teach, console.station.cell
+    teach.start_step("scratch2", "low")
+    console.teach_panel.add_waypoint("left")  # its gizmo drawn
+    teach.wait_arms()
+    w = teach.draft.waypoints[0]
+    low = w.position.copy()
+    low[2] = cell.table.top - 0.03  # 3 cm into the table top
+    # down into the table and back up where it was: the motion ends in a legal pose, and is
+    # refused for what it does on the way (the whole sweep is checked, not where it ends)
+    down_up = [Waypoint("left", low, w.rotation), Waypoint("left", w.position, w.rotation)]
+    m = cell.plan_motion({"left": down_up}, check=True)
+    assert m.refusal is not None and m.refusal.limit == "table" and m.refusal.by > 0.02
+    assert m.refusal.time < m.duration - 0.5 and m.refusal.waypoint == 0
+    console.teach_panel.drag_waypoint(0, low, to_wxyz(w.rotation))
+    assert "table top" in console.notices.last_error and "mm past" in console.notices.last_error
+    np.testing.assert_allclose(teach.draft.waypoints[0].position, w.position)  # stays put
+    np.testing.assert_allclose(console.scene.gizmos[0].position, w.position, atol=1e-6)  # snapped back
+    teach.cancel()
