@@ -254,10 +254,10 @@ class TeachSession:
             d = self._need_draft()
             with self.station.lock:
                 cell = self.station.cell
-                if isinstance(cell, RestingCell) and cell.parked(arm):  # back to work from its park
-                    rest = cell.rest_pose(arm)
-                    cell.follow(arm, rest.position, rest.rotation)
                 here = cell.pose(arm)
+                if isinstance(cell, RestingCell) and cell.parked(arm):  # back to work from its park
+                    here = cell.rest_pose(arm)  # where it goes, not the park it leaves
+                    cell.follow(arm, here.position, here.rotation)
             p = here.position if position is None else ropecpd.task.as_position("position", position)
             r = here.rotation if rotation is None else ropecpd.task.as_rotation("rotation", rotation)
             if gripper is None:

@@ -255,6 +255,9 @@ def test_a_waypoint_under_the_table_is_refused_and_undo_restores_a_move(
     console: object, page: object
 ) -> None:
     teach = console.teach
+    home = console.actions.start("Sending the arms home", console.repeat_panel.send_home)
+    assert home is not None
+    home.result(timeout=120)  # parked: a waypoint added now is at the arm's rest pose
     page.get_by_role("tab", name="Teach").click()
     page.get_by_role("button", name="Start step").click()
     _until("the draft to start", lambda: teach.draft is not None and not teach.draft.waypoints)

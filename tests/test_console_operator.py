@@ -279,3 +279,16 @@ def test_a_waypoint_into_the_table_is_refused_over_its_sweep_and_stays_put(conso
     np.testing.assert_allclose(teach.draft.waypoints[0].position, w.position)  # stays put
     np.testing.assert_allclose(console.scene.gizmos[0].position, w.position, atol=1e-6)  # snapped back
     teach.cancel()
+
+
+def test_a_waypoint_added_to_a_parked_arm_is_at_its_rest_pose(console) -> None:
+    cell = console.station.cell
+    _action(console, "Sending the arms home", console.repeat_panel.send_home)
+    assert cell.parked("left")
+    console.choose_task("scratch3")
+    console.teach.start_step("scratch3", "from-park")
+    r = console.teach.add_waypoint("left")
+    np.testing.assert_allclose(
+        console.teach.draft.waypoints[r.index].position, cell.rest_pose("left").position
+    )
+    console.teach.cancel()

@@ -193,12 +193,10 @@ class Console:
         with gui.add_folder("View", expand_by_default=False):
             self.view = ViewPanel(desk)
         # keyboard (viser's command palette): undo and redo of waypoint edits, Escape stops
-        gui.add_command("Undo waypoint edit", hotkey="Z", modifier="cmd/ctrl").on_trigger(
-            actions.idle(lambda _: self.teach_panel.undo())
-        )
-        gui.add_command("Redo waypoint edit", hotkey="Z", modifier="cmd/ctrl+shift").on_trigger(
-            actions.idle(lambda _: self.teach_panel.undo(redo=True))
-        )
+        undo = actions.control(gui.add_command("Undo waypoint edit", hotkey="Z", modifier="cmd/ctrl"))
+        undo.on_trigger(actions.idle(lambda _: self.teach_panel.undo()))
+        redo = actions.control(gui.add_command("Redo waypoint edit", hotkey="Z", modifier="cmd/ctrl+shift"))
+        redo.on_trigger(actions.idle(lambda _: self.teach_panel.undo(redo=True)))
         gui.add_command("Stop the arms", hotkey="escape").on_trigger(
             actions.guard(lambda _: self.repeat_panel.stop())
         )
@@ -239,7 +237,9 @@ class Console:
         """Start the cell, the service (uvicorn thread) and the viser server; raises
         ``ValueError`` for a host beyond loopback without ``$ROPECPD_TOKEN``.
 
-        cell: default a ``SimCell`` with the console's camera (``CAMERA``). mirror_camera: take a
+        cell: default a ``SimCell`` with the console's camera (``CAMERA``), its rope of ``shape``
+        from ``seed`` (``"trial"``: the training rope bent, turned and shifted as ``ropecpd repeat``
+        lays it, which a shipped task's first step matches). mirror_camera: take a
         ``SimCell``'s clouds through :class:`CameraCell` (False: ``SimCell.cloud`` itself);
         camera_pipeline: the scene loop's clouds rendered in a child process meanwhile.
         foxglove: stream the cell and the service live to Foxglove on ``ws://127.0.0.1:PORT``
