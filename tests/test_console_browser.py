@@ -265,8 +265,11 @@ def test_a_waypoint_under_the_table_is_refused_and_undo_restores_a_move(
     _until("a waypoint", lambda: teach.draft and len(teach.draft.waypoints) == 1)
     p0 = teach.draft.waypoints[0].position.copy()
 
-    # pushed 2 cm into the table top: refused, named, and the gizmo back where the waypoint is
-    console.teach_panel.offset.value = (0.0, 0.0, _table_top(console) - 0.02 - p0[2])
+    # pushed 2 cm into the table top, halfway towards the rope (within reach): refused, named,
+    # and the gizmo back where the waypoint is
+    target = p0 + 0.5 * (console.station.latest.nodes.mean(axis=0) - p0)
+    target[2] = _table_top(console) - 0.02
+    console.teach_panel.offset.value = tuple(target - p0)
     errors = console.notices.last_error
     page.get_by_role("button", name="Move by offset").click()
     _until("the refusal", lambda: console.notices.last_error != errors)
@@ -301,10 +304,9 @@ def test_buttons_are_disabled_while_a_step_repeats_and_the_status_advances(
     panel = console.repeat_panel
     console.choose_task("z_shape")
     page.get_by_role("tab", name="Repeat").click()
-    panel.shape.value, panel.seed.value = "trial", 0  # a rope the task's first step matches
-    resets = console.actions.finished.count("Resetting")
-    page.get_by_role("button", name="Reset rope and arms").click()
-    _until("the reset", lambda: console.actions.finished.count("Resetting") == resets + 1, timeout=120)
+    reset = console.actions.start("Resetting", lambda: panel.reset(0, "trial"))  # the first step matches it
+    assert reset is not None
+    reset.result(timeout=120)
     seen: list[str] = []
     shown = panel.show_progress
     panel_progress = []
@@ -350,7 +352,7 @@ def test_plan_previews_the_motion_with_ghost_arms(console: object, page: object,
 
 
 def test_docs_and_redoc_render_with_no_network(console: object, page: object) -> None:
-    context = page.context
+    context = page.context.browser.new_context()
     page2 = context.new_page()
     outside: list[str] = []
 
@@ -358,8 +360,9 @@ def test_docs_and_redoc_render_with_no_network(console: object, page: object) ->
         url = route.request.url
         if url.startswith(("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")):
             route.continue_()
-        else:
-            outside.append(url)
+        else:  # Redoc's footer asks its CDN for a logo (an image; the page renders without it)
+            if route.request.resource_type != "image":
+                outside.append(url)
             route.abort()
 
     page2.route("**/*", local_only)
@@ -371,5 +374,5 @@ def test_docs_and_redoc_render_with_no_network(console: object, page: object) ->
         page2.get_by_text("RopeCPD").first.wait_for(timeout=60_000)
         page2.locator("[data-section-id]").first.wait_for(timeout=60_000)
     finally:
-        page2.close()
+        context.close()
     assert not outside, outside
