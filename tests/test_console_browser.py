@@ -316,6 +316,7 @@ def test_buttons_are_disabled_while_a_step_repeats_and_the_status_advances(
         shown(p)
 
     console.repeater.on_progress = progress
+    runs = console.actions.finished.count("Repeating one step")
     try:
         page.get_by_role("button", name="Repeat one step").click()
         plan = page.get_by_role("button", name="Plan (show warped trajectory)")
@@ -330,7 +331,11 @@ def test_buttons_are_disabled_while_a_step_repeats_and_the_status_advances(
 
         _until("the parts to advance", parts, timeout=120)
         page.keyboard.press("Escape")  # stops the arms
-        _until("the step to stop", lambda: "Repeating one step" in console.actions.finished, timeout=60)
+        _until(
+            "the step to stop",
+            lambda: console.actions.finished.count("Repeating one step") == runs + 1,
+            timeout=60,
+        )
     finally:
         console.repeater.on_progress = shown
     assert "stopped" in panel.text.content

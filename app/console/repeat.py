@@ -310,7 +310,7 @@ class RepeatPanel(Panel):
         refused = "" if motion.refusal is None else f"\n\n**Would be refused:** {motion.refusal.detail}"
         self.scene.draw_marks(np.array(grasps).reshape(-1, 3), np.array(releases).reshape(-1, 3))
         first = motion.events[0].time if motion.events else 0.0  # where the first gripper acts
-        self.scrub.max = max(motion.duration, 0.05)
+        self.scrub.max = round(max(motion.duration, 0.05), 2)
         self.scrub.value = round(first, 2)
         self.events.content = (
             f"{motion.duration:.1f} s of motion: drag the slider to see both arms (translucent) "
