@@ -345,10 +345,13 @@ class RepeatPanel(Panel):
             else "Nothing is recorded yet (a preview): *Teach recovery now* keeps this rope as a failure."
         )
         with gui.add_modal("Recovery needed") as modal:
-            gui.add_markdown(
+            why = (
                 f"The rope matches no step well enough: best **{p.step}** at **{p.similarity:.0%}**, "
-                f"below the {p.threshold:.0%} threshold. {kept}"
+                f"below the {p.threshold:.0%} threshold."
+                if p.similarity < p.threshold
+                else f"The rope crosses itself otherwise than every step ({p.reason})."
             )
+            gui.add_markdown(f"{why} {kept}")
             gui.add_html(similarity_html(p.similarities, p.threshold, p.step))
             gui.add_markdown(
                 "Teach a recovery: add waypoints in **Teach** that bring the rope back to a taught shape, "
