@@ -4,6 +4,7 @@ on after an execution failure, the verdict of a task's judge, Stop, and a readab
 
 from __future__ import annotations
 
+import re
 import shutil
 import threading
 import time
@@ -193,7 +194,11 @@ def test_stop_halts_the_arms_within_half_a_second(on_trial_rope) -> None:
     try:
         fut = console.actions.start("Repeating one step", panel.repeat_one)
         assert fut is not None
-        _until("the arms to move", lambda: "part 5 of" in panel.progress.content, timeout=120)
+        def moving() -> bool:  # a few parts of the motion have run
+            part = re.search(r"part (\d+) of", panel.progress.content)
+            return part is not None and int(part.group(1)) >= 5
+
+        _until("the arms to move", moving, timeout=120)
         stopped_at, cell_at = time.monotonic(), cell.time
         panel.stop()
         fut.result(timeout=30)
