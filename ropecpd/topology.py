@@ -187,21 +187,24 @@ def crossing_code(
     plan-view angle than this, radians (:func:`crossing_angle`): strands side by side cross at a
     grazing angle where a chain wavers, a strand laid over another crosses it steeply."""
     X = as_points("nodes", nodes, dims=(3,), min_points=2)
+    found = [
+        c
+        for c in crossings(X)
+        if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(X, c) >= min_angle)
+    ]
+    passages = _passages(found)
 
-    def walk(Z: np.ndarray) -> tuple[tuple[int, int], ...]:
-        found = [
-            c
-            for c in crossings(Z)
-            if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(Z, c) >= min_angle)
-        ]
+    def walk(order: list[tuple[float, int, bool]]) -> tuple[tuple[int, int], ...]:
         number: dict[int, int] = {}
         code = []
-        for _, k, over in _passages(found):
+        for _, k, over in order:
             label = number.setdefault(k, len(number) + 1)
             code.append((label if over else -label, found[k].sign))
         return tuple(code)
 
-    return min(walk(X), walk(X[::-1]))
+    # from the other end: the same passages in the other order (walking both strands of a crossing
+    # the other way leaves which is on top and its handedness as they are)
+    return min(walk(passages), walk(passages[::-1]))
 
 
 def same_crossings(a: np.ndarray, b: np.ndarray, min_height: float = 0.0) -> bool:
