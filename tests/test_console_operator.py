@@ -194,6 +194,7 @@ def test_stop_halts_the_arms_within_half_a_second(on_trial_rope) -> None:
     try:
         fut = console.actions.start("Repeating one step", panel.repeat_one)
         assert fut is not None
+
         def moving() -> bool:  # a few parts of the motion have run
             part = re.search(r"part (\d+) of", panel.progress.content)
             return part is not None and int(part.group(1)) >= 5
