@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
@@ -57,6 +57,7 @@ from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 from .perception import cross_section_spread, seen_radius
+from .self_crossings import HeldCrossing, keep_over_under
 
 __all__ = [
     "DepthImage",
@@ -157,6 +158,8 @@ class TrackerConfig:
     max_jump: float | None = None
     lost_after: int = 3
     reinitialize: bool = True
+    kernel: str = "auto"
+    over_under: bool = True
 
     def __post_init__(self) -> None:
         if int(self.n_nodes) != self.n_nodes or self.n_nodes < 3:
@@ -311,6 +314,7 @@ class _State:
     lost: bool = False
     quality: FitQuality | None = None
     voxel: float | None = None  # voxel size of the last downsampling, metres
+    held: list[HeldCrossing] = field(default_factory=list)  # crossings and their order, held
     past_ends_misses: int = (
         0  # frames in a row in which the quick past-the-ends test did not spare cloud_span
     )
@@ -765,6 +769,41 @@ def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float, T: np.ndarray 
     return V
 
 
+def _geodesic_kernel(rest: np.ndarray, L: float, beta: float) -> np.ndarray:
+    """(N, N) Gaussian kernel of eq. (8) over the rest arclength along the chain instead of the
+    Euclidean distance: g_ij = exp(-(s_i - s_j)^2 / (2 beta^2)), s_i the rest arclength of node i
+    over the rope length L (rest: (N - 1,) rest segment lengths, metres). Positive definite (a
+    Gaussian kernel of points on a line); strands that come close in space, but lie far apart
+    along the rope, are not made to move together (TrackDLO's geodesic distances)."""
+    s = np.concatenate([[0.0], np.cumsum(rest)]) / L
+    G = np.subtract.outer(s, s)
+    G *= G
+    G *= -1.0 / (2.0 * beta * beta)
+    return np.exp(G, out=G)
+
+
+GEODESIC_SHARE = 0.5
+"""The geodesic kernel's width as a share of ``beta``. Along the rope a bend's two sides lie
+further apart than in space, so the same width couples them more loosely than the Euclidean
+kernel does and leaves the fit short of tight bends (measured on bench/track_crossing.py's
+N and M shapes, one draw each, told: 0.53 and 0.51 cm mean node error at beta, 0.23 and 0.24 cm
+at half of it, beside 0.22 and 0.24 cm with the Euclidean kernel at beta)."""
+
+
+def _strands_close(X: np.ndarray, rest: np.ndarray, beta: float) -> bool:
+    """Whether two nodes of the chain X (N, 3), working units (rest: (N - 1,) rest segment
+    lengths there), lie at least ``beta`` apart along the rope but within beta / 3 of each other
+    in space: the Euclidean kernel couples them by more than 0.94, as if they were one piece of
+    rope, where along the rope they are more than a kernel width apart (TrackDLO's case for
+    geodesic distances: strands that come close)."""
+    s = np.concatenate([[0.0], np.cumsum(rest)])
+    far = np.abs(np.subtract.outer(s, s)) >= beta
+    if not far.any():
+        return False
+    d2 = scipy.spatial.distance.cdist(X, X, "sqeuclidean")
+    return bool((d2[far] < (beta / 3.0) ** 2).any())
+
+
 def _self_kernel(X: np.ndarray, beta: float) -> np.ndarray:
     """:func:`ropecpd.cpd.gaussian_kernel` (X, X, beta), the (N, N) kernel of the chain with itself
     (agrees to round-off; scipy's pairwise distances take a third of its time at N = 50)."""
@@ -841,6 +880,17 @@ class Tracker:
         if r is not None:
             return (0.5 * r) ** 2
         return float(np.median(self._spreads)) if self._spreads else 1e-6
+
+    def _strand_radius(self) -> float | None:
+        """The radius that keeps crossing strands apart, m: :attr:`radius` where known; else from
+        the clouds' spread across the rope (a depth camera's points spread evenly over (-r, r)
+        across it, variance r^2 / 3, and the spread is a mean over three dimensions: about
+        r^2 / 9, more with depth noise, so 3 sqrt(spread) errs large, on the side of keeping the
+        strands apart); None before either is known."""
+        r = self.radius
+        if r is not None:
+            return r
+        return 3.0 * math.sqrt(float(np.median(self._spreads))) if self._spreads else None
 
     def _learn(self, nodes: np.ndarray, Y: np.ndarray) -> None:
         """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
@@ -1065,7 +1115,7 @@ class Tracker:
         floor = self._floor() / L**2
         sig2 = max(sig2, floor)
 
-        G = _self_kernel(X, cfg.beta)
+        G = self._kernel(X, L)
         lle = None
         if cfg.gamma > 0:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
@@ -1117,6 +1167,9 @@ class Tracker:
             out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
+        r_sep = self._strand_radius()
+        if cfg.over_under and r_sep is not None:
+            out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1)
 
         sigma2 = sig2 * L**2
         explained = Np / M
@@ -1143,6 +1196,17 @@ class Tracker:
             reason=why,
         )
         return out, q
+
+    def _kernel(self, X: np.ndarray, L: float) -> np.ndarray:
+        """The M-step's kernel G (N, N) for the prediction X (N, 3), working units, of a rope of
+        rest length L, m (``TrackerConfig.kernel``)."""
+        cfg = self.config
+        kind = cfg.kernel
+        if kind == "auto":
+            kind = "geodesic" if _strands_close(X, self._state.rest / L, cfg.beta) else "euclidean"
+        if kind == "geodesic":
+            return _geodesic_kernel(self._state.rest, L, GEODESIC_SHARE * cfg.beta)
+        return _self_kernel(X, cfg.beta)
 
     def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing, out=None, hidden=None) -> float:
         """Arclength (metres, from out[0], negative before it) where the rest-length chain along the

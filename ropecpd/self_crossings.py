@@ -1,0 +1,141 @@
+"""A tracked rope's crossings with itself: which strand is on top, kept from frame to frame.
+
+Strands pass over one another, never through. Seen along a view direction (towards the camera,
+or straight down onto a z-up table when no camera is known), two segments of the chain that are
+not neighbours cross where their projections intersect (:func:`ropecpd.topology.crossings` in a
+frame whose z is the view direction); the strand nearer the camera is on top, and the strand
+under it is hidden there. A registration cannot tell the two strands' heights apart where the
+lower one is hidden: its nodes take the upper strand's points or follow the kernel, and may end
+above it, or level with it. So, after each frame's fit:
+
+* every crossing of the new chain is matched to one of the crossings held from the frames
+  before (the same pair of strands: both places along the rope within ``MATCH_NODES`` nodes of
+  the held ones) and keeps the order it had; a crossing that is new takes the order the fit
+  shows beside it (:func:`_beside`: the strands two nodes either side of the crossing, outside
+  each other's width and seen, the upper one bent up over the lower), and is not held while
+  the strands lie level there (within half a radius);
+* where the strand on top is less than two radii above the lower one (the tubes would
+  intersect), the two are pushed apart along the view direction until they are not, the push
+  shared in proportion to 1 / (1 + posterior mass) of each (the hidden strand, which saw no
+  points, moves; the seen one stays) and draped along the rope over ``drape`` nodes either side
+  (the rope bends over the other strand, it does not kink).
+
+This is CDCPD2's constraint that no segment passes through another, with the order of every
+crossing kept, which neither it nor TrackDLO nor mBEST says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .topology import crossings as _plan_crossings
+
+__all__ = ["HeldCrossing", "view_frame", "keep_over_under"]
+
+MATCH_NODES = 3.0
+"""A crossing of the new chain is the held one when both of its places along the rope lie within
+this many nodes of the held one's (a crossing moves along the rope by less than a node a frame at
+the speeds tracked, 3 cm a frame on 2 cm spacing)."""
+
+
+@dataclass(frozen=True)
+class HeldCrossing:
+    """A crossing the tracker holds: fractional node indices ``a`` of the strand on top and ``b``
+    of the strand under it."""
+
+    a: float
+    b: float
+
+
+def view_frame(X: np.ndarray, camera: np.ndarray | None) -> np.ndarray:
+    """(3, 3) rotation R whose third row is the unit view direction (from the chain X (N, 3)
+    towards the camera; +z, straight down onto a z-up table, without one): X @ R.T has the
+    height towards the camera as its z."""
+    u = np.array([0.0, 0.0, 1.0]) if camera is None else np.asarray(camera, float) - X.mean(axis=0)
+    u = u / max(float(np.linalg.norm(u)), 1e-12)
+    e = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = e - (e @ u) * u
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(u, e1), u])
+
+
+def _at(h: np.ndarray, f: float) -> float:
+    """h (N,) at fractional node index f."""
+    i = min(int(f), len(h) - 2)
+    return float(h[i] + (f - i) * (h[i + 1] - h[i]))
+
+
+def _beside(h: np.ndarray, f: float, reach: int = 2) -> float:
+    """Mean of h (N,) at the nodes ``reach`` either side of fractional index f (those on the chain):
+    where a strand lies beside a crossing, outside the other strand's width, and is seen."""
+    c = int(round(f))
+    idx = [i for i in (c - reach, c + reach) if 0 <= i < len(h)]
+    return float(np.mean(h[idx]))
+
+
+def _found(V: np.ndarray) -> list[tuple[float, float]]:
+    """(fa, fb) per plan crossing of V (N, 3) in the view frame: fractional node indices fa < fb
+    of the two strands there."""
+    return [(c.i + c.s, c.j + c.t) for c in _plan_crossings(V)]
+
+
+def keep_over_under(
+    X: np.ndarray,
+    held: list[HeldCrossing],
+    radius: float,
+    camera: np.ndarray | None = None,
+    mass: np.ndarray | None = None,
+    drape: float = 2.0,
+    rounds: int = 3,
+) -> tuple[np.ndarray, list[HeldCrossing]]:
+    """The chain X (N, 3), metres, with every crossing in its held order and the strand on top at
+    least 2 ``radius`` above the lower one (module docstring), and the crossings to hold from now
+    on. held: the crossings held until now;
+    camera: (3,) where the camera is, None for straight above; mass: (N,) posterior mass P1 per
+    node (None: equal); drape: how many nodes either side of a crossing share its push."""
+    R = view_frame(X, camera)
+    V = X @ R.T
+    N = len(X)
+    w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
+    k = np.arange(N, dtype=float)
+    new_held: list[HeldCrossing] = []
+    for _ in range(rounds):
+        pushed = False
+        found = _found(V)
+        new_held = []
+        for fa, fb in found:
+            match = next(
+                (
+                    c
+                    for c in held
+                    if (abs(c.a - fa) <= MATCH_NODES and abs(c.b - fb) <= MATCH_NODES)
+                    or (abs(c.a - fb) <= MATCH_NODES and abs(c.b - fa) <= MATCH_NODES)
+                ),
+                None,
+            )
+            if match is not None:
+                a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
+            else:
+                side = _beside(V[:, 2], fa) - _beside(V[:, 2], fb)
+                if abs(side) < 0.5 * radius:  # the strands lie level beside it: nothing to hold yet
+                    continue
+                a_on_top = side > 0.0
+            up, low = (fa, fb) if a_on_top else (fb, fa)
+            new_held.append(HeldCrossing(up, low))
+            gap = _at(V[:, 2], up) - _at(V[:, 2], low)
+            need = 2.0 * radius - gap
+            if need <= 1e-9:
+                continue
+            wu, wl = _at(w, up), _at(w, low)
+            bu = np.clip(1.0 - np.abs(k - up) / (drape + 1.0), 0.0, 1.0)
+            bl = np.clip(1.0 - np.abs(k - low) / (drape + 1.0), 0.0, 1.0)
+            # the bumps are 1 at the crossing only at a node: scale so the gap opens exactly there
+            su, sl = _at(bu, up), _at(bl, low)
+            V[:, 2] += need * (wu / (wu + wl)) * bu / max(su, 1e-9)
+            V[:, 2] -= need * (wl / (wu + wl)) * bl / max(sl, 1e-9)
+            pushed = True
+        if not pushed:
+            break
+    return V @ R, new_held
