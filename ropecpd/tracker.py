@@ -126,6 +126,15 @@ class TrackerConfig:
         (default: half the rope length; a rope whipped at 10 Hz moves a quarter of its length).
     lost_after: poor frames in a row after which the track is lost.
     reinitialize: when lost, find the rope again in the next usable cloud.
+    kernel: the M-step's kernel G: "euclidean" (eq. 8 over the nodes' distances in space),
+        "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE`` beta), or
+        "auto" (default): geodesic in the frames where two strands come close (a kernel width
+        apart along the rope, within beta / 3 in space), which the Euclidean kernel would move
+        as one; Euclidean otherwise.
+    over_under: keep each crossing of the rope with itself in the order it was first seen with
+        and its upper strand two radii above the lower one (:mod:`ropecpd.self_crossings`; seen
+        from ``camera``, else from above, +z of the clouds' z-up world frame). Needs a radius:
+        told, read off the clouds, or without a camera 3 sqrt of their spread across the rope.
     """
 
     n_nodes: int = 50
@@ -188,6 +197,8 @@ class TrackerConfig:
             raise ValueError(f"anneal must lie in (0, 1], got {self.anneal!r}")
         if int(self.target_points) != self.target_points or self.target_points < 0:
             raise ValueError(f"target_points must be an integer >= 0, got {self.target_points!r}")
+        if self.kernel not in ("auto", "euclidean", "geodesic"):
+            raise ValueError(f"kernel must be 'auto', 'euclidean' or 'geodesic', got {self.kernel!r}")
         if int(self.max_iter) < 1 or int(self.lle_k) < 1 or int(self.lost_after) < 1:
             raise ValueError("max_iter, lle_k and lost_after must be >= 1")
 
@@ -782,12 +793,15 @@ def _geodesic_kernel(rest: np.ndarray, L: float, beta: float) -> np.ndarray:
     return np.exp(G, out=G)
 
 
-GEODESIC_SHARE = 0.5
+GEODESIC_SHARE = 0.75
 """The geodesic kernel's width as a share of ``beta``. Along the rope a bend's two sides lie
 further apart than in space, so the same width couples them more loosely than the Euclidean
-kernel does and leaves the fit short of tight bends (measured on bench/track_crossing.py's
-N and M shapes, one draw each, told: 0.53 and 0.51 cm mean node error at beta, 0.23 and 0.24 cm
-at half of it, beside 0.22 and 0.24 cm with the Euclidean kernel at beta)."""
+kernel does and leaves the fit short of tight bends; too narrow, and a rope end that passes
+over another strand is left behind. Measured on bench/track_crossing.py's geometric shapes
+(3 draws of seed 0; half knot 2, one draw is refused), with ``kernel="auto"``: at a share of
+0.5 a half knot seen with no hints lost its end (25 frames with a node over 5 cm off); at 1.0
+the knot's crossings were right in 201 and 195 of 221 crossing-frames (no hints, told); at 0.75
+no frame of any shape had a node over 5 cm off and 220 and 216 of 221 were right."""
 
 
 def _strands_close(X: np.ndarray, rest: np.ndarray, beta: float) -> bool:

@@ -1,0 +1,139 @@
+"""The tracker through a rope's crossings with itself: order along the rope and over/under kept."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import ropecpd
+from ropecpd.self_crossings import HeldCrossing, keep_over_under
+from ropecpd.tracker import _geodesic_kernel
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import crossings  # noqa: E402
+
+R = 0.006  # rope radius, m
+FINE = 401
+
+
+def loop_motion(over_late: bool) -> list[np.ndarray]:
+    """(FINE, 3) centrelines of a 1 m rope bent from straight into a loop closed by its own
+    strands (one crossing), no point faster than 2 cm a frame; where strands meet, the later part
+    of the rope (over_late) or the earlier one is lifted over the other (bench/crossings.py)."""
+    s = np.linspace(0.0, 1.0, FINE)
+    ramp = np.clip((s - 0.3) / 0.4, 0.0, 1.0)
+    theta = math.radians(330.0) * (3 * ramp**2 - 2 * ramp**3)
+    p = s if over_late else -s
+    frames, prev, nodes_prev = [], None, None
+    a, da = 0.0, 0.02
+    while a < 1.0:
+        step = min(da, 1.0 - a)
+        xy = crossings._curve((a + step) * theta, s)
+        if prev is not None:
+            xy = crossings._align(prev, xy)
+        C = np.column_stack([xy, crossings.lift(xy, s, p, R)])
+        if nodes_prev is not None and np.linalg.norm(C - nodes_prev, axis=1).max() > 0.02:
+            da = 0.5 * step
+            continue
+        a += step
+        prev, nodes_prev = xy, C
+        frames.append(C)
+    return frames + [frames[-1]] * 8
+
+
+def seen_from_above(C: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Points on the top of the tube around the centreline C (FINE, 3), 1 mm noise, with what a
+    higher strand hides from a camera straight above removed."""
+    T = np.gradient(C[:, :2], axis=0)
+    nrm = np.column_stack([-T[:, 1], T[:, 0]]) / np.linalg.norm(T, axis=1, keepdims=True)
+    phi = np.radians(np.linspace(-70.0, 70.0, 5))
+    P = np.concatenate(
+        [C + R * np.column_stack([math.sin(f) * nrm, np.full(len(C), math.cos(f))]) for f in phi]
+    )
+    owner = np.tile(np.arange(len(C)), len(phi))
+    pairs = cKDTree(P[:, :2]).sparse_distance_matrix(cKDTree(C[:, :2]), R, output_type="ndarray")
+    k, m = pairs["i"], pairs["j"]
+    over = (np.abs(m - owner[k]) > 6 * R * (FINE - 1)) & (C[m, 2] > P[k, 2])
+    hidden = np.zeros(len(P), bool)
+    hidden[k[over]] = True
+    P = P[~hidden]
+    return P + rng.normal(0.0, 0.001, P.shape)
+
+
+def nodes_of(C: np.ndarray, n: int = 50) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, FINE)
+    q = np.linspace(0.0, 1.0, n)
+    return np.column_stack([np.interp(q, s, C[:, d]) for d in range(3)])
+
+
+@pytest.mark.parametrize("over_late", [True, False])
+@pytest.mark.parametrize("hints", [True, False])
+def test_a_rope_closing_a_loop_over_itself_is_tracked_in_order_with_the_right_strand_on_top(over_late, hints):
+    rng = np.random.default_rng(1 if over_late else 2)
+    frames = loop_motion(over_late)
+    kw = {"radius": R, "camera": (0.0, 0.0, 1.0)} if hints else {}
+    tr = ropecpd.Tracker(50, **kw)
+    tr.reset(nodes_of(frames[0]))
+    worst = 0.0
+    for C in frames:
+        X = tr.update(seen_from_above(C, rng))
+        G = nodes_of(C)
+        err = np.linalg.norm(X - G, axis=1)
+        worst = max(worst, float(err.max()))
+        # node i stays on its own strand: nearer its own place than any node 4 or more away
+        D = np.linalg.norm(X[:, None] - G[None], axis=2)
+        far = np.abs(np.subtract.outer(np.arange(50), np.arange(50))) >= 4
+        assert (np.diag(D)[:, None] < np.where(far, D, np.inf)).all()
+    assert worst < 0.03
+    truth = ropecpd.topology.crossings(nodes_of(frames[-1]))
+    seen = ropecpd.topology.crossings(X)
+    assert len(truth) == len(seen) == 1
+    t, c = truth[0], seen[0]
+    assert abs(t.i - c.i) <= 2 and abs(t.j - c.j) <= 2
+    # the same strand on top, at least one radius above the other
+    assert (t.over == t.i) == (c.over == c.i)
+    assert c.height >= R
+
+
+def strands(z_first: float, z_second: float) -> np.ndarray:
+    """A 21-node chain whose first and last thirds cross at right angles in plan view, at the
+    given heights there (a U-turn joins them far from the crossing)."""
+    a = np.column_stack([np.linspace(-0.1, 0.1, 7), np.zeros(7), np.full(7, z_first)])
+    b = np.column_stack([np.zeros(7), np.linspace(0.1, -0.1, 7), np.full(7, z_second)])
+    turn = np.column_stack([np.linspace(0.15, 0.05, 7), np.linspace(0.05, 0.15, 7), np.zeros(7)])
+    return np.vstack([a, turn, b])
+
+
+def test_a_held_crossing_keeps_its_order_and_two_radii_between_its_strands():
+    X = strands(0.004, 0.012)  # the first strand has sunk under the second
+    out, held = keep_over_under(X, [HeldCrossing(3.0, 17.0)], R)
+    assert len(held) == 1 and held[0].a == pytest.approx(3.0) and held[0].b == pytest.approx(17.0)
+    assert out[3, 2] - out[17, 2] >= 2 * R - 1e-9
+    # the strand that saw no points moved, the one that saw them stayed
+    mass = np.zeros(21)
+    mass[14:] = 20.0
+    out, _ = keep_over_under(X, [HeldCrossing(3.0, 17.0)], R, mass=mass)
+    assert out[3, 2] - out[17, 2] >= 2 * R - 1e-9
+    assert abs(out[17, 2] - 0.012) < 0.1 * abs(out[3, 2] - 0.004)
+    # away from the crossing nothing moves
+    assert np.allclose(out[7:14], X[7:14])
+
+
+def test_a_new_crossing_takes_the_order_it_shows_and_level_strands_are_not_held():
+    X = strands(0.004, 0.016)
+    _, held = keep_over_under(X, [], R)
+    assert len(held) == 1 and held[0].a == pytest.approx(17.0)  # the second strand on top
+    _, held = keep_over_under(strands(0.006, 0.0065), [], R)
+    assert held == []
+
+
+def test_the_geodesic_kernel_decouples_strands_far_apart_along_the_rope():
+    rest = np.full(49, 0.02)
+    G = _geodesic_kernel(rest, 0.98, 0.15)
+    assert G[0, 49] < 1e-9 and G[0, 1] > 0.99
+    assert np.linalg.eigvalsh(G).min() > -1e-10  # positive semi-definite
