@@ -299,7 +299,11 @@ def run(kind: str, args: argparse.Namespace) -> dict:
             for d in range(draws):
                 rng = np.random.default_rng([args.seed, si, d, 0 if kind == "geometric" else 1])
                 radius = None if kind == "geometric" else cell.tracking_hints().radius
-                seq, nref = crossings.draw_sequence(shape, rng, radius=radius)
+                try:
+                    seq, nref = crossings.draw_sequence(shape, rng, radius=radius)
+                except RuntimeError:  # no valid motion from this generator: the draw is skipped
+                    print(f"  (draw {d} of {shape}: no valid motion found; skipped)")
+                    continue
                 refused += nref
                 clip = (
                     geometric_clip(seq, rng) if kind == "geometric" else cell_clip(cell, seq, args.seed + d)
