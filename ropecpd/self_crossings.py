@@ -26,9 +26,12 @@ crossing kept, which neither it nor TrackDLO nor mBEST says.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.spatial.distance
 
 from .topology import crossings as _plan_crossings
 
@@ -53,12 +56,15 @@ def view_frame(X: np.ndarray, camera: np.ndarray | None) -> np.ndarray:
     """(3, 3) rotation R whose third row is the unit view direction (from the chain X (N, 3)
     towards the camera; +z, straight down onto a z-up table, without one): X @ R.T has the
     height towards the camera as its z."""
-    u = np.array([0.0, 0.0, 1.0]) if camera is None else np.asarray(camera, float) - X.mean(axis=0)
-    u = u / max(float(np.linalg.norm(u)), 1e-12)
-    e = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = e - (e @ u) * u
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(u, e1), u])
+    if camera is None:
+        return np.eye(3)
+    u = np.asarray(camera, float) - X.sum(axis=0) / len(X)
+    u /= max(math.sqrt(float(u @ u)), 1e-12)
+    e1 = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 -= float(e1 @ u) * u
+    e1 /= math.sqrt(float(e1 @ e1))
+    e2 = [u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2], u[0] * e1[1] - u[1] * e1[0]]
+    return np.array([e1, e2, u])
 
 
 def _at(h: np.ndarray, f: float) -> float:
@@ -75,9 +81,26 @@ def _beside(h: np.ndarray, f: float, reach: int = 2) -> float:
     return float(np.mean(h[idx]))
 
 
+@functools.lru_cache(maxsize=8)
+def _apart(n: int) -> np.ndarray:
+    """Positions in scipy's condensed pair order (pdist) of the pairs of n nodes three or more
+    apart along the chain."""
+    i, j = np.triu_indices(n, k=1)
+    return np.flatnonzero(j - i >= 3)
+
+
 def _found(V: np.ndarray) -> list[tuple[float, float]]:
     """(fa, fb) per plan crossing of V (N, 3) in the view frame: fractional node indices fa < fb
-    of the two strands there."""
+    of the two strands there. Two segments no longer than l that cross have ends within 2 l of
+    each other in projection, so a chain with no such pair of nodes three or more apart along
+    it has none (checked first: most frames; segments two apart cross only where the chain
+    folds back within a node, which a rope does not)."""
+    P = V[:, :2]
+    seg = np.diff(P, axis=0)
+    reach = 2.0 * float(np.sqrt(np.einsum("sd,sd->s", seg, seg)).max())
+    d2 = scipy.spatial.distance.pdist(P, "sqeuclidean")
+    if not (d2[_apart(len(P))] <= reach * reach).any():
+        return []
     return [(c.i + c.s, c.j + c.t) for c in _plan_crossings(V)]
 
 
