@@ -32,6 +32,11 @@ CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
   points of the seen rope and follow their neighbours through the kernel. A hidden end stays
   where it was unless the seen rope drags it (:func:`follow_hidden_ends`), and a held node's
   free side whose end is seen is counted from that end (:func:`anchored_resample`).
+* **Through its own crossings.** Where two strands come close, the kernel is over the rest
+  arclength along the rope instead of the distance in space (TrackDLO's geodesic distances), so
+  strands that pass over each other do not move as one; after the layout each crossing keeps
+  the order it was first seen with and its upper strand two radii above the lower one
+  (:mod:`ropecpd.self_crossings`: strands pass over one another, never through).
 * **Fit quality and loss of track.** Each frame reports sigma^2, the share of points explained
   (Np / M), the share of nodes that saw points, and a flag with its reason when the fit is poor;
   after ``lost_after`` poor frames in a row the tracker is lost and, with ``reinitialize``, finds
