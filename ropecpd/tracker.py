@@ -32,6 +32,11 @@ CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
   points of the seen rope and follow their neighbours through the kernel. A hidden end stays
   where it was unless the seen rope drags it (:func:`follow_hidden_ends`), and a held node's
   free side whose end is seen is counted from that end (:func:`anchored_resample`).
+* **Through its own crossings.** Where two strands come close, the kernel is over the rest
+  arclength along the rope instead of the distance in space (TrackDLO's geodesic distances), so
+  strands that pass over each other do not move as one; after the layout each crossing keeps
+  the order it was first seen with and its upper strand two radii above the lower one
+  (:mod:`ropecpd.self_crossings`: strands pass over one another, never through).
 * **Fit quality and loss of track.** Each frame reports sigma^2, the share of points explained
   (Np / M), the share of nodes that saw points, and a flag with its reason when the fit is poor;
   after ``lost_after`` poor frames in a row the tracker is lost and, with ``reinitialize``, finds
@@ -45,7 +50,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
@@ -58,6 +63,7 @@ from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
 from .perception import cross_section_spread, seen_radius
+from .self_crossings import HeldCrossing, keep_over_under
 
 __all__ = [
     "DepthImage",
@@ -126,6 +132,15 @@ class TrackerConfig:
         (default: half the rope length; a rope whipped at 10 Hz moves a quarter of its length).
     lost_after: poor frames in a row after which the track is lost.
     reinitialize: when lost, find the rope again in the next usable cloud.
+    kernel: the M-step's kernel G: "euclidean" (eq. 8 over the nodes' distances in space),
+        "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE`` beta), or
+        "auto" (default): geodesic in the frames where two strands come close (a kernel width
+        apart along the rope, within beta / 3 in space), which the Euclidean kernel would move
+        as one; Euclidean otherwise.
+    over_under: keep each crossing of the rope with itself in the order it was first seen with
+        and its upper strand two radii above the lower one (:mod:`ropecpd.self_crossings`; seen
+        from ``camera``, else from above, +z of the clouds' z-up world frame). Needs a radius:
+        told, read off the clouds, or without a camera 3 sqrt of their spread across the rope.
     """
 
     n_nodes: int = 50
@@ -158,6 +173,8 @@ class TrackerConfig:
     max_jump: float | None = None
     lost_after: int = 3
     reinitialize: bool = True
+    kernel: str = "auto"
+    over_under: bool = True
 
     def __post_init__(self) -> None:
         if int(self.n_nodes) != self.n_nodes or self.n_nodes < 3:
@@ -186,6 +203,8 @@ class TrackerConfig:
             raise ValueError(f"anneal must lie in (0, 1], got {self.anneal!r}")
         if int(self.target_points) != self.target_points or self.target_points < 0:
             raise ValueError(f"target_points must be an integer >= 0, got {self.target_points!r}")
+        if self.kernel not in ("auto", "euclidean", "geodesic"):
+            raise ValueError(f"kernel must be 'auto', 'euclidean' or 'geodesic', got {self.kernel!r}")
         if int(self.max_iter) < 1 or int(self.lle_k) < 1 or int(self.lost_after) < 1:
             raise ValueError("max_iter, lle_k and lost_after must be >= 1")
 
@@ -312,6 +331,7 @@ class _State:
     lost: bool = False
     quality: FitQuality | None = None
     voxel: float | None = None  # voxel size of the last downsampling, metres
+    held: list[HeldCrossing] = field(default_factory=list)  # crossings and their order, held
     past_ends_misses: int = (
         0  # frames in a row in which the quick past-the-ends test did not spare cloud_span
     )
@@ -766,6 +786,44 @@ def _view_shift(X: np.ndarray, camera: np.ndarray, amount: float, T: np.ndarray 
     return V
 
 
+def _geodesic_kernel(rest: np.ndarray, L: float, beta: float) -> np.ndarray:
+    """(N, N) Gaussian kernel of eq. (8) over the rest arclength along the chain instead of the
+    Euclidean distance: g_ij = exp(-(s_i - s_j)^2 / (2 beta^2)), s_i the rest arclength of node i
+    over the rope length L (rest: (N - 1,) rest segment lengths, metres). Positive definite (a
+    Gaussian kernel of points on a line); strands that come close in space, but lie far apart
+    along the rope, are not made to move together (TrackDLO's geodesic distances)."""
+    s = np.concatenate([[0.0], np.cumsum(rest)]) / L
+    G = np.subtract.outer(s, s)
+    G *= G
+    G *= -1.0 / (2.0 * beta * beta)
+    return np.exp(G, out=G)
+
+
+GEODESIC_SHARE = 0.75
+"""The geodesic kernel's width as a share of ``beta``. Along the rope a bend's two sides lie
+further apart than in space, so the same width couples them more loosely than the Euclidean
+kernel does and leaves the fit short of tight bends; too narrow, and a rope end that passes
+over another strand is left behind. Measured on bench/track_crossing.py's geometric shapes
+(3 draws of seed 0; half knot 2, one draw is refused), with ``kernel="auto"``: at a share of
+0.5 a half knot seen with no hints lost its end (25 frames with a node over 5 cm off); at 1.0
+the knot's crossings were right in 201 and 195 of 221 crossing-frames (no hints, told); at 0.75
+no frame of any shape had a node over 5 cm off and 220 and 216 of 221 were right."""
+
+
+def _strands_close(X: np.ndarray, rest: np.ndarray, beta: float) -> bool:
+    """Whether two nodes of the chain X (N, 3), working units (rest: (N - 1,) rest segment
+    lengths there), lie at least ``beta`` apart along the rope but within beta / 3 of each other
+    in space: the Euclidean kernel couples them by more than 0.94, as if they were one piece of
+    rope, where along the rope they are more than a kernel width apart (TrackDLO's case for
+    geodesic distances: strands that come close)."""
+    s = np.concatenate([[0.0], np.cumsum(rest)])
+    far = np.abs(np.subtract.outer(s, s)) >= beta
+    if not far.any():
+        return False
+    d2 = scipy.spatial.distance.cdist(X, X, "sqeuclidean")
+    return bool((d2[far] < (beta / 3.0) ** 2).any())
+
+
 def _self_kernel(X: np.ndarray, beta: float) -> np.ndarray:
     """:func:`ropecpd.cpd.gaussian_kernel` (X, X, beta), the (N, N) kernel of the chain with itself
     (agrees to round-off; scipy's pairwise distances take a third of its time at N = 50)."""
@@ -829,6 +887,17 @@ class Tracker:
         if r is not None:
             return (0.5 * r) ** 2
         return float(np.median(self._spreads)) if self._spreads else 1e-6
+
+    def _strand_radius(self) -> float | None:
+        """The radius that keeps crossing strands apart, m: :attr:`radius` where known; else from
+        the clouds' spread across the rope (a depth camera's points spread evenly over (-r, r)
+        across it, variance r^2 / 3, and the spread is a mean over three dimensions: about
+        r^2 / 9, more with depth noise, so 3 sqrt(spread) errs large, on the side of keeping the
+        strands apart); None before either is known."""
+        r = self.radius
+        if r is not None:
+            return r
+        return 3.0 * math.sqrt(float(np.median(self._spreads))) if self._spreads else None
 
     def _learn(self, nodes: np.ndarray, Y: np.ndarray) -> None:
         """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
@@ -1053,7 +1122,7 @@ class Tracker:
         floor = self._floor() / L**2
         sig2 = max(sig2, floor)
 
-        G = _self_kernel(X, cfg.beta)
+        G = self._kernel(X, L)
         lle = None
         if cfg.gamma > 0:
             ImL = np.eye(N) - lle_weights(X, cfg.lle_k)
@@ -1105,6 +1174,9 @@ class Tracker:
             out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
+        r_sep = self._strand_radius()
+        if cfg.over_under and r_sep is not None:
+            out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1)
 
         sigma2 = sig2 * L**2
         explained = Np / M
@@ -1131,6 +1203,17 @@ class Tracker:
             reason=why,
         )
         return out, q
+
+    def _kernel(self, X: np.ndarray, L: float) -> np.ndarray:
+        """The M-step's kernel G (N, N) for the prediction X (N, 3), working units, of a rope of
+        rest length L, m (``TrackerConfig.kernel``)."""
+        cfg = self.config
+        kind = cfg.kernel
+        if kind == "auto":
+            kind = "geodesic" if _strands_close(X, self._state.rest / L, cfg.beta) else "euclidean"
+        if kind == "geodesic":
+            return _geodesic_kernel(self._state.rest, L, GEODESIC_SHARE * cfg.beta)
+        return _self_kernel(X, cfg.beta)
 
     def _span_start(self, Xw, Yw, y2, Ya, arc, sig2, L, spacing, out=None, hidden=None) -> float:
         """Arclength (metres, from out[0], negative before it) where the rest-length chain along the
