@@ -51,6 +51,7 @@ import crossings  # noqa: E402
 from track_real import PaperEstimator, run_clip  # noqa: E402
 
 import ropecpd  # noqa: E402
+from ropecpd.tracker import CROSSING  # noqa: E402
 
 N_NODES = 50
 ORDER_TOL = 3
@@ -221,7 +222,10 @@ def cell_clip(cell, seq: crossings.Sequence, seed: int, settle: float = 1.0 / 30
 
 
 def track(clip: Clip, scores: dict, init: dict, peer: bool, trace: dict | None) -> None:
-    ests = {"no hints": ropecpd.Tracker(N_NODES), "told": ropecpd.Tracker(N_NODES, **clip.told)}
+    ests = {
+        "no hints": ropecpd.Tracker(N_NODES, **CROSSING),
+        "told": ropecpd.Tracker(N_NODES, **CROSSING, **clip.told),
+    }
     for tr in ests.values():
         tr.reset(clip.truth[0])
     if peer:
@@ -238,7 +242,7 @@ def track(clip: Clip, scores: dict, init: dict, peer: bool, trace: dict | None) 
     if trace is not None:
         trace["crossings"] = np.array([len(truth_crossings(G, clip.radius)) for G in clip.truth])
     for name in ("no hints", "told"):
-        tr = ropecpd.Tracker(N_NODES, **(clip.told if name == "told" else {}))
+        tr = ropecpd.Tracker(N_NODES, **CROSSING, **(clip.told if name == "told" else {}))
         G = clip.truth[-1]
         try:
             X = tr.initialize(clip.ys[-1])

@@ -76,6 +76,14 @@ __all__ = [
 ]
 
 
+CROSSING = {"kernel": "auto", "over_under": True}
+"""The settings that carry the tracker through the rope's own crossings (``Tracker(50, **CROSSING)``):
+on bench/track_crossing.py's six Fig. 8 shapes, 0.15-0.69 cm mean error against 0.5-4.7 cm, and
+the strand on top right at 98-100 % of crossing-frames, with DEFORM's rows unchanged; they cost
+0.2-0.5 ms a frame. Not yet the default: the repeat loop's tasks have not been measured with
+them."""
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """What never changes while tracking one rope. Lengths in metres unless said otherwise.
@@ -132,15 +140,16 @@ class TrackerConfig:
         (default: half the rope length; a rope whipped at 10 Hz moves a quarter of its length).
     lost_after: poor frames in a row after which the track is lost.
     reinitialize: when lost, find the rope again in the next usable cloud.
-    kernel: the M-step's kernel G: "euclidean" (eq. 8 over the nodes' distances in space),
-        "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE`` beta), or
-        "auto" (default): geodesic in the frames where two strands come close (a kernel width
+    kernel: the M-step's kernel G: "euclidean" (default: eq. 8 over the nodes' distances in
+        space), "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE``
+        beta), or "auto": geodesic in the frames where two strands come close (a kernel width
         apart along the rope, within beta / 3 in space), which the Euclidean kernel would move
-        as one; Euclidean otherwise.
+        as one; Euclidean otherwise. For a rope that crosses itself, "auto" with ``over_under``.
     over_under: keep each crossing of the rope with itself in the order it was first seen with
         and its upper strand two radii above the lower one (:mod:`ropecpd.self_crossings`; seen
         from ``camera``, else from above, +z of the clouds' z-up world frame). Needs a radius:
         told, read off the clouds, or without a camera 3 sqrt of their spread across the rope.
+        Off by default until the task loop has been measured with it (see ``CROSSING``).
     """
 
     n_nodes: int = 50
@@ -173,8 +182,8 @@ class TrackerConfig:
     max_jump: float | None = None
     lost_after: int = 3
     reinitialize: bool = True
-    kernel: str = "auto"
-    over_under: bool = True
+    kernel: str = "euclidean"
+    over_under: bool = False
 
     def __post_init__(self) -> None:
         if int(self.n_nodes) != self.n_nodes or self.n_nodes < 3:

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 import ropecpd
 from ropecpd.self_crossings import HeldCrossing, keep_over_under
-from ropecpd.tracker import _geodesic_kernel
+from ropecpd.tracker import CROSSING, _geodesic_kernel
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import crossings  # noqa: E402
@@ -77,7 +77,7 @@ def test_a_rope_closing_a_loop_over_itself_is_tracked_in_order_with_the_right_st
     rng = np.random.default_rng(1 if over_late else 2)
     frames = loop_motion(over_late)
     kw = {"radius": R, "camera": (0.0, 0.0, 1.0)} if hints else {}
-    tr = ropecpd.Tracker(50, **kw)
+    tr = ropecpd.Tracker(50, **CROSSING, **kw)
     tr.reset(nodes_of(frames[0]))
     worst = 0.0
     for C in frames:
