@@ -174,22 +174,8 @@ class Scene:
         self.warped = self._lines("/trajectory/warped", "warped", 0.006)
         self.goal = self._lines("/goal", "goal", 0.006)
         self.failure_rope = self._lines("/review/rope", "failure", 0.008)
-        self.failure_cloud = scene.add_point_cloud(
-            "/review/cloud",
-            empty,
-            colors=COLOURS["failure"],
-            point_size=0.004,
-            precision="float32",
-            visible=False,
-        )
-        self.marks = scene.add_point_cloud(
-            "/preview/marks",
-            empty,
-            colors=COLOURS["grasp"],
-            point_size=0.03,
-            precision="float32",
-            visible=False,
-        )
+        self.failure_cloud = self._hidden_points("/review/cloud", "failure", 0.004)
+        self.marks = self._hidden_points("/preview/marks", "grasp", 0.03)
         """Where a previewed motion's grippers close (green) and open (orange)."""
         self.shown = dict.fromkeys(LAYERS, True)
         """{layer: whether the operator wants it drawn} (:meth:`show`)."""
@@ -203,6 +189,13 @@ class Scene:
         self._drawn_q: dict[str, np.ndarray] = {}
         self.updates: deque[SceneUpdate] = deque(maxlen=2000)
         """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
+
+    def _hidden_points(self, name: str, colour: str, size: float) -> viser.PointCloudHandle:
+        """An empty point cloud in the scene, drawn once it is given points and shown."""
+        empty = np.zeros((0, 3), dtype=np.float32)
+        return self.server.scene.add_point_cloud(
+            name, empty, colors=COLOURS[colour], point_size=size, precision="float32", visible=False
+        )
 
     def _lines(self, name: str, colour: str, thickness: float) -> viser.LineSegmentsHandle:
         empty = polyline(np.zeros((1, 3)))
