@@ -73,34 +73,30 @@ class TrackReport:
         return "\n".join(lines)
 
 
-def _cloud_topics(path: Path) -> tuple[dict[str, str], dict[str, int] | None]:
-    """Cloud topics -> schema name, and the message count of the summary when there is one."""
+def _cloud_topics(path: Path) -> tuple[dict[str, str], dict[str, int] | None, bool]:
+    """Cloud topics -> schema name, the message count of the summary when there is one, and
+    whether the file has a channel of frame transforms (``TF_SCHEMAS``)."""
     from mcap.reader import make_reader
 
-    topics: dict[str, str] = {}
     try:
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
     except Exception:  # no usable summary (cut off): scan instead
         summary = None
+    counts = None
     if summary is not None:
-        for ch in summary.channels.values():
-            schema = summary.schemas.get(ch.schema_id)
-            if schema is not None and schema.name in CLOUD_SCHEMAS:
-                topics[ch.topic] = schema.name
-        counts = None
+        channels, schemas = summary.channels, summary.schemas
         if summary.statistics is not None:
             per_channel = summary.statistics.channel_message_counts
-            counts = {ch.topic: per_channel.get(cid, 0) for cid, ch in summary.channels.items()}
-        return topics, counts
-    reader = RecordingReader(path)
-    for _ in reader.messages(topics=()):
-        pass
-    for ch in reader.channels.values():
-        schema = reader.schemas.get(ch.schema_id)
-        if schema is not None and schema.name in CLOUD_SCHEMAS:
-            topics[ch.topic] = schema.name
-    return topics, None
+            counts = {ch.topic: per_channel.get(cid, 0) for cid, ch in channels.items()}
+    else:
+        reader = RecordingReader(path)
+        for _ in reader.messages(topics=()):
+            pass
+        channels, schemas = reader.channels, reader.schemas
+    names = {ch.topic: getattr(schemas.get(ch.schema_id), "name", "") for ch in channels.values()}
+    topics = {t: n for t, n in names.items() if n in CLOUD_SCHEMAS}
+    return topics, counts, any(n in TF_SCHEMAS for n in names.values())
 
 
 @dataclass(frozen=True)
@@ -165,9 +161,12 @@ def _origin_in(frames: dict[str, tuple[str, np.ndarray]], frame: str, target: st
     return (np.linalg.inv(down) @ up)[:3, 3]
 
 
-def find_camera(path: Path, topic: str, camera_frame: str | None = None) -> CameraGuess:
+def find_camera(
+    path: Path, topic: str, camera_frame: str | None = None, transforms: bool = True
+) -> CameraGuess:
     """The camera's centre in the frame of ``topic``'s clouds, from ``path``'s frame transforms
-    (see the module docstring); ``CameraGuess(None, why not)`` when they do not say."""
+    (see the module docstring); ``CameraGuess(None, why not)`` when they do not say.
+    ``transforms``: False where the file is known to hold none (then only the first cloud is read)."""
     reader = RecordingReader(path)
     decode = Decoder(reader)
     frames: dict[str, tuple[str, np.ndarray]] = {}
@@ -186,8 +185,8 @@ def find_camera(path: Path, topic: str, camera_frame: str | None = None) -> Came
                 continue
             header = getattr(decoded, "header", None)
             cloud_frame = str(header.frame_id if header is not None else getattr(decoded, "frame_id", ""))
-            if frames and camera_frame is None:
-                break  # the transforms at the first cloud
+            if frames or not transforms:
+                break  # the transforms as they stand at the first cloud
     if cloud_frame is None:
         return CameraGuess(None, "no cloud to read a frame from")
     if camera_frame is not None:
@@ -225,7 +224,7 @@ def track_file(
     if not path.is_file():
         raise TrackError(f"no such file: {path}")
     try:
-        topics, counts = _cloud_topics(path)
+        topics, counts, transforms = _cloud_topics(path)
     except BadRecording as exc:
         raise TrackError(f"{path} is not a readable MCAP file: {exc}") from None
     if topic is None:
@@ -251,7 +250,7 @@ def track_file(
     elif "camera" in options:
         guess = CameraGuess(options["camera"], "given")
     else:
-        guess = find_camera(path, topic, camera_frame)
+        guess = find_camera(path, topic, camera_frame, transforms)
     if guess.position is not None:
         options["camera"] = guess.position
     try:
