@@ -452,11 +452,22 @@ def _nearest_share(off: FloatArray, keep: float) -> npt.NDArray[np.bool_]:
     return d2 <= np.partition(d2, n - 1)[n - 1]
 
 
-def _chain_and_points(nodes: npt.ArrayLike, points: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+def _beside(
+    nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float, need: int, why: str
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.int64]]:
+    """The chain X (N, 3) of ``nodes`` and, of the ``points`` beside it (not past its ends), the
+    ``keep`` share nearest to it: (X, those points, their offsets from the chain, its unit
+    tangents there, their nearest nodes). ValueError(``why``) with fewer than ``need`` beside it."""
     X = _as_points(nodes, "nodes")
     if len(X) < 2:
         raise ValueError(f"nodes must hold at least 2 points, got {len(X)}")
-    return X, _as_points(points)
+    Y = _as_points(points)
+    off, T, node, across = _across(X, Y)
+    if int(across.sum()) < need:
+        raise ValueError(why)
+    off, T, node, Y = off[across], T[across], node[across], Y[across]
+    near = _nearest_share(off, keep)
+    return X, Y[near], off[near], T[near], node[near]
 
 
 def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float = 0.9) -> float:
@@ -469,12 +480,7 @@ def cross_section_spread(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: floa
     it (the seen side of the tube) and the sensor's noise. A registration's sigma^2 has no reason
     to fall below it, so a tracker that is not told the rope's radius takes it as its floor.
     """
-    X, Y = _chain_and_points(nodes, points)
-    off, _, _, across = _across(X, Y)
-    off = off[across]
-    if len(off) == 0:
-        raise ValueError("no point lies across the chain")
-    off = off[_nearest_share(off, keep)]
+    _, _, off, _, _ = _beside(nodes, points, keep, 1, "no point lies across the chain")
     return float(np.einsum("md,md->m", off, off).mean() / 3.0)
 
 
@@ -490,16 +496,11 @@ def seen_radius(
     sight. Offsets are taken about each node's own points (the fitted chain sits on the seen
     surface's centroid, not on the axis), over the ``keep`` share nearest to the chain.
     """
-    X, Y = _chain_and_points(nodes, points)
     eye = np.asarray(camera, dtype=np.float64)
     if eye.shape != (3,) or not np.isfinite(eye).all():
         raise ValueError(f"camera must be a finite (3,) position, got {camera!r}")
-    off, T, node, across = _across(X, Y)
-    off, T, node, Y = off[across], T[across], node[across], Y[across]
-    if len(off) < 2:
-        raise ValueError("too few points across the rope to measure its radius")
-    keep_mask = _nearest_share(off, keep)
-    off, T, node, Y = off[keep_mask], T[keep_mask], node[keep_mask], Y[keep_mask]
+    too_few = "too few points across the rope to measure its radius"
+    X, Y, off, T, node = _beside(nodes, points, keep, 2, too_few)
     view = eye - Y
     side = np.cross(T, view)
     norm = np.sqrt(np.einsum("md,md->m", side, side))
@@ -507,7 +508,7 @@ def seen_radius(
     s = np.einsum("md,md->m", off[ok], side[ok]) / norm[ok]
     node = node[ok]
     if len(s) < 2:
-        raise ValueError("too few points across the rope to measure its radius")
+        raise ValueError(too_few)
     count = np.bincount(node, minlength=len(X))
     mean = np.bincount(node, s, minlength=len(X)) / np.maximum(count, 1)
     s = s - mean[node]

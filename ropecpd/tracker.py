@@ -910,9 +910,8 @@ class Tracker:
 
     def _learn(self, nodes: np.ndarray, Y: np.ndarray) -> None:
         """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
-        well-fitted frame, for the first ``LEARN_FRAMES`` of them (``TrackerConfig``)."""
-        if self.config.radius is not None:
-            return
+        well-fitted frame, for the first ``LEARN_FRAMES`` of them (``TrackerConfig``); only for a
+        tracker not told the radius (its callers check)."""
         try:
             if self._camera is not None:
                 if len(self._seen_radii) < LEARN_FRAMES:
