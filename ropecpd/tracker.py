@@ -1182,8 +1182,8 @@ class Tracker:
             out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
-        r_sep = self._strand_radius()
-        if cfg.over_under and r_sep is not None:
+        r_sep = self._strand_radius() if cfg.over_under else None
+        if r_sep is not None:
             out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1)
 
         sigma2 = sig2 * L**2
