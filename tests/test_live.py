@@ -469,6 +469,11 @@ def test_the_console_streams_its_cell_on_loopback_only_even_when_it_serves_every
         assert _listening(str(os.getpid()), live) == {"127.0.0.1"}
         topics = [tracker_topic(CONSOLE_TRACKER, k) for k in ("cloud", "rope", "estimate")]
         topics += [CELL_TF, CELL_ARMS, CAMERA_IMAGE]
+        # a viewer that connects while the console is still creating its channels can be told of
+        # one the SDK's server does not know yet ("subscribe to unknown channel", seen once in
+        # CI): the viewer here joins a console already streaming everything, as an operator's does
+        with LiveClient(console.foxglove_url) as first:
+            first.wait_for(topics, timeout=30)
         with LiveClient(console.foxglove_url) as viewer:
             viewer.subscribe(viewer.wait_for(topics, timeout=30).values())
             got = {}
@@ -479,7 +484,8 @@ def test_the_console_streams_its_cell_on_loopback_only_even_when_it_serves_every
                 got.setdefault(m.channel.topic, viewer.decode(m))
                 stamps.append((m.log_time, console.station.cell.time))
         assert set(got) == set(topics)
-        assert all(0 <= cell_t - t / 1e9 < 5.0 for t, cell_t in stamps)  # the cell's clock, not the wall's
+        # the cell's clock, not the wall's (stamps are whole nanoseconds: rounded up by up to 1 ns)
+        assert all(-1e-9 <= cell_t - t / 1e9 < 5.0 for t, cell_t in stamps), stamps
         parents = {t.child_frame_id: t.parent_frame_id for t in got[CELL_TF].transforms}
         frames = set(parents)
         assert {"left/panda_hand", "right/panda_hand", "camera"} <= frames
