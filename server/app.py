@@ -21,9 +21,12 @@ from .convert import ApiError
 from .library import LibraryError
 from .models import Health
 from .routes import recordings, sessions, tasks, trackers
-from .security import BodyLimitMiddleware, NameError_, TokenMiddleware
+from .security import BodyLimitMiddleware, ImagesHereMiddleware, NameError_, TokenMiddleware
 from .service import Service, get_service
 from .settings import Settings
+
+DOC_PAGES = ("/docs", "/redoc")
+"""The service's documentation pages (Swagger UI, ReDoc), served with their assets."""
 
 FLUSH_EVERY = 0.5  # seconds: the most a recorded frame waits for the disk once frames stop
 
@@ -65,6 +68,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     # /docs and /redoc with their Swagger UI and ReDoc assets served from the fastapi-offline
     # package, not from a CDN: they work on a cell's network with no way out
     app = FastAPIOffline(
+        docs_url=DOC_PAGES[0],
+        redoc_url=DOC_PAGES[1],
         title="RopeCPD",
         version=ropecpd.__version__,
         description=DESCRIPTION,
@@ -111,6 +116,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         app.include_router(module.router)
 
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
+    app.add_middleware(ImagesHereMiddleware, paths=DOC_PAGES)
     if settings.token:
         app.add_middleware(TokenMiddleware, token=settings.token)  # outermost: before anything else
     return app

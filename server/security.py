@@ -117,6 +117,30 @@ class BodyTooLarge(HTTPException):
         super().__init__(413, f"request body exceeds the limit of {limit} bytes")
 
 
+class ImagesHereMiddleware:
+    """Tells the browser that the pages at ``paths`` load images from this service only
+    (``Content-Security-Policy: img-src 'self' data:``): ReDoc's footer would ask its maker's
+    site for a logo, and a cell's network may have no way out (nor should it be asked)."""
+
+    POLICY = (b"content-security-policy", b"img-src 'self' data:")
+
+    def __init__(self, app: ASGIApp, paths: tuple[str, ...]):
+        self.app = app
+        self.paths = frozenset(paths)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") not in self.paths:
+            await self.app(scope, receive, send)
+            return
+
+        async def with_policy(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), self.POLICY]}
+            await send(message)
+
+        await self.app(scope, receive, with_policy)
+
+
 class BodyLimitMiddleware:
     """Answers 413 when a request body exceeds ``limit`` bytes, whether announced by
     Content-Length or found while streaming; the body is never buffered here."""

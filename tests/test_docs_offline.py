@@ -65,5 +65,5 @@ def test_api_docs_render_offline(service: str, page: str, title: str) -> None:
             assert "/tasks/{task}/plan" in page_.content()  # the operations are listed
         finally:
             browser.close()
-    # nothing the page needs comes from elsewhere (ReDoc's footer asks for its maker's logo)
-    assert all(kind == "image" for kind, _ in elsewhere), elsewhere
+    # nothing goes elsewhere (ReDoc's footer logo, from its maker's site, is refused by the page)
+    assert elsewhere == []
