@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
@@ -474,6 +475,18 @@ class DepthCell(Protocol):
     def cloud_and_view(self, target: int | None = 200) -> tuple[Cloud, DepthImage]:
         """:meth:`Cell.cloud` and the depth image of the same frame (with the camera's
         intrinsics and extrinsics), which tells a tracker what the arms hide from the camera."""
+        ...
+
+
+@runtime_checkable
+class StreamingCell(Protocol):
+    """A cell whose camera can render in the background (a pipeline one frame deep)."""
+
+    def streaming(self) -> AbstractContextManager[None]:
+        """A block in which clouds taken on this thread may come one frame late from the camera's
+        pipeline: the frame read at the previous call, rendered meanwhile. For views that follow
+        a motion (the console's live scene, the rope tracked while the arms move); a state that is
+        planned on is taken outside it, as the cell is at the call."""
         ...
 
 

@@ -489,7 +489,7 @@ class Repeater:
         started = time.monotonic()
         if self._stop.is_set():
             return StepReport(status="stopped", plan=rp, detail="stopped before the motion began")
-        with self.station.lock:
+        with self.station.lock, self.station.following():  # the final frame below is fresh
             outcome = self.station.cell.execute(
                 rp.trajectories,
                 timeout=timeout,

@@ -6,13 +6,15 @@ one :class:`Station`: a fresh cloud, tracked (never the simulator's ground truth
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 import ropecpd
-from app.cell import Cell, Cloud, DepthCell, GraspCell, HintedCell, Pose, TrackingHints
+from app.cell import Cell, Cloud, DepthCell, GraspCell, HintedCell, Pose, StreamingCell, TrackingHints
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,15 @@ class Station:
         with self.lock:
             self._started = False
             self.holds.clear()
+
+    @contextlib.contextmanager
+    def following(self) -> Iterator[None]:
+        """A block whose frames follow a motion (``observe`` here may track a cloud one frame
+        late, rendered while the previous frame was tracked, where the cell's camera can:
+        :class:`app.cell.StreamingCell`); what is planned on is observed outside it."""
+        cell = self.cell
+        with cell.streaming() if isinstance(cell, StreamingCell) else contextlib.nullcontext():
+            yield
 
     def step(self, seconds: float) -> None:
         with self.lock:

@@ -195,7 +195,11 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
         # it offers what its cell offers, each of app.cell's Protocols, the depth image its own
         offered = [p for p in _protocols() if isinstance(cell, p)]
         assert {p.__name__ for p in offered} >= {"Cell", "DepthCell", "GraspCell", "LimitedCell"}
-        assert [p for p in _protocols() if isinstance(wrapped, p)] == offered
+        own = {app.cell.StreamingCell}  # its camera's pipeline, which the cell has not
+        assert not any(isinstance(cell, p) for p in own)
+        assert [p for p in _protocols() if isinstance(wrapped, p)] == [
+            p for p in _protocols() if p in offered or p in own
+        ]
         station = Station(wrapped)
         calls: list[int] = []
         original = wrapped.cloud_and_view
@@ -203,6 +207,15 @@ def test_the_mirror_cameras_depth_view_hides_the_nodes_the_cells_own_view_hides(
         station.observe()
         station.observe()
         assert calls == [1, 1]
+        # frames that follow a motion come through the pipeline; outside, the cell as it is now
+        streamed = wrapped.camera.streamed
+        with station.following():
+            for _ in range(3):
+                cell.step(0.02)
+                station.observe()
+        assert wrapped.camera.streamed > streamed
+        cell.step(0.02)
+        assert station.observe().time == cell.time
     finally:
         wrapped.camera.close()
         cell.reset(3, "bent")

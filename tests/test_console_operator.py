@@ -200,6 +200,9 @@ def test_stop_halts_the_arms_within_half_a_second(on_trial_rope) -> None:
             return part is not None and int(part.group(1)) >= 5
 
         _until("the arms to move", moving, timeout=120)
+        # the rope is tracked meanwhile in frames of the camera's pipeline (the live view's rate)
+        streamed = cell.camera.streamed
+        _until("a frame from the pipeline", lambda: cell.camera.streamed > streamed, timeout=30)
         stopped_at, cell_at = time.monotonic(), cell.time
         panel.stop()
         fut.result(timeout=30)

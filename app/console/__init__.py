@@ -139,9 +139,14 @@ class Console:
         self.notices = Notices(server)
         self.scene = Scene(server, cell.table if isinstance(cell, TableCell) else TABLE, _bases(cell))
         self.teach = TeachSession(station, self.library)
+        self.frame_period = _frame_period(cell)
+        """The camera's frame period, seconds: the live view takes a frame at most once a period,
+        and the rope is tracked every period of the cell's clock while the arms execute (every
+        frame the camera gives; ``ropecpd repeat`` tracks every ``app.loop.FRAME_EVERY_MOVING``)."""
         self.repeater = Repeater(
             station,
             self.library,
+            frame_every=self.frame_period,
             on_frame=self.draw_observation,
             on_plan=self._on_plan,
             on_progress=lambda p: self.repeat_panel.show_progress(p),
@@ -211,6 +216,7 @@ class Console:
             lambda: self.scene.rate,
             self.actions.driving,
             self.notices.error,
+            period=self.frame_period,
         )
         self.live.start()
 
@@ -422,6 +428,18 @@ class Console:
         self.teach_panel.unless_lost(
             "Replace the draft?", "Teaching a recovery drops it", "Drop it and teach", start
         )
+
+
+def _frame_period(cell: object) -> float:
+    """The frame period of the cell's camera, seconds (a cell that does not say: a camera at
+    ``CameraModel``'s default rate)."""
+    if isinstance(cell, CameraCell):
+        camera = cell.camera.camera
+    elif isinstance(cell, SimCell):
+        camera = cell.config.camera
+    else:
+        camera = CameraModel()
+    return 1.0 / camera.fps
 
 
 def _bases(cell: object) -> dict[str, np.ndarray]:

@@ -6,6 +6,7 @@ only the window around the rope is rendered, the table once). It implements the 
 ``app.cell`` that the cell does, each method written out and handed to the cell, so that
 ``isinstance(camera_cell, SomeProtocol)`` says what it really offers: :class:`~app.cell.Cell`,
 :class:`~app.cell.DepthCell` (its own: the depth image of its own cloud),
+:class:`~app.cell.StreamingCell` (its own: clouds through the camera's pipeline),
 :class:`~app.cell.ImageCell` (its own: the colour image of its own cloud),
 :class:`~app.cell.GraspCell`, :class:`~app.cell.HintedCell`, :class:`~app.cell.KinematicCell`,
 :class:`~app.cell.CheckingCell`, :class:`~app.cell.LimitedCell`, :class:`~app.cell.RestingCell`,

@@ -10,7 +10,6 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from app.console.camera import CameraCell
 from app.teaching import Observation, Station
 
 log = logging.getLogger("ropecpd.console")
@@ -27,7 +26,9 @@ MAX_STEP = 0.1
 class LiveView:
     """The scene loop over ``station``. draw(obs) puts a frame in the scene; status(obs) writes
     the status line; rate() gives the updates of the last second. The loop waits while
-    ``paused`` is set, and ends when ``stopped`` is (or at :meth:`close`)."""
+    ``paused`` is set, and ends when ``stopped`` is (or at :meth:`close`). period: the camera's
+    frame period, seconds (``1 / fps``): a turn of the loop starts at most once a period, as a
+    camera gives no frame sooner (0: as fast as the loop goes)."""
 
     station: Station
     draw: Callable[[Observation], None]
@@ -35,11 +36,10 @@ class LiveView:
     rate: Callable[[], float]
     paused: threading.Event
     on_error: Callable[[str, BaseException], None]
+    period: float = 0.0
 
     def __post_init__(self) -> None:
         self.stopped = threading.Event()
-        cell = self.station.cell
-        self._camera = cell if isinstance(cell, CameraCell) else None
         self._thread = threading.Thread(target=self._run, name="console-loop", daemon=True)
 
     def start(self) -> None:
@@ -66,7 +66,7 @@ class LiveView:
             return None
         try:
             self.station.cell.step(dt)
-            with self._camera.streaming() if self._camera is not None else contextlib.nullcontext():
+            with self.station.following():
                 return self.station.observe()
         finally:
             lock.release()
@@ -74,6 +74,9 @@ class LiveView:
     def _run(self) -> None:
         last_log = last_status = last = time.monotonic()
         while not self.stopped.is_set():
+            wait = last + self.period - time.monotonic()  # the camera's next frame
+            if wait > 0 and self.stopped.wait(wait):
+                break
             now = time.monotonic()
             dt, last = min(now - last, MAX_STEP), now
             if self.paused.is_set():  # an action drives the cell and draws its own frames

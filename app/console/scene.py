@@ -232,9 +232,12 @@ class Scene:
 
     def draw(self, obs: Observation, joints: Mapping[str, JointState], captured: float | None = None) -> None:
         """Put a frame in the scene: its cloud, the rope tracked in it (line and nodes) and the
-        arms at ``joints``. captured: when the cell's state of this cloud was read
+        arms at ``joints``, all in one of viser's atomic blocks: a viewer never sees the cloud of
+        one frame with the rope or the arms of another, and the block's messages wake viser's
+        event loop once rather than once each (a cross-thread call each, a dozen a frame with the
+        arms' links while they move). captured: when the cell's state of this cloud was read
         (``time.monotonic()``; None: unknown)."""
-        with self._draw_lock:
+        with self._draw_lock, self.server.atomic():
             pts = obs.cloud.points.astype(np.float32)
             self.cloud.points = pts if len(pts) else np.zeros((1, 3), np.float32)  # drawn or not
             if obs.cloud.colours is not None and len(pts):

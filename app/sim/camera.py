@@ -28,6 +28,8 @@ class CameraModel:
     near, far: clipping planes, metres.
     noise_a, noise_b: depth noise sigma(z) = a + b (z - 0.4)^2 metres (Nguyen et al. 2012 for
     the Kinect), applied per pixel along the optical axis.
+    fps: frames per second (the Kinect's, and most RGB-D cameras' default, 30): a console does
+    not take frames faster than the camera would give them.
     """
 
     width: int = 320
@@ -40,6 +42,11 @@ class CameraModel:
     far: float = 3.0
     noise_a: float = 0.0012
     noise_b: float = 0.0019
+    fps: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"a camera's fps must be a positive number, got {self.fps}")
 
     @property
     def fy(self) -> float:
