@@ -24,9 +24,14 @@ being set).
 4. **executing**: the console repeating a step of the shipped ``z_shape`` task ("Repeat one
    step", on the trial rope ``ropecpd repeat`` lays) while it is measured: the cloud, the tracked
    rope and the arms drawn from the task loop's frames (``app.loop.Repeater``'s ``on_frame``, every
-   ``FRAME_EVERY_MOVING`` of the cell's clock) over the step's motion, in alternation with the
-   console idle (its own loop, the arms still) on the same rope, ``--executing-rounds`` of each.
-   Target (issue 15): at least 90 % of the idle rate.
+   camera frame of the cell's clock, ``Console.frame_period``, through the camera's pipeline)
+   over the step's motion, in alternation with the console idle (its own loop, the arms still)
+   on the same rope, ``--executing-rounds`` of each. Target (issue 15): at least 90 % of the idle
+   rate.
+
+The console takes no frame sooner than its camera would give one (``CameraModel.fps``, 30), so
+the live rows top out near 30 updates/s; ``--fps`` sets the console camera's rate for a run (a
+high rate shows what the loop itself can do).
 5. **streaming to Foxglove**: the live row with ``--foxglove``, in alternating windows (ABBA per
    round, ``--foxglove-rounds``): no viewer, and a viewer subscribed to every topic (cloud, rope,
    estimate, arms, link frames, camera image) in a process of its own reading everything
@@ -47,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import signal
 import socket
@@ -57,6 +63,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -67,6 +74,7 @@ from app.teaching import Observation, tool_down
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEEP = 0.2  # metres either way
+RUN = SimpleNamespace(camera=CAMERA)  # the console camera of this run (--fps)
 SWEEP_PERIOD = 4.0  # seconds
 
 
@@ -206,7 +214,7 @@ def _window(console: Console, seconds: float) -> dict[str, float]:
 
 
 def live(seconds: float, mirror: bool, browser: bool = False, pipeline: bool = True) -> dict[str, float]:
-    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    cell = SimCell(SimConfig(camera=RUN.camera), seed=3, shape="bent")
     console = _start(cell, mirror, pipeline)
     viewer = _browser(console.url) if browser else None
     if browser and viewer is None:
@@ -268,7 +276,7 @@ def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
     each round, so that a drift of the machine's load weighs on both alike). Besides the rate,
     the CPU time the scene loop's thread spends per update, and how much of it went into
     streaming (``CellStream.frame``): figures the machine's load bends less than wall time."""
-    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    cell = SimCell(SimConfig(camera=RUN.camera), seed=3, shape="bent")
     console = _start(cell, foxglove=0)
     stream = console.stream
     assert stream is not None
@@ -288,9 +296,9 @@ def foxglove(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]:
             for r in range(rounds):
                 for watched in (False, True, True, False) if r % 2 == 0 else (True, False, False, True):
                     with _foxglove_viewer(console.foxglove_url) if watched else contextlib.nullcontext():
-                        cpu0, spent0, n0 = _thread_cpu(loop), spent[0], len(console.scene.updates)
+                        cpu0, spent0, n0 = _thread_cpu(loop), spent[0], console.scene.drawn
                         row = _window(console, seconds)
-                        drawn = max(1, len(console.scene.updates) - n0)
+                        drawn = max(1, console.scene.drawn - n0)
                         row["loop_ms"] = 1e3 * (_thread_cpu(loop) - cpu0) / drawn
                         row["stream_ms"] = 1e3 * (spent[0] - spent0) / drawn
                         windows[watched].append(row)
@@ -319,7 +327,7 @@ def stalled_viewer(seconds: float) -> dict[str, float]:
     import psutil
 
     me = psutil.Process()
-    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    cell = SimCell(SimConfig(camera=RUN.camera), seed=3, shape="bent")
     console = _start(cell, foxglove=0)
     try:
         with _sweeping(console):
@@ -361,7 +369,7 @@ def _drag_frames(console: Console, n: int) -> list:
 
 
 def track_and_draw(seconds: float) -> dict[str, float]:
-    cell = SimCell(SimConfig(camera=CAMERA), seed=3, shape="bent")
+    cell = SimCell(SimConfig(camera=RUN.camera), seed=3, shape="bent")
     console = _start(cell)
     try:
         with console.live.hold():  # the loop waits: this figure drives the scene itself
@@ -399,7 +407,7 @@ def executing(seconds: float, rounds: int) -> list[tuple[str, dict[str, float]]]
 
     lib = Path(tempfile.mkdtemp())
     shutil.copy(ROOT / "recordings" / "z_shape.mcap", lib)
-    cell = SimCell(SimConfig(camera=CAMERA), seed=0, shape="straight")
+    cell = SimCell(SimConfig(camera=RUN.camera), seed=0, shape="straight")
     console = _start(cell, recordings=lib)
     panel = console.repeat_panel
     moving: list[float] = []  # wall-clock times of the motion's parts
@@ -479,6 +487,7 @@ def _print(rows: list[tuple[str, dict[str, float] | None]]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--fps", type=float, default=CAMERA.fps, help="the console camera's frame rate")
     ap.add_argument(
         "--no-browser", action="store_true", help="skip the row with a headless Chromium connected"
     )
@@ -488,9 +497,11 @@ def main() -> None:
     ap.add_argument("--executing-rounds", type=int, default=3, help="idle / executing rounds")
     ap.add_argument("--only-executing", action="store_true", help="only the idle and executing rows")
     args = ap.parse_args()
+    RUN.camera = dataclasses.replace(CAMERA, fps=args.fps)
     print("console scene updates per second (target: >= 10 with 5,000-point clouds while tracking)")
     print(
-        f"camera {CAMERA.width} x {CAMERA.height}; the left arm sweeps the rope's end +-{SWEEP * 100:.0f} cm"
+        f"camera {CAMERA.width} x {CAMERA.height} at {RUN.camera.fps:g} fps;"
+        f" the left arm sweeps the rope's end +-{SWEEP * 100:.0f} cm"
     )
     rows: list[tuple[str, dict[str, float] | None]] = []
     if not args.only_foxglove:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -263,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                 client.subscribe_all()  # topics advertised meanwhile
         except KeyboardInterrupt:
             pass
+        except ConnectionClosed:
+            print("the server closed the connection", flush=True)
         seconds = time.monotonic() - t0
     for topic in sorted(counts):
         print(f"{topic:<36} {counts[topic] / seconds:8.1f} msg/s {sizes[topic] / seconds / 1e6:8.2f} MB/s")

@@ -189,6 +189,8 @@ class Scene:
         self._drawn_q: dict[str, np.ndarray] = {}
         self.updates: deque[SceneUpdate] = deque(maxlen=2000)
         """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
+        self.drawn = 0
+        """Frames put in the scene since it was made."""
 
     def _hidden_points(self, name: str, colour: str, size: float) -> viser.PointCloudHandle:
         """An empty point cloud in the scene, drawn once it is given points and shown."""
@@ -246,6 +248,7 @@ class Scene:
             self.rope.points = polyline(nodes)
             self.nodes.points = nodes
             self.draw_arms(joints)
+            self.drawn += 1
             self.updates.append(
                 SceneUpdate(time.monotonic(), captured, obs.cloud.time, len(obs.cloud.points), len(obs.nodes))
             )
