@@ -227,10 +227,13 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until("the replay to end", lambda: "Replaying the recovery" in console.actions.finished)
     review = console.review_panel
     assert review.replaying is not None and review.replay_frame == len(review.replaying.times) - 1
+    assert not console.scene.failure_rope.visible  # in the scene while replayed, not after
     _text_input(page, "Recovery name").fill("loosen")
     _until("the name typed", lambda: review.relabel.value == "loosen")
     page.get_by_role("button", name="relabel").click()
     _until("the recovery renamed", lambda: console.library.failure("demo", fid).recovery == "loosen")
+    if os.environ.get("ROPECPD_SHOTS"):  # a folder to look at the panel in, when asked
+        page.screenshot(path=str(Path(os.environ["ROPECPD_SHOTS"]) / "review.png"))
 
 
 def test_typing_a_name_creates_no_task_until_it_is_confirmed(console: object, page: object) -> None:

@@ -239,17 +239,27 @@ def test_a_trial_reset_lays_the_rope_ropecpd_repeat_lays(console) -> None:
         other.close()
 
 
-def test_a_failures_rope_is_drawn_only_while_review_shows_it(console) -> None:
+def test_a_failures_rope_is_drawn_in_review_and_in_the_scene_only_while_replayed(console) -> None:
+    from app.console.review import top_view
+
     console.choose_task("z_shape")
-    fid = console.library.failures("z_shape")[-1].id
+    f = console.library.failures("z_shape")[-1]
     review = console.review_panel
-    review.show_failure(fid)
+    blank = top_view(console.scene.table, [])
+    review.failure_pick.value = f.id
+    review.draw_picture()  # what picking it in the dropdown does
+    picture = review.picture.image
+    assert picture.shape == blank.shape and (picture != blank).any(axis=2).sum() > 200
+    assert f.id in review.caption.content and f.best_step in review.caption.content
+    assert not console.scene.failure_rope.visible  # picked: in the panel, not over the live rope
+    review.show_failure(f.id)  # a recovery being taught for it shows it in the scene
     assert console.scene.failure_rope.visible
-    _action(console, "Planning", console.repeat_panel.plan)  # any action: Review is not in front
+    _action(console, "Planning", console.repeat_panel.plan)  # any action: hidden again
     assert not console.scene.failure_rope.visible
-    review.show_failure(fid)
+    review.show_failure(f.id)
     console.choose_task("kn")
     assert not console.scene.failure_rope.visible
+    assert (review.picture.image == blank).all()  # a task without failures: the bare table
 
 
 def test_the_scene_layers_can_be_hidden(console) -> None:

@@ -1,7 +1,8 @@
-"""The Review panel: the task's failures (time, step, best similarity, recovery moves), each one's
-rope and cloud in the scene while it is selected here (hidden again when any action starts, or
-the task changes), its recovery replayed by translucent arms, renamed or deleted, the failure
-deleted (deleting asks first).
+"""The Review panel: the task's failures (time, step, best similarity, recovery moves); the picked
+one's rope and cloud drawn from above in the panel itself, beside the step it came nearest to as
+taught (the shared 3D scene shows a failure only while its recovery is replayed or taught, so a
+failure's rope is never left over a live rope on another tab); its recovery replayed by
+translucent arms, renamed or deleted, the failure deleted (deleting asks first).
 
 A replay moves only the drawing: the arms of ``Scene.ghosts`` follow each recovery move's
 trajectories as the cell would run them (:func:`replay_frames`), the cell stands still."""
@@ -16,9 +17,10 @@ from datetime import datetime
 import numpy as np
 
 import ropecpd
-from app.cell import ARMS, KinematicCell, Kinematics
+from app.cell import ARMS, KinematicCell, Kinematics, Table
 from app.console.arms import FINGER_OPEN
 from app.console.panel import Desk, Panel
+from app.console.scene import COLOURS
 from server.library import LibraryError
 from server.security import check_name
 
@@ -28,6 +30,42 @@ REPLAY_FPS = 20.0
 """Frames per second of a replay."""
 LISTED = 12
 """Failures listed in the panel, newest first."""
+PICTURE = (360, 252)
+"""Width and height of the panel's top view of a failure, pixels."""
+
+
+def top_view(
+    table: Table,
+    ropes: list[tuple[np.ndarray, tuple[int, int, int]]],
+    cloud: np.ndarray | None = None,
+    size: tuple[int, int] = PICTURE,
+) -> np.ndarray:
+    """(H, W, 3) uint8: the table from above (+x to the right, +y up: the left arm's side at the
+    top), a cloud's points in grey and each rope (N, 3) as a line in its colour."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    w, h = size
+    hx, hy = table.half
+    margin = 14
+
+    def px(points: np.ndarray) -> list[tuple[float, float]]:
+        p = np.asarray(points, float)[:, :2]
+        u = margin + (p[:, 0] + hx) / (2 * hx) * (w - 2 * margin)
+        v = margin + (hy - p[:, 1]) / (2 * hy) * (h - 2 * margin)
+        return list(zip(u.tolist(), v.tolist(), strict=True))
+
+    image = Image.new("RGB", (w, h), (250, 250, 248))
+    draw = ImageDraw.Draw(image)
+    draw.rectangle(px(np.array([[-hx, hy], [hx, -hy]])), outline=COLOURS["table"], width=2)
+    font = ImageFont.load_default(size=11)
+    draw.text((margin + 2, 0), "left arm", fill=(90, 90, 90), font=font)
+    draw.text((margin + 2, h - margin), "right arm", fill=(90, 90, 90), font=font)
+    if cloud is not None and len(cloud):
+        draw.point(px(cloud), fill=(175, 175, 175))
+    for rope, colour in ropes:
+        if len(rope) >= 2:
+            draw.line(px(rope), fill=colour, width=3, joint="curve")
+    return np.asarray(image)
 
 
 @dataclass(frozen=True)
@@ -109,9 +147,13 @@ class ReviewPanel(Panel):
         """The last frame of it drawn."""
         gui, control = desk.gui, desk.actions.control
         self.failure_pick = control(gui.add_dropdown("Failure", options=["-"], initial_value="-"))
-        self.failure_pick.on_update(desk.actions.guard(lambda _: self.show_failure()))
+        self.failure_pick.on_update(desk.actions.guard(lambda _: self.draw_picture()))
+        self.picture = gui.add_image(
+            top_view(self.scene.table, []), label="The failure, from above", format="png"
+        )
+        self.caption = gui.add_markdown("")
         self.failure_text = gui.add_markdown("No failures.")
-        buttons = gui.add_button_group("", options=["show", "hide", "teach recovery", "replay"])
+        buttons = gui.add_button_group("", options=["teach recovery", "replay"])
         control(buttons, lambda e: self.review(e.target.value))
         self.relabel = control(gui.add_text("Recovery name", initial_value=""))
         recovery = gui.add_button_group("Recovery", options=["relabel", "delete"])
@@ -128,6 +170,24 @@ class ReviewPanel(Panel):
         if self.failure_pick.value not in options:
             self.failure_pick.value = options[0]
         self.failure_text.content = self.failure_table()
+        self.draw_picture()
+
+    def draw_picture(self) -> None:
+        """The picked failure from above in the panel: its cloud, its tracked rope, and the step
+        it came nearest to as taught (nothing picked: the bare table)."""
+        task = self.library.tasks.get(self.task())
+        fid = self.failure_pick.value
+        f = None if task is None else task.failures.get(fid)
+        if f is None:
+            self.picture.image = top_view(self.scene.table, [])
+            self.caption.content = ""
+            return
+        step = task.find(f.best_step)
+        ropes = [] if step is None else [(step.state, COLOURS["goal"])]
+        self.picture.image = top_view(self.scene.table, [*ropes, (f.state, COLOURS["failure"])], f.cloud)
+        near = "" if step is None else f"; green: `{f.best_step}` as taught, {f.best_similarity:.0%} like it"
+        why = f" ({f.detail})" if f.detail else ""
+        self.caption.content = f"Purple: `{fid}`'s rope, grey its cloud{near}. A {f.kind} failure{why}."
 
     def failure_table(self) -> str:
         task = self.library.tasks.get(self.task())
@@ -142,11 +202,12 @@ class ReviewPanel(Panel):
         return f"**{len(failures)} failure(s)** of `{self.task()}`\n\n" + "\n".join(rows)
 
     def hide_failure(self) -> None:
-        """The failure's rope and cloud out of the scene (what is selected stays selected)."""
+        """The failure's rope and cloud out of the 3D scene (what is picked stays picked)."""
         self.scene.show_failure(None)
 
     def show_failure(self, failure_id: str | None = None) -> None:
-        """A failure's rope and cloud in the scene (default: the picked one; '-' hides them)."""
+        """A failure's rope and cloud in the 3D scene, for a replay or a recovery being taught
+        (default: the picked one; '-' hides them); hidden when the next action starts."""
         fid = failure_id or self.failure_pick.value
         if fid == "-":
             self.scene.show_failure(None)
@@ -155,15 +216,11 @@ class ReviewPanel(Panel):
         self.scene.show_failure(f.state, f.cloud)
 
     def review(self, what: str) -> None:
-        """'show', 'teach recovery' or 'replay' the picked failure."""
+        """'teach recovery' or 'replay' the picked failure."""
         fid = self.failure_pick.value
         if fid == "-":
             raise ValueError("no failure selected")
-        if what == "show":
-            self.show_failure(fid)
-        elif what == "hide":
-            self.hide_failure()
-        elif what == "teach recovery":
+        if what == "teach recovery":
             self.start_recovery(fid)
         elif what == "replay":
             self.actions.start("Replaying the recovery", lambda: self.replay(fid), drives_cell=False)
@@ -184,19 +241,22 @@ class ReviewPanel(Panel):
             raise ValueError("this cell has no kinematics to pose the arms of a replay")
         with self.station.lock:
             start = {arm: cell.joints(arm).positions.copy() for arm in ARMS}
-        self.show_failure(failure_id)
+        self.show_failure(failure_id)  # in the scene while the replay runs
         said = []
-        for step in moves:
-            if self.actions.stopping.is_set():
-                break
-            trajectories = step.trajectories  # {arm: ropecpd.Trajectory}
-            frames = replay_frames(trajectories, cell.kinematics, start, speed=speed)
-            self.play([tr.positions for tr in trajectories.values()], frames)
-            start.update({arm: q[-1][:7] for arm, q in frames.joints.items()})
-            missed = sum(frames.missed.values())
-            arms = ", ".join(f"{arm} {len(trajectories[arm])}" for arm in frames.joints)
-            note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
-            said.append(f"{step.name!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}")
+        try:
+            for step in moves:
+                if self.actions.stopping.is_set():
+                    break
+                trajectories = step.trajectories  # {arm: ropecpd.Trajectory}
+                frames = replay_frames(trajectories, cell.kinematics, start, speed=speed)
+                self.play([tr.positions for tr in trajectories.values()], frames)
+                start.update({arm: q[-1][:7] for arm, q in frames.joints.items()})
+                missed = sum(frames.missed.values())
+                arms = ", ".join(f"{arm} {len(trajectories[arm])}" for arm in frames.joints)
+                note = f"; {missed} frame(s) out of the arms' reach held the last pose" if missed else ""
+                said.append(f"{step.name!r}: waypoints {arms}, {frames.times[-1]:.1f} s{note}")
+        finally:
+            self.hide_failure()
         return "recovery " + "; then ".join(said)
 
     def play(self, paths: list[np.ndarray], frames: ReplayFrames) -> None:

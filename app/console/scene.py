@@ -47,7 +47,7 @@ LEGEND = {
     "taught": "a trajectory as taught (or the draft's path)",
     "warped": "the trajectory warped onto the rope now",
     "grid": "the warped space (the registration)",
-    "failure": "a failure's rope (Review) and the ghost arms",
+    "failure": "a failure's rope (replayed in Review, or a recovery taught) and the ghost arms",
     "grasp": "a gripper closes here (preview)",
     "release": "a gripper opens here (preview)",
 }
@@ -132,6 +132,7 @@ class Scene:
 
     def __init__(self, server: viser.ViserServer, table: Table, bases: Mapping[str, np.ndarray]):
         self.server = server
+        self.table = table
         scene = server.scene
         scene.set_up_direction("+z")
         (hx, hy), depth = table.half, table.thickness
