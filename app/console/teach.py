@@ -117,6 +117,7 @@ class TeachPanel(Panel):
     def discard(self) -> None:
         self.session.cancel()
         self.draw_draft()
+        self.scene.show_failure(None)  # a recovery's failure is not shown once its draft is gone
 
     # ---- waypoints
 
