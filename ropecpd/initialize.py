@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spannin
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .checks import finite_rows, positive, positive_int
+from .strands import least_bending_path
 
 __all__ = ["ChainFit", "find_chain", "resample_chain"]
 
@@ -218,6 +219,10 @@ def find_chain(
     step = med if med > 0 else t_max / max(len(P), 1)
     # knots a few rope thicknesses apart, so the spline follows the rope, not the path's zigzag
     thick = 2.0 * float(np.median(dpath))
+    through = _through_crossings(P, V, sv, dpath, thick, step)
+    if through is not None:  # the rope crosses itself: the least bending path, not the tree's
+        P, t, thick = through
+        t_max = float(t.max())
     ks = max(4.0 * step, 3.0 * thick) if knot_spacing is None else positive("knot_spacing", knot_spacing)
     n_knots = int(min(max(4, math.ceil(t_max / ks) + 1), max(4, len(P) // 3)))
     # a penalty strong enough that the curve does not follow the points' scatter across the rope's
@@ -229,6 +234,94 @@ def find_chain(
     resid = _polyline_distance(P, nodes)
     spacing = length / (n_nodes - 1)
     return ChainFit(nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)))
+
+
+COVER_LOSS = 0.01
+"""The least bending path through crossings (:mod:`ropecpd.strands`) replaces the tree's longest
+path unless it runs within ``COVER_WIDTHS`` rope widths of this share of the points fewer than
+the tree's path does (it dropped a piece of rope)."""
+
+COVER_WIDTHS = 1.5
+
+
+def _through_crossings(
+    P: np.ndarray, V: np.ndarray, sv: np.ndarray, dpath: np.ndarray, thick: float, step: float
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Where the rope in P (K, 3) crosses itself: (the points kept, their arclength t along the
+    least bending path of :mod:`ropecpd.strands`, the rope's thickness off that path). None where
+    that path runs along the tree's longest path V (J, 3) (arclength sv (J,); each point
+    ``dpath`` (K,) from its nearest vertex) in its order, or covers fewer of the points.
+    thick: the thickness read off the tree's path; step: the median tree edge."""
+    width = max(thick, 3.0 * step)
+    for _ in range(2):
+        Vc = _contract(P, _voxel_centroids(P, width), width)
+        if len(Vc) < 6:
+            return None
+        W = least_bending_path(Vc, _emst(Vc), width)
+        if W is None:
+            return None
+        if _same_path(W, V, sv, width):
+            return None
+        t, keep, d = _along(P, W, width)
+        if keep.sum() < 4:
+            return None
+        new_thick = 2.0 * float(np.median(d[keep]))
+        # read off a path that missed part of the rope, the thickness was too large: once again
+        if max(new_thick, 3.0 * step) >= 0.75 * width:
+            break
+        width = max(new_thick, 3.0 * step)
+    reach = COVER_WIDTHS * width
+    if (d <= reach).mean() < (dpath <= reach).mean() - COVER_LOSS:
+        return None
+    return P[keep], t[keep], new_thick
+
+
+def _same_path(W: np.ndarray, V: np.ndarray, sv: np.ndarray, width: float) -> bool:
+    """Whether the ordered polyline W (I, 3) runs along the path V (J, 3) (arclength sv (J,)):
+    every vertex within ``COVER_WIDTHS`` widths of it, never going back along it by more than
+    three widths (a path through a crossing passes the same place twice)."""
+    d, near = cKDTree(V).query(W)
+    if (d > COVER_WIDTHS * width).any():
+        return False
+    s = sv[near] if sv[near[-1]] >= sv[near[0]] else sv[-1] - sv[near]
+    return bool((np.maximum.accumulate(s) - s).max() <= 3.0 * width)
+
+
+def _contract(P: np.ndarray, S: np.ndarray, width: float, rounds: int = 2) -> np.ndarray:
+    """Seeds S (J, 3) moved onto the rope's axis: each towards the mean of the points of P (K, 3)
+    within ``width`` of it, across the points' principal direction there only (along the rope a
+    mean would draw the seeds together)."""
+    tree = cKDTree(P)
+    S = S.copy()
+    for _ in range(rounds):
+        for j, nb in enumerate(tree.query_ball_point(S, width)):
+            if len(nb) < 3:
+                continue
+            Q = P[nb]
+            m = Q.mean(axis=0)
+            _, _, vt = np.linalg.svd(Q - m, full_matrices=False)
+            step = m - S[j]
+            S[j] += step - float(step @ vt[0]) * vt[0]
+    return S
+
+
+def _along(P: np.ndarray, W: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point of P (K, 3) placed along the ordered polyline W (J, 3): (t (K,) arclength, shifted
+    to start at 0; keep (K,) bool, False for points nearly as near to a place of W more than three
+    widths away along it, beside a crossing; d (K,) distance to W)."""
+    sw = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(W, axis=0), axis=1))])
+    k = min(6, len(W))
+    dk, idx = cKDTree(W).query(P, k)
+    i0 = idx[:, 0]
+    keep = ~((np.abs(sw[idx] - sw[i0][:, None]) > 3.0 * width) & (dk < dk[:, :1] + 0.5 * width)).any(axis=1)
+    Tw = np.gradient(W, axis=0)
+    Tw /= np.maximum(np.linalg.norm(Tw, axis=1, keepdims=True), 1e-12)
+    along = np.einsum("kd,kd->k", P - W[i0], Tw[i0])
+    lo = np.where(i0 == 0, -2.0 * width, -0.5 * width)
+    hi = np.where(i0 == len(W) - 1, 2.0 * width, 0.5 * width)
+    t = sw[i0] + np.clip(along, lo, hi)
+    t -= t[keep].min() if keep.any() else t.min()
+    return np.maximum(t, 0.0), keep, _polyline_distance(P, W)
 
 
 def _polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
