@@ -55,7 +55,10 @@ from ropecpd.tracker import CROSSING  # noqa: E402
 
 N_NODES = 50
 ORDER_TOL = 3
-ESTIMATORS = ("no hints", "told", "pycpd")
+ESTIMATORS = ("no hints", "told", "pycpd", "init none", "init told")
+"""Started from the truth of the first frame: no hints, told the camera and radius, the paper's
+estimator; started by ``initialize`` on the first frame whose truth crosses itself (the rope
+already crossed): no hints, told."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -113,21 +116,24 @@ class Score:
         ou = f"{self.cross_right}/{self.cross_total}" if self.cross_total else "-"
         sp = f"{peer_t / t:5.1f}x" if np.isfinite(peer_t) and peer_t != t else f"{'':6}"
         return (
-            f" {E.mean() * 100:5.2f} {np.percentile(E, 95) * 100:5.2f} {int((E.max(axis=1) > 0.05).sum()):4d}"
+            f" {E.mean() * 100:5.2f} {np.percentile(E, 95) * 100:5.2f} {E.max() * 100:5.1f}"
+            f" {int((E.max(axis=1) > 0.05).sum()):4d}"
             f" {int(sum(self.order_bad)):4d} {self.worst_shift:3d} {ou:>9} {self.cross_bad_frames:4d}"
             f" {t * 1e3:6.2f} {sp}"
         )
 
 
 HEADER = (
-    f"{'shape':9} {'draws':>5} {'frames':>6} | {'estimator':9} | {'mean':>5} {'p95':>5} {'>5cm':>4} "
-    f"{'ord!':>4} {'max':>3} {'over/under':>9} {'ou!':>4} {'ms':>6} {'x':>6}"
+    f"{'shape':9} {'draws':>5} {'frames':>6} | {'estimator':9} | {'mean':>5} {'p95':>5} {'worst':>5} "
+    f"{'>5cm':>4} {'ord!':>4} {'max':>3} {'over/under':>9} {'ou!':>4} {'ms':>6} {'x':>6}"
 )
 LEGEND = (
-    "mean, p95: node error, cm; >5cm: frames with a node over 5 cm off; ord!: frames with a node "
+    "mean, p95, worst: node error, cm; >5cm: frames with a node over 5 cm off; ord!: frames with a node "
     f"nearest a truth node more than {ORDER_TOL} from its own index, max: the largest such shift; "
     "over/under: crossing-frames where the tracked upper strand lies a radius above the lower, ou!: "
-    "frames with one wrong; ms: median CPU ms per frame; x: speed-up over pycpd"
+    "frames with one wrong; ms: median CPU ms per frame; x: speed-up over pycpd; init none, init told: "
+    "initialize on the first frame whose truth crosses itself, then tracked from there (those frames "
+    "only; ends matched to the truth either way round)"
 )
 
 
@@ -241,6 +247,25 @@ def track(clip: Clip, scores: dict, init: dict, peer: bool, trace: dict | None) 
             )
     if trace is not None:
         trace["crossings"] = np.array([len(truth_crossings(G, clip.radius)) for G in clip.truth])
+    crossed = [k for k, G in enumerate(clip.truth) if truth_crossings(G, clip.radius)]
+    for name, told in (("init none", {}), ("init told", clip.told)):
+        if not crossed:
+            break
+        k0 = crossed[0]
+        tr = ropecpd.Tracker(N_NODES, **CROSSING, **told)
+        try:
+            X = tr.initialize(clip.ys[k0])
+        except ValueError:
+            print(f"  ({name}: initialize found no rope on frame {k0})")
+            continue
+        G = clip.truth[k0]
+        if np.linalg.norm(X - G, axis=1).mean() > np.linalg.norm(X[::-1] - G, axis=1).mean():
+            tr.reset(X[::-1].copy(), tr.rest_length)
+            X = tr.nodes
+        nodes, times, _ = run_clip(tr, clip.ys[k0 + 1 :])
+        for Xk, Gk in zip([X, *nodes], clip.truth[k0:], strict=True):
+            scores[name].add(Xk, Gk, clip.radius)
+        scores[name].times += times
     for name in ("no hints", "told"):
         tr = ropecpd.Tracker(N_NODES, **CROSSING, **(clip.told if name == "told" else {}))
         G = clip.truth[-1]
@@ -262,7 +287,7 @@ def print_shape(shape: str, draws: int, scores: dict) -> None:
         sc = scores[name]
         if not sc.errors:
             continue
-        lead = f"{shape:9} {draws:5d} {len(sc.errors):6d}" if k == 0 else f"{'':9} {'':5} {'':6}"
+        lead = f"{shape if k == 0 else '':9} {draws if k == 0 else '':>5} {len(sc.errors):6d}"
         print(f"{lead} | {name:9} |" + sc.line(peer_t if name != "pycpd" else math.nan), flush=True)
 
 
@@ -296,6 +321,8 @@ def run(kind: str, args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     try:
         for si, shape in enumerate(crossings.SHAPES):
+            if args.shapes and shape not in args.shapes:
+                continue
             scores = {k: Score() for k in ESTIMATORS}
             init = {"no hints": [], "told": []}
             draws = args.draws if kind == "geometric" else args.cell_draws
@@ -367,6 +394,7 @@ def main() -> None:
     ap.add_argument("--no-cell", action="store_true")
     ap.add_argument("--no-geometric", action="store_true")
     ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument("--shapes", nargs="+", choices=crossings.SHAPES, help="only these shapes")
     default_plot = Path(__file__).resolve().parents[1] / "docs" / "crossing_error.png"
     ap.add_argument("--plot", default=str(default_plot))
     args = ap.parse_args()

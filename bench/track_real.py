@@ -56,6 +56,7 @@ import clouds  # noqa: E402
 
 import ropecpd  # noqa: E402
 from ropecpd.initialize import resample_chain  # noqa: E402
+from ropecpd.tracker import CROSSING, PLAIN  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 N_NODES = 50
@@ -137,8 +138,8 @@ class PaperEstimator:
         return self.nodes.copy()
 
 
-def make_tracker(camera: np.ndarray, radius: float) -> ropecpd.Tracker:
-    return ropecpd.Tracker(N_NODES, radius=radius, camera=tuple(float(c) for c in camera))
+def make_tracker(camera: np.ndarray, radius: float, **config: object) -> ropecpd.Tracker:
+    return ropecpd.Tracker(N_NODES, radius=radius, camera=tuple(float(c) for c in camera), **config)
 
 
 def run_clip(est, ys: list[np.ndarray]) -> tuple[list[np.ndarray], list[float], int]:
@@ -188,7 +189,8 @@ def deform(args: argparse.Namespace) -> dict:
             idx = np.round(np.arange(0, clips.shape[1], rate / hz)).astype(int)
             idx = idx[idx < clips.shape[1]]
             for occl in (False, True):
-                rows = {k: Row([], []) for k in ("ours", "ours_init", "pycpd")}
+                names = ("ours", "ours_init", "ours X", "ours plain", "pycpd") if args.crossing else None
+                rows = {k: Row([], []) for k in names or ("ours", "ours_init", "pycpd")}
                 for ci, clip in enumerate(clips):
                     frames = clip[idx]
                     top = frames.reshape(-1, 3)
@@ -210,6 +212,10 @@ def deform(args: argparse.Namespace) -> dict:
                         ests["ours_init"] = tr2
                     except ValueError as exc:
                         print(f"  initialize failed on {rope} clip {ci}: {exc}")
+                    if args.crossing:  # through crossings on and off, whatever the default
+                        for name, kw in (("ours X", CROSSING), ("ours plain", PLAIN)):
+                            ests[name] = make_tracker(camera, args.radius, **kw)
+                            ests[name].reset(start)
                     if not args.no_peer:
                         ests["pycpd"] = PaperEstimator(start)
                     for name, est in ests.items():
@@ -577,6 +583,12 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=0.008)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument(
+        "--crossing",
+        action="store_true",
+        help="add rows started from the markers with ropecpd.tracker.CROSSING (ours X) and without "
+        "(ours plain)",
+    )
     ap.add_argument("--no-realsense", action="store_true")
     ap.add_argument(
         "--protocols",

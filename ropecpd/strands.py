@@ -136,6 +136,54 @@ def _branches(V: np.ndarray, adj: list[set[int]], spur: float) -> tuple[list[lis
     return kept, crossing
 
 
+def _turns(P: np.ndarray, reach: float) -> np.ndarray:
+    """(K,) angle the polyline P (K, 3) turns by at each vertex, between the chords to the points
+    ``reach`` before and after it along it (0 where it has not that much on either side)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    a = np.stack([np.interp(s - reach, s, P[:, d]) for d in range(3)], axis=1)
+    b = np.stack([np.interp(s + reach, s, P[:, d]) for d in range(3)], axis=1)
+    u, v = P - a, b - P
+    nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+    ok = (s >= reach) & (s <= s[-1] - reach) & (nu > 0) & (nv > 0)
+    cos = np.einsum("kd,kd->k", u, v) / np.maximum(nu * nv, 1e-300)
+    return np.where(ok, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+
+
+def _cut_sharp_turns(
+    V: np.ndarray, branches: list[list[int]], crossing: np.ndarray, width: float
+) -> tuple[list[list[int]], np.ndarray]:
+    """Branches cut where they turn by more than ``SHARP`` (over ``TANGENT`` / 2 widths either
+    side), each cut a crossing of its own, merged with crossings and cuts within ``MERGE`` widths
+    in space: where two strands cross at a shallow angle with the lower one hidden, the tree
+    may run from each strand into the other (two sharp turns facing each other) instead of
+    through a junction. A sharp turn alone (a fold) is joined again as it was."""
+    crossing = crossing.copy()
+    out: list[list[int]] = []
+    cuts: list[int] = []
+    for p in branches:
+        ang = _turns(V[p], 0.5 * TANGENT * width)
+        at = [
+            k
+            for k in range(1, len(p) - 1)
+            if ang[k] > SHARP and ang[k] >= ang[k - 1] and ang[k] >= ang[k + 1]
+        ]
+        lo = 0
+        for k in at:
+            out.append(p[lo : k + 1])
+            cuts.append(p[k])
+            crossing[p[k]] = p[k]
+            lo = k
+        out.append(p[lo:])
+    if cuts:
+        ids = np.flatnonzero(crossing >= 0)
+        for c in cuts:
+            d = np.linalg.norm(V[ids] - V[c], axis=1)
+            for o in ids[(d < MERGE * width) & (crossing[ids] != crossing[c])]:
+                old, new = crossing[o], crossing[c]
+                crossing[crossing == old] = new
+    return out, crossing
+
+
 def _end_tangent(V: np.ndarray, path: list[int], skip: float, span: float) -> np.ndarray:
     """Unit tangent pointing out of the branch ``path`` at path[0], over the vertices from
     ``skip`` to ``skip + span`` along it (the principal axis, oriented outward)."""
@@ -207,6 +255,10 @@ class _Chains:
         self.joined += 1
 
 
+SHARP = math.radians(60.0)
+"""A branch turning by more than this over a few widths is cut there and its two sides paired
+again at that place with whatever lies near (a crossing the tree went round)."""
+
 STUB = 3.0
 """A leaf branch shorter than this many cube widths, left unpaired at its crossing, is dropped."""
 
@@ -221,11 +273,10 @@ def least_bending_path(V: np.ndarray, T: scipy.sparse.csr_matrix, width: float) 
     to go through: the tree's own longest path is the rope) or has no branch."""
     adj = _adjacency(T)
     _prune(V, adj, SPUR * width)
-    if max((len(a) for a in adj), default=0) < 3:
-        return None
     branches, crossing = _branches(V, adj, MERGE * width)
+    branches, crossing = _cut_sharp_turns(V, branches, crossing, width)
     nb = len(branches)
-    if nb < 2:
+    if nb < 2 or (crossing < 0).all():
         return None
     # ends: 2 b is the start of branch b (its path[0]), 2 b + 1 its end
     pos, tan, at = [], [], []

@@ -77,11 +77,16 @@ __all__ = [
 
 
 CROSSING = {"kernel": "auto", "over_under": True}
-"""The settings that carry the tracker through the rope's own crossings (``Tracker(50, **CROSSING)``):
-on bench/track_crossing.py's six Fig. 8 shapes, 0.15-0.69 cm mean error against 0.5-4.7 cm, and
-the strand on top right at 98-100 % of crossing-frames, with DEFORM's rows unchanged; they cost
-0.2-0.5 ms a frame. Not yet the default: the repeat loop's tasks have not been measured with
-them."""
+"""The settings that carry the tracker through the rope's own crossings, the defaults since they
+were measured beside the plain tracker in one run: on bench/track_crossing.py's six Fig. 8
+shapes, 0.15-0.69 cm mean error against 0.5-4.7 cm, and the strand on top right at 98-100 % of
+crossing-frames; on bench/track_real.py --crossing (DEFORM, 3 clips a rope) the same errors to
+0.01 cm at 0.1-1 ms more a frame (5.3-8.4x pycpd); ``ropecpd repeat`` z_shape 20/20 on seeds
+14000-14019. ``PLAIN`` turns them off."""
+
+PLAIN = {"kernel": "euclidean", "over_under": False}
+"""The tracker without its handling of self-crossings (``Tracker(50, **PLAIN)``): the Euclidean
+kernel of eq. (8) every frame, crossings not held."""
 
 
 @dataclass(frozen=True)
@@ -140,16 +145,16 @@ class TrackerConfig:
         (default: half the rope length; a rope whipped at 10 Hz moves a quarter of its length).
     lost_after: poor frames in a row after which the track is lost.
     reinitialize: when lost, find the rope again in the next usable cloud.
-    kernel: the M-step's kernel G: "euclidean" (default: eq. 8 over the nodes' distances in
-        space), "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE``
-        beta), or "auto": geodesic in the frames where two strands come close (a kernel width
+    kernel: the M-step's kernel G: "euclidean" (eq. 8 over the nodes' distances in space),
+        "geodesic" (over their rest arclength along the rope, width ``GEODESIC_SHARE`` beta), or
+        "auto" (default): geodesic in the frames where two strands come close (a kernel width
         apart along the rope, within beta / 3 in space), which the Euclidean kernel would move
-        as one; Euclidean otherwise. For a rope that crosses itself, "auto" with ``over_under``.
+        as one; Euclidean otherwise (so for a rope that never comes close to itself, eq. 8).
     over_under: keep each crossing of the rope with itself in the order it was first seen with
         and its upper strand two radii above the lower one (:mod:`ropecpd.self_crossings`; seen
         from ``camera``, else from above, +z of the clouds' z-up world frame). Needs a radius:
         told, read off the clouds, or without a camera 3 sqrt of their spread across the rope.
-        Off by default until the task loop has been measured with it (see ``CROSSING``).
+        On by default (``CROSSING``; ``PLAIN`` turns it and the kernel off).
     """
 
     n_nodes: int = 50
@@ -182,8 +187,8 @@ class TrackerConfig:
     max_jump: float | None = None
     lost_after: int = 3
     reinitialize: bool = True
-    kernel: str = "euclidean"
-    over_under: bool = False
+    kernel: str = "auto"
+    over_under: bool = True
 
     def __post_init__(self) -> None:
         if int(self.n_nodes) != self.n_nodes or self.n_nodes < 3:

@@ -137,3 +137,75 @@ def test_the_geodesic_kernel_decouples_strands_far_apart_along_the_rope():
     G = _geodesic_kernel(rest, 0.98, 0.15)
     assert G[0, 49] < 1e-9 and G[0, 1] > 0.99
     assert np.linalg.eigvalsh(G).min() > -1e-10  # positive semi-definite
+
+
+def in_order(X: np.ndarray, G: np.ndarray) -> bool:
+    """Whether every node of X (N, 3) lies nearer its own truth node than any truth node 4 or
+    more places away along the rope."""
+    D = np.linalg.norm(X[:, None] - G[None], axis=2)
+    far = np.abs(np.subtract.outer(np.arange(len(X)), np.arange(len(X)))) >= 4
+    return bool((np.diag(D)[:, None] < np.where(far, D, np.inf)).all())
+
+
+def matched(X: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """X or X reversed, whichever lies nearer G (initialize's first end is arbitrary)."""
+    return (
+        X if np.linalg.norm(X - G, axis=1).mean() <= np.linalg.norm(X[::-1] - G, axis=1).mean() else X[::-1]
+    )
+
+
+@pytest.mark.parametrize("over_late", [True, False])
+@pytest.mark.parametrize("hints", [True, False])
+def test_initialize_on_a_rope_already_crossing_itself_goes_through_the_crossing(over_late, hints):
+    rng = np.random.default_rng(5 if over_late else 6)
+    C = loop_motion(over_late)[-1]
+    G = nodes_of(C)
+    kw = {"radius": R, "camera": (0.0, 0.0, 1.0)} if hints else {}
+    tr = ropecpd.Tracker(50, **CROSSING, **kw)
+    X = matched(tr.initialize(seen_from_above(C, rng)), G)
+    err = np.linalg.norm(X - G, axis=1)
+    assert err.mean() < 0.015 and err.max() < 0.04
+    assert in_order(X, G)
+    # tracked on from there, the strand on top is the true one
+    tr.reset(X, tr.rest_length)
+    for _ in range(4):
+        X = tr.update(seen_from_above(C, rng))
+    t, c = ropecpd.topology.crossings(G)[0], ropecpd.topology.crossings(X)
+    assert len(c) == 1
+    assert (t.over == t.i) == (c[0].over == c[0].i) and c[0].height >= R
+
+
+def test_the_trees_longest_path_alone_takes_a_wrong_way_through_the_same_crossing(monkeypatch):
+    """What the least bending path is for: without it, find_chain leaves the loop or a tail out."""
+    from ropecpd import initialize
+
+    rng = np.random.default_rng(5)
+    C = loop_motion(True)[-1]
+    G = nodes_of(C)
+    Y = seen_from_above(C, rng)
+    assert in_order(matched(initialize.find_chain(Y, 50).nodes, G), G)
+    monkeypatch.setattr(initialize, "_through_crossings", lambda *a: None)
+    assert not in_order(matched(initialize.find_chain(Y, 50).nodes, G), G)
+
+
+def drawn_final_shape(shape: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """bench/crossings.py's draw ``seed`` of ``shape``: its final frame seen from above (occluded
+    where it crosses itself) and its 50 truth nodes."""
+    rng = np.random.default_rng(seed)
+    seq, _ = crossings.draw_sequence(shape, rng, radius=R)
+    C = seq.centre[-1]
+    fine = np.stack([np.interp(np.linspace(0, seq.s[-1], FINE), seq.s, C[:, d]) for d in range(3)], 1)
+    return seen_from_above(fine, rng), seq.nodes(50)[-1]
+
+
+def test_initialize_finds_the_order_of_ropes_laid_in_loops_and_half_knots():
+    for seed in range(3):  # circle: one crossing, on every draw
+        Y, G = drawn_final_shape("circle", seed)
+        X = matched(ropecpd.Tracker(50).initialize(Y), G)
+        assert np.linalg.norm(X - G, axis=1).mean() < 0.01 and in_order(X, G), seed
+    # half knot (two crossings, the end turned back over the standing part): most draws within 2 cm
+    means = []
+    for seed in range(4):
+        Y, G = drawn_final_shape("half knot", seed)
+        means.append(np.linalg.norm(matched(ropecpd.Tracker(50).initialize(Y), G) - G, axis=1).mean())
+    assert sum(m < 0.02 for m in means) >= 3, means
