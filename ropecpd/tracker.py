@@ -81,8 +81,8 @@ CROSSING = {"kernel": "auto", "over_under": True}
 were measured beside the plain tracker in one run: on bench/track_crossing.py's six Fig. 8
 shapes, 0.15-0.69 cm mean error against 0.5-4.7 cm, and the strand on top right at 98-100 % of
 crossing-frames; on bench/track_real.py --crossing (DEFORM, 3 clips a rope) the same errors to
-0.01 cm at 0.1-1 ms more a frame (5.3-8.4x pycpd); ``ropecpd repeat`` z_shape 20/20 on seeds
-14000-14019. ``PLAIN`` turns them off."""
+0.01 cm at 0.1-1 ms more a frame (5.3-8.4x pycpd); ``ropecpd repeat`` z_shape 20/20 and loop 10/10 on
+seeds from 14000. ``PLAIN`` turns them off."""
 
 PLAIN = {"kernel": "euclidean", "over_under": False}
 """The tracker without its handling of self-crossings (``Tracker(50, **PLAIN)``): the Euclidean
