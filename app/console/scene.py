@@ -3,10 +3,11 @@
 What is drawn: the table and a floor grid; both arms (:class:`app.console.arms.ArmDrawing`), each
 named at its base, and a translucent copy of each (the ghosts: a replayed recovery in Review, a
 previewed motion in Repeat) with its tool marked; the camera's cloud; the tracked rope (a line
-through its nodes, and the nodes); the warped grid of the current registration (the paper's Fig.
+through its nodes, paler where it passes under itself as a knot diagram shows a crossing, and the
+nodes); the warped grid of the current registration (the paper's Fig.
 10); the taught and the warped trajectories; the task's goal; the draft's waypoints as transform
 controls, their labels stacked where waypoints lie close; where a previewed motion's grippers
-close and open; a failure's rope and cloud (Review). The cloud, the tracked rope, the warped grid
+close and open; a failure's rope and cloud (a replay in Review, a recovery taught). The cloud, the tracked rope, the warped grid
 and the goal can be hidden (:meth:`Scene.show`). Positions are world frame, metres.
 """
 
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 import viser
 
+import ropecpd.topology
 from app.cell import ARMS, JointState, Table
 from app.console.arms import ArmDrawing, to_wxyz
 from app.teaching import Observation
@@ -42,7 +44,7 @@ COLOURS = {
 }
 LEGEND = {
     "cloud": "the camera's point cloud",
-    "rope": "the rope as tracked in it (nodes yellow)",
+    "rope": "the rope as tracked in it (nodes yellow; paler where it passes under itself)",
     "goal": "the task's goal shape",
     "taught": "a trajectory as taught (or the draft's path)",
     "warped": "the trajectory warped onto the rope now",
@@ -77,6 +79,29 @@ def polyline(points: np.ndarray) -> np.ndarray:
     if len(P) < 2:
         P = np.zeros((2, 3), np.float32) if len(P) == 0 else np.repeat(P, 2, axis=0)
     return np.stack([P[:-1], P[1:]], axis=1)
+
+
+UNDER_PALE = 0.7
+"""How far toward white the lower strand is drawn where the rope crosses over itself."""
+
+
+def under_segments(nodes: np.ndarray) -> list[int]:
+    """The segments of the chain (segment k joins nodes k and k + 1) that pass under another part
+    of it seen from above (``ropecpd.topology.crossings``), sorted, each once."""
+    X = np.asarray(nodes, float).reshape(-1, 3)
+    if len(X) < 4 or not np.isfinite(X).all():
+        return []
+    return sorted({c.under for c in ropecpd.topology.crossings(X)})
+
+
+def rope_colours(n_segments: int, under: Sequence[int]) -> np.ndarray:
+    """(S, 2, 3) uint8 colours of the tracked rope's segments: the rope's colour, and paler on the
+    segments that pass under another, as a knot diagram breaks its lower strand."""
+    rgb = np.tile(np.array(COLOURS["rope"], np.float64), (n_segments, 2, 1))
+    for k in under:
+        if 0 <= k < n_segments:
+            rgb[k] += UNDER_PALE * (255.0 - rgb[k])
+    return rgb.round().astype(np.uint8)
 
 
 def segments(lines: Sequence[np.ndarray]) -> np.ndarray:
@@ -191,6 +216,7 @@ class Scene:
         self.updates: deque[SceneUpdate] = deque(maxlen=2000)
         """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
         self.drawn = 0
+        self._under: list[int] = []  # the rope's segments drawn as passing under (rope_colours)
         """Frames put in the scene since it was made."""
 
     def _hidden_points(self, name: str, colour: str, size: float) -> viser.PointCloudHandle:
@@ -247,6 +273,10 @@ class Scene:
                 self.cloud.colors = obs.cloud.colours
             nodes = obs.nodes.astype(np.float32)
             self.rope.points = polyline(nodes)
+            under = under_segments(nodes)
+            if under != self._under:  # the crossings drawn as a knot diagram does: colours change
+                self._under = under
+                self.rope.colors = rope_colours(max(1, len(nodes) - 1), under)
             self.nodes.points = nodes
             self.draw_arms(joints)
             self.drawn += 1
