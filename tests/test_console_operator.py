@@ -315,28 +315,23 @@ def test_a_waypoint_added_to_a_parked_arm_is_at_its_rest_pose(console) -> None:
 
 
 def test_the_tracked_rope_is_drawn_paler_where_it_passes_under_itself(console) -> None:
-    from app.console.scene import COLOURS, rope_colours, under_segments
+    from app.console.scene import polyline, under_segments
     from app.teaching import Observation
 
     t = np.linspace(0.0, 2.0 * np.pi, 50)
-    loop = np.c_[0.2 * np.cos(t / 2), 0.2 * np.sin(t / 2), np.zeros(50)]
-    assert under_segments(loop) == []  # a bend that does not cross
+    bend = np.c_[0.2 * np.cos(t / 2), 0.2 * np.sin(t / 2), np.zeros(50)]
+    assert under_segments(bend) == []  # a bend that does not cross
     # a rope curled once over itself (a trochoid), its later part the higher
-    crossing = np.c_[0.3 * t / (2 * np.pi) + 0.08 * np.sin(t), 0.08 * (1 - np.cos(t)), 0.01 * t / (2 * np.pi)]
-    under = under_segments(crossing)
-    assert len(under) == 1
-    c = ropecpd.topology.crossings(crossing)[0]
-    assert (
-        under == [c.under]
-        and crossing[c.under : c.under + 2, 2].mean() < crossing[c.over : c.over + 2, 2].mean()
-    )
-    colours = rope_colours(49, under)
-    assert (colours[under[0]] > np.array(COLOURS["rope"])).all()  # paler: toward white
-    assert (np.delete(colours, under, axis=0) == np.array(COLOURS["rope"], np.uint8)).all()
+    curl = np.c_[0.3 * t / (2 * np.pi) + 0.08 * np.sin(t), 0.08 * (1 - np.cos(t)), 0.01 * t / (2 * np.pi)]
+    under = under_segments(curl)
+    c = ropecpd.topology.crossings(curl)
+    assert len(c) == 1 and under == [c[0].under] and c[0].under < c[0].over
     scene = console.scene
     cloud = console.station.latest.cloud
     with console.live.hold():
-        scene.draw(Observation(cloud, crossing, cloud.time, None), console._joints())
-        assert (np.asarray(scene.rope.colors)[under[0]] == colours[under[0]]).all()
-        scene.draw(Observation(cloud, loop, cloud.time, None), console._joints())
-        assert (np.asarray(scene.rope.colors) == np.array(COLOURS["rope"], np.uint8)).all()
+        scene.draw(Observation(cloud, curl, cloud.time, None), console._joints())
+        assert scene.rope_under.visible
+        assert np.allclose(scene.rope_under.points, polyline(curl)[under])  # drawn pale, not red
+        assert np.allclose(scene.rope.points, np.delete(polyline(curl), under, axis=0))
+        scene.draw(Observation(cloud, bend, cloud.time, None), console._joints())
+        assert not scene.rope_under.visible and len(scene.rope.points) == len(bend) - 1

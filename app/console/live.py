@@ -40,6 +40,7 @@ class LiveView:
 
     def __post_init__(self) -> None:
         self.stopped = threading.Event()
+        self._turn = threading.Lock()  # held through a turn of the loop (a frame taken and drawn)
         self._thread = threading.Thread(target=self._run, name="console-loop", daemon=True)
 
     def start(self) -> None:
@@ -52,8 +53,11 @@ class LiveView:
 
     @contextlib.contextmanager
     def hold(self) -> Iterator[None]:
-        """Pause the loop in this block (a script or a benchmark driving the cell itself)."""
+        """Pause the loop in this block (a script or a benchmark driving the cell itself); a turn
+        under way ends first, so nothing of the loop's is drawn over what the block draws."""
         self.paused.set()
+        with self._turn:
+            pass
         try:
             yield
         finally:
@@ -83,10 +87,12 @@ class LiveView:
                 time.sleep(0.02)
                 continue
             try:
-                obs = self._observe(dt)
+                with self._turn:
+                    obs = None if self.paused.is_set() else self._observe(dt)
+                    if obs is not None:
+                        self.draw(obs)
                 if obs is None:
                     continue
-                self.draw(obs)
                 if now - last_status >= STATUS_SECONDS:
                     self.status(obs)
                     last_status = now

@@ -7,8 +7,9 @@ through its nodes, paler where it passes under itself as a knot diagram shows a 
 nodes); the warped grid of the current registration (the paper's Fig.
 10); the taught and the warped trajectories; the task's goal; the draft's waypoints as transform
 controls, their labels stacked where waypoints lie close; where a previewed motion's grippers
-close and open; a failure's rope and cloud (a replay in Review, a recovery taught). The cloud, the tracked rope, the warped grid
-and the goal can be hidden (:meth:`Scene.show`). Positions are world frame, metres.
+close and open; a failure's rope and cloud (a replay in Review, a recovery taught). The cloud,
+the tracked rope, the warped grid and the goal can be hidden (:meth:`Scene.show`). Positions are
+world frame, metres.
 """
 
 from __future__ import annotations
@@ -94,14 +95,9 @@ def under_segments(nodes: np.ndarray) -> list[int]:
     return sorted({c.under for c in ropecpd.topology.crossings(X)})
 
 
-def rope_colours(n_segments: int, under: Sequence[int]) -> np.ndarray:
-    """(S, 2, 3) uint8 colours of the tracked rope's segments: the rope's colour, and paler on the
-    segments that pass under another, as a knot diagram breaks its lower strand."""
-    rgb = np.tile(np.array(COLOURS["rope"], np.float64), (n_segments, 2, 1))
-    for k in under:
-        if 0 <= k < n_segments:
-            rgb[k] += UNDER_PALE * (255.0 - rgb[k])
-    return rgb.round().astype(np.uint8)
+def pale(rgb: tuple[int, int, int], amount: float = UNDER_PALE) -> tuple[int, int, int]:
+    """``rgb`` taken ``amount`` of the way to white."""
+    return tuple(round(c + amount * (255 - c)) for c in rgb)  # type: ignore[return-value]
 
 
 def segments(lines: Sequence[np.ndarray]) -> np.ndarray:
@@ -192,6 +188,9 @@ class Scene:
             "/cloud", empty, colors=COLOURS["cloud"], point_size=0.004, precision="float32"
         )
         self.rope = scene.add_line_segments("/rope", polyline(empty), COLOURS["rope"], thickness=0.008)
+        self.rope_under = scene.add_line_segments(
+            "/rope/under", polyline(empty), pale(COLOURS["rope"]), thickness=0.008, visible=False
+        )
         self.nodes = scene.add_point_cloud(
             "/rope_nodes", empty, colors=COLOURS["nodes"], point_size=0.012, precision="float32"
         )
@@ -216,7 +215,6 @@ class Scene:
         self.updates: deque[SceneUpdate] = deque(maxlen=2000)
         """The last frames put in the scene (cloud, tracked rope, arms), oldest first."""
         self.drawn = 0
-        self._under: list[int] = []  # the rope's segments drawn as passing under (rope_colours)
         """Frames put in the scene since it was made."""
 
     def _hidden_points(self, name: str, colour: str, size: float) -> viser.PointCloudHandle:
@@ -272,11 +270,17 @@ class Scene:
             if obs.cloud.colours is not None and len(pts):
                 self.cloud.colors = obs.cloud.colours
             nodes = obs.nodes.astype(np.float32)
-            self.rope.points = polyline(nodes)
+            # where it passes under itself, the lower strand pale, as a knot diagram breaks it
+            # (two lines: viser's per-vertex line colours come out white)
+            line = polyline(nodes)
             under = under_segments(nodes)
-            if under != self._under:  # the crossings drawn as a knot diagram does: colours change
-                self._under = under
-                self.rope.colors = rope_colours(max(1, len(nodes) - 1), under)
+            if under:
+                self.rope_under.points = line[under]
+                rest = np.delete(line, under, axis=0)
+                line = rest if len(rest) else line[:1, :1].repeat(2, axis=1)  # none left: a point
+            self.rope.points = line
+            if bool(under) != self.rope_under.visible:  # a child of the rope: hidden with it
+                self.rope_under.visible = bool(under)
             self.nodes.points = nodes
             self.draw_arms(joints)
             self.drawn += 1
