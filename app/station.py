@@ -89,6 +89,7 @@ class Station:
         # takes its clouds elsewhere passes ``isinstance`` (it finds ``cloud_and_view`` through
         # ``__getattr__``), and the depth would not be of its cloud
         self._depth = issubclass(type(cell), DepthCell)
+        self._streams = isinstance(cell, StreamingCell)  # asked once, not at every frame
         self.holds: dict[str, Hold] = {}
         """The holds the tracker is told of, per arm (see the class docstring)."""
 
@@ -139,8 +140,7 @@ class Station:
         """A block whose frames follow a motion (``observe`` here may track a cloud one frame
         late, rendered while the previous frame was tracked, where the cell's camera can:
         :class:`app.cell.StreamingCell`); what is planned on is observed outside it."""
-        cell = self.cell
-        with cell.streaming() if isinstance(cell, StreamingCell) else contextlib.nullcontext():
+        with self.cell.streaming() if self._streams else contextlib.nullcontext():  # type: ignore[attr-defined]
             yield
 
     def step(self, seconds: float) -> None:
