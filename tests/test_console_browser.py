@@ -368,9 +368,8 @@ def test_docs_and_redoc_render_with_no_network(console: object, page: object) ->
         url = route.request.url
         if url.startswith(("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")):
             route.continue_()
-        else:  # Redoc's footer asks its CDN for a logo (an image; the page renders without it)
-            if route.request.resource_type != "image":
-                outside.append(url)
+        else:  # nothing, not even ReDoc's footer logo (the service's page policy refuses it)
+            outside.append(url)
             route.abort()
 
     page2.route("**/*", local_only)
