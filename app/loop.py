@@ -45,7 +45,7 @@ from app.cell import (
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
-from server.library import Failure, Library, LibraryError, Plan
+from server.library import TRACKERS, Failure, Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
 """An arm within this distance (metres) of a waypoint is there (its gripper may act)."""
@@ -365,6 +365,12 @@ class Repeater:
         run (None: it may run)."""
         return too_many_recoveries(rp, self.recovery_moves)
 
+    def track_for(self, task: str) -> bool:
+        """Track the rope as ``task`` asks (its library's ``tracker`` setting,
+        ``server.library.TRACKERS``; ``app.station.Station.configure``): True when the tracker
+        changed, and finds the rope afresh in the next frame."""
+        return self.station.configure(TRACKERS[self.library.task(task).tracker])
+
     def clear_view(self) -> None:
         """The arms that hold nothing to their rest poses, the rope settled and tracked
         (:func:`clear_view`); what the loop does before its first decision and after each step."""
@@ -577,6 +583,7 @@ class Repeater:
     def run_step(self, task: str) -> StepReport:
         """Clear the view, plan one step and run it (nothing moves when it needs a recovery)."""
         self._stop.clear()
+        self.track_for(task)
         self.clear_view()
         return self.decide(task)
 
@@ -586,6 +593,7 @@ class Repeater:
         beyond ``MAX_RECOVERY_MOVES``. max_steps: decisions at most (default 2 x steps + 2, plus
         the recovery moves allowed). Returns one report per decision."""
         self.begin()
+        self.track_for(task)
         steps = self.library.task(task).steps
         last = steps[-1].name if steps else None
         limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES

@@ -7,6 +7,7 @@ one :class:`Station`: a fresh cloud, tracked (never the simulator's ground truth
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,10 +76,11 @@ class Station:
         self, cell: Cell, tracker: ropecpd.Tracker | None = None, *, cloud_target: int | None = None
     ):
         self.cell = cell
-        if tracker is None:
-            hints = cell.tracking_hints() if isinstance(cell, HintedCell) else TrackingHints()
-            tracker = ropecpd.Tracker(**hints.tracker_config())  # type: ignore[arg-type]
-        self.tracker = tracker
+        self._own = tracker is None
+        """The station made its tracker (``configure`` may make another); else it was given one."""
+        self.setting: Mapping[str, object] = {}
+        """The tracker keywords the station's own tracker was made with beside the cell's hints."""
+        self.tracker = self._make_tracker() if tracker is None else tracker
         self.cloud_target = cloud_target
         self.lock = threading.RLock()
         self.latest: Observation | None = None
@@ -89,6 +91,25 @@ class Station:
         self._depth = issubclass(type(cell), DepthCell)
         self.holds: dict[str, Hold] = {}
         """The holds the tracker is told of, per arm (see the class docstring)."""
+
+    def _make_tracker(self) -> ropecpd.Tracker:
+        cell = self.cell
+        hints = cell.tracking_hints() if isinstance(cell, HintedCell) else TrackingHints()
+        return ropecpd.Tracker(**{**hints.tracker_config(), **self.setting})  # type: ignore[arg-type]
+
+    def configure(self, setting: Mapping[str, object]) -> bool:
+        """Track with the ``ropecpd.Tracker`` keywords ``setting`` beside the cell's hints (a
+        task's tracker setting, ``server.library.TRACKERS``): a tracker made so replaces the
+        station's own, which finds the rope afresh in the next frame. Returns whether it changed;
+        a station given its tracker keeps it (its maker chose it)."""
+        with self.lock:
+            if not self._own or dict(setting) == dict(self.setting):
+                return False
+            self.setting = dict(setting)
+            self.tracker = self._make_tracker()
+            self._started = False
+            self.holds.clear()
+            return True
 
     def observe(self) -> Observation:
         """Take a cloud and track the rope in it (the first frame finds the rope from scratch)."""

@@ -45,7 +45,7 @@ import ropecpd
 from app.cell import ARMS, LimitedCell, RestingCell
 from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, clear_view
 from app.station import Hold, Observation, Station
-from server.library import Library, LibraryError
+from server.library import TRACKERS, Library, LibraryError
 from server.security import check_name
 
 __all__ = [
@@ -170,6 +170,8 @@ class TeachSession:
         existing = self.library.tasks.get(task)
         if existing is not None and existing.find(name) is not None:
             raise ValueError(f"task {task!r} has a step or recovery named {name!r} already")
+        if existing is not None:
+            self.station.configure(TRACKERS[existing.tracker])
         state = self.station.state()
         with self._lock:
             self.draft = Draft(task, name, "step", state, index=index)

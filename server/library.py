@@ -44,6 +44,10 @@ from .topics import GRID_COLOR
 log = logging.getLogger(__name__)
 
 Kind = Literal["step", "recovery"]
+TRACKERS: dict[str, dict[str, object]] = {"default": {}, "crossing": dict(ropecpd.tracker.CROSSING)}
+"""Tracker settings a task may ask for, as ``ropecpd.Tracker`` keywords beside what the cell tells:
+"default", or "crossing" (``ropecpd.tracker.CROSSING``: the tracker follows the rope through its
+own crossings and keeps which strand is on top, for a task whose rope crosses itself)."""
 MAX_FAILURES = 1000
 
 
@@ -171,7 +175,9 @@ class Plan:
 @dataclass
 class Task:
     """A task: its taught steps in order, its recoveries in the order they were taught (each a
-    ``ropecpd.Scenario``), its failures by id and its goal shape."""
+    ``ropecpd.Scenario``), its failures by id, its goal shape and the tracker setting its rope is
+    tracked with (``tracker``, a name of :data:`TRACKERS`: every state the planner matches, the
+    goal included, is tracked so)."""
 
     name: str
     path: Path
@@ -180,6 +186,7 @@ class Task:
     recoveries: list[ropecpd.Scenario] = field(default_factory=list)
     failures: dict[str, Failure] = field(default_factory=dict)
     goal: np.ndarray | None = None
+    tracker: str = "default"
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _planner: ropecpd.Planner | None = field(default=None, repr=False)
 
@@ -217,6 +224,7 @@ def _write_task(task: Task) -> None:
             threshold=task.threshold,
             steps=[s.name for s in task.steps],
             goal=None if task.goal is None else task.goal.tolist(),
+            tracker=task.tracker,
         )
         messages.log(f, "/task", header, t0)
         if task.goal is not None:
@@ -247,6 +255,7 @@ def _task_from_records(path: Path, records: list[tuple[RecordedMessage, messages
         path=path,
         threshold=header.threshold,
         goal=None if header.goal is None else np.asarray(header.goal, dtype=np.float64),
+        tracker=header.tracker,
     )
     names: set[str] = set()
     for _, rec in records:
@@ -466,6 +475,18 @@ class Library:
             )
         except ValueError as exc:
             raise LibraryError(422, f"not a valid {kind}: {exc}") from None
+
+    def set_tracker(self, task_name: str, tracker: str) -> Task:
+        """Track the task's rope with the setting ``tracker`` (a name of :data:`TRACKERS`); a new
+        task name makes the task (before its first step is taught, so that every state is
+        tracked so)."""
+        if tracker not in TRACKERS:
+            raise LibraryError(422, f"unknown tracker setting {tracker!r}; known: {', '.join(TRACKERS)}")
+        task = self._task_or_new(task_name)
+        with task.lock:
+            old, task.tracker = task.tracker, tracker
+            self._save(task, lambda: setattr(task, "tracker", old))
+            return task
 
     def set_goal(self, task_name: str, goal: np.ndarray) -> Task:
         task = self.task(task_name)

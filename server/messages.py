@@ -30,13 +30,15 @@ class AppMessage(BaseModel):
 
 
 class TaskRecord(AppMessage):
-    """A task's header: its name, threshold, the order of its steps and its goal shape."""
+    """A task's header: its name, threshold, the order of its steps, its goal shape and how its
+    rope is tracked (``tracker``: a name of ``server.library.TRACKERS``; "default" when absent)."""
 
     schema_name: ClassVar[str] = "ropecpd.Task"
     name: Name
     threshold: float = Field(ge=0, le=1)
     steps: list[str]
     goal: Points | None = None
+    tracker: Literal["default", "crossing"] = "default"
     format: Literal["1", "2"] = FORMAT
 
 

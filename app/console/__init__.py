@@ -64,6 +64,7 @@ from app.sim.camera import CameraModel
 from app.sim.cell import SimCell, SimConfig
 from app.stream import CellStream
 from app.teaching import Observation, Repeater, RepeatPlan, Station, StepReport, TeachSession
+from server.library import TRACKERS
 from server.security import check_name
 from server.settings import Settings
 
@@ -130,6 +131,8 @@ class Console:
         self._api: Any = None  # the service's uvicorn server, when started here
         self.task = task or next(iter(sorted(self.library.tasks)), DEFAULT_TASK)
         """The task the panels teach, repeat and review."""
+        if self.task in self.library.tasks:  # track its rope as the task asks
+            station.configure(TRACKERS[self.library.tasks[self.task].tracker])
         self._arms_shown = 0.0  # when the arms' line was written last (time.monotonic())
         self.stream = stream
         """The cell streamed live to Foxglove (``ropecpd console --foxglove``), or None."""
@@ -391,6 +394,9 @@ class Console:
         if self.task_dropdown.value != name:
             self.task_dropdown.value = name
         self.task = name
+        known = self.library.tasks.get(name)
+        if known is not None:  # track its rope as the task asks (a new task: the default)
+            self.station.configure(TRACKERS[known.tracker])
         self.teach_panel.step_name.value = self.teach_panel.next_step_name()
         self.scene.draw_goal(self._goal())
         self.repeat_panel.clear()  # the last task's decision is not this one's
