@@ -83,12 +83,17 @@ class Move:
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """A shipped task: its name, its steps as scripted moves, and whether its goal is a loop."""
+    """A shipped task: its name, its steps as scripted moves, whether its goal is a loop, the knot
+    it ties (judged by topology alone: ``Judge``) and how its rope is tracked (``tracker``, a name
+    of ``server.library.TRACKERS``, kept in the task's library file; a rope that crosses itself
+    needs "crossing")."""
 
     name: str
     moves: tuple[Move, ...]
     loop: bool = False
     description: str = ""
+    knot: str | None = None
+    tracker: str = "default"
 
 
 FOLD_LEFT = Move(
@@ -198,6 +203,8 @@ def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropec
     """Teach every step of ``task`` once on the rope the station's cell holds now, then record the
     goal shape (the tracked rope after the last step). Returns the taught scenarios."""
     teach = TeachSession(station, library)
+    if task.tracker != "default" or task.name in library.tasks:
+        library.set_tracker(task.name, task.tracker)  # before the first step: every state tracked so
     out = []
     for move in task.moves:
         draft = teach.start_step(task.name, move.name)
@@ -265,12 +272,14 @@ class Judge:
     starts): the final rope must be within ``tol`` of the goal in shape distance; where the goal
     closes a loop (``closed_loop``), the final rope must too; where the goal ties a knot
     (``ropecpd.topology.knot_type`` after the standard closure), the final rope must tie the same
-    one. The same judge serves ``ropecpd repeat`` and the console's verdict."""
+    one, and then the knot alone decides (``shape`` False: a knot is judged by topology, not by
+    shape distance). The same judge serves ``ropecpd repeat`` and the console's verdict."""
 
     goal: np.ndarray
     tol: float
     loop: bool
     knot: str | None
+    shape: bool = True
 
     @staticmethod
     def of(goal: np.ndarray, tol: float, loop: bool = False) -> Judge:
@@ -282,6 +291,7 @@ class Judge:
             tol=tol,
             loop=loop or closed_loop(goal),
             knot=None if knot == "unknot" else knot,
+            shape=knot == "unknot",
         )
 
     @staticmethod
@@ -296,8 +306,12 @@ class Judge:
         d = shape_distance(self.goal, final)
         loop = closed_loop(final) if self.loop else None
         knot = topology.knot_type(final) if self.knot is not None else None
-        ok = d <= self.tol and (loop is None or loop) and (knot is None or knot == self.knot)
-        why = f"shape distance {d:.3f} (tolerance {self.tol:.3f})"
+        ok = (
+            (d <= self.tol or not self.shape)
+            and (loop is None or loop)
+            and (knot is None or knot == self.knot)
+        )
+        why = f"shape distance {d:.3f}" + (f" (tolerance {self.tol:.3f})" if self.shape else " (not judged)")
         if loop is not None:
             why += ", closed loop" if loop else ", no closed loop"
         if knot is not None:
@@ -307,15 +321,14 @@ class Judge:
 
 def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Verdict:
     """Success of a repeat of a shipped task whose rope ended as ``final`` (N, 3), against the
-    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`."""
-    knot = topology.knot_type(goal)
-    judged = Judge(
-        goal=np.asarray(goal, float),
-        tol=tol,
-        loop=task.loop or closed_loop(goal),
-        knot=None if knot == "unknot" else knot,
-    )
-    return judged.verdict(final)
+    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`. A task that
+    ties a knot (``TaskSpec.knot``) is judged by that knot alone: tied when the final rope, closed
+    far outside the knot (``ropecpd.topology.closed``), is that knot."""
+    if task.knot is not None:
+        return Judge(goal=np.asarray(goal, float), tol=tol, loop=False, knot=task.knot, shape=False).verdict(
+            final
+        )
+    return Judge.of(goal, tol, loop=task.loop).verdict(final)
 
 
 # --------------------------------------------------------------------------------------------
@@ -324,9 +337,11 @@ def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Ve
 
 def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
     """Teach task ``name`` on its training scene in a fresh simulated cell and write
-    ``out/<name>.mcap`` (its steps and goal shape); an existing file is replaced. The goal is the
-    simulator's rope after the last step (the tracker's view of a rope crossing itself is not
-    trusted as a reference; the judge compares the simulator's ropes)."""
+    ``out/<name>.mcap`` (its steps, goal shape and tracker setting); an existing file is replaced.
+    With the default tracker the goal is the simulator's rope after the last step (that tracker's
+    view of a rope crossing itself is not trusted as a reference; the judge compares the
+    simulator's ropes); a task tracked through its crossings (``TaskSpec.tracker``) keeps the
+    tracked goal, so that every state its planner matches comes from the tracker."""
     from app.scenes import training_rope
     from app.sim import SimCell
 
@@ -339,7 +354,9 @@ def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
         settle(station)
         teach_task(task, station, library)
         truth = cell.ground_truth()
-        if truth is not None:
+        if truth is not None and task.tracker == "default":
+            # the default tracker's view of a rope crossing itself is no reference (``loop``); a
+            # task tracked through its crossings keeps its tracked goal
             library.set_goal(name, truth)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.mcap"

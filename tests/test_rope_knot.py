@@ -5,6 +5,7 @@ and measures it at other settings)."""
 from __future__ import annotations
 
 import numpy as np
+import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -215,3 +216,44 @@ def test_a_two_arm_move_out_of_reach_is_refused_before_anything_moves() -> None:
         np.testing.assert_array_equal(cell.ground_truth(), rope)
         for arm in cell.arms:
             np.testing.assert_array_equal(cell.joints(arm).positions, joints[arm])
+
+
+def pull_ends_apart(cell: SimCell, distance: float, speed: float = 0.05) -> np.ndarray:
+    """Hold the rope's two end capsules and draw them ``distance`` metres further apart along the
+    line through them, on the table, at ``speed`` m/s each; let go, settle. The final rope (N, 3)."""
+    X = cell.ground_truth()
+    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
+    out /= np.linalg.norm(out)
+    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
+    steps = int(np.ceil(0.5 * distance / speed / cell.config.time_step))
+    for k in range(1, steps + 1):
+        for hold, away in ends:
+            hold.move(hold.start + 0.5 * distance * k / steps * away)
+        cell.step(cell.config.time_step)
+    for hold, _ in ends:
+        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+    cell.step(0.5)
+    return cell.ground_truth()
+
+
+def test_a_loose_overhand_knot_stays_a_trefoil_when_its_ends_are_pulled_ten_centimetres_apart() -> None:
+    cfg = SimConfig()
+    nodes = overhand_knot(n_nodes=cfg.rope_nodes, length=cfg.rope_length, radius=cfg.rope_radius)
+    with SimCell(cfg) as cell:
+        cell.reset(3, nodes=nodes)
+        before = cell.ground_truth()
+        after = pull_ends_apart(cell, 0.10)
+    assert np.linalg.norm(after[-1] - after[0]) >= np.linalg.norm(before[-1] - before[0]) + 0.08
+    assert topology.knot_type(after) == "trefoil"
+
+
+def test_a_knot_task_is_judged_by_topology_alone() -> None:
+    from app.tasks import TaskSpec, judge
+
+    knot = overhand_knot()
+    spec = TaskSpec("tie", (), knot="trefoil", tracker="crossing")
+    far = np.column_stack([np.linspace(-0.5, 0.5, 50), np.zeros(50), np.full(50, 0.008)])
+    tied = judge(spec, far, knot, tol=0.01)  # far from the goal's shape, yet tied
+    assert tied.success and tied.knot == "trefoil" and "not judged" in tied.detail
+    untied = judge(spec, knot, far, tol=10.0)
+    assert not untied.success and untied.knot == "unknot"
