@@ -136,6 +136,28 @@ TASKS: dict[str, TaskSpec] = {
         loop=True,
         description="four steps ending with the rope crossing itself in a closed loop (Fig. 10)",
     ),
+    "knot": TaskSpec(
+        "knot",
+        (
+            # curl the rope's middle round into a loop: each step lays the next point of it down
+            Move("bend", "left", grasp=(-0.07, 0.0), place=(-0.095, 0.063), lift=0.03, from_end=None),
+            Move("arc", "left", grasp=(-0.02, 0.046), place=(-0.136, 0.126), lift=0.03, from_end=None),
+            Move("round", "left", grasp=(-0.062, 0.107), place=(-0.209, 0.107), lift=0.03, from_end=None),
+            # the tail crosses over the loop's first side: the loop is closed
+            Move("close", "left", grasp=(-0.151, 0.096), place=(-0.224, 0.051), lift=0.03, from_end=None),
+            # the end goes round beside the loop, then the loop's far side is laid over it
+            Move(
+                "tail-round", "left", grasp=(0.088, 0.055), via=((0.02, 0.16),), place=(-0.1, 0.16), lift=0.03
+            ),
+            Move("over-tail", "left", grasp=(-0.171, 0.12), place=(-0.07, 0.25), lift=0.03, from_end=None),
+            # the end, inside the loop now, goes out over the loop's other side
+            Move("tuck", "left", grasp=(-0.105, 0.2), place=(-0.22, 0.26), lift=0.03),
+        ),
+        description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
+        "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
+        knot="trefoil",
+        tracker="crossing",
+    ),
 }
 
 
