@@ -1,6 +1,6 @@
 """The shipped tasks, their scripted teacher, and how a repeat is judged against a task's goal.
 
-Two tasks, each taught once on the training scene (``app.scenes.training_rope``: a straight rope
+Three tasks, each taught once on the training scene (``app.scenes.training_rope``: a straight rope
 along x), one demonstration per step, through the console's own teaching path
 (``app.teaching.TeachSession``: the rope state X_s comes from the tracker when a step starts, the
 arm follows every waypoint by IK, grippers act at their waypoints, the step is saved to the task
@@ -12,6 +12,16 @@ drags each waypoint where an operator would.
 * ``loop`` (the first stage of a knot, as in Fig. 10): four steps. The two folds of ``z_shape``,
   then the left arm swings the upper tail out of the way, then the right arm lifts the lower end
   over the middle of the rope and lays it down beyond: the rope crosses itself and closes a loop.
+* ``knot`` (Fig. 10's overhand knot): seven steps of the left arm, the right arm for the last two
+  (at the far side of the table, too near the left arm's base). Three lay the middle of the rope
+  round into a loop, point by point; the fourth carries the tail back across the loop's first side
+  (the tail on top: the loop is closed); the fifth lays the end round beside the loop; the sixth
+  lays the loop's far side out over the tail, so that the end lies inside the loop, under its
+  first side; the seventh lays the end out over the loop's other side. Along the rope from the
+  standing end: under, over, under, over, under, over: a trefoil. Only laying strands over others
+  (never passing one under) ties it because the sixth step lays a strand taught earlier over one
+  laid later; an end only ever laid over the rope gives an unknot. The knot is judged by topology
+  alone (``TaskSpec.knot``).
 
 Every step is one move of one arm (``Move``): come down on the tracked node nearest a point,
 close, lift, pass over some points, lay the rope down at a point, open, rise.
@@ -58,6 +68,8 @@ LOOP_MIN_NODES = 10
 """A crossing closes a loop when at least this many nodes lie between its two strands."""
 GRASP_DZ = 0.004
 """The tool comes down this far above a tracked node's centre to grasp it, metres."""
+ROPE_RADIUS = 0.008
+"""The rope's radius, metres: a rope on the table has its centre this far above the top."""
 APPROACH = 0.08
 """Height above the grasp and the place point at which the tool arrives and leaves, metres."""
 
@@ -68,8 +80,10 @@ class Move:
     ``lift`` metres, passes over ``via`` (x, y points), lays it at ``place`` and lets go. Points
     are in the training frame (``app.scenes.to_table`` puts them on the table).
 
-    from_end: grasp the node this many nodes in from the chain end nearest ``grasp`` (an
-    operator grasps an end a little way in); None grasps the tracked node nearest ``grasp``.
+    from_end: grasp the node this many nodes in from an end of the chain, of the two such nodes
+    the one nearer ``grasp`` (an operator grasps an end a little way in, or a point of the rope
+    counted along it where strands lie close together); None grasps the tracked node nearest
+    ``grasp``.
     """
 
     name: str
@@ -140,18 +154,18 @@ TASKS: dict[str, TaskSpec] = {
         "knot",
         (
             # curl the rope's middle round into a loop: each step lays the next point of it down
-            Move("bend", "left", grasp=(-0.07, 0.0), place=(-0.095, 0.063), lift=0.03, from_end=None),
-            Move("arc", "left", grasp=(-0.02, 0.046), place=(-0.136, 0.126), lift=0.03, from_end=None),
-            Move("round", "left", grasp=(-0.062, 0.107), place=(-0.209, 0.107), lift=0.03, from_end=None),
+            Move("bend", "left", grasp=(-0.07, 0.0), place=(-0.095, 0.063), lift=0.03, from_end=21),
+            Move("arc", "left", grasp=(-0.02, 0.046), place=(-0.136, 0.126), lift=0.03, from_end=24),
+            Move("round", "left", grasp=(-0.062, 0.107), place=(-0.209, 0.107), lift=0.03, from_end=20),
             # the tail crosses over the loop's first side: the loop is closed
-            Move("close", "left", grasp=(-0.151, 0.096), place=(-0.224, 0.051), lift=0.03, from_end=None),
+            Move("close", "left", grasp=(-0.151, 0.096), place=(-0.224, 0.051), lift=0.03, from_end=17),
             # the end goes round beside the loop, then the loop's far side is laid over it
             Move(
-                "tail-round", "left", grasp=(0.088, 0.055), via=((0.02, 0.16),), place=(-0.1, 0.16), lift=0.03
+                "tail-round", "left", grasp=(0.088, 0.055), via=((0.02, 0.14),), place=(-0.1, 0.14), lift=0.03
             ),
-            Move("over-tail", "left", grasp=(-0.171, 0.12), place=(-0.07, 0.25), lift=0.03, from_end=None),
+            Move("over-tail", "right", grasp=(-0.171, 0.12), place=(-0.07, 0.22), lift=0.03, from_end=23),
             # the end, inside the loop now, goes out over the loop's other side
-            Move("tuck", "left", grasp=(-0.105, 0.2), place=(-0.22, 0.26), lift=0.03),
+            Move("tuck", "right", grasp=(-0.105, 0.18), place=(-0.24, 0.22), lift=0.03),
         ),
         description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
         "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
@@ -179,8 +193,8 @@ def grasp_node(move: Move, state: np.ndarray) -> int:
     target = to_table(move.grasp)
     if move.from_end is None:
         return int(np.argmin(np.linalg.norm(X[:, :2] - target, axis=1)))
-    first = np.linalg.norm(X[0, :2] - target) <= np.linalg.norm(X[-1, :2] - target)
-    return move.from_end if first else len(X) - 1 - move.from_end
+    a, b = move.from_end, len(X) - 1 - move.from_end
+    return a if np.linalg.norm(X[a, :2] - target) <= np.linalg.norm(X[b, :2] - target) else b
 
 
 def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, str]]:
@@ -189,6 +203,7 @@ def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.n
     place point, down at it (open), up again."""
     X = np.asarray(state, dtype=np.float64)
     g = X[grasp_node(move, X)] + [0.0, 0.0, GRASP_DZ]
+    g[2] = max(g[2], ROPE_RADIUS + GRASP_DZ)  # a node tracked into the table is grasped on it
     R = tool_down(move.arm)
     up = np.array([0.0, 0.0, APPROACH])
     lift = np.array([0.0, 0.0, move.lift])
