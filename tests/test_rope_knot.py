@@ -257,3 +257,39 @@ def test_a_knot_task_is_judged_by_topology_alone() -> None:
     assert tied.success and tied.knot == "trefoil" and "not judged" in tied.detail
     untied = judge(spec, knot, far, tol=10.0)
     assert not untied.success and untied.knot == "unknot"
+
+
+def test_the_knot_tasks_moves_tie_a_trefoil_that_stays_one_with_its_ends_pulled_apart() -> None:
+    from app.scenes import training_rope
+    from app.tasks import move_waypoints, spec
+
+    with SimCell(SimConfig()) as cell:
+        cell.reset(0, nodes=training_rope(cell.config.rope_nodes, cell.config.rope_length))
+        for move in spec("knot").moves:  # each move from the simulator's rope, as the teacher's
+            wps = [Waypoint(move.arm, p, R, g) for p, R, g in move_waypoints(move, cell.ground_truth())]
+            trajectories = {move.arm: wps}
+            assert cell.check_motion(trajectories) is None  # within the cell's limits
+            assert cell.execute(trajectories).status == "reached"
+            cell.park()
+        tied = cell.ground_truth()
+        pulled = pull_ends_apart(cell, 0.10)
+    for X in (tied, pulled):
+        assert topology.knot_type(X) == "trefoil"
+        found = topology.crossings(X)
+        assert len(found) == 3  # the knot's own three crossings, one strand lying on the other
+        assert min(c.height for c in found) > 0.5 * SimConfig().rope_radius
+
+
+def test_a_grasp_counted_along_the_rope_takes_the_nearer_of_the_two_nodes_so_far_in() -> None:
+    from app.scenes import to_table
+    from app.tasks import Move, grasp_node
+
+    # a rope folded back on itself: nodes 0-29 along x, 30-49 back beside them; node 17 lies
+    # nearer the end at node 49 than the end at node 0, yet it is node 17 that lies there
+    X = np.zeros((50, 3))
+    X[:30, 0] = 0.02 * np.arange(30)
+    X[30:, 0], X[30:, 1] = 0.58 - 0.02 * np.arange(20), 0.05
+    train = np.linalg.inv(to_table(np.eye(2)))  # table to training frame
+    for k, other in ((17, 32), (32, 17)):
+        p = tuple(X[k, :2] @ train)
+        assert grasp_node(Move("m", "left", grasp=p, place=p, from_end=17), X) == k != other
