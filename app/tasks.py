@@ -170,7 +170,11 @@ TASKS: dict[str, TaskSpec] = {
         description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
         "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
         knot="trefoil",
-        tracker="crossing",
+        # tracked as the other tasks: with the crossing tracker the planner's crossing check (the
+        # taught starts' tracked crossings against the rope's) turned the next step down after
+        # "round" or "tail-round" in every repeat (0 of 20 tied, seeds 31000-31019), where the
+        # crossings of the taught and the repeated ropes, marginal in height, were seen differently
+        tracker="default",
     ),
 }
 
