@@ -5,6 +5,7 @@ and measures it at other settings)."""
 from __future__ import annotations
 
 import numpy as np
+import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -215,3 +216,80 @@ def test_a_two_arm_move_out_of_reach_is_refused_before_anything_moves() -> None:
         np.testing.assert_array_equal(cell.ground_truth(), rope)
         for arm in cell.arms:
             np.testing.assert_array_equal(cell.joints(arm).positions, joints[arm])
+
+
+def pull_ends_apart(cell: SimCell, distance: float, speed: float = 0.05) -> np.ndarray:
+    """Hold the rope's two end capsules and draw them ``distance`` metres further apart along the
+    line through them, on the table, at ``speed`` m/s each; let go, settle. The final rope (N, 3)."""
+    X = cell.ground_truth()
+    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
+    out /= np.linalg.norm(out)
+    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
+    steps = int(np.ceil(0.5 * distance / speed / cell.config.time_step))
+    for k in range(1, steps + 1):
+        for hold, away in ends:
+            hold.move(hold.start + 0.5 * distance * k / steps * away)
+        cell.step(cell.config.time_step)
+    for hold, _ in ends:
+        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+    cell.step(0.5)
+    return cell.ground_truth()
+
+
+def test_a_loose_overhand_knot_stays_a_trefoil_when_its_ends_are_pulled_ten_centimetres_apart() -> None:
+    cfg = SimConfig()
+    nodes = overhand_knot(n_nodes=cfg.rope_nodes, length=cfg.rope_length, radius=cfg.rope_radius)
+    with SimCell(cfg) as cell:
+        cell.reset(3, nodes=nodes)
+        before = cell.ground_truth()
+        after = pull_ends_apart(cell, 0.10)
+    assert np.linalg.norm(after[-1] - after[0]) >= np.linalg.norm(before[-1] - before[0]) + 0.08
+    assert topology.knot_type(after) == "trefoil"
+
+
+def test_a_knot_task_is_judged_by_topology_alone() -> None:
+    from app.tasks import TaskSpec, judge
+
+    knot = overhand_knot()
+    spec = TaskSpec("tie", (), knot="trefoil", tracker="crossing")
+    far = np.column_stack([np.linspace(-0.5, 0.5, 50), np.zeros(50), np.full(50, 0.008)])
+    tied = judge(spec, far, knot, tol=0.01)  # far from the goal's shape, yet tied
+    assert tied.success and tied.knot == "trefoil" and "not judged" in tied.detail
+    untied = judge(spec, knot, far, tol=10.0)
+    assert not untied.success and untied.knot == "unknot"
+
+
+def test_the_knot_tasks_moves_tie_a_trefoil_that_stays_one_with_its_ends_pulled_apart() -> None:
+    from app.scenes import training_rope
+    from app.tasks import move_waypoints, spec
+
+    with SimCell(SimConfig()) as cell:
+        cell.reset(0, nodes=training_rope(cell.config.rope_nodes, cell.config.rope_length))
+        for move in spec("knot").moves:  # each move from the simulator's rope, as the teacher's
+            wps = [Waypoint(move.arm, p, R, g) for p, R, g in move_waypoints(move, cell.ground_truth())]
+            trajectories = {move.arm: wps}
+            assert cell.check_motion(trajectories) is None  # within the cell's limits
+            assert cell.execute(trajectories).status == "reached"
+            cell.park()
+        tied = cell.ground_truth()
+        pulled = pull_ends_apart(cell, 0.10)
+    for X in (tied, pulled):
+        assert topology.knot_type(X) == "trefoil"
+        found = topology.crossings(X)
+        assert len(found) == 3  # the knot's own three crossings, one strand lying on the other
+        assert min(c.height for c in found) > 0.5 * SimConfig().rope_radius
+
+
+def test_a_grasp_counted_along_the_rope_takes_the_nearer_of_the_two_nodes_so_far_in() -> None:
+    from app.scenes import to_table
+    from app.tasks import Move, grasp_node
+
+    # a rope folded back on itself: nodes 0-29 along x, 30-49 back beside them; node 17 lies
+    # nearer the end at node 49 than the end at node 0, yet it is node 17 that lies there
+    X = np.zeros((50, 3))
+    X[:30, 0] = 0.02 * np.arange(30)
+    X[30:, 0], X[30:, 1] = 0.58 - 0.02 * np.arange(20), 0.05
+    train = np.linalg.inv(to_table(np.eye(2)))  # table to training frame
+    for k, other in ((17, 32), (32, 17)):
+        p = tuple(X[k, :2] @ train)
+        assert grasp_node(Move("m", "left", grasp=p, place=p, from_end=17), X) == k != other
