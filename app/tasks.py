@@ -1,6 +1,6 @@
 """The shipped tasks, their scripted teacher, and how a repeat is judged against a task's goal.
 
-Two tasks, each taught once on the training scene (``app.scenes.training_rope``: a straight rope
+Three tasks, each taught once on the training scene (``app.scenes.training_rope``: a straight rope
 along x), one demonstration per step, through the console's own teaching path
 (``app.teaching.TeachSession``: the rope state X_s comes from the tracker when a step starts, the
 arm follows every waypoint by IK, grippers act at their waypoints, the step is saved to the task
@@ -12,6 +12,16 @@ drags each waypoint where an operator would.
 * ``loop`` (the first stage of a knot, as in Fig. 10): four steps. The two folds of ``z_shape``,
   then the left arm swings the upper tail out of the way, then the right arm lifts the lower end
   over the middle of the rope and lays it down beyond: the rope crosses itself and closes a loop.
+* ``knot`` (Fig. 10's overhand knot): seven steps of the left arm, the right arm for the last two
+  (at the far side of the table, too near the left arm's base). Three lay the middle of the rope
+  round into a loop, point by point; the fourth carries the tail back across the loop's first side
+  (the tail on top: the loop is closed); the fifth lays the end round beside the loop; the sixth
+  lays the loop's far side out over the tail, so that the end lies inside the loop, under its
+  first side; the seventh lays the end out over the loop's other side. Along the rope from the
+  standing end: under, over, under, over, under, over: a trefoil. Only laying strands over others
+  (never passing one under) ties it because the sixth step lays a strand taught earlier over one
+  laid later; an end only ever laid over the rope gives an unknot. The knot is judged by topology
+  alone (``TaskSpec.knot``).
 
 Every step is one move of one arm (``Move``): come down on the tracked node nearest a point,
 close, lift, pass over some points, lay the rope down at a point, open, rise.
@@ -58,6 +68,8 @@ LOOP_MIN_NODES = 10
 """A crossing closes a loop when at least this many nodes lie between its two strands."""
 GRASP_DZ = 0.004
 """The tool comes down this far above a tracked node's centre to grasp it, metres."""
+ROPE_RADIUS = 0.008
+"""The rope's radius, metres: a rope on the table has its centre this far above the top."""
 APPROACH = 0.08
 """Height above the grasp and the place point at which the tool arrives and leaves, metres."""
 
@@ -68,8 +80,10 @@ class Move:
     ``lift`` metres, passes over ``via`` (x, y points), lays it at ``place`` and lets go. Points
     are in the training frame (``app.scenes.to_table`` puts them on the table).
 
-    from_end: grasp the node this many nodes in from the chain end nearest ``grasp`` (an
-    operator grasps an end a little way in); None grasps the tracked node nearest ``grasp``.
+    from_end: grasp the node this many nodes in from an end of the chain, of the two such nodes
+    the one nearer ``grasp`` (an operator grasps an end a little way in, or a point of the rope
+    counted along it where strands lie close together); None grasps the tracked node nearest
+    ``grasp``.
     """
 
     name: str
@@ -83,12 +97,17 @@ class Move:
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """A shipped task: its name, its steps as scripted moves, and whether its goal is a loop."""
+    """A shipped task: its name, its steps as scripted moves, whether its goal is a loop, the knot
+    it ties (judged by topology alone: ``Judge``) and how its rope is tracked (``tracker``, a name
+    of ``server.library.TRACKERS``, kept in the task's library file; a rope that crosses itself
+    needs "crossing")."""
 
     name: str
     moves: tuple[Move, ...]
     loop: bool = False
     description: str = ""
+    knot: str | None = None
+    tracker: str = "default"
 
 
 FOLD_LEFT = Move(
@@ -131,6 +150,32 @@ TASKS: dict[str, TaskSpec] = {
         loop=True,
         description="four steps ending with the rope crossing itself in a closed loop (Fig. 10)",
     ),
+    "knot": TaskSpec(
+        "knot",
+        (
+            # curl the rope's middle round into a loop: each step lays the next point of it down
+            Move("bend", "left", grasp=(-0.07, 0.0), place=(-0.095, 0.063), lift=0.03, from_end=21),
+            Move("arc", "left", grasp=(-0.02, 0.046), place=(-0.136, 0.126), lift=0.03, from_end=24),
+            Move("round", "left", grasp=(-0.062, 0.107), place=(-0.209, 0.107), lift=0.03, from_end=20),
+            # the tail crosses over the loop's first side: the loop is closed
+            Move("close", "left", grasp=(-0.151, 0.096), place=(-0.224, 0.051), lift=0.03, from_end=17),
+            # the end goes round beside the loop, then the loop's far side is laid over it
+            Move(
+                "tail-round", "left", grasp=(0.088, 0.055), via=((0.02, 0.14),), place=(-0.1, 0.14), lift=0.03
+            ),
+            Move("over-tail", "right", grasp=(-0.171, 0.12), place=(-0.07, 0.22), lift=0.03, from_end=23),
+            # the end, inside the loop now, goes out over the loop's other side
+            Move("tuck", "right", grasp=(-0.105, 0.18), place=(-0.24, 0.22), lift=0.03),
+        ),
+        description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
+        "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
+        knot="trefoil",
+        # tracked without the crossing handling: with it the planner's crossing check (the taught
+        # starts' tracked crossings against the rope's) turned the next step down after "round"
+        # or "tail-round" in every repeat (0 of 20 tied, seeds 31000-31019), where the crossings
+        # of the taught and the repeated ropes, marginal in height, were seen differently
+        tracker="plain",
+    ),
 }
 
 
@@ -152,8 +197,8 @@ def grasp_node(move: Move, state: np.ndarray) -> int:
     target = to_table(move.grasp)
     if move.from_end is None:
         return int(np.argmin(np.linalg.norm(X[:, :2] - target, axis=1)))
-    first = np.linalg.norm(X[0, :2] - target) <= np.linalg.norm(X[-1, :2] - target)
-    return move.from_end if first else len(X) - 1 - move.from_end
+    a, b = move.from_end, len(X) - 1 - move.from_end
+    return a if np.linalg.norm(X[a, :2] - target) <= np.linalg.norm(X[b, :2] - target) else b
 
 
 def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, str]]:
@@ -162,6 +207,7 @@ def move_waypoints(move: Move, state: np.ndarray) -> list[tuple[np.ndarray, np.n
     place point, down at it (open), up again."""
     X = np.asarray(state, dtype=np.float64)
     g = X[grasp_node(move, X)] + [0.0, 0.0, GRASP_DZ]
+    g[2] = max(g[2], ROPE_RADIUS + GRASP_DZ)  # a node tracked into the table is grasped on it
     R = tool_down(move.arm)
     up = np.array([0.0, 0.0, APPROACH])
     lift = np.array([0.0, 0.0, move.lift])
@@ -198,6 +244,8 @@ def teach_task(task: TaskSpec, station: Station, library: Library) -> list[ropec
     """Teach every step of ``task`` once on the rope the station's cell holds now, then record the
     goal shape (the tracked rope after the last step). Returns the taught scenarios."""
     teach = TeachSession(station, library)
+    if task.tracker != "default" or task.name in library.tasks:
+        library.set_tracker(task.name, task.tracker)  # before the first step: every state tracked so
     out = []
     for move in task.moves:
         draft = teach.start_step(task.name, move.name)
@@ -265,12 +313,14 @@ class Judge:
     starts): the final rope must be within ``tol`` of the goal in shape distance; where the goal
     closes a loop (``closed_loop``), the final rope must too; where the goal ties a knot
     (``ropecpd.topology.knot_type`` after the standard closure), the final rope must tie the same
-    one. The same judge serves ``ropecpd repeat`` and the console's verdict."""
+    one, and then the knot alone decides (``shape`` False: a knot is judged by topology, not by
+    shape distance). The same judge serves ``ropecpd repeat`` and the console's verdict."""
 
     goal: np.ndarray
     tol: float
     loop: bool
     knot: str | None
+    shape: bool = True
 
     @staticmethod
     def of(goal: np.ndarray, tol: float, loop: bool = False) -> Judge:
@@ -282,6 +332,7 @@ class Judge:
             tol=tol,
             loop=loop or closed_loop(goal),
             knot=None if knot == "unknot" else knot,
+            shape=knot == "unknot",
         )
 
     @staticmethod
@@ -296,8 +347,12 @@ class Judge:
         d = shape_distance(self.goal, final)
         loop = closed_loop(final) if self.loop else None
         knot = topology.knot_type(final) if self.knot is not None else None
-        ok = d <= self.tol and (loop is None or loop) and (knot is None or knot == self.knot)
-        why = f"shape distance {d:.3f} (tolerance {self.tol:.3f})"
+        ok = (
+            (d <= self.tol or not self.shape)
+            and (loop is None or loop)
+            and (knot is None or knot == self.knot)
+        )
+        why = f"shape distance {d:.3f}" + (f" (tolerance {self.tol:.3f})" if self.shape else " (not judged)")
         if loop is not None:
             why += ", closed loop" if loop else ", no closed loop"
         if knot is not None:
@@ -307,15 +362,14 @@ class Judge:
 
 def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Verdict:
     """Success of a repeat of a shipped task whose rope ended as ``final`` (N, 3), against the
-    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`."""
-    knot = topology.knot_type(goal)
-    judged = Judge(
-        goal=np.asarray(goal, float),
-        tol=tol,
-        loop=task.loop or closed_loop(goal),
-        knot=None if knot == "unknot" else knot,
-    )
-    return judged.verdict(final)
+    goal (N, 3), with shape tolerance ``tol`` (see ``tolerance``): :class:`Judge`. A task that
+    ties a knot (``TaskSpec.knot``) is judged by that knot alone: tied when the final rope, closed
+    far outside the knot (``ropecpd.topology.closed``), is that knot."""
+    if task.knot is not None:
+        return Judge(goal=np.asarray(goal, float), tol=tol, loop=False, knot=task.knot, shape=False).verdict(
+            final
+        )
+    return Judge.of(goal, tol, loop=task.loop).verdict(final)
 
 
 # --------------------------------------------------------------------------------------------
@@ -324,9 +378,11 @@ def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Ve
 
 def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
     """Teach task ``name`` on its training scene in a fresh simulated cell and write
-    ``out/<name>.mcap`` (its steps and goal shape); an existing file is replaced. The goal is the
-    simulator's rope after the last step (the tracker's view of a rope crossing itself is not
-    trusted as a reference; the judge compares the simulator's ropes)."""
+    ``out/<name>.mcap`` (its steps, goal shape and tracker setting); an existing file is replaced.
+    With the default tracker the goal is the simulator's rope after the last step (that tracker's
+    view of a rope crossing itself is not trusted as a reference; the judge compares the
+    simulator's ropes); a task tracked through its crossings (``TaskSpec.tracker``) keeps the
+    tracked goal, so that every state its planner matches comes from the tracker."""
     from app.scenes import training_rope
     from app.sim import SimCell
 
@@ -339,7 +395,9 @@ def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
         settle(station)
         teach_task(task, station, library)
         truth = cell.ground_truth()
-        if truth is not None:
+        if truth is not None and task.tracker != "crossing":
+            # the default tracker's view of a rope crossing itself is no reference (``loop``); a
+            # task tracked through its crossings keeps its tracked goal
             library.set_goal(name, truth)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.mcap"
