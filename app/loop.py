@@ -232,6 +232,11 @@ UNEXPLAINED = 0.015
 """A cloud point farther than this from the tracked chain is not explained by it, metres."""
 MAX_UNEXPLAINED = 0.02
 """Share of unexplained points above which the estimate is checked against a fresh chain."""
+REORDER_UNEXPLAINED = 0.1
+"""Share of unexplained points up to which a tracked estimate keeps its order along the rope
+against a fresh chain that explains the cloud better but orders it otherwise (``reorders``):
+the tracked order was followed through the motion, a fresh chain's order where the rope crosses
+itself is a guess; an estimate that misses more than this of the rope is given up."""
 
 
 def unexplained(cloud: np.ndarray, nodes: np.ndarray, far: float = UNEXPLAINED) -> float:
@@ -265,11 +270,26 @@ def reacquire(station: Station) -> bool:
     except ValueError:
         tracker.reset(old, rest)
         return False
-    if unexplained(cloud, found) >= before:
+    if unexplained(cloud, found) >= before or (before <= REORDER_UNEXPLAINED and reorders(old, found)):
         tracker.reset(old, rest)
         return False
     tracker.reset(found, rest)
     return True
+
+
+def reorders(old: np.ndarray, new: np.ndarray, slide: int | None = None) -> bool:
+    """Whether the chain ``new`` (N, 3) orders the rope otherwise than ``old`` (N, 3): walking
+    old, the node of new nearest each node (new taken in the better of its two directions) is
+    more than ``slide`` nodes (default N // 8) from it for over a tenth of the nodes. A chain that
+    only slid a little along the rope keeps the order; one that goes the other way round a loop,
+    or takes the other strand at a crossing, does not."""
+    A, B = np.asarray(old, dtype=np.float64), np.asarray(new, dtype=np.float64)
+    n = len(A)
+    slide = max(2, n // 8) if slide is None else slide
+    _, j = cKDTree(B).query(A)
+    i = np.arange(n)
+    off = min(np.abs(j - i), np.abs((n - 1 - j) - i), key=lambda d: int(np.count_nonzero(d > slide)))
+    return bool(np.count_nonzero(off > slide) > 0.1 * n)
 
 
 # --------------------------------------------------------------------------------------------

@@ -170,11 +170,6 @@ TASKS: dict[str, TaskSpec] = {
         description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
         "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
         knot="trefoil",
-        # tracked without the crossing handling: with it the planner's crossing check (the taught
-        # starts' tracked crossings against the rope's) turned the next step down after "round"
-        # or "tail-round" in every repeat (0 of 20 tied, seeds 31000-31019), where the crossings
-        # of the taught and the repeated ropes, marginal in height, were seen differently
-        tracker="plain",
     ),
 }
 
@@ -379,10 +374,10 @@ def judge(task: TaskSpec, goal: np.ndarray, final: np.ndarray, tol: float) -> Ve
 def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
     """Teach task ``name`` on its training scene in a fresh simulated cell and write
     ``out/<name>.mcap`` (its steps, goal shape and tracker setting); an existing file is replaced.
-    With the default tracker the goal is the simulator's rope after the last step (that tracker's
-    view of a rope crossing itself is not trusted as a reference; the judge compares the
-    simulator's ropes); a task tracked through its crossings (``TaskSpec.tracker``) keeps the
-    tracked goal, so that every state its planner matches comes from the tracker."""
+    A task judged by shape keeps the simulator's rope after the last step as its goal (the judge
+    compares the simulator's ropes); a task that ties a knot (``TaskSpec.knot``), judged by
+    topology, keeps the tracked goal, so that every state its planner matches comes from the
+    tracker."""
     from app.scenes import training_rope
     from app.sim import SimCell
 
@@ -395,9 +390,9 @@ def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
         settle(station)
         teach_task(task, station, library)
         truth = cell.ground_truth()
-        if truth is not None and task.tracker != "crossing":
-            # the default tracker's view of a rope crossing itself is no reference (``loop``); a
-            # task tracked through its crossings keeps its tracked goal
+        if truth is not None and task.knot is None:
+            # a task judged by shape keeps the simulator's goal (the judge compares the
+            # simulator's ropes); a knot, judged by topology, keeps its tracked goal
             library.set_goal(name, truth)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.mcap"

@@ -29,8 +29,9 @@ CPD (eqs. 1-10) and takes X_bar as X_t. Beyond the paper:
 * **What the camera cannot see (optional).** Given the depth image the cloud came from
   (:class:`DepthImage`) or per-node weights, nodes of the prediction with something in front of
   them (an arm) get no share of the mixture, as CDCPD's visibility prior does: they take no
-  points of the seen rope and follow their neighbours through the kernel. A hidden end stays
-  where it was unless the seen rope drags it (:func:`follow_hidden_ends`), and a held node's
+  points of the seen rope. A hidden end stays where it was unless the seen rope drags it
+  (:func:`follow_hidden_ends`), so does a hidden stretch between seen ones (an arm over a loop:
+  :func:`follow_hidden_middles`) instead of following the kernel's fit of the seen parts, and a held node's
   free side whose end is seen is counted from that end (:func:`anchored_resample`).
 * **Through its own crossings.** Where two strands come close, the kernel is over the rest
   arclength along the rope instead of the distance in space (TrackDLO's geodesic distances), so
@@ -73,6 +74,7 @@ __all__ = [
     "project_inextensible",
     "lle_weights",
     "follow_hidden_ends",
+    "follow_hidden_middles",
 ]
 
 
@@ -745,6 +747,51 @@ def follow_hidden_ends(
     return out
 
 
+def follow_hidden_middles(
+    X: np.ndarray,
+    previous: np.ndarray,
+    hidden: np.ndarray,
+    spacing: float,
+    fixed: Mapping[int, np.ndarray] | None = None,
+    sweeps: int = 2,
+) -> np.ndarray:
+    """X (N, D) with each hidden run inside the rope (``hidden`` nodes, not in ``fixed``, with a
+    seen or fixed node on either side) where the seen rope leaves it: the run keeps its
+    ``previous`` positions except where a neighbour pulls it, as :func:`follow_hidden_ends` does
+    from one side, here from both (``sweeps`` passes from each side in turn). An arm passing over
+    the rope hides a stretch of it between two seen parts; what it hides lies where it lay unless
+    the seen rope or a gripper drags it, instead of following the kernel's fit of the seen parts,
+    which swings a long hidden stretch (a loop under the arm) far from any point."""
+    out = np.array(X, dtype=float)
+    N = len(out)
+    fixed = fixed or {}
+    free = np.asarray(hidden, dtype=bool).copy()
+    for k in fixed:
+        free[k] = False
+    k = 0
+    while k < N:
+        if not free[k]:
+            k += 1
+            continue
+        a = k
+        while k < N and free[k]:
+            k += 1
+        b = k - 1
+        if a == 0 or b == N - 1:
+            continue  # a hidden end: follow_hidden_ends
+        q = np.array(previous[a : b + 1], dtype=float)
+        for _ in range(sweeps):
+            for order, p in ((range(len(q)), out[a - 1]), (range(len(q) - 1, -1, -1), out[b + 1])):
+                for i in order:
+                    d = q[i] - p
+                    n = math.sqrt(float(d @ d))
+                    if n > spacing:
+                        q[i] = p + d * (spacing / n)
+                    p = q[i]
+        out[a : b + 1] = q
+    return out
+
+
 def _past_ends(X: np.ndarray, Y: np.ndarray, ext: float, tube: float) -> bool:
     """Whether any point of Y (M, D) lies more than ``ext`` past either end of the chain X (N, D),
     along its end tangent (as :func:`cloud_span` measures), within the tube that
@@ -1172,6 +1219,13 @@ class Tracker:
             out -= shift
         arc = _arclength(out)
         stretch = float(arc[2][-1] / L)
+        if visible is not None and (visible < 0.5).any():
+            # a stretch hidden inside the rope lies where it was unless the seen rope drags it;
+            # before the layout along the fit, so that the chain is laid along the rope it keeps
+            # (a hidden loop the kernel pulled in would give its length to the ends)
+            out = follow_hidden_middles(out, st.nodes, visible < 0.5, spacing, anchors)
+            arc = _arclength(out)
+            Xbar = (out + (0.0 if shift is None else shift) - off) / L
         if anchors:
             tube = 3.0 * math.sqrt(sig2 * L**2) + max(radius or 0.0, 0.25 * spacing)
             hid = None if visible is None else visible < 0.5
@@ -1185,6 +1239,7 @@ class Tracker:
             out = resample_chain(out, N)
         if visible is not None:
             out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
+            out = follow_hidden_middles(out, st.nodes, visible < 0.5, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
         r_sep = self._strand_radius() if cfg.over_under else None

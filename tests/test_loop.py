@@ -147,3 +147,20 @@ def test_stop_halts_the_arms_within_a_control_step_mid_motion(trial: repeat.Tria
     q = cell.joints(arm).positions.copy()
     cell.step(0.5)
     assert np.abs(cell.joints(arm).positions - q).max() < 0.01  # and they stay where they stopped
+
+
+def test_a_fresh_chain_that_goes_the_other_way_round_a_loop_reorders_the_rope():
+    from app.loop import reorders
+
+    # a rope laid in a loop: in along x, round a circle, out along x
+    t = np.linspace(0.0, 2.0 * np.pi, 24)
+    loop = np.column_stack([0.06 * np.sin(t), 0.06 * (1.0 - np.cos(t)), np.zeros(24)])
+    tails = np.column_stack([np.linspace(-0.3, -0.02, 13), np.zeros(13), np.zeros(13)])
+    old = np.vstack([tails, loop, tails[::-1] * [-1.0, 1.0, 1.0]])
+    assert not reorders(old, old) and not reorders(old, old[::-1])  # either end may come first
+    slid = np.vstack([old[2:], old[-1] + (old[-1] - old[-3])])  # slid two nodes along the rope
+    assert not reorders(old, slid)
+    # the same nodes, but the loop walked the other way round (in by the way out at the crossing)
+    other = old.copy()
+    other[13:37] = loop[::-1]
+    assert reorders(old, other)

@@ -25,13 +25,13 @@ def test_the_library_keeps_a_tasks_tracker_setting(tmp_path: Path) -> None:
 
 def test_the_loop_tracks_with_the_tasks_setting_and_the_station_keeps_a_given_tracker(tmp_path: Path) -> None:
     library = Library(tmp_path).load()
-    library.set_tracker("knotted", "crossing")
+    library.set_tracker("knotted", "plain")
     with SimCell(seed=1, shape="straight") as cell:
-        station = Station(cell)
-        assert station.tracker.config.kernel == "euclidean" and not station.tracker.config.over_under
+        station = Station(cell)  # the default: through its own crossings
+        assert station.tracker.config.kernel == "auto" and station.tracker.config.over_under
         repeater = Repeater(station, library)
         assert repeater.track_for("knotted")
-        assert station.tracker.config.kernel == "auto" and station.tracker.config.over_under
+        assert station.tracker.config.kernel == "euclidean" and not station.tracker.config.over_under
         assert not repeater.track_for("knotted")  # the same setting: the tracker stays
         given = Station(cell, station.tracker)
         assert not given.configure({})  # a tracker given to the station is kept

@@ -519,6 +519,35 @@ def test_a_hidden_end_stays_put_unless_the_seen_rope_drags_it():
     assert np.array_equal(follow_hidden_ends(fit, previous, np.ones(20, bool), spacing), fit)
 
 
+def test_a_stretch_hidden_inside_the_rope_stays_put_unless_the_seen_rope_drags_it():
+    from ropecpd.tracker import follow_hidden_middles
+
+    spacing = 0.02
+    t = np.linspace(0.0, 2.0 * np.pi, 20)
+    # a loop (nodes 5-14 hidden under an arm) between two seen tails
+    previous = np.column_stack([0.05 * np.sin(t), 0.05 * (1 - np.cos(t)), np.zeros(20)])
+    previous[:, 0] += spacing * np.arange(20) * 0.5
+    hidden = (np.arange(20) >= 5) & (np.arange(20) < 15)
+    # the fit pulled the hidden loop in towards the seen rope (the kernel follows the tails)
+    fit = previous.copy()
+    fit[hidden] = 0.5 * (previous[hidden] + previous[[4]])
+    out = follow_hidden_middles(fit, previous, hidden, spacing)
+    assert np.array_equal(out[~hidden], fit[~hidden])
+    assert np.allclose(out[hidden], previous[hidden])  # nothing pulls it: it lies where it lay
+    # a seen tail dragged away pulls the hidden run after it, no link longer than the spacing
+    dragged = fit.copy()
+    dragged[:5] += [-0.03, 0.0, 0.0]
+    out2 = follow_hidden_middles(dragged, previous, hidden, spacing)
+    gaps = np.linalg.norm(np.diff(out2, axis=0), axis=1)
+    assert gaps[4] <= spacing + 1e-12 and np.linalg.norm(out2[5] - previous[5]) > 0.005
+    assert np.allclose(out2[12:15], previous[12:15], atol=0.005)  # the far side barely moves
+    # held (fixed) nodes are not hidden nodes, and ends are follow_hidden_ends' business
+    out3 = follow_hidden_middles(fit, previous, hidden, spacing, fixed={9: fit[9]})
+    assert np.array_equal(out3[9], fit[9]) and np.allclose(out3[[5, 14]], previous[[5, 14]])
+    ends = np.arange(20) < 5
+    assert np.array_equal(follow_hidden_middles(fit, previous, ends, spacing), fit)
+
+
 def test_a_free_side_whose_end_is_seen_is_laid_out_from_that_end():
     # the fit zigzags where the hand hides the rope beside the held node, so it is longer there
     # than the rope: walking the rest spacing from the held node leaves every visible node short
@@ -622,6 +651,26 @@ def test_a_still_rope_with_both_ends_hidden_does_not_slide_along_itself():
         keep = ((u >= 0.15) & (u <= 0.85)) & ~((u > 0.45) & (u < 0.6))
         nodes = tr.update(full[keep], visible=(~hidden).astype(float))
     assert np.linalg.norm(nodes - start, axis=1).mean() < 0.004
+
+
+@pytest.mark.parametrize("lo, hi, bend", [(0.2, 0.8, 1.0), (0.3, 0.7, 1.0), (0.25, 0.75, 1.5)])
+def test_a_still_rope_with_its_middle_hidden_keeps_the_hidden_stretch_where_it_lay(lo, hi, bend):
+    # an arm over the rope hides a long stretch of its middle (a loop under the hand, both tails
+    # seen): the kernel's fit of the seen tails pulled the hidden stretch in and gave its length
+    # to the ends, which walked the chain along the rope frame by frame (8-23 cm in 40 frames);
+    # the hidden stretch lies where it lay unless the seen rope drags it
+    rng = np.random.default_rng(24)
+    curve = rope(bend, 2000)
+    start = resample_chain(curve, 40)
+    s = np.linspace(0.0, 1.0, 40)
+    hidden = (s > lo) & (s < hi)
+    tr = make()
+    tr.reset(start)
+    u = np.repeat(np.linspace(0, 1, len(curve)), 2)
+    for _ in range(40):
+        full = seen_cloud(curve, rng, outliers=0.0)
+        nodes = tr.update(full[~((u > lo) & (u < hi))], visible=(~hidden).astype(float))
+    assert np.linalg.norm(nodes - start, axis=1).mean() < 0.015
 
 
 def _held_side(hidden_poly: np.ndarray, seen: int, spacing: float) -> np.ndarray:
