@@ -255,7 +255,11 @@ def reacquire(station: Station) -> bool:
     arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
     back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
     the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
-    if it explains the cloud better. Uses the camera only; True when the tracker was reset."""
+    if it explains the cloud better and orders the rope as the estimate does (``reorders``; an
+    estimate that misses more than ``REORDER_UNEXPLAINED`` of the cloud is given up either way),
+    numbered as the estimate and with its crossings' order (which strand is on top, which a
+    chain found afresh cannot see where the lower strand is hidden). Uses the camera only; True
+    when the tracker was reset; otherwise the tracker is left as it was."""
     obs = station.latest
     if obs is None:
         return False
@@ -266,14 +270,14 @@ def reacquire(station: Station) -> bool:
     tracker = station.tracker
     old, rest = tracker.nodes, tracker.rest_length
     try:
-        found = tracker.initialize(cloud)  # as the first frame: find_chain, seen-half corrected
+        found = tracker.find(cloud)  # as the first frame: find_chain, seen-half corrected
     except ValueError:
-        tracker.reset(old, rest)
         return False
     if unexplained(cloud, found) >= before or (before <= REORDER_UNEXPLAINED and reorders(old, found)):
-        tracker.reset(old, rest)
         return False
-    tracker.reset(found, rest)
+    if np.linalg.norm(found - old[::-1], axis=1).sum() < np.linalg.norm(found - old, axis=1).sum():
+        found = found[::-1]  # numbered as before, node 0 at the same end
+    tracker.reset(found, rest, keep_crossings=True)  # which strand is on top, as tracked
     return True
 
 

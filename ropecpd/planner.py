@@ -30,7 +30,7 @@ from .similarity import (
     register_on_table,
 )
 from .task import Scenario, Trajectory
-from .topology import crossing_code
+from .topology import crossing_angle, crossing_code, crossings
 from .warp import warp_trajectory
 
 THRESHOLD = 0.8
@@ -56,16 +56,73 @@ tracked chain wavers, at a few degrees (3 mm of noise over a 10 cm chord: 2-5 de
 laid over another crosses it steeply (a loop's crossing is 60-90 degrees)."""
 
 
+CROSSING_SURE = 2.0
+"""The planner compares which strand is on top only at crossings whose strands are this many
+times ``crossing_height`` apart (8 mm by default: a strand lying on another is a diameter above
+it, and the tracker holds the strands of a crossing it is sure of two radii apart); where they
+are less, a tracked chain may have a strand lying half on the other, or the order of a crossing
+it has not made out yet."""
+CROSSING_MATCH = 0.1
+"""Two crossings of two rope states are the same crossing when both their places along the rope
+(segment indices) lie within this share of the chain of each other's: a registration carries a
+step onto the rope within a few nodes, and the two strands of a loop's crossing are a loop apart."""
+
+
+def crossing_conflicts(
+    a: np.ndarray,
+    b: np.ndarray,
+    min_height: float,
+    min_angle: float = CROSSING_ANGLE,
+    *,
+    reversed: bool = False,
+) -> bool:
+    """Whether rope states a and b (N, 3) cross themselves the other way round somewhere: a
+    crossing of a and one of b at the same places along the rope (``CROSSING_MATCH``; b's node k
+    is a's node k, or a's node N - 1 - k when ``reversed``, as the similarity's alignment found),
+    each with its strands ``min_height`` or more apart in height (:func:`crossings_of`'s smoothed
+    heights) and at ``min_angle`` or steeper, with the other strand on top. A crossing that one
+    state has and the other has not (or sees with its strands level, as a tracked chain may
+    where a strand lies half on the other) is no evidence: the plan view, which the similarity
+    compares, tells those apart. A crossing the wrong way round has the same plan view and leads
+    to another knot, or none."""
+    A, B = _smoothed_heights(a), _smoothed_heights(b)
+    n = len(A) - 1  # segments
+
+    def sure(X: np.ndarray) -> list[tuple[int, int, int]]:
+        return [
+            (c.i, c.j, c.over)
+            for c in crossings(X)
+            if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(X, c) >= min_angle)
+        ]
+
+    ca = sure(A)
+    if not ca:
+        return False
+    tol = max(2.0, CROSSING_MATCH * n)
+    m = (lambda k: n - 1 - k) if reversed else (lambda k: k)
+    for bi, bj, bo in sure(B):
+        p, q = sorted((m(bi), m(bj)))
+        for i, j, over in ca:
+            if abs(p - i) <= tol and abs(q - j) <= tol and (m(bo) == p) != (over == i):
+                return True
+    return False
+
+
+def _smoothed_heights(X: np.ndarray) -> np.ndarray:
+    """X with each node's height the mean over it and its chain neighbours."""
+    Z = np.array(X, dtype=np.float64)
+    z = np.concatenate([[Z[0, 2]], Z[:, 2], [Z[-1, 2]]])
+    Z[:, 2] = (z[:-2] + z[1:-1] + z[2:]) / 3.0
+    return Z
+
+
 def crossings_of(X: np.ndarray, min_height: float, min_angle: float = CROSSING_ANGLE) -> tuple:
     """The crossing code the planner compares for a rope state X (N, 3)
     (``topology.crossing_code``): crossings whose strands are at least ``min_height`` apart and
     cross at ``min_angle`` or steeper, each node's height taken as the mean over it and its chain
     neighbours (a strand laid over another is raised over several nodes; a tracked chain's height
     errs node by node, by a share sqrt(3) less over three)."""
-    Z = X.copy()
-    z = np.concatenate([[X[0, 2]], X[:, 2], [X[-1, 2]]])
-    Z[:, 2] = (z[:-2] + z[1:-1] + z[2:]) / 3.0
-    return crossing_code(Z, min_height, min_angle)
+    return crossing_code(_smoothed_heights(X), min_height, min_angle)
 
 
 ORDER_WEIGHT = 1.0
@@ -188,8 +245,9 @@ class Planner:
 
     crossing_height: a scenario whose rope crosses itself otherwise than the current one (other
     crossings, in another order along the rope, or a strand on top that is below in the other:
-    ``topology.crossing_code`` with this min_height, ``CROSSING_HEIGHT``) is never chosen, however
-    similar its plan view: a crossing the wrong way round leads to another knot, or none. When
+    :func:`crossing_conflicts` with this min_height, ``CROSSING_HEIGHT``: a crossing at the same
+    places along the rope with the other strand on top) is never chosen, however similar its plan
+    view: a crossing the wrong way round leads to another knot, or none. When
     no scenario is left, or the best left is below the threshold, the decision asks for a
     recovery and says why. None: plain eq. (12), crossings not compared.
     """
@@ -226,15 +284,15 @@ class Planner:
             None if crossing_height is None else non_negative("crossing_height", crossing_height)
         )
         self._check_pool(pool)
-        # (scenarios, templates, crossing codes) swapped as one tuple, so a concurrent plan()
-        # sees either pool
+        # (scenarios, templates, states whose crossings are compared) swapped as one tuple, so a
+        # concurrent plan() sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]), self._codes(pool))
 
     def _codes(self, pool: tuple[Scenario, ...]) -> tuple[object, ...]:
-        """Each scenario's crossing code (None each when crossings are not compared)."""
+        """Each scenario's state whose crossings are compared (None each when they are not)."""
         if self.crossing_height is None:
             return (None,) * len(pool)
-        return tuple(crossings_of(s.state, self.crossing_height) for s in pool)
+        return tuple(s.state for s in pool)
 
     @staticmethod
     def _check_pool(pool: tuple[Scenario, ...]) -> None:
@@ -300,18 +358,27 @@ class Planner:
         otherwise: tuple[str, ...] = ()
         same = allowed
         if self.crossing_height is not None:
-            now = crossings_of(Y, self.crossing_height)
-            crossed = np.array([c == now for c in codes])
+            h = self.crossing_height
+            crossed = np.array(
+                [
+                    not crossing_conflicts(c, Y, CROSSING_SURE * h, reversed=a.reversed)
+                    for c, a in zip(codes, als, strict=True)
+                ]
+            )
             otherwise = tuple(s.name for s, a, c in zip(pool, allowed, crossed, strict=True) if a and not c)
             if (allowed & crossed).any():
                 same = allowed & crossed
         best = int(np.argmax(np.where(same, etas, -np.inf)))
+        first = int(np.argmax(np.where(allowed, etas, -np.inf)))
+        if etas[best] < self.threshold and pool[first].name in otherwise:
+            best = first  # none like it crosses as the rope does: say so of the most similar
         chosen = pool[best]
         reason = ""
         if chosen.name in otherwise:
             reason = (
-                f"no step crosses itself as the rope does now ({len(now) // 2} crossing(s)): the most "
-                f"similar, {chosen.name} at {etas[best]:.0%}, crosses otherwise"
+                f"the most similar step, {chosen.name} at {etas[best]:.0%}, crosses otherwise: a "
+                "crossing the other way round from the rope's, and no other step reaches "
+                f"{self.threshold:.0%}"
             )
         elif etas[best] < self.threshold:
             reason = f"best similarity {chosen.name} at {etas[best]:.0%} is below {self.threshold:.0%}"

@@ -980,12 +980,17 @@ class Tracker:
             raise RuntimeError("the tracker has no estimate yet")
         return float(self._state.rest.sum())
 
-    def reset(self, nodes: np.ndarray, rest_length: float | None = None) -> None:
+    def reset(
+        self, nodes: np.ndarray, rest_length: float | None = None, *, keep_crossings: bool = False
+    ) -> None:
         """Start from known nodes (n_nodes, 3), metres, ordered end to end.
 
         rest_length: the rope's length; default the polyline length of ``nodes``. Spacing is
-        taken as even.
+        taken as even. keep_crossings: keep which strand is on top at each crossing held until
+        now (the new nodes numbered as the old ones, node 0 at the same end): a chain found
+        afresh in a cloud cannot see that where the lower strand is hidden.
         """
+        held = list(self._state.held) if keep_crossings and self._state is not None else []
         X = np.asarray(nodes, dtype=np.float64)
         N = self.config.n_nodes
         if X.shape != (N, 3):
@@ -995,7 +1000,7 @@ class Tracker:
         L = float(np.linalg.norm(np.diff(X, axis=0), axis=1).sum()) if rest_length is None else rest_length
         if not (np.isfinite(L) and L > 0):
             raise ValueError(f"rest length must be > 0, got {L!r}")
-        self._state = _State(nodes=X.copy(), previous=X.copy(), rest=np.full(N - 1, L / (N - 1)))
+        self._state = _State(nodes=X.copy(), previous=X.copy(), rest=np.full(N - 1, L / (N - 1)), held=held)
 
     def initialize(self, cloud: np.ndarray) -> np.ndarray:
         """Find the rope in one cloud (M, 3) and start from it; returns the (n_nodes, 3) chain.
@@ -1005,6 +1010,12 @@ class Tracker:
         fit = self._find(cloud)
         self.reset(fit.nodes, fit.length)
         return self.nodes
+
+    def find(self, cloud: np.ndarray) -> np.ndarray:
+        """The (n_nodes, 3) chain :meth:`initialize` would start from in this cloud, the tracker
+        left as it is (to weigh against the estimate before starting from it). Raises ValueError
+        when no rope can be found."""
+        return self._find(cloud).nodes
 
     def _find(self, cloud: np.ndarray) -> ChainFit:
         """The chain :func:`find_chain` finds in the cloud, with the seen-half bias removed and,

@@ -155,3 +155,18 @@ def test_strands_side_by_side_are_not_a_crossing():
         assert not d.needs_recovery, (seed, d.reason)
         spurious += bool(crossings(seen))
     assert spurious >= 5  # the noisy chains do cross in plan view
+
+
+def test_a_crossing_seen_only_half_is_no_evidence_either_way():
+    # a tracked chain sees a strand lying half on the other 3-6 mm above it where the taught
+    # state had it 5 mm above, or not at all: the states still cross alike; a crossing that is
+    # certain in one and the other way round in the other does not
+    over = _lifted(LOOP, later=True, height=0.005)
+    planner = Planner([Scenario("straight", STRAIGHT), Scenario("loop over", over)])
+    for h in (0.0, 0.003, 0.006):
+        seen = moved(_lifted(LOOP, later=True, height=h), 10, [0.02, 0.0, 0.0], noise=0.0005)
+        d = planner.plan(seen)
+        assert d.step == "loop over" and not d.needs_recovery, (h, d.reason)
+    sure = Planner([Scenario("straight", STRAIGHT), Scenario("loop over", _lifted(LOOP, later=True))])
+    mirrored = sure.plan(moved(_lifted(LOOP, later=False), 10, [0.02, 0.0, 0.0], noise=0.0005))
+    assert mirrored.needs_recovery and "crosses otherwise" in mirrored.reason
