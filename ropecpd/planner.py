@@ -56,12 +56,6 @@ tracked chain wavers, at a few degrees (3 mm of noise over a 10 cm chord: 2-5 de
 laid over another crosses it steeply (a loop's crossing is 60-90 degrees)."""
 
 
-CROSSING_SURE = 2.0
-"""The planner compares which strand is on top only at crossings whose strands are this many
-times ``crossing_height`` apart (8 mm by default: a strand lying on another is a diameter above
-it, and the tracker holds the strands of a crossing it is sure of two radii apart); where they
-are less, a tracked chain may have a strand lying half on the other, or the order of a crossing
-it has not made out yet."""
 CROSSING_MATCH = 0.1
 """Two crossings of two rope states are the same crossing when both their places along the rope
 (segment indices) lie within this share of the chain of each other's: a registration carries a
@@ -361,7 +355,7 @@ class Planner:
             h = self.crossing_height
             crossed = np.array(
                 [
-                    not crossing_conflicts(c, Y, CROSSING_SURE * h, reversed=a.reversed)
+                    not crossing_conflicts(c, Y, h, reversed=a.reversed)
                     for c, a in zip(codes, als, strict=True)
                 ]
             )
