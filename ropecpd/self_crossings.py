@@ -41,6 +41,10 @@ MATCH_NODES = 3.0
 """A crossing of the new chain is the held one when both of its places along the rope lie within
 this many nodes of the held one's (a crossing moves along the rope by less than a node a frame at
 the speeds tracked, 3 cm a frame on 2 cm spacing)."""
+KEEP_UNSEEN = 50
+"""Frames a held crossing is remembered while the chain does not cross there (5 s of the cell's
+repeat loop, under 2 s at a camera's 30 Hz): an arm passing over a crossing hides it, and a
+crossing made again at the same places within that time is the same one, in the same order."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class HeldCrossing:
 
     a: float
     b: float
+    unseen: int = 0  # frames in a row in which the chain did not cross there
 
 
 def view_frame(X: np.ndarray, camera: np.ndarray | None) -> np.ndarray:
@@ -89,6 +94,24 @@ def _apart(n: int) -> np.ndarray:
     return np.flatnonzero(j - i >= 3)
 
 
+def _match(
+    held: list[HeldCrossing], fa: float, fb: float, reach: float, taken: set[int]
+) -> HeldCrossing | None:
+    """The held crossing whose places along the rope lie within ``reach`` nodes of fa and fb (in
+    either order), the nearest of them, leaving out those in ``taken`` (ids); None if none. A
+    crossing is looked for twice: within ``MATCH_NODES``, then, among the held crossings no other
+    crossing of the frame took, within twice that (a strand dragged through a crossing moves
+    along it by more than a node a frame)."""
+    best, far = None, math.inf
+    for c in held:
+        if id(c) in taken:
+            continue
+        d = min(max(abs(c.a - fa), abs(c.b - fb)), max(abs(c.a - fb), abs(c.b - fa)))
+        if d <= reach and d < far:
+            best, far = c, d
+    return best
+
+
 def _found(V: np.ndarray) -> list[tuple[float, float]]:
     """(fa, fb) per plan crossing of V (N, 3) in the view frame: fractional node indices fa < fb
     of the two strands there. Two segments no longer than l that cross have ends within 2 l of
@@ -124,21 +147,16 @@ def keep_over_under(
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
     k = np.arange(N, dtype=float)
     new_held: list[HeldCrossing] = []
+    used: set[int] = set()
     for _ in range(rounds):
         pushed = False
         found = _found(V)
         new_held = []
+        used = set()
         for fa, fb in found:
-            match = next(
-                (
-                    c
-                    for c in held
-                    if (abs(c.a - fa) <= MATCH_NODES and abs(c.b - fb) <= MATCH_NODES)
-                    or (abs(c.a - fb) <= MATCH_NODES and abs(c.b - fa) <= MATCH_NODES)
-                ),
-                None,
-            )
+            match = _match(held, fa, fb, MATCH_NODES, set()) or _match(held, fa, fb, 2 * MATCH_NODES, used)
             if match is not None:
+                used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
             else:
                 side = _beside(V[:, 2], fa) - _beside(V[:, 2], fb)
@@ -161,4 +179,9 @@ def keep_over_under(
             pushed = True
         if not pushed:
             break
+    # a held crossing the chain does not cross at this frame (an arm over it, a chain that
+    # wavers there) is remembered for KEEP_UNSEEN frames: where it comes back it keeps its order
+    new_held += [
+        HeldCrossing(c.a, c.b, c.unseen + 1) for c in held if id(c) not in used and c.unseen < KEEP_UNSEEN
+    ]
     return V @ R, new_held
