@@ -18,6 +18,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app import failures, repeat  # noqa: E402
@@ -33,13 +35,30 @@ def row(name: str, value: str, target: str, ok: bool | None) -> None:
     print(f"  {name:<52} {value:>22}   target {target:<10} {mark}")
 
 
+def _rope(ax, X: np.ndarray, color: str, label: str) -> None:
+    """The rope X (N, 3) from above as a knot diagram draws it: where it passes under itself
+    (``ropecpd.topology.crossings``) the lower strand pale."""
+    from ropecpd.topology import crossings
+
+    under = np.zeros(len(X), dtype=bool)
+    for c in crossings(X):
+        if c.height >= 0.004:
+            under[max(c.under - 1, 0) : c.under + 3] = True
+    ax.plot(X[:, 0], X[:, 1], color=color, lw=2, label=label)
+    for k in np.flatnonzero(under[:-1] & under[1:]):
+        ax.plot(X[k : k + 2, 0], X[k : k + 2, 1], color="white", lw=2.6, solid_capstyle="butt")
+        ax.plot(X[k : k + 2, 0], X[k : k + 2, 1], color=color, lw=2, alpha=0.3, solid_capstyle="butt")
+
+
 def picture(path: Path, task: str = "z_shape", seed: int = 7) -> None:
-    """Taught versus warped trajectories over the rope, one panel per step of one trial."""
+    """Taught versus warped trajectories over the rope, one panel per step of one trial, and the
+    final rope (where a rope passes under itself, its lower strand is drawn pale)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from app import tasks
     from app.loop import Repeater
 
     trial = repeat.new_trial(task, out=Path(repeat.default_recordings_dir() / "sessions" / "picture"))
@@ -49,31 +68,55 @@ def picture(path: Path, task: str = "z_shape", seed: int = 7) -> None:
     reports = Repeater(trial.station, trial.library).run_task(task)  # the loop ``ropecpd repeat`` runs
     plans = [r.plan for r in reports if r.status == "done"]
     final = trial.cell.ground_truth()
+    steps = trial.task.steps
+    verdict = tasks.judge(
+        trial.spec, trial.task.goal, final, tasks.tolerance(trial.task.goal, [s.state for s in steps])
+    )
     trial.cell.close()
-    fig, axes = plt.subplots(1, len(plans) + 1, figsize=(3.4 * (len(plans) + 1), 3.0))
+    n = len(plans) + 1
+    cols = min(n, 4)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.0 * rows + 0.4), squeeze=False)
+    axes = axes.ravel()
     for ax, p in zip(axes, plans, strict=False):
         step = trial.task.find(p.plan.step)
         X_s, X_t = step.state, p.observation.nodes
         ax.plot(X_s[:, 0], X_s[:, 1], color="0.6", lw=2, label="taught rope")
-        ax.plot(X_t[:, 0], X_t[:, 1], color="tab:red", lw=2, label="rope now (tracked)")
+        _rope(ax, X_t, "tab:red", "rope now (tracked)")
         for arm in p.taught:
             ax.plot(*p.taught[arm][:, :2].T, "--", color="tab:blue", lw=1.2, label="taught trajectory")
             ax.plot(*p.warped[arm][:, :2].T, "-", color="tab:green", lw=1.5, label="warped trajectory")
             ax.plot(*p.warped[arm][1, :2], "o", color="tab:green", ms=4)
         ax.set_title(f"{p.plan.step}: similarity {p.plan.similarity:.0%}", fontsize=9)
-    goal = trial.task.goal
-    axes[-1].plot(goal[:, 0], goal[:, 1], color="0.6", lw=2, label="goal")
-    axes[-1].plot(final[:, 0], final[:, 1], color="tab:red", lw=2, label="final rope")
-    axes[-1].set_title("goal and final rope", fontsize=9)
+    last = axes[len(plans)]
+    if trial.spec.knot is None:
+        goal = trial.task.goal
+        last.plot(goal[:, 0], goal[:, 1], color="0.6", lw=2, label="goal")
+    _rope(last, final, "tab:red", "final rope")
+    if trial.spec.knot is None:
+        last.set_title("goal and final rope", fontsize=9)
+    else:  # the knot, close up
+        last.set_title(f"final rope (simulator), closed: {verdict.knot}", fontsize=9)
+    everything = np.vstack([final] + [p.observation.nodes for p in plans])
+    lo, hi = everything[:, :2].min(axis=0) - 0.08, everything[:, :2].max(axis=0) + 0.08
     for ax in axes:
         ax.set_aspect("equal")
-        ax.set_xlim(-0.55, 0.55)
-        ax.set_ylim(-0.4, 0.4)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
         ax.tick_params(labelsize=7)
+    if trial.spec.knot is not None:
+        from ropecpd.topology import crossings
+
+        at = np.array([c.point for c in crossings(final)] or [final[:, :2].mean(axis=0)])
+        mid, half = at.mean(axis=0), 0.1
+        last.set_xlim(mid[0] - half, mid[0] + half)
+        last.set_ylim(mid[1] - half, mid[1] + half)
+    for ax in axes[n:]:
+        ax.axis("off")
     handles, labels = axes[0].get_legend_handles_labels()
     uniq = dict(zip(labels, handles, strict=True))
     fig.legend(uniq.values(), uniq.keys(), loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=72)
 
@@ -88,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores)")
     p.add_argument("--json", type=Path, help="write every summary to this file")
     p.add_argument("--picture", type=Path, help="draw a trial (taught vs warped) to this PNG")
+    p.add_argument("--picture-task", default="z_shape", help="the task of --picture (default z_shape)")
+    p.add_argument("--picture-seed", type=int, default=7, help="the trial seed of --picture")
     args = p.parse_args(argv)
     out: dict[str, object] = {}
     for task in (args.task or list(TARGETS)) if args.trials > 0 else []:
@@ -149,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out))
     if args.picture:
-        picture(args.picture)
+        picture(args.picture, args.picture_task, args.picture_seed)
         print(f"picture: {args.picture}")
     return 0
 
