@@ -4,8 +4,9 @@ Two kinds of failure, each made the same way every time it happens (the same par
 the same moment), on whatever trial rope the trial started from:
 
 * **slip**: while the first step runs, the rope slips out of the gripper once the gripper has
-  carried it ``SLIP_DISTANCE`` across the table (the gripper opens; the arm carries on without the
-  rope), leaving the fold half made;
+  carried it ``SLIP_DISTANCE`` across the table, or half the way from where it closes to where
+  the step lays the rope down where that is shorter (the gripper opens; the arm carries on
+  without the rope), leaving the move half made;
 * **knock**: just before the second step is planned, something knocks the middle of the rope
   sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
   ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
@@ -110,6 +111,7 @@ class Injector:
     fired: bool = False
     decision: int = -1
     grasped_at: np.ndarray | None = None
+    carry: float = SLIP_DISTANCE  # how far the gripper carries the rope before it slips, metres
     outcome: dict[str, Any] = field(default_factory=dict)
 
     def before_plan(self, trial: Trial, k: int) -> None:
@@ -119,6 +121,20 @@ class Injector:
             knock(trial.cell)
             settle(trial.station)
             self.fired = True
+
+    def on_plan(self, trial: Trial, rp: RepeatPlan) -> None:
+        """The decision the slip strikes at: it slips half way along the carry, if that is
+        shorter than ``SLIP_DISTANCE`` (a knot's moves carry the rope 5-15 cm)."""
+        if self.injection.kind != "slip" or self.decision != self.injection.decision:
+            return
+        for wps in rp.trajectories.values():
+            closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
+            if closed:
+                grasp = wps[closed[0]].position[:2]
+                reach = max(
+                    float(np.linalg.norm(w.position[:2] - grasp)) for w in wps[closed[0] : closed[-1] + 1]
+                )
+                self.carry = min(SLIP_DISTANCE, 0.5 * reach)
 
     def on_frame(self, trial: Trial, obs: Observation) -> None:
         inj = self.injection
@@ -131,7 +147,7 @@ class Injector:
         at = cell.pose(held[0]).position[:2]
         if self.grasped_at is None:
             self.grasped_at = at.copy()
-        elif np.linalg.norm(at - self.grasped_at) >= SLIP_DISTANCE:
+        elif np.linalg.norm(at - self.grasped_at) >= self.carry:
             for arm in held:
                 cell.open_gripper(arm)
             self.fired = True
@@ -343,7 +359,12 @@ class Injections:
         kind = KINDS[index % len(KINDS)]
         injector = self.injectors[index] = Injector(Injection(kind, 0 if kind == "slip" else 1))
         self.had[index] = kind in self.recoveries.taught
-        return TrialHooks(injector.on_frame, injector.before_plan, make_on_failure(injector, self.recoveries))
+        return TrialHooks(
+            injector.on_frame,
+            injector.before_plan,
+            make_on_failure(injector, self.recoveries),
+            injector.on_plan,
+        )
 
     def after(self, trial: Trial, index: int, result: TrialResult) -> None:
         names = {s.name for s in trial.task.steps}

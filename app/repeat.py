@@ -182,11 +182,12 @@ class TrialHooks:
     """What a run of trials adds to the loop of each trial (``app.failures`` makes the rope slip
     on a frame, knocks it before a decision, and teaches a recovery on a failure): the hooks of
     ``app.loop.Repeater``, each given the trial too. on_failure returns True when a recovery was
-    taught and demonstrated there (the trial goes on)."""
+    taught and demonstrated there (the trial goes on); on_plan sees each decision."""
 
     on_frame: Callable[[Trial, Observation], None] | None = None
     before_plan: Callable[[Trial, int], None] | None = None
     on_failure: Callable[[Trial, RepeatPlan, TrialRecorder], bool] | None = None
+    on_plan: Callable[[Trial, RepeatPlan], None] | None = None
 
 
 def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = None) -> TrialResult:
@@ -212,11 +213,16 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         if hooks.before_plan is not None:
             hooks.before_plan(trial, k)
 
+    def planned(rp: RepeatPlan) -> None:
+        rec.decision(rp)
+        if hooks.on_plan is not None:
+            hooks.on_plan(trial, rp)
+
     repeater = Repeater(
         station,
         trial.library,
         on_frame=frame,
-        on_plan=rec.decision,
+        on_plan=planned,
         before_plan=before,
         on_failure=failure,
         after_step=lambda report: rec.step(report, trial.library, spec.name),
