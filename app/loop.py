@@ -366,6 +366,7 @@ class Repeater:
         self._decision = 0
         self._stop = threading.Event()
         self.after: str | None = None  # the recovery move that ran last (None: no recovery under way)
+        self.starting = False  # a run of the whole task whose first decision is still to come
         self.recovery_moves = 0
         """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
 
@@ -476,10 +477,16 @@ class Repeater:
         return self.library.record_failure(p.task, failure)
 
     def following(self, task: str) -> list[str] | None:
-        """The scenarios the next decision chooses from while a recovery is under way: the
-        task's taught steps and the move after the one that ran last, if it has one (None: no
-        recovery under way, every scenario)."""
+        """The scenarios the next decision chooses from first (when none of them reaches the
+        threshold, or their crossings differ, it chooses from all): while a recovery is under
+        way, the task's taught steps and the move after the one that ran last, if it has one; at
+        the first decision of a run of the whole task (``starting``), its first step, so that a
+        run starts where the task starts when the rope is like it (a trial rope bent a little
+        is as like the start of a step that only bent the rope a little, which the run would
+        skip); None otherwise: every scenario, the most similar chosen (eq. 12)."""
         t = self.library.task(task)
+        if self.starting and self.after is None and t.steps:
+            return [t.steps[0].name]
         last = t.find(self.after) if self.after is not None else None
         if last is None or last.kind != "recovery":
             return None
@@ -626,7 +633,11 @@ class Repeater:
         for k in range(limit):
             if self._stop.is_set():
                 break
-            report = self.decide(task, k)
+            self.starting = k == 0
+            try:
+                report = self.decide(task, k)
+            finally:
+                self.starting = False
             reports.append(report)
             if report.status == "recovered":
                 continue

@@ -164,3 +164,12 @@ def test_a_fresh_chain_that_goes_the_other_way_round_a_loop_reorders_the_rope():
     other = old.copy()
     other[13:37] = loop[::-1]
     assert reorders(old, other)
+
+
+def test_a_run_of_the_whole_task_chooses_first_from_its_first_step(trial: repeat.Trial) -> None:
+    repeater = Repeater(trial.station, trial.library)
+    assert repeater.following("z_shape") is None  # a decision alone: every scenario
+    repeater.starting = True  # the first decision of run_task
+    assert repeater.following("z_shape") == [trial.task.steps[0].name]
+    repeater.after = trial.task.steps[0].name  # a recovery under way is followed instead
+    assert repeater.following("z_shape") is None
