@@ -45,6 +45,10 @@ KEEP_UNSEEN = 50
 """Frames a held crossing is remembered while the chain does not cross there (5 s of the cell's
 repeat loop, under 2 s at a camera's 30 Hz): an arm passing over a crossing hides it, and a
 crossing made again at the same places within that time is the same one, in the same order."""
+KEEP_AGE = 3
+"""Frames a crossing must have been held before it is remembered unseen, or matched from twice
+``MATCH_NODES`` away: a chain that wavers across itself for a frame or two makes crossings that
+are none (remembered, they pushed strands of a rope lying beside itself apart later)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,7 @@ class HeldCrossing:
     a: float
     b: float
     unseen: int = 0  # frames in a row in which the chain did not cross there
+    age: int = 1  # frames in which the chain crossed there
 
 
 def view_frame(X: np.ndarray, camera: np.ndarray | None) -> np.ndarray:
@@ -148,13 +153,16 @@ def keep_over_under(
     k = np.arange(N, dtype=float)
     new_held: list[HeldCrossing] = []
     used: set[int] = set()
+    established = [c for c in held if c.age >= KEEP_AGE]
     for _ in range(rounds):
         pushed = False
         found = _found(V)
         new_held = []
         used = set()
         for fa, fb in found:
-            match = _match(held, fa, fb, MATCH_NODES, set()) or _match(held, fa, fb, 2 * MATCH_NODES, used)
+            match = _match(held, fa, fb, MATCH_NODES, set()) or _match(
+                established, fa, fb, 2 * MATCH_NODES, used
+            )
             if match is not None:
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
@@ -164,7 +172,7 @@ def keep_over_under(
                     continue
                 a_on_top = side > 0.0
             up, low = (fa, fb) if a_on_top else (fb, fa)
-            new_held.append(HeldCrossing(up, low))
+            new_held.append(HeldCrossing(up, low, 0, 1 if match is None else match.age + 1))
             gap = _at(V[:, 2], up) - _at(V[:, 2], low)
             need = 2.0 * radius - gap
             if need <= 1e-9:
@@ -182,6 +190,8 @@ def keep_over_under(
     # a held crossing the chain does not cross at this frame (an arm over it, a chain that
     # wavers there) is remembered for KEEP_UNSEEN frames: where it comes back it keeps its order
     new_held += [
-        HeldCrossing(c.a, c.b, c.unseen + 1) for c in held if id(c) not in used and c.unseen < KEEP_UNSEEN
+        HeldCrossing(c.a, c.b, c.unseen + 1, c.age)
+        for c in established
+        if id(c) not in used and c.unseen < KEEP_UNSEEN
     ]
     return V @ R, new_held

@@ -214,26 +214,27 @@ def test_initialize_finds_the_order_of_ropes_laid_in_loops_and_half_knots():
 def test_a_held_crossing_is_remembered_while_the_chain_does_not_cross_there():
     # an arm over the crossing: for a few frames the chain does not cross there (its strands
     # pulled apart in plan view); when they cross again, level, the crossing keeps its order
-    from ropecpd.self_crossings import KEEP_UNSEEN
+    from ropecpd.self_crossings import KEEP_AGE, KEEP_UNSEEN
 
     apart = strands(0.01, 0.01)
     apart[14:, 0] += 0.3  # the second strand moved out of the first's way
-    held = [HeldCrossing(3.0, 17.0)]
+    held = [HeldCrossing(3.0, 17.0, 0, KEEP_AGE)]
     for _ in range(3):
         _, held = keep_over_under(apart, held, R)
     assert len(held) == 1 and held[0].unseen == 3
     out, held = keep_over_under(strands(0.01, 0.01), held, R)  # level again: no order to read
-    assert held == [HeldCrossing(3.0, 17.0)] and out[3, 2] - out[17, 2] >= 2 * R - 1e-9
-    # forgotten after KEEP_UNSEEN frames away
-    held = [HeldCrossing(3.0, 17.0, KEEP_UNSEEN)]
-    _, held = keep_over_under(apart, held, R)
-    assert held == []
+    assert [(c.a, c.b) for c in held] == [(3.0, 17.0)] and out[3, 2] - out[17, 2] >= 2 * R - 1e-9
+    # forgotten after KEEP_UNSEEN frames away, and a crossing held for a frame only is none
+    for c in (HeldCrossing(3.0, 17.0, KEEP_UNSEEN, KEEP_AGE), HeldCrossing(3.0, 17.0, 0, 1)):
+        assert keep_over_under(apart, [c], R)[1] == []
 
 
 def test_a_crossing_a_strand_is_dragged_through_keeps_its_order():
     # the strand under the crossing pulled along by four nodes in one frame (a gripper drags
     # it): still the held crossing, not a new one read off strands that lie level
+    from ropecpd.self_crossings import KEEP_AGE
+
     X = strands(0.01, 0.01)
-    out, held = keep_over_under(X, [HeldCrossing(17.0, 7.0)], R)
+    out, held = keep_over_under(X, [HeldCrossing(17.0, 7.0, 0, KEEP_AGE)], R)
     assert len(held) == 1 and held[0].a == pytest.approx(17.0, abs=0.5)
     assert out[17, 2] - out[3, 2] >= 2 * R - 1e-9
