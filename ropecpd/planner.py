@@ -30,7 +30,7 @@ from .similarity import (
     register_on_table,
 )
 from .task import Scenario, Trajectory
-from .topology import crossing_angle, crossing_code, crossings
+from .topology import crossing_angle, crossings
 from .warp import warp_trajectory
 
 THRESHOLD = 0.8
@@ -45,8 +45,8 @@ rope moved by up to 3 cm over trial ropes. At 300 the same registrations fit the
 any lambda (measured in the repeat runs of issue 8)."""
 CROSSING_HEIGHT = 0.004
 """How far apart in height (m, z up) two strands crossing in plan view must be for the planner to
-count one as lying on the other (``topology.crossing_code``'s min_height), heights taken over
-three nodes (``crossings_of``): half a diameter of the thinnest rope the cell handles (4 mm in
+count one as lying on the other (:func:`sure_crossings`' min_height), heights taken over
+three nodes (``sure_crossings``): half a diameter of the thinnest rope the cell handles (4 mm in
 radius), so that a strand on another (a diameter above it) counts with a tracked chain's height
 error of a few millimetres."""
 CROSSING_ANGLE = float(np.radians(30.0))
@@ -62,61 +62,50 @@ CROSSING_MATCH = 0.1
 step onto the rope within a few nodes, and the two strands of a loop's crossing are a loop apart."""
 
 
-def crossing_conflicts(
-    a: np.ndarray,
-    b: np.ndarray,
-    min_height: float,
-    min_angle: float = CROSSING_ANGLE,
-    *,
-    reversed: bool = False,
-) -> bool:
-    """Whether rope states a and b (N, 3) cross themselves the other way round somewhere: a
-    crossing of a and one of b at the same places along the rope (``CROSSING_MATCH``; b's node k
-    is a's node k, or a's node N - 1 - k when ``reversed``, as the similarity's alignment found),
-    each with its strands ``min_height`` or more apart in height (:func:`crossings_of`'s smoothed
-    heights) and at ``min_angle`` or steeper, with the other strand on top. A crossing that one
-    state has and the other has not (or sees with its strands level, as a tracked chain may
-    where a strand lies half on the other) is no evidence: the plan view, which the similarity
-    compares, tells those apart. A crossing the wrong way round has the same plan view and leads
-    to another knot, or none."""
-    A, B = _smoothed_heights(a), _smoothed_heights(b)
-    n = len(A) - 1  # segments
-
-    def sure(X: np.ndarray) -> list[tuple[int, int, int]]:
-        return [
-            (c.i, c.j, c.over)
-            for c in crossings(X)
-            if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(X, c) >= min_angle)
-        ]
-
-    ca = sure(A)
-    if not ca:
-        return False
-    tol = max(2.0, CROSSING_MATCH * n)
-    m = (lambda k: n - 1 - k) if reversed else (lambda k: k)
-    for bi, bj, bo in sure(B):
-        p, q = sorted((m(bi), m(bj)))
-        for i, j, over in ca:
-            if abs(p - i) <= tol and abs(q - j) <= tol and (m(bo) == p) != (over == i):
-                return True
-    return False
-
-
-def _smoothed_heights(X: np.ndarray) -> np.ndarray:
-    """X with each node's height the mean over it and its chain neighbours."""
+def sure_crossings(
+    X: np.ndarray, min_height: float, min_angle: float = CROSSING_ANGLE
+) -> tuple[tuple[int, int, int], ...]:
+    """(i, j, over) per crossing of a rope state X (N, 3) (``topology.crossings``: segments i < j,
+    ``over`` the one on top) whose strands are ``min_height`` or more apart in height and cross at
+    ``min_angle`` or steeper, each node's height taken as the mean over it and its chain
+    neighbours (a strand laid over another is raised over several nodes; a tracked chain's
+    height errs node by node, by a share sqrt(3) less over three)."""
     Z = np.array(X, dtype=np.float64)
     z = np.concatenate([[Z[0, 2]], Z[:, 2], [Z[-1, 2]]])
     Z[:, 2] = (z[:-2] + z[1:-1] + z[2:]) / 3.0
-    return Z
+    return tuple(
+        (c.i, c.j, c.over)
+        for c in crossings(Z)
+        if c.height >= min_height and (min_angle <= 0.0 or crossing_angle(Z, c) >= min_angle)
+    )
 
 
-def crossings_of(X: np.ndarray, min_height: float, min_angle: float = CROSSING_ANGLE) -> tuple:
-    """The crossing code the planner compares for a rope state X (N, 3)
-    (``topology.crossing_code``): crossings whose strands are at least ``min_height`` apart and
-    cross at ``min_angle`` or steeper, each node's height taken as the mean over it and its chain
-    neighbours (a strand laid over another is raised over several nodes; a tracked chain's height
-    errs node by node, by a share sqrt(3) less over three)."""
-    return crossing_code(_smoothed_heights(X), min_height, min_angle)
+def crossing_conflicts(
+    a: tuple[tuple[int, int, int], ...],
+    b: tuple[tuple[int, int, int], ...],
+    segments: int,
+    *,
+    reversed: bool = False,
+) -> bool:
+    """Whether two rope states of ``segments`` + 1 nodes, of :func:`sure_crossings` a and b,
+    cross themselves the other way round somewhere: a crossing of a and one of b at the same
+    places along the rope (``CROSSING_MATCH``; b's node k is a's node k, or a's node N - 1 - k
+    when ``reversed``, as the similarity's alignment found), with the other strand on top. A
+    crossing that one state has and the other has not (or sees with its strands level, as a
+    tracked chain may where a strand lies half on the other) is no evidence: the plan view,
+    which the similarity compares, tells those apart. A crossing the wrong way round has the
+    same plan view and leads to another knot, or none."""
+    if not a:
+        return False
+    n = segments
+    tol = max(2.0, CROSSING_MATCH * n)
+    m = (lambda k: n - 1 - k) if reversed else (lambda k: k)
+    for bi, bj, bo in b:
+        p, q = sorted((m(bi), m(bj)))
+        for i, j, over in a:
+            if abs(p - i) <= tol and abs(q - j) <= tol and (m(bo) == p) != (over == i):
+                return True
+    return False
 
 
 ORDER_WEIGHT = 1.0
@@ -278,15 +267,15 @@ class Planner:
             None if crossing_height is None else non_negative("crossing_height", crossing_height)
         )
         self._check_pool(pool)
-        # (scenarios, templates, states whose crossings are compared) swapped as one tuple, so a
-        # concurrent plan() sees either pool
+        # (scenarios, templates, their crossings) swapped as one tuple, so a concurrent plan()
+        # sees either pool
         self._state = (pool, TemplateSet.from_states([s.state for s in pool]), self._codes(pool))
 
     def _codes(self, pool: tuple[Scenario, ...]) -> tuple[object, ...]:
-        """Each scenario's state whose crossings are compared (None each when they are not)."""
+        """Each scenario's :func:`sure_crossings` (None each when crossings are not compared)."""
         if self.crossing_height is None:
             return (None,) * len(pool)
-        return tuple(s.state for s in pool)
+        return tuple(sure_crossings(s.state, self.crossing_height) for s in pool)
 
     @staticmethod
     def _check_pool(pool: tuple[Scenario, ...]) -> None:
@@ -352,10 +341,11 @@ class Planner:
         otherwise: tuple[str, ...] = ()
         same = allowed
         if self.crossing_height is not None:
-            h = self.crossing_height
+            now = sure_crossings(Y, self.crossing_height)
+            n = len(Y) - 1
             crossed = np.array(
                 [
-                    not crossing_conflicts(c, Y, h, reversed=a.reversed)
+                    not crossing_conflicts(c, now, n, reversed=a.reversed)
                     for c, a in zip(codes, als, strict=True)
                 ]
             )
