@@ -735,16 +735,23 @@ def follow_hidden_ends(
         if not tail or len(tail) == N:
             continue
         step = -1 if tail[0] == 0 else 1  # from the seen rope outwards
-        p = out[tail[-1] - step]
-        for k in reversed(tail):
-            q = np.array(previous[k], dtype=float)
-            d = q - p
-            n = math.sqrt(float(d @ d))
-            if n > spacing:
-                q = p + d * (spacing / n)
-            out[k] = q
-            p = q
+        run = tail[::-1]
+        out[run] = _follow(np.array(previous[run], dtype=float), out[tail[-1] - step], spacing)
     return out
+
+
+def _follow(Q: np.ndarray, leader: np.ndarray, spacing: float) -> np.ndarray:
+    """Follow the leader, in place on Q (K, D) and returned: each point in turn, from the one
+    next to ``leader`` (D,), moves towards the point before it just far enough to lie within
+    ``spacing`` of it (a rope on a support with friction, pulled at one end)."""
+    p = leader
+    for i in range(len(Q)):
+        d = Q[i] - p
+        n = math.sqrt(float(d @ d))
+        if n > spacing:
+            Q[i] = p + d * (spacing / n)
+        p = Q[i]
+    return Q
 
 
 def follow_hidden_middles(
@@ -781,13 +788,8 @@ def follow_hidden_middles(
             continue  # a hidden end: follow_hidden_ends
         q = np.array(previous[a : b + 1], dtype=float)
         for _ in range(sweeps):
-            for order, p in ((range(len(q)), out[a - 1]), (range(len(q) - 1, -1, -1), out[b + 1])):
-                for i in order:
-                    d = q[i] - p
-                    n = math.sqrt(float(d @ d))
-                    if n > spacing:
-                        q[i] = p + d * (spacing / n)
-                    p = q[i]
+            _follow(q, out[a - 1], spacing)  # from the seen node before the run
+            _follow(q[::-1], out[b + 1], spacing)  # and from the one after it (a view: in place)
         out[a : b + 1] = q
     return out
 
@@ -1230,27 +1232,26 @@ class Tracker:
             out -= shift
         arc = _arclength(out)
         stretch = float(arc[2][-1] / L)
-        if visible is not None and (visible < 0.5).any():
+        hid = None if visible is None else visible < 0.5  # nodes something hides from the camera
+        if hid is not None and hid.any():
             # a stretch hidden inside the rope lies where it was unless the seen rope drags it;
             # before the layout along the fit, so that the chain is laid along the rope it keeps
             # (a hidden loop the kernel pulled in would give its length to the ends)
-            out = follow_hidden_middles(out, st.nodes, visible < 0.5, spacing, anchors)
+            out = follow_hidden_middles(out, st.nodes, hid, spacing, anchors)
             arc = _arclength(out)
             Xbar = (out + (0.0 if shift is None else shift) - off) / L
         if anchors:
             tube = 3.0 * math.sqrt(sig2 * L**2) + max(radius or 0.0, 0.25 * spacing)
-            hid = None if visible is None else visible < 0.5
             inset = cfg.end_inset * spacing
             out = anchored_resample(out, anchors, spacing, Y if cfg.cover_cloud else None, tube, hid, inset)
         elif cfg.keep_length:
-            hid = None if visible is None else visible < 0.5
             start = self._span_start(Xbar, Yw, y2, Ya, arc, sig2, L, spacing, out, hid)
             out = resample_span(out, N, start, L, arc)
         elif cfg.respace:
             out = resample_chain(out, N)
-        if visible is not None:
-            out = follow_hidden_ends(out, st.nodes, visible < 0.5, spacing, anchors)
-            out = follow_hidden_middles(out, st.nodes, visible < 0.5, spacing, anchors)
+        if hid is not None:
+            out = follow_hidden_ends(out, st.nodes, hid, spacing, anchors)
+            out = follow_hidden_middles(out, st.nodes, hid, spacing, anchors)
         if cfg.inextensible:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
         r_sep = self._strand_radius() if cfg.over_under else None
