@@ -36,14 +36,14 @@ def row(name: str, value: str, target: str, ok: bool | None) -> None:
 
 
 def _rope(ax, X: np.ndarray, color: str, label: str) -> None:
-    """The rope X (N, 3) from above as a knot diagram draws it: where it passes under itself
-    (``ropecpd.topology.crossings``) the lower strand pale."""
-    from ropecpd.topology import crossings
+    """The rope X (N, 3) from above as the console draws it (``app.console.scene.under_segments``:
+    where it passes under itself, the lower strand pale), the pale stretch drawn a node wider
+    either side so that it shows at this scale."""
+    from app.console.scene import under_segments
 
     under = np.zeros(len(X), dtype=bool)
-    for c in crossings(X):
-        if c.height >= 0.004:
-            under[max(c.under - 1, 0) : c.under + 3] = True
+    for k in under_segments(X):
+        under[max(k - 1, 0) : k + 3] = True
     ax.plot(X[:, 0], X[:, 1], color=color, lw=2, label=label)
     for k in np.flatnonzero(under[:-1] & under[1:]):
         ax.plot(X[k : k + 2, 0], X[k : k + 2, 1], color="white", lw=2.6, solid_capstyle="butt")
