@@ -68,6 +68,14 @@ planner re-plans after every move, so a rope that a move leaves in its own start
 moves that undo each other, would otherwise be recovered forever. Planning one more is refused
 before anything moves and reported ``capped``."""
 
+MAX_RUNS_IN_A_ROW = 3
+"""Most times one run of a task runs the same taught step in a row. A step that leaves the rope as
+like its own start as before (a grasp that slips every time, a move the arm cannot make as
+taught) would otherwise be chosen again until the run's decisions ran out; one retry or two is
+what an operator would allow a move that missed. Planning it once more is refused before anything
+moves, reported ``capped`` and kept as an execution failure of the task (a recovery can be taught
+from it)."""
+
 
 # --------------------------------------------------------------------------------------------
 # What a decision is and what became of it
@@ -107,10 +115,11 @@ class StepReport:
 
     status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
     'recovered' (nothing moved; the ``on_failure`` hook had a recovery taught and demonstrated),
-    'capped' (a recovery move refused after ``MAX_RECOVERY_MOVES`` of them; nothing moved),
+    'capped' (refused before anything moved: a recovery move after ``MAX_RECOVERY_MOVES`` of them, or a
+    scenario that ran ``MAX_RUNS_IN_A_ROW`` decisions in a row),
     'refused' (nothing moved: the motion would break a workspace limit, ``refusal`` says which and
     by how much), 'failed' (the cell refused or timed out: ``outcome`` says why), 'stopped' (by
-    ``stop``). A refused or failed step is recorded in the library as an execution failure
+    ``stop``). A capped, refused or failed step is recorded in the library as an execution failure
     (``failure`` its id).
     seconds: wall time of the decision, its execution and the clearing after it.
     """
@@ -300,6 +309,17 @@ def reorders(old: np.ndarray, new: np.ndarray, slide: int | None = None) -> bool
 # The loop
 
 
+def too_many_runs(rp: RepeatPlan, last: str | None, runs: int, cap: int = MAX_RUNS_IN_A_ROW) -> str | None:
+    """Why ``rp`` must not run when taught step ``last`` ran the last ``runs`` decisions in a row
+    (None: it may). Recovery moves have their own cap (:func:`too_many_recoveries`)."""
+    if rp.plan.kind != "step" or rp.plan.step != last or runs < cap:
+        return None
+    return (
+        f"{last!r} ran {runs} times in a row and the rope is still most like its start "
+        f"(at most {cap}): stopped, the step does not move the rope as taught"
+    )
+
+
 def too_many_recoveries(rp: RepeatPlan, made: int, cap: int = MAX_RECOVERY_MOVES) -> str | None:
     """Why ``rp`` must not run when ``made`` recovery moves ran already in this run (None: it may)."""
     p = rp.plan
@@ -369,6 +389,8 @@ class Repeater:
         self.starting = False  # a run of the whole task whose first decision is still to come
         self.recovery_moves = 0
         """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
+        self.in_a_row: tuple[str | None, int] = (None, 0)
+        """The scenario the last decisions since :meth:`begin` ran, and how many in a row."""
 
     def stop(self) -> None:
         """Stop a running step or task from any thread: the cell stops the arms within a control
@@ -384,11 +406,12 @@ class Repeater:
         self._stop.clear()
         self.after = None
         self.recovery_moves = 0
+        self.in_a_row = (None, 0)
 
     def capped(self, rp: RepeatPlan) -> str | None:
         """Why ``rp`` must not run: a recovery move after ``MAX_RECOVERY_MOVES`` of them in this
-        run (None: it may run)."""
-        return too_many_recoveries(rp, self.recovery_moves)
+        run, or a scenario that ran the last ``MAX_RUNS_IN_A_ROW`` decisions (None: it may run)."""
+        return too_many_recoveries(rp, self.recovery_moves) or too_many_runs(rp, *self.in_a_row)
 
     def track_for(self, task: str) -> bool:
         """Track the rope as ``task`` asks (its library's ``tracker`` setting,
@@ -598,9 +621,13 @@ class Repeater:
             else:
                 report = StepReport(status="needs_recovery", plan=rp, detail=_needs(rp))
         elif (capped := self.capped(rp)) is not None:
-            report = StepReport(status="capped", plan=rp, detail=capped)
+            fid = self.record_failure(rp, "execution", f"{rp.plan.step}: {capped}")
+            report = StepReport(status="capped", plan=rp, detail=capped, failure=fid)
         else:
             report = self.execute(rp)
+            if report.status == "done":
+                name, runs = self.in_a_row
+                self.in_a_row = (rp.plan.step, runs + 1 if name == rp.plan.step else 1)
             if report.status != "stopped":
                 self._progress(task, "clearing", rp)
                 self.clear_view()

@@ -29,8 +29,8 @@ rotations 3x3 matrices (world from tool). Every call that can fail for operator 
 ``ValueError``. Everything touching the cell holds ``station.lock``, so a console's drawing
 thread and its callbacks can share one station.
 
-``Station``, ``Observation``, ``Repeater``, ``RepeatPlan``, ``StepReport`` and
-``MAX_RECOVERY_MOVES`` are importable from here too (their homes: ``app.station``, ``app.loop``).
+``Station``, ``Observation``, ``Repeater``, ``RepeatPlan``, ``StepReport``, ``MAX_RECOVERY_MOVES``
+and ``MAX_RUNS_IN_A_ROW`` are importable from here too (their homes: ``app.station``, ``app.loop``).
 """
 
 from __future__ import annotations
@@ -43,7 +43,15 @@ from scipy.spatial.transform import Rotation
 
 import ropecpd
 from app.cell import ARMS, LimitedCell, RestingCell
-from app.loop import AT_WAYPOINT, MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, clear_view
+from app.loop import (
+    AT_WAYPOINT,
+    MAX_RECOVERY_MOVES,
+    MAX_RUNS_IN_A_ROW,
+    Repeater,
+    RepeatPlan,
+    StepReport,
+    clear_view,
+)
 from app.station import Hold, Observation, Station
 from server.library import TRACKERS, Library, LibraryError
 from server.security import check_name
@@ -51,6 +59,7 @@ from server.security import check_name
 __all__ = [
     "AT_WAYPOINT",
     "MAX_RECOVERY_MOVES",
+    "MAX_RUNS_IN_A_ROW",
     "Draft",
     "Hold",
     "Observation",

@@ -10,7 +10,7 @@ import pytest
 
 import ropecpd
 from app.sim import SimCell
-from app.teaching import MAX_RECOVERY_MOVES, Repeater, Station, TeachSession, tool_down
+from app.teaching import MAX_RECOVERY_MOVES, MAX_RUNS_IN_A_ROW, Repeater, Station, TeachSession, tool_down
 from server.library import Library, read_task
 
 
@@ -227,6 +227,35 @@ def test_a_run_that_keeps_choosing_recoveries_stops_at_the_cap_as_a_failure(
     assert [r.status for r in reports] == ["done"] * MAX_RECOVERY_MOVES + ["capped"]
     assert reports[-1].outcome is None  # refused before anything moved
     assert f"after {MAX_RECOVERY_MOVES} recovery moves" in reports[-1].detail
+
+
+def test_a_step_that_leaves_the_rope_as_it_was_runs_at_most_max_runs_in_a_row(
+    fresh: tuple[Station, Library],
+) -> None:
+    """A taught step whose move does not change the rope (here the arm moves above it) is chosen
+    again after each run: the task's run stops once it ran MAX_RUNS_IN_A_ROW times in a row,
+    refusing the next run before it moves, says why, and keeps the rope as a failure to teach a
+    recovery from."""
+    station, library = fresh
+    rope = station.state()
+    here = station.cell.pose("left").position
+    wps = {
+        "left": ropecpd.Trajectory.from_poses(
+            "left", [here + [0.02, 0.0, 0.0]], tool_down("left")[None], ["open"]
+        )
+    }
+    library.teach_step("demo", "hover", rope, wps, None)
+    far = rope.copy()
+    far[:, :2] = far[::-1, :2] * [1.0, -1.0] + [0.0, 0.3]
+    far[25:, 1] += np.linspace(0.0, 0.3, 25)
+    library.teach_step("demo", "last", far, {}, None)
+    reports = Repeater(station, library).run_task("demo")
+    assert [r.plan.plan.step for r in reports] == ["hover"] * (MAX_RUNS_IN_A_ROW + 1)
+    assert [r.status for r in reports] == ["done"] * MAX_RUNS_IN_A_ROW + ["capped"]
+    assert reports[-1].outcome is None
+    assert f"ran {MAX_RUNS_IN_A_ROW} times in a row" in reports[-1].detail
+    failure = library.task("demo").failures[reports[-1].failure]
+    assert failure.kind == "execution" and failure.best_step == "hover"
 
 
 def test_a_recovery_of_several_moves_is_followed_in_its_order(fresh: tuple[Station, Library]) -> None:
