@@ -24,6 +24,7 @@ by a scripted recovery demonstration, later ones must be recovered without help.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import multiprocessing
 import os
@@ -297,12 +298,22 @@ def new_trial(task: str, source: Path | None = None, out: Path | None = None) ->
 
 def _run_folder(task: str, out: Path | None) -> Path:
     """Where a run's trial recordings go (made if missing): ``out``, or a new folder under
-    ``recordings/sessions/``."""
-    if out is None:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        out = default_recordings_dir() / "sessions" / f"repeat-{task}-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    ``recordings/sessions/`` named by the time (``-2``, ``-3``... after it when runs start in
+    the same second: two runs never write into one folder)."""
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    sessions = default_recordings_dir() / "sessions"
+    sessions.mkdir(parents=True, exist_ok=True)
+    for k in itertools.count(1):
+        out = sessions / (f"repeat-{task}-{stamp}" + (f"-{k}" if k > 1 else ""))
+        try:
+            out.mkdir()
+        except FileExistsError:
+            continue
+        return out
+    raise AssertionError("unreachable")
 
 
 def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, Any]:

@@ -257,3 +257,15 @@ def test_a_trial_stopped_at_the_cap_on_recovery_moves_is_counted_as_not_recovere
 
     c = failures.count([trial(True), trial(False)])
     assert c["capped"] == 1 and c["repeats_after_recovery"] == 2 and c["recovered_automatically"] == 1
+
+
+def test_runs_started_in_the_same_second_get_folders_of_their_own(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two repeat runs started together (two shells, two benches) never write their trials into
+    one folder: the second run's folder takes a suffix."""
+    monkeypatch.setenv("ROPECPD_RECORDINGS", str(tmp_path))
+    monkeypatch.setattr(repeat.time, "strftime", lambda fmt: "20261224-000000")
+    a, b, c = (repeat._run_folder("knot", None) for _ in range(3))
+    assert a.name == "repeat-knot-20261224-000000" and b.name == a.name + "-2" and c.name == a.name + "-3"
+    assert all(p.is_dir() for p in (a, b, c))
