@@ -31,7 +31,7 @@ from .similarity import (
 )
 from .task import Scenario, Trajectory
 from .topology import crossing_angle, crossings
-from .warp import warp_trajectory
+from .warp import grasps_on_rope, warp_trajectory
 
 THRESHOLD = 0.8
 """The paper's eta_thre: below it the current state matches no scenario."""
@@ -133,6 +133,7 @@ class Decision:
     _register: Callable[[], TableRegistration] = field(repr=False)
     reason: str = ""  # why a recovery is needed ("" when a scenario was chosen)
     crossed_otherwise: tuple[str, ...] = ()  # scenarios left out: their crossings are ordered differently
+    current: np.ndarray | None = field(default=None, repr=False)  # (N, 3) the state planned for
 
     @cached_property
     def registration(self) -> TableRegistration:
@@ -147,10 +148,29 @@ class Decision:
         """Similarity of the chosen scenario."""
         return self.similarities[self.step]
 
-    def trajectories(self, spacing: float | None = None) -> dict[str, Trajectory]:
-        """The chosen scenario's trajectories warped onto the current state, per arm."""
+    def trajectories(self, spacing: float | None = None, on_rope: bool = True) -> dict[str, Trajectory]:
+        """The chosen scenario's trajectories warped onto the current state, per arm (eqs.
+        13-14). on_rope: each grasp then moved onto the rope where the taught one held it, along
+        the chains' node order (:func:`ropecpd.warp.grasps_on_rope`), where the registration
+        knows the order (:class:`ChainRegistration`) and the decision its current state; False:
+        the warp alone, as in the paper."""
         trs = self.scenario.trajectories
-        return {arm: warp_trajectory(self.registration, tr, spacing) for arm, tr in trs.items()}
+        reg = self.registration
+        out = {arm: warp_trajectory(reg, tr, spacing) for arm, tr in trs.items()}
+        if not on_rope or self.current is None or not isinstance(reg, ChainRegistration):
+            return out
+        X = self.scenario.state
+        TX = reg.transform(X)
+        for arm, tr in trs.items():
+            taught = tr if spacing is None else _resampled(tr, spacing)
+            out[arm] = grasps_on_rope(out[arm], taught, X, self.current, reg.reversed, TX)
+        return out
+
+
+def _resampled(tr: Trajectory, spacing: float) -> Trajectory:
+    """``tr`` sampled as ``warp_trajectory`` samples it before warping (the same waypoints)."""
+    s = tr.sample(spacing=spacing)
+    return Trajectory.from_poses(tr.arm, s.positions, s.rotations, s.grippers)
 
 
 @dataclass(frozen=True, eq=False)
@@ -384,6 +404,7 @@ class Planner:
             _register=register,
             reason=reason,
             crossed_otherwise=otherwise,
+            current=Y,
         )
         if not decision.needs_recovery:
             decision.registration  # noqa: B018 - a step that will be executed is registered now

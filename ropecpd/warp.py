@@ -143,3 +143,72 @@ def warped_grid(
     sizes = [len(x) for x in lines]
     out = registration.transform(np.concatenate(lines))
     return np.split(out, np.cumsum(sizes)[:-1])
+
+
+def grasps_on_rope(
+    warped: Trajectory,
+    taught: Trajectory,
+    template: np.ndarray,
+    current: np.ndarray,
+    reversed: bool,
+    transform: np.ndarray,
+) -> Trajectory:
+    """``warped`` with each grasp moved onto the rope where the taught grasp held it.
+
+    The warp of eq. (13) is smooth: where the current rope lies with two strands close together
+    (a loop just closed, an end tucked beside a strand), the warped grasp can come nearer the
+    other strand than the one taught, and the gripper closes on the wrong part of the rope. The
+    chains know better: template node k and current node k (N - 1 - k when ``reversed``: the
+    registration matched the template the other way round, ``ChainRegistration.reversed``) are
+    the same place along the rope.
+
+    A grasp is a waypoint where the taught gripper closes (``closed`` after ``open``, or first);
+    k is the template node nearest the taught grasp, when it lies within two node spacings of it
+    (a grasp of the rope, not of the air); ``transform`` (N, 3) is the template's nodes carried
+    through the registration. The grasp moves in the table plane by current[k'] - transform[k]
+    (the taught grasp's offset from its node is warped with it; its height stays the warp's);
+    so do the waypoints that bring the open gripper to it since the last release, and the
+    waypoints that carry the rope from it to the release, by a share falling linearly along the
+    carried path to none where the gripper opens (the rope is laid where the warp says).
+    Rotations and gripper commands are kept."""
+    X = as_points("template", template, dims=(3,), min_points=2)
+    Y = as_points("current", current, dims=(3,), min_points=2)
+    TX = as_points("transform", transform, dims=(3,), min_points=2)
+    if X.shape != Y.shape or TX.shape != X.shape:
+        raise ValueError(f"template {X.shape}, current {Y.shape} and transform {TX.shape} must match")
+    if len(warped) != len(taught):
+        raise ValueError(f"warped has {len(warped)} waypoints, taught {len(taught)}")
+    P = warped.positions.copy()
+    Pt = taught.positions
+    g = taught.grippers
+    N = X.shape[0]
+    reach = 2.0 * float(np.linalg.norm(np.diff(X, axis=0), axis=1).mean())
+    K = len(P)
+    shift = np.zeros((K, 3))
+    start = 0  # first waypoint since the last release
+    for i in range(K):
+        if g[i] == "open":
+            if i > 0 and g[i - 1] == "closed":
+                start = i + 1  # the release itself ends the carry before
+            continue
+        if i > 0 and g[i - 1] == "closed":
+            continue
+        d = np.linalg.norm(X - Pt[i], axis=1)
+        k = int(np.argmin(d))
+        if d[k] > reach:
+            continue
+        j = N - 1 - k if reversed else k
+        move = np.zeros(3)
+        move[:2] = Y[j, :2] - TX[k, :2]
+        shift[start : i + 1] = move
+        end = next((r for r in range(i + 1, K) if g[r] == "open"), None)
+        if end is None:  # never let go: the rope goes where the grasp went
+            shift[i:] = move
+            continue
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[i : end + 1], axis=0), axis=1))])
+        share = 1.0 - along / along[-1] if along[-1] > 0 else np.ones_like(along)
+        shift[i : end + 1] = share[:, None] * move
+    P += shift
+    return Trajectory(
+        Waypoint(warped.arm, P[k], w.rotation, w.gripper) for k, w in enumerate(warped.waypoints)
+    )

@@ -147,7 +147,8 @@ class Failure:
 class Plan:
     """A planner decision, the chosen scenario, and its trajectories warped onto the current state.
 
-    trajectories: {arm: ropecpd.Trajectory} warped (eqs. 13-14); syncs: the scenario's, which
+    trajectories: {arm: ropecpd.Trajectory} warped (eqs. 13-14), each grasp on the rope where the
+    taught one held it (``ropecpd.Decision.trajectories``); syncs: the scenario's, which
     the warp keeps (it moves poses, not their order). grid: the warped grid's lines, if asked.
     """
 
@@ -532,10 +533,7 @@ class Library:
             except ValueError as exc:
                 raise LibraryError(422, f"the planner refused the state: {exc}") from None
             chosen = decision.scenario
-            warped = {}
-            for arm, tr in chosen.trajectories.items():
-                P, R = ropecpd.warp_poses(decision.registration, tr.positions, tr.rotations)
-                warped[arm] = ropecpd.Trajectory.from_poses(arm, P, R, tr.grippers)
+            warped = decision.trajectories()
             lines = None
             if grid is not None:
                 lower, upper, spacing = grid

@@ -75,3 +75,71 @@ def test_bad_order_weight_and_shapes_are_refused():
         register_chain(HOOK, HOOK, align_on_table(HOOK, HOOK), order_weight=float("nan"))
     with pytest.raises(ValueError, match="equal length"):
         register_chain(HOOK, HOOK[:40], align_on_table(HOOK, HOOK))
+
+
+def _move(arm, points, grippers):
+    R = np.eye(3)
+    return ropecpd.Trajectory.from_poses(
+        arm, np.asarray(points, float), np.repeat(R[None], len(points), 0), grippers
+    )
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_a_grasp_goes_onto_the_node_taught_and_the_carry_lays_the_rope_where_the_warp_says(reverse):
+    """grasps_on_rope: the closing waypoint goes (in the table plane) to the current node that is
+    the taught node's place along the rope, however the warp placed it; the approach goes with
+    it, the carry by a share falling to none at the release, which stays the warp's; a grasp of
+    the air is left alone."""
+    from ropecpd.warp import grasps_on_rope
+
+    X = chain(lambda s: 0.0 * s)  # straight along x, 1 m
+    Y = X + [0.0, 0.1, 0.0]
+    k = 45
+    TX = X + [0.0, 0.1, 0.0]
+    TX[40:] += [0.0, 0.03, 0.0]  # the warp puts the end 3 cm off the rope
+    g = X[k] + [0.0, 0.0, 0.004]
+    taught = _move(
+        "left",
+        [
+            g + [0, 0, 0.08],
+            g,
+            g + [0, 0, 0.05],
+            g + [-0.2, 0, 0.05],
+            g + [-0.2, 0, 0.0],
+            g + [-0.2, 0, 0.08],
+            g + [-0.3, 0.3, 0.1],
+            g + [-0.3, 0.3, 0.0],
+        ],
+        ["open", "closed", "closed", "closed", "open", "open", "open", "closed"],
+    )  # the last grasp closes in the air, 30 cm from the rope
+    warped = _move("left", taught.positions + [0.0, 0.13, 0.001], taught.grippers)
+    Yc = Y[::-1].copy() if reverse else Y
+    out = grasps_on_rope(warped, taught, X, Yc, reverse, TX)
+    P, W = out.positions, warped.positions
+    want = W[1].copy()
+    want[:2] += Y[k, :2] - TX[k, :2]  # node k of the rope, whichever way the chain is numbered
+    np.testing.assert_allclose(P[1], want, atol=1e-12)
+    np.testing.assert_allclose(P[1, :2] - Y[k, :2], g[:2] - X[k, :2] + [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(P[0] - W[0], P[1] - W[1], atol=1e-12)  # the approach goes with it
+    np.testing.assert_allclose(P[4], W[4], atol=1e-12)  # the release is the warp's
+    share = np.linalg.norm(P[2:4] - W[2:4], axis=1) / np.linalg.norm(P[1] - W[1])
+    assert 1.0 > share[0] > share[1] > 0.0
+    np.testing.assert_allclose(P[5:], W[5:], atol=1e-12)  # the grasp of the air stays
+    assert out.grippers == warped.grippers
+    np.testing.assert_allclose(out.rotations, warped.rotations)
+
+
+def test_an_exact_warp_leaves_the_grasps_where_it_put_them():
+    """On a rigid motion the warp already puts each grasp on its node: moving grasps onto the
+    rope changes nothing."""
+    Y = Rotation.from_euler("z", 30, degrees=True).apply(HOOK) + [0.05, 0.02, 0.0]
+    g = HOOK[40] + [0.0, 0.0, 0.004]
+    tr = _move(
+        "left",
+        [g + [0, 0, 0.08], g, g + [0.1, 0.05, 0.05], g + [0.1, 0.05, 0.0]],
+        ["open", "closed", "closed", "open"],
+    )
+    d = Planner([ropecpd.Scenario("s", HOOK, {"left": tr})]).plan(Y)
+    on = d.trajectories()["left"].positions
+    off = d.trajectories(on_rope=False)["left"].positions
+    np.testing.assert_allclose(on, off, atol=2e-4)
