@@ -14,6 +14,11 @@ above it, or level with it. So, after each frame's fit:
   shows beside it (:func:`_beside`: the strands two nodes either side of the crossing, outside
   each other's width and seen, the upper one bent up over the lower), and is not held while
   the strands lie level there (within half a radius);
+* where the frame's cloud is given and shows both strands beside a crossing, it says which is on
+  top (:func:`cloud_on_top`: the seen surface of the upper strand lies higher there), rather than
+  the chain's heights, which the held order set: a new crossing takes the cloud's order, and a
+  held one turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other
+  strand on top (an arm drags a strand under another as often as over it);
 * where the strand on top is less than two radii above the lower one (the tubes would
   intersect), the two are pushed apart along the view direction until they are not, the push
   shared in proportion to 1 / (1 + posterior mass) of each (the hidden strand, which saw no
@@ -35,7 +40,7 @@ import scipy.spatial.distance
 
 from .topology import crossings as _plan_crossings
 
-__all__ = ["HeldCrossing", "view_frame", "keep_over_under"]
+__all__ = ["HeldCrossing", "cloud_on_top", "keep_over_under", "view_frame"]
 
 MATCH_NODES = 3.0
 """A crossing of the new chain is the held one when both of its places along the rope lie within
@@ -45,6 +50,14 @@ KEEP_UNSEEN = 50
 """Frames a held crossing is remembered while the chain does not cross there (5 s of the cell's
 repeat loop, under 2 s at a camera's 30 Hz): an arm passing over a crossing hides it, and a
 crossing made again at the same places within that time is the same one, in the same order."""
+FLIP_FRAMES = 3
+"""Frames in a row in which the cloud must show the other strand on top before a held crossing
+turns over (:func:`cloud_on_top`): a strand the arm drags can slide under the other one, which
+no held order foresees; one frame's evidence, with the chain a little off the rope, is not
+enough."""
+BAND_POINTS = 10
+"""Points the cloud must have along each strand beside a crossing for :func:`cloud_on_top` to
+judge it: fewer, and the chain does not lie on the rope there (or an arm hides it)."""
 KEEP_AGE = 3
 """Frames a crossing must have been held before it is remembered unseen, or matched from twice
 ``MATCH_NODES`` away: a chain that wavers across itself for a frame or two makes crossings that
@@ -60,6 +73,7 @@ class HeldCrossing:
     b: float
     unseen: int = 0  # frames in a row in which the chain did not cross there
     age: int = 1  # frames in which the chain crossed there
+    against: int = 0  # frames in a row in which the cloud showed the other strand on top
 
 
 def view_frame(X: np.ndarray, camera: np.ndarray | None) -> np.ndarray:
@@ -132,6 +146,41 @@ def _found(V: np.ndarray) -> list[tuple[float, float]]:
     return [(c.i + c.s, c.j + c.t) for c in _plan_crossings(V)]
 
 
+def _direction(P: np.ndarray, f: float, span: int = 2) -> np.ndarray:
+    """Unit plan direction of the chain P (N, 2) at fractional index f, over ``span`` nodes either side."""
+    i = int(round(f))
+    d = P[min(i + span, len(P) - 1)] - P[max(i - span, 0)]
+    return d / max(math.hypot(float(d[0]), float(d[1])), 1e-12)
+
+
+def cloud_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius: float) -> float | None:
+    """Which strand the cloud shows on top at the crossing of the chain V (N, 3) at fractional
+    indices fa and fb, both in the view frame (z towards the camera): how much higher, metres,
+    the seen surface of strand a is than that of strand b beside the crossing (positive: a on
+    top), or None where the cloud does not show both.
+
+    Where two strands cross, the lower one is hidden under the upper one's width only; beside
+    that, both are seen, and the upper one, bent over the lower, lies about a diameter higher
+    there, while the lower one lies on the table. So: the points within four radii of the
+    crossing that lie along one strand (within 0.7 radius of its axis in plan) and off the other
+    (over 1.2 radii from its axis), for each strand; the difference of their median heights.
+    This reads the order from the camera's points alone, not from the chain's own heights,
+    which the held order itself set."""
+    P = V[:, :2]
+    p = 0.5 * np.array([_at(P[:, 0], fa) + _at(P[:, 0], fb), _at(P[:, 1], fa) + _at(P[:, 1], fb)])
+    da, db = _direction(P, fa), _direction(P, fb)
+    Q = cloud[:, :2] - p
+    near = np.einsum("nd,nd->n", Q, Q) < (4.0 * radius) ** 2
+    Q, z = Q[near], cloud[near, 2]
+    off_a = np.abs(Q[:, 0] * da[1] - Q[:, 1] * da[0])
+    off_b = np.abs(Q[:, 0] * db[1] - Q[:, 1] * db[0])
+    on_a = (off_a < 0.7 * radius) & (off_b > 1.2 * radius)
+    on_b = (off_b < 0.7 * radius) & (off_a > 1.2 * radius)
+    if np.count_nonzero(on_a) < BAND_POINTS or np.count_nonzero(on_b) < BAND_POINTS:
+        return None
+    return float(np.median(z[on_a]) - np.median(z[on_b]))
+
+
 def keep_over_under(
     X: np.ndarray,
     held: list[HeldCrossing],
@@ -140,14 +189,21 @@ def keep_over_under(
     mass: np.ndarray | None = None,
     drape: float = 2.0,
     rounds: int = 3,
+    cloud: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[HeldCrossing]]:
     """The chain X (N, 3), metres, with every crossing in its held order and the strand on top at
     least 2 ``radius`` above the lower one (module docstring), and the crossings to hold from now
     on. held: the crossings held until now;
     camera: (3,) where the camera is, None for straight above; mass: (N,) posterior mass P1 per
-    node (None: equal); drape: how many nodes either side of a crossing share its push."""
+    node (None: equal); drape: how many nodes either side of a crossing share its push.
+    cloud: (M, 3) the frame's points, metres (None: the chain's heights alone). With it, the
+    cloud says which strand is on top where it shows both beside a crossing
+    (:func:`cloud_on_top`, by at least half ``radius``): a new crossing takes that order, and a held
+    one turns over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a
+    row (a strand dragged under the other, which the held order would keep above it)."""
     R = view_frame(X, camera)
     V = X @ R.T
+    C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
     N = len(X)
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
     k = np.arange(N, dtype=float)
@@ -163,16 +219,27 @@ def keep_over_under(
             match = _match(held, fa, fb, MATCH_NODES, set()) or _match(
                 established, fa, fb, 2 * MATCH_NODES, used
             )
+            seen = None if C is None else cloud_on_top(C, V, fa, fb, radius)
+            if seen is not None and abs(seen) < 0.5 * radius:
+                seen = None  # the strands' seen surfaces lie level beside it: no order to read
+            against = 0
             if match is not None:
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
+                against = match.against
+                if seen is not None:
+                    against = against + 1 if (seen > 0.0) != a_on_top else 0
+                if against >= FLIP_FRAMES:
+                    a_on_top, against = not a_on_top, 0
+            elif seen is not None:
+                a_on_top = seen > 0.0
             else:
                 side = _beside(V[:, 2], fa) - _beside(V[:, 2], fb)
                 if abs(side) < 0.5 * radius:  # the strands lie level beside it: nothing to hold yet
                     continue
                 a_on_top = side > 0.0
             up, low = (fa, fb) if a_on_top else (fb, fa)
-            new_held.append(HeldCrossing(up, low, 0, 1 if match is None else match.age + 1))
+            new_held.append(HeldCrossing(up, low, 0, 1 if match is None else match.age + 1, against))
             gap = _at(V[:, 2], up) - _at(V[:, 2], low)
             need = 2.0 * radius - gap
             if need <= 1e-9:
@@ -190,7 +257,7 @@ def keep_over_under(
     # a held crossing the chain does not cross at this frame (an arm over it, a chain that
     # wavers there) is remembered for KEEP_UNSEEN frames: where it comes back it keeps its order
     new_held += [
-        HeldCrossing(c.a, c.b, c.unseen + 1, c.age)
+        HeldCrossing(c.a, c.b, c.unseen + 1, c.age, c.against)
         for c in established
         if id(c) not in used and c.unseen < KEEP_UNSEEN
     ]

@@ -1154,6 +1154,7 @@ class Tracker:
         N = cfg.n_nodes
         L = float(st.rest.sum())
         spacing = L / (N - 1)
+        cloud = Y  # every point, for reading which strand is on top at a crossing
 
         Xc = st.nodes + cfg.predict * (st.nodes - st.previous) if cfg.predict else st.nodes
         prior = None
@@ -1256,7 +1257,7 @@ class Tracker:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
         r_sep = self._strand_radius() if cfg.over_under else None
         if r_sep is not None:
-            out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1)
+            out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1, cloud=cloud)
 
         sigma2 = sig2 * L**2
         explained = Np / M
