@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,10 @@ FLIP_FRAMES = 3
 turns over (:func:`cloud_on_top`): a strand the arm drags can slide under the other one, which
 no held order foresees; one frame's evidence, with the chain a little off the rope, is not
 enough."""
+HOLD_REACH = 6
+"""Nodes along the rope either side of a node a gripper holds within which :func:`cloud_on_top`
+is not asked: the gripper lifts the rope there, and a strand lifted beside a crossing lies higher
+than the strand it passes under."""
 BAND_POINTS = 10
 """Points the cloud must have along each strand beside a crossing for :func:`cloud_on_top` to
 judge it: fewer, and the chain does not lie on the rope there (or an arm hides it)."""
@@ -190,6 +195,7 @@ def keep_over_under(
     drape: float = 2.0,
     rounds: int = 3,
     cloud: np.ndarray | None = None,
+    held_nodes: Iterable[int] = (),
 ) -> tuple[np.ndarray, list[HeldCrossing]]:
     """The chain X (N, 3), metres, with every crossing in its held order and the strand on top at
     least 2 ``radius`` above the lower one (module docstring), and the crossings to hold from now
@@ -200,10 +206,17 @@ def keep_over_under(
     cloud says which strand is on top where it shows both beside a crossing
     (:func:`cloud_on_top`, by at least half ``radius``): a new crossing takes that order, and a held
     one turns over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a
-    row (a strand dragged under the other, which the held order would keep above it)."""
+    row (a strand dragged under the other, which the held order would keep above it); not within
+    ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
+    beside them)."""
     R = view_frame(X, camera)
     V = X @ R.T
     C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
+    lifted = np.array(sorted(held_nodes), dtype=float)
+
+    def judged(f: float) -> bool:
+        return not lifted.size or float(np.abs(lifted - f).min()) > HOLD_REACH
+
     N = len(X)
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
     k = np.arange(N, dtype=float)
@@ -219,7 +232,9 @@ def keep_over_under(
             match = _match(held, fa, fb, MATCH_NODES, set()) or _match(
                 established, fa, fb, 2 * MATCH_NODES, used
             )
-            seen = None if C is None else cloud_on_top(C, V, fa, fb, radius)
+            seen = (
+                None if C is None or not (judged(fa) and judged(fb)) else cloud_on_top(C, V, fa, fb, radius)
+            )
             if seen is not None and abs(seen) < 0.5 * radius:
                 seen = None  # the strands' seen surfaces lie level beside it: no order to read
             against = 0

@@ -1257,7 +1257,9 @@ class Tracker:
             out = project_inextensible(out, st.rest, max_stretch=cfg.max_stretch)
         r_sep = self._strand_radius() if cfg.over_under else None
         if r_sep is not None:
-            out, st.held = keep_over_under(out, st.held, r_sep, self._camera, P1, cloud=cloud)
+            out, st.held = keep_over_under(
+                out, st.held, r_sep, self._camera, P1, cloud=cloud, held_nodes=anchors or ()
+            )
 
         sigma2 = sig2 * L**2
         explained = Np / M

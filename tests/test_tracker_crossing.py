@@ -132,6 +132,56 @@ def test_a_new_crossing_takes_the_order_it_shows_and_level_strands_are_not_held(
     assert held == []
 
 
+def seen_cloud(first_on_top: bool, step: float = 0.0015) -> np.ndarray:
+    """The points a camera straight above sees of strands()'s crossing: the top of each tube
+    (radius R), the lower one lying on the table and hidden under the upper one's width, the
+    upper one a diameter higher across the crossing and sloping down to the table 5 cm either
+    side."""
+    u = np.arange(-0.1, 0.1 + 1e-9, step)
+    w = np.arange(-R, R + 1e-9, step)
+    U, W = (a.ravel() for a in np.meshgrid(u, w))
+    top = R + np.sqrt(np.maximum(R * R - W * W, 0.0))
+    bump = 2 * R * np.clip(1.0 - np.abs(U) / 0.05, 0.0, 1.0)
+    along_x = np.column_stack([U, W, top])  # the first strand, along x
+    along_y = np.column_stack([W, U, top])  # the second, along y
+    upper, lower = (along_x, along_y) if first_on_top else (along_y, along_x)
+    upper = upper + np.column_stack([np.zeros((len(U), 2)), bump])
+    hidden = np.abs(lower[:, 1] if first_on_top else lower[:, 0]) < R  # under the upper's width
+    return np.vstack([upper, lower[~hidden]])
+
+
+@pytest.mark.parametrize("first_on_top", [True, False])
+def test_the_cloud_says_which_strand_is_on_top(first_on_top):
+    from ropecpd.self_crossings import cloud_on_top
+
+    X = strands(0.008, 0.008)  # a chain that lies level there says nothing itself
+    seen = cloud_on_top(seen_cloud(first_on_top), X, 3.0, 17.0, R)
+    assert seen is not None and (seen > 0) == first_on_top and abs(seen) > R
+    assert cloud_on_top(seen_cloud(first_on_top)[:5], X, 3.0, 17.0, R) is None  # too few points
+
+
+def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top_for_flip_frames():
+    """A strand dragged under the other: the held order (the first strand on top) gives way to
+    the cloud's after FLIP_FRAMES frames in a row, not before; a new crossing takes the cloud's
+    order at once; without a cloud the held order stays."""
+    from ropecpd.self_crossings import FLIP_FRAMES
+
+    cloud = seen_cloud(first_on_top=False)
+    X = strands(0.016, 0.004)  # the chain as the held order pushed it: the first strand above
+    held = [HeldCrossing(3.0, 17.0, 0, 10)]
+    for _ in range(FLIP_FRAMES - 1):
+        out, held = keep_over_under(X, held, R, cloud=cloud)
+        assert held[0].a == pytest.approx(3.0) and out[3, 2] - out[17, 2] >= 2 * R - 1e-9
+    out, held = keep_over_under(X, held, R, cloud=cloud)
+    assert held[0].a == pytest.approx(17.0) and out[17, 2] - out[3, 2] >= 2 * R - 1e-9
+    _, new = keep_over_under(X, [], R, cloud=cloud)
+    assert new[0].a == pytest.approx(17.0)
+    kept = [HeldCrossing(3.0, 17.0, 0, 10)]
+    for _ in range(2 * FLIP_FRAMES):
+        _, kept = keep_over_under(X, kept, R)
+    assert kept[0].a == pytest.approx(3.0)
+
+
 def test_the_geodesic_kernel_decouples_strands_far_apart_along_the_rope():
     rest = np.full(49, 0.02)
     G = _geodesic_kernel(rest, 0.98, 0.15)
