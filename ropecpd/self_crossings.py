@@ -14,11 +14,14 @@ above it, or level with it. So, after each frame's fit:
   shows beside it (:func:`_beside`: the strands two nodes either side of the crossing, outside
   each other's width and seen, the upper one bent up over the lower), and is not held while
   the strands lie level there (within half a radius);
-* where the frame's cloud is given and shows both strands beside a crossing, it says which is on
-  top (:func:`cloud_on_top`: the seen surface of the upper strand lies higher there), rather than
-  the chain's heights, which the held order set: a new crossing takes the cloud's order, and a
-  held one turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other
-  strand on top (an arm drags a strand under another as often as over it);
+* where the frame's cloud is given and shows both strands beside a crossing held for
+  ``KEEP_AGE`` frames, it says which is on top (:func:`cloud_on_top`: the seen surface of the
+  upper strand lies higher there), rather than the chain's heights, which the held order set:
+  the crossing turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other
+  strand on top (an arm drags a strand under another as often as over it). A new crossing is
+  read from the chain as above: a chain wavering across a rope that lies beside itself makes
+  crossings for a frame or two, and read from the cloud they were held where the chain's level
+  strands hold none (bench/track_real.py, DLO2 at 30 Hz: 0.44 -> 0.47 cm, two frames over 5 cm);
 * where the strand on top is less than two radii above the lower one (the tubes would
   intersect), the two are pushed apart along the view direction until they are not, the push
   shared in proportion to 1 / (1 + posterior mass) of each (the hidden strand, which saw no
@@ -204,9 +207,9 @@ def keep_over_under(
     node (None: equal); drape: how many nodes either side of a crossing share its push.
     cloud: (M, 3) the frame's points, metres (None: the chain's heights alone). With it, the
     cloud says which strand is on top where it shows both beside a crossing
-    (:func:`cloud_on_top`, by at least half ``radius``): a new crossing takes that order, and a held
-    one turns over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a
-    row (a strand dragged under the other, which the held order would keep above it); not within
+    (:func:`cloud_on_top`, by at least half ``radius``): a crossing held ``KEEP_AGE`` frames turns
+    over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a row
+    (a strand dragged under the other, which the held order would keep above it); not within
     ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
     beside them)."""
     R = view_frame(X, camera)
@@ -232,22 +235,18 @@ def keep_over_under(
             match = _match(held, fa, fb, MATCH_NODES, set()) or _match(
                 established, fa, fb, 2 * MATCH_NODES, used
             )
-            seen = (
-                None if C is None or not (judged(fa) and judged(fb)) else cloud_on_top(C, V, fa, fb, radius)
-            )
-            if seen is not None and abs(seen) < 0.5 * radius:
-                seen = None  # the strands' seen surfaces lie level beside it: no order to read
             against = 0
             if match is not None:
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
                 against = match.against
-                if seen is not None:
+                seen = None
+                if C is not None and match.age >= KEEP_AGE and judged(fa) and judged(fb):
+                    seen = cloud_on_top(C, V, fa, fb, radius)
+                if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
                     against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:
                     a_on_top, against = not a_on_top, 0
-            elif seen is not None:
-                a_on_top = seen > 0.0
             else:
                 side = _beside(V[:, 2], fa) - _beside(V[:, 2], fb)
                 if abs(side) < 0.5 * radius:  # the strands lie level beside it: nothing to hold yet

@@ -162,9 +162,9 @@ def test_the_cloud_says_which_strand_is_on_top(first_on_top):
 
 def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top_for_flip_frames():
     """A strand dragged under the other: the held order (the first strand on top) gives way to
-    the cloud's after FLIP_FRAMES frames in a row, not before; a new crossing takes the cloud's
-    order at once; without a cloud the held order stays."""
-    from ropecpd.self_crossings import FLIP_FRAMES
+    the cloud's after FLIP_FRAMES frames in a row, not before; a crossing not yet held KEEP_AGE
+    frames, and a new one, are read from the chain; without a cloud the held order stays."""
+    from ropecpd.self_crossings import FLIP_FRAMES, KEEP_AGE
 
     cloud = seen_cloud(first_on_top=False)
     X = strands(0.016, 0.004)  # the chain as the held order pushed it: the first strand above
@@ -175,7 +175,11 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     out, held = keep_over_under(X, held, R, cloud=cloud)
     assert held[0].a == pytest.approx(17.0) and out[17, 2] - out[3, 2] >= 2 * R - 1e-9
     _, new = keep_over_under(X, [], R, cloud=cloud)
-    assert new[0].a == pytest.approx(17.0)
+    assert new[0].a == pytest.approx(3.0)  # a new crossing is read from the chain
+    young = [HeldCrossing(3.0, 17.0, 0, 1)]
+    for _ in range(KEEP_AGE - 1):  # not yet held KEEP_AGE frames: the cloud is not asked
+        _, young = keep_over_under(X, young, R, cloud=cloud)
+    assert young[0].a == pytest.approx(3.0) and young[0].against == 0
     kept = [HeldCrossing(3.0, 17.0, 0, 10)]
     for _ in range(2 * FLIP_FRAMES):
         _, kept = keep_over_under(X, kept, R)
