@@ -167,8 +167,10 @@ class Clip:
     n_crossing_frames: int = 0
 
 
-def geometric_clip(seq: crossings.Sequence, rng: np.random.Generator) -> Clip:
-    truth = list(seq.nodes(N_NODES))
+def geometric_clip(seq: crossings.Sequence, rng: np.random.Generator, frames: int | None = None) -> Clip:
+    """The sequence seen by a drawn depth camera above it; only its first ``frames`` frames (the
+    same clouds as the whole clip's) where given."""
+    truth = list(seq.nodes(N_NODES))[:frames]
     cam = camera_above(rng, seq.centre.reshape(-1, 3))
     noise = clouds.DepthNoise(
         a=rng.uniform(0.0005, 0.002),
@@ -178,7 +180,7 @@ def geometric_clip(seq: crossings.Sequence, rng: np.random.Generator) -> Clip:
     )
     voxel, outliers = rng.uniform(0.006, 0.012), rng.uniform(0.0, 0.05)
     ys = []
-    for C in seq.centre:
+    for C in seq.centre[:frames]:
         P = clouds.depth_cloud(clouds.render_depth(C, seq.radius, cam), cam, noise, rng)
         ys.append(clouds.finish(P, C, voxel, outliers, rng))
     told = {"camera": tuple(float(c) for c in cam.eye), "radius": seq.radius}
@@ -259,12 +261,12 @@ def track(clip: Clip, scores: dict, init: dict, peer: bool, trace: dict | None) 
             print(f"  ({name}: initialize found no rope on frame {k0})")
             continue
         G = clip.truth[k0]
-        if np.linalg.norm(X - G, axis=1).mean() > np.linalg.norm(X[::-1] - G, axis=1).mean():
-            tr.reset(X[::-1].copy(), tr.rest_length)
-            X = tr.nodes
+        # the chain's first end is arbitrary: scored the way round it starts nearer the truth
+        # (not reset reversed, which would restart the tracker from a known chain)
+        flip = np.linalg.norm(X - G, axis=1).mean() > np.linalg.norm(X[::-1] - G, axis=1).mean()
         nodes, times, _ = run_clip(tr, clip.ys[k0 + 1 :])
         for Xk, Gk in zip([X, *nodes], clip.truth[k0:], strict=True):
-            scores[name].add(Xk, Gk, clip.radius)
+            scores[name].add(Xk[::-1] if flip else Xk, Gk, clip.radius)
         scores[name].times += times
     for name in ("no hints", "told"):
         tr = ropecpd.Tracker(N_NODES, **CROSSING, **(clip.told if name == "told" else {}))

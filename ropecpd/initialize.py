@@ -257,7 +257,8 @@ def _through_crossings(
         Vc = _contract(P, _voxel_centroids(P, width), width)
         if len(Vc) < 6:
             return None
-        W = least_bending_path(Vc, _emst(Vc), width)
+        # short ends just past a crossing kept (a rope's end that has only just crossed a strand)
+        W = least_bending_path(Vc, _emst(Vc), width, tails=True)
         if W is None:
             return None
         if _same_path(W, V, sv, width):

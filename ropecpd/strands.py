@@ -43,6 +43,11 @@ junctions this close along the tree are one crossing: the tree of a band one or 
 grows side branches of one or two cubes, and a crossing's junctions lie one cube or two apart
 (the lower strand's sides on either edge of the upper one)."""
 
+BAND = 1.0
+"""A leaf branch whose tip lies farther than this many cube widths from the rest of the tree
+sticks out of the rope's band, and is not pruned however short (a rope's end just past a
+crossing); a spur of the rope's thickness ends inside the band, a cube or so from it."""
+
 TANGENT = 3.0
 """A branch end's tangent is taken over this many cube widths of the branch (past the junction)."""
 
@@ -82,8 +87,14 @@ def _length(V: np.ndarray, path: list[int]) -> float:
     return float(np.linalg.norm(np.diff(V[path], axis=0), axis=1).sum())
 
 
-def _prune(V: np.ndarray, adj: list[set[int]], spur: float) -> None:
-    """Cut leaf branches shorter than ``spur`` that end at a junction, until none is left."""
+def _prune(
+    V: np.ndarray, adj: list[set[int]], spur: float, band: float, cut_tips: frozenset[int] = frozenset()
+) -> set[int]:
+    """Cut leaf branches shorter than ``spur`` that end at a junction, until none is left; but
+    not one that :func:`_tail` takes for a rope's end a little past a crossing (``band``: a cube
+    width; inf: every short leaf branch is cut), unless its tip is in ``cut_tips``. Returns the
+    tips of the short leaf branches kept as tails."""
+    kept: set[int] = set()
     for _ in range(6):
         cut = False
         for leaf in [i for i, a in enumerate(adj) if len(a) == 1]:
@@ -91,13 +102,51 @@ def _prune(V: np.ndarray, adj: list[set[int]], spur: float) -> None:
                 continue
             path = _walk(adj, leaf, next(iter(adj[leaf])))
             end = path[-1]
-            if len(adj[end]) >= 3 and _length(V, path) < spur:
-                for u, v in zip(path[:-1], path[1:], strict=True):
-                    adj[u].discard(v)
-                    adj[v].discard(u)
-                cut = True
+            if len(adj[end]) < 3 or _length(V, path) >= spur:
+                continue
+            if leaf not in cut_tips and math.isfinite(band) and _tail(V, adj, path, band):
+                kept.add(leaf)
+                continue
+            for u, v in zip(path[:-1], path[1:], strict=True):
+                adj[u].discard(v)
+                adj[v].discard(u)
+            cut = True
         if not cut:
-            return
+            break
+    return {k for k in kept if len(adj[k]) == 1}
+
+
+def _tail(V: np.ndarray, adj: list[set[int]], path: list[int], band: float) -> bool:
+    """Whether the short leaf branch ``path`` (leaf first, its junction last) is a rope's end a
+    little past a crossing rather than a spur of the rope's thickness: its tip lies farther than
+    ``band`` (a cube width) from every edge of the tree outside it, and it goes on from another branch at
+    the junction turning by less than ``SHARP`` (along the rope, as the lower strand past a
+    shallow crossing leaves the upper one; a spur of the thickness leaves the rope across it)."""
+    own = set(path[:-1])
+    J = path[-1]
+    out = V[path[0]] - V[J]
+    n = float(np.linalg.norm(out))
+    if n <= 0.0:
+        return False
+    out /= n
+    A = np.array([(u, v) for u in range(len(V)) if u not in own for v in adj[u] if v not in own and u < v])
+    if len(A) and _segment_distance(V[path[0]], V[A[:, 0]], V[A[:, 1]]) <= band:
+        return False
+    for first in adj[J]:
+        if first in own:
+            continue
+        q = _walk(adj, J, first)
+        t = _end_tangent(V, q, 0.0, TANGENT * band)  # that branch's way on past the junction
+        if _angle(out, t) <= SHARP:
+            return True
+    return False
+
+
+def _segment_distance(p: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
+    """Distance of the point p (3,) to the nearest of the segments A[k] B[k] (K, 3)."""
+    AB = B - A
+    u = np.clip(((p - A) * AB).sum(axis=1) / np.maximum((AB * AB).sum(axis=1), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(A + u[:, None] * AB - p, axis=1).min())
 
 
 def _branches(V: np.ndarray, adj: list[set[int]], spur: float) -> tuple[list[list[int]], np.ndarray]:
@@ -266,13 +315,36 @@ MAX_ENUMERATE = 8
 """A crossing with more branch ends than this has its pairing taken greedily, cheapest first."""
 
 
-def least_bending_path(V: np.ndarray, T: scipy.sparse.csr_matrix, width: float) -> np.ndarray | None:
+def least_bending_path(
+    V: np.ndarray, T: scipy.sparse.csr_matrix, width: float, tails: bool = False
+) -> np.ndarray | None:
     """Skeleton vertices of V (K, 3), metres, in their order along the rope, end to end, through
     the rope's crossings (module docstring); T: V's spanning tree (symmetric CSR), width: the cube
-    width (about the rope's width). None when the tree, once pruned, is a single path (no crossing
-    to go through: the tree's own longest path is the rope) or has no branch."""
-    adj = _adjacency(T)
-    _prune(V, adj, SPUR * width)
+    width (about the rope's width). tails: short leaf branches that look like a rope's end just
+    past a crossing (:func:`_tail`) are kept, not pruned. None when the tree, once pruned, is a
+    single path (no crossing to go through: the tree's own longest path is the rope) or has no
+    branch.
+
+    A short leaf branch kept as a rope's end must be one: where the path found does not end at
+    its tip (the path went on from the tip into other branches, as it does from a bump of the
+    rope's thickness beside a crossing), it is pruned after all and the path found again."""
+    cut: frozenset[int] = frozenset()
+    band = BAND * width if tails else math.inf
+    while True:
+        adj = _adjacency(T)
+        kept = _prune(V, adj, SPUR * width, band, cut)
+        out = _least_bending(V, adj, width)
+        if out is None or not kept:
+            return None if out is None else V[out]
+        inner = {k for k in kept if k not in (out[0], out[-1])}
+        if not inner:
+            return V[out]
+        cut = cut | inner
+
+
+def _least_bending(V: np.ndarray, adj: list[set[int]], width: float) -> np.ndarray | None:
+    """Indices of V along the least bending path of the pruned tree ``adj``
+    (:func:`least_bending_path`), or None."""
     branches, crossing = _branches(V, adj, MERGE * width)
     branches, crossing = _cut_sharp_turns(V, branches, crossing, width)
     nb = len(branches)
@@ -365,4 +437,4 @@ def least_bending_path(V: np.ndarray, T: scipy.sparse.csr_matrix, width: float) 
         e = int(chains.partner[e ^ 1])  # the far end of this branch, and what it is joined to
         if e < 0:
             break
-    return V[np.asarray(out)]
+    return np.asarray(out)

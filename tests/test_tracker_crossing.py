@@ -292,3 +292,25 @@ def test_a_crossing_a_strand_is_dragged_through_keeps_its_order():
     out, held = keep_over_under(X, [HeldCrossing(17.0, 7.0, 0, KEEP_AGE)], R)
     assert len(held) == 1 and held[0].a == pytest.approx(17.0, abs=0.5)
     assert out[17, 2] - out[3, 2] >= 2 * R - 1e-9
+
+
+def first_crossed_frame(shape: str, seed: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """bench/track_crossing.py's geometric draw ``seed`` of ``shape`` (depth camera above, its own
+    radius and noise) up to the first frame whose truth crosses itself: that frame's cloud and
+    truth nodes (one rope end has only just crossed the other strand)."""
+    import track_crossing as tc
+
+    rng = np.random.default_rng(seed)
+    seq, _ = crossings.draw_sequence(shape, rng, radius=None)
+    truth = seq.nodes(50)
+    k0 = next(k for k, G in enumerate(truth) if tc.truth_crossings(G, seq.radius))
+    clip = tc.geometric_clip(seq, rng, frames=k0 + 1)
+    return clip.ys[k0], truth[k0]
+
+
+def test_initialize_keeps_a_rope_end_that_has_only_just_crossed_the_other_strand():
+    """The end's few centimetres past the crossing are shorter than a spur of the rope's width;
+    pruned, the path goes the wrong way through the crossing."""
+    Y, G = first_crossed_frame("circle", (0, crossings.SHAPES.index("circle"), 1, 0))
+    X = matched(ropecpd.initialize.find_chain(Y, 50).nodes, G)
+    assert np.linalg.norm(X - G, axis=1).mean() < 0.01 and in_order(X, G)
