@@ -41,6 +41,9 @@ class ChainFit:
     length: polyline length of the nodes, metres. spacing: length / (n_nodes - 1), metres.
     used: (downsampled) points kept as rope; dropped: (downsampled) points taken as noise.
     residual: median distance of the kept points to the chain polyline, metres.
+    crossed: the chain was found through the rope's crossings with itself (the least bending
+    path of :mod:`ropecpd.strands`, not the tree's longest path); its length may then fall short
+    of the rope's (an end lying on the other strand, tight lobes).
     """
 
     nodes: np.ndarray
@@ -49,6 +52,7 @@ class ChainFit:
     used: int
     dropped: int
     residual: float
+    crossed: bool = False
 
 
 def _finite_cloud(cloud: object) -> np.ndarray:
@@ -233,7 +237,9 @@ def find_chain(
     length = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).sum())  # the dense curve carries noise
     resid = _polyline_distance(P, nodes)
     spacing = length / (n_nodes - 1)
-    return ChainFit(nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)))
+    return ChainFit(
+        nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)), through is not None
+    )
 
 
 COVER_LOSS = 0.01

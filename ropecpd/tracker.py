@@ -231,6 +231,19 @@ LEARN_FRAMES = 5
 the median over these, from the first frames on (the first one read against the estimate the
 tracker starts from, before it is fitted)."""
 
+LENGTH_FRAMES = 5
+"""Frames after :meth:`Tracker.initialize` on a rope crossing itself (``ChainFit.crossed``) in
+which the rest length grows to the rope the cloud shows past the chain's ends
+(:func:`cloud_span`): the length found there falls short (an end lying on the other strand is
+cut off, the spline cuts tight lobes short), and a rest length fixed short pulls the chain off
+the rope. Only ever lengthened: a rope end the camera does not see is no evidence of a shorter
+rope. Not after an initialize through the tree's longest path, whose length holds (on
+bench/track_real.py's DEFORM clouds growing it there made ours_init 0.39 -> 0.58 cm on DLO3)."""
+
+LENGTH_STEP = 0.1
+"""At most this share of the rest length is added in one frame (a few outlier points past an
+end do not stretch the rope at once)."""
+
 
 @dataclass(frozen=True)
 class FitQuality:
@@ -351,6 +364,7 @@ class _State:
     past_ends_misses: int = (
         0  # frames in a row in which the quick past-the-ends test did not spare cloud_span
     )
+    length_frames: int = 0  # frames left in which the rest length may grow (LENGTH_FRAMES)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1011,6 +1025,7 @@ class Tracker:
         """
         fit = self._find(cloud)
         self.reset(fit.nodes, fit.length)
+        self._state.length_frames = LENGTH_FRAMES if fit.crossed else 0
         return self.nodes
 
     def find(self, cloud: np.ndarray) -> np.ndarray:
@@ -1319,6 +1334,8 @@ class Tracker:
         start = -max(0.5 * (L - Lf), -0.25 * Lf)
         if not self.config.cover_cloud:
             return start
+        grow = self._state.length_frames > 0
+        self._state.length_frames -= grow
         ends_hidden = hidden is not None and out is not None and bool(hidden[0] or hidden[-1])
         if ends_hidden and not hidden.all():
             still = _no_slide_start(self._state.nodes, out, arc, ~hidden, spacing)
@@ -1346,6 +1363,8 @@ class Tracker:
         if span is None:
             return start
         lo, hi = span
+        if lo > hi and grow:  # the cloud shows more rope than the rest length
+            st.rest *= 1.0 + min(LENGTH_STEP, (lo - hi) / L)
         return min(max(start, lo), hi) if lo <= hi else 0.5 * (lo + hi)
 
     def _cloud_ends(self, Xw, Yw, Ya, arc, sig2, L, spacing) -> tuple[float, float] | None:

@@ -314,3 +314,24 @@ def test_initialize_keeps_a_rope_end_that_has_only_just_crossed_the_other_strand
     Y, G = first_crossed_frame("circle", (0, crossings.SHAPES.index("circle"), 1, 0))
     X = matched(ropecpd.initialize.find_chain(Y, 50).nodes, G)
     assert np.linalg.norm(X - G, axis=1).mean() < 0.01 and in_order(X, G)
+
+
+def test_after_initialize_through_a_crossing_the_rest_length_grows_to_the_rope_shown():
+    """initialize's length is what one cloud shows; on a rope crossing itself the next frames
+    show the rest of the rope past the chain's end, and the rest length takes it (a chain held
+    short is pulled off the rope). A tree's-longest-path initialize and a reset keep theirs."""
+    rng = np.random.default_rng(9)
+    C = loop_motion(True)[-1]
+    G = nodes_of(C)
+    L = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
+    tr = ropecpd.Tracker(50, **CROSSING)
+    tr.initialize(seen_from_above(C[int(0.1 * FINE) :], rng))  # one end out of view
+    assert tr.rest_length < 0.93 * L
+    for _ in range(5):
+        X = tr.update(seen_from_above(C, rng))
+    assert math.isclose(tr.rest_length, L, rel_tol=0.03)
+    assert np.linalg.norm(matched(X, G) - G, axis=1).mean() < 0.01
+    tr.reset(X, 0.9 * L)
+    for _ in range(3):
+        tr.update(seen_from_above(C, rng))
+    assert tr.rest_length == pytest.approx(0.9 * L)
