@@ -231,14 +231,18 @@ LEARN_FRAMES = 5
 the median over these, from the first frames on (the first one read against the estimate the
 tracker starts from, before it is fitted)."""
 
-LENGTH_FRAMES = 5
+LENGTH_FRAMES = 3
 """Frames after :meth:`Tracker.initialize` on a rope crossing itself (``ChainFit.crossed``) in
 which the rest length grows to the rope the cloud shows past the chain's ends
 (:func:`cloud_span`): the length found there falls short (an end lying on the other strand is
 cut off, the spline cuts tight lobes short), and a rest length fixed short pulls the chain off
 the rope. Only ever lengthened: a rope end the camera does not see is no evidence of a shorter
 rope. Not after an initialize through the tree's longest path, whose length holds (on
-bench/track_real.py's DEFORM clouds growing it there made ours_init 0.39 -> 0.58 cm on DLO3)."""
+bench/track_real.py's DEFORM clouds growing it there made ours_init 0.39 -> 0.58 cm on DLO3).
+Three frames, not five: of bench/track_crossing.py's 18 init rows (circle, half knot, knot;
+seeds 0-2; no hints and told) 15 were as good or better, the knot's seed 0 0.94 -> 0.75 cm (no
+hints; a chain found a little slid along the rope grew 2 % past the rope's length in five), and
+3 worse (half knot seed 0 0.82 -> 0.89 and told 0.74 -> 0.77, seed 1 told 5.88 -> 6.31)."""
 
 LENGTH_STEP = 0.1
 """At most this share of the rest length is added in one frame (a few outlier points past an
