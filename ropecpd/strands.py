@@ -20,8 +20,9 @@ the strand that bends least:
    and the gap where the ends lie apart: a lower strand's two sides across an upper one) plus
    the gap's width;
 4. the links are taken cheapest first, each end once and never closing a cycle (Kruskal's rule
-   on branches), those turning by more than ``MAX_TURN`` only after the others, until one chain
-   remains; its two free ends are the rope's ends.
+   on branches), those turning by more than ``MAX_TURN`` only after the others (but two ends
+   side by side where the skeleton cut a tight loop's tip, ``HAIRPIN``, are a bend), until one
+   chain remains; its two free ends are the rope's ends.
 
 The result is the ordered polyline of skeleton vertices, for :func:`ropecpd.initialize.find_chain`
 to parametrise the points along (a point near two far-apart places of it, beside a crossing, is
@@ -34,6 +35,7 @@ import math
 
 import numpy as np
 import scipy.sparse
+from scipy.spatial import cKDTree
 
 __all__ = ["least_bending_path"]
 
@@ -311,6 +313,15 @@ again at that place with whatever lies near (a crossing the tree went round)."""
 STUB = 3.0
 """A leaf branch shorter than this many cube widths, left unpaired at its crossing, is dropped."""
 
+HAIRPIN = 2.5
+"""Two free branch ends at most this many cube widths apart, side by side and pointing the same
+way, with skeleton beyond them, are the two sides of a tight loop's tip that the skeleton cut:
+joined as a bend, not deferred as a turn of more than ``MAX_TURN`` (a loop a rope width or two
+across turns by half a circle there)."""
+
+SIDE_BY_SIDE = math.radians(45.0)
+"""Two ends' tangents within this angle of each other point the same way."""
+
 MAX_ENUMERATE = 8
 """A crossing with more branch ends than this has its pairing taken greedily, cheapest first."""
 
@@ -370,6 +381,29 @@ def _least_bending(V: np.ndarray, adj: list[set[int]], width: float) -> np.ndarr
         w = g / (g + width)
         return (1.0 - w) * straight + w * max(_angle(tan[i], u), _angle(u, -tan[j]))
 
+    tip_tree = cKDTree(V)
+
+    def hairpin(i: int, j: int) -> float | None:
+        """Where free ends i and j lie side by side, pointing the same way, at most ``HAIRPIN``
+        widths apart, with skeleton vertices beyond them where a bend would join them (the
+        tip of a tight loop, which the skeleton cut): how far they are from parallel (radians);
+        else None."""
+        c = pos[j] - pos[i]
+        g = float(np.linalg.norm(c))
+        if not (0.0 < g <= HAIRPIN * width):
+            return None
+        t = tan[i] + tan[j]
+        n = float(np.linalg.norm(t))
+        if n <= 0.0 or _angle(tan[i], tan[j]) > SIDE_BY_SIDE:
+            return None
+        t /= n
+        if abs(float(c @ t)) > 0.7 * g:  # the gap within 45 degrees of square to them, or one leads
+            return None
+        tip = 0.5 * (pos[i] + pos[j]) + 0.5 * g * t
+        if not tip_tree.query_ball_point(tip, 0.75 * width):
+            return None
+        return _angle(tan[i], tan[j])
+
     chains = _Chains(nb)
     # 1. at each crossing, the pairing of its ends that turns the rope least in all (mBEST)
     for cl in np.unique(at[at >= 0]):
@@ -405,8 +439,12 @@ def _least_bending(V: np.ndarray, adj: list[set[int]], width: float) -> np.ndarr
         for j in free[a + 1 :]:
             g = float(np.linalg.norm(pos[j] - pos[i]))
             if i // 2 != j // 2 and g <= GAP * width:
-                t = turn(i, j)
-                links.append((t > MAX_TURN, t + 0.5 * g / (GAP * width), i, j))
+                t = hairpin(i, j)
+                if t is None:
+                    t = turn(i, j)
+                    links.append((t > MAX_TURN, t + 0.5 * g / (GAP * width), i, j))
+                else:
+                    links.append((False, t + 0.5 * g / (GAP * width), i, j))
     for *_, i, j in sorted(links):
         if chains.joined == need:
             break

@@ -335,3 +335,14 @@ def test_after_initialize_through_a_crossing_the_rest_length_grows_to_the_rope_s
     for _ in range(3):
         tr.update(seen_from_above(C, rng))
     assert tr.rest_length == pytest.approx(0.9 * L)
+
+
+def test_initialize_joins_the_tip_of_a_tight_loop_the_skeleton_cut():
+    """A half knot's small loop, a few rope widths across: the skeleton cuts its tip and leaves
+    the two sides side by side; joined as a bend (not put off as a turn of half a circle), the
+    rope's ends are near where they lie, at the crossings, and not at the tip (there the chain
+    was 12 cm off on mean, 18 cm at worst). An end hidden at a crossing is found a few
+    centimetres short of it."""
+    Y, G = first_crossed_frame("half knot", (2, crossings.SHAPES.index("half knot"), 2, 0))
+    e = np.linalg.norm(matched(ropecpd.initialize.find_chain(Y, 50).nodes, G) - G, axis=1)
+    assert e.mean() < 0.03 and e.max() < 0.06, (e.mean(), e.max())
