@@ -116,7 +116,7 @@ class StepReport:
     status: 'done' (the trajectories ran to their end), 'needs_recovery' (nothing moved),
     'recovered' (nothing moved; the ``on_failure`` hook had a recovery taught and demonstrated),
     'capped' (refused before anything moved: a recovery move after ``MAX_RECOVERY_MOVES`` of them, or a
-    scenario that ran ``MAX_RUNS_IN_A_ROW`` decisions in a row),
+    taught step that ran ``MAX_RUNS_IN_A_ROW`` decisions in a row),
     'refused' (nothing moved: the motion would break a workspace limit, ``refusal`` says which and
     by how much), 'failed' (the cell refused or timed out: ``outcome`` says why), 'stopped' (by
     ``stop``). A capped, refused or failed step is recorded in the library as an execution failure
@@ -410,7 +410,7 @@ class Repeater:
 
     def capped(self, rp: RepeatPlan) -> str | None:
         """Why ``rp`` must not run: a recovery move after ``MAX_RECOVERY_MOVES`` of them in this
-        run, or a scenario that ran the last ``MAX_RUNS_IN_A_ROW`` decisions (None: it may run)."""
+        run, or a taught step that ran the last ``MAX_RUNS_IN_A_ROW`` decisions (None: it may run)."""
         return too_many_recoveries(rp, self.recovery_moves) or too_many_runs(rp, *self.in_a_row)
 
     def track_for(self, task: str) -> bool:

@@ -154,22 +154,25 @@ class Decision:
         the chains' node order (:func:`ropecpd.warp.grasps_on_rope`), where the registration
         knows the order (:class:`ChainRegistration`) and the decision its current state; False:
         the warp alone, as in the paper."""
-        trs = self.scenario.trajectories
         reg = self.registration
-        out = {arm: warp_trajectory(reg, tr, spacing) for arm, tr in trs.items()}
+        taught = {arm: _sampled(tr, spacing) for arm, tr in self.scenario.trajectories.items()}
+        out = {arm: warp_trajectory(reg, tr) for arm, tr in taught.items()}
         if not on_rope or self.current is None or not isinstance(reg, ChainRegistration):
             return out
         X = self.scenario.state
         TX = reg.transform(X)
-        for arm, tr in trs.items():
-            taught = tr if spacing is None else _resampled(tr, spacing)
-            out[arm] = grasps_on_rope(out[arm], taught, X, self.current, reg.reversed, TX)
-        return out
+        return {
+            arm: grasps_on_rope(out[arm], tr, X, self.current, reg.reversed, TX) for arm, tr in taught.items()
+        }
 
 
-def _resampled(tr: Trajectory, spacing: float) -> Trajectory:
-    """``tr`` sampled as ``warp_trajectory`` samples it before warping (the same waypoints)."""
-    s = tr.sample(spacing=spacing)
+def _sampled(tr: Trajectory, spacing: float | None) -> Trajectory:
+    """``tr`` sampled every ``spacing`` metres (``Trajectory.sample``; None: ``tr`` itself), so
+    that the warp carries the path between waypoints too (``warp_trajectory``'s ``spacing``) and
+    the grasps are found on the same waypoints."""
+    if spacing is None:
+        return tr
+    s = tr.sample(spacing=positive("spacing", spacing))
     return Trajectory.from_poses(tr.arm, s.positions, s.rotations, s.grippers)
 
 

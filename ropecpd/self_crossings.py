@@ -217,8 +217,19 @@ def keep_over_under(
     C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
     lifted = np.array(sorted(held_nodes), dtype=float)
 
+    read: dict[tuple[float, float], float | None] = {}
+
     def judged(f: float) -> bool:
         return not lifted.size or float(np.abs(lifted - f).min()) > HOLD_REACH
+
+    def seen_on_top(fa: float, fb: float) -> float | None:
+        """cloud_on_top where the cloud is asked, once a crossing: the rounds push heights only,
+        so a crossing's places in plan, and what the cloud shows there, stay as they are."""
+        if C is None or not (judged(fa) and judged(fb)):
+            return None
+        if (fa, fb) not in read:
+            read[fa, fb] = cloud_on_top(C, V, fa, fb, radius)
+        return read[fa, fb]
 
     N = len(X)
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
@@ -240,9 +251,7 @@ def keep_over_under(
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
                 against = match.against
-                seen = None
-                if C is not None and match.age >= KEEP_AGE and judged(fa) and judged(fb):
-                    seen = cloud_on_top(C, V, fa, fb, radius)
+                seen = seen_on_top(fa, fb) if match.age >= KEEP_AGE else None
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
                     against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:
