@@ -11,7 +11,9 @@ the same moment), on whatever trial rope the trial started from:
   sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
   ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
 
-The planner must flag either (best similarity to every taught step below 80 %) instead of acting.
+The planner must flag either instead of acting: best similarity to every taught step below 80 %,
+or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
+a recovery then too; ``flagged_by`` says which).
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
 teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state the failed step
 should have reached (slip) or the start of the step about to run (knock); each grasps the node
@@ -330,7 +332,11 @@ def assess(
         return out
     first = result.steps[after]
     best_step = max((v for k, v in first.similarities.items() if k in step_names), default=0.0)
-    flagged = best_step < 0.8
+    # flagged: below 80 % against every taught step, or the planner asked for a recovery all the
+    # same (the most similar step crosses otherwise than the rope: ``Planner``'s crossing rule)
+    asked = first.status in ("needs_recovery", "recovered") and first.kind == "step"
+    flagged = best_step < 0.8 or asked
+    out["flagged_by"] = "similarity" if best_step < 0.8 else ("crossings" if asked else None)
     chose_recovery = first.step in recovery_names and first.kind == "recovery"
     out["best_step_similarity"] = best_step
     out["chosen"] = first.step
@@ -382,7 +388,8 @@ def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) 
 
 
 def count(results: list[TrialResult]) -> dict[str, Any]:
-    """Failure counts over trials: injected, flagged (below 80 % against every taught step),
+    """Failure counts over trials: injected, flagged (below 80 % against every taught step, or
+    refused for its crossings: ``assess``),
     detected (flagged, or answered by its recovery), missed, recoveries taught, repeats after a
     recovery was taught and how many of those were recovered with no help, and trials stopped at
     the cap on recovery moves (``capped``)."""

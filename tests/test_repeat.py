@@ -259,6 +259,26 @@ def test_a_trial_stopped_at_the_cap_on_recovery_moves_is_counted_as_not_recovere
     assert c["capped"] == 1 and c["repeats_after_recovery"] == 2 and c["recovered_automatically"] == 1
 
 
+def test_a_failure_the_planner_refuses_for_its_crossings_counts_as_flagged() -> None:
+    """A knot rope whose most similar step is 95 % alike but crosses otherwise is flagged (the
+    planner asked for a recovery), as one below 80 % is; one the planner acted on is not."""
+    from app.repeat import StepRecord, TrialResult
+
+    def first(status: str, eta: float) -> dict:
+        steps = [
+            StepRecord("bend", "step", 0.99, {"bend": 0.99, "tuck": 0.1}, "done"),
+            StepRecord("tuck", "step", eta, {"bend": 0.2, "tuck": eta}, status),
+        ]
+        r = TrialResult(0, 0, success=False, reason="", steps=steps)
+        inj = failures.Injector(failures.Injection("knock", 1), fired=True)
+        return failures.assess(inj, r, {"bend", "tuck"}, set(), False)
+
+    crossed, low, acted = first("needs_recovery", 0.95), first("needs_recovery", 0.6), first("done", 0.95)
+    assert crossed["flagged"] and crossed["flagged_by"] == "crossings" and crossed["detected"]
+    assert low["flagged"] and low["flagged_by"] == "similarity"
+    assert not acted["flagged"] and acted["flagged_by"] is None and acted["missed"]
+
+
 def test_runs_started_in_the_same_second_get_folders_of_their_own(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
