@@ -18,7 +18,8 @@ above it, or level with it. So, after each frame's fit:
   ``KEEP_AGE`` frames, it says which is on top (:func:`cloud_on_top`: the seen surface of the
   upper strand lies higher there), rather than the chain's heights, which the held order set:
   the crossing turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other
-  strand on top (an arm drags a strand under another as often as over it). A new crossing is
+  strand on top (an arm drags a strand under another as often as over it); not where another
+  crossing lies within ``CROWD`` radii, whose strands the cloud beside this one shows. A new crossing is
   read from the chain as above: a chain wavering across a rope that lies beside itself makes
   crossings for a frame or two, and read from the cloud they were held where the chain's level
   strands hold none (bench/track_real.py, DLO2 at 30 Hz: 0.44 -> 0.47 cm, two frames over 5 cm);
@@ -66,6 +67,13 @@ than the strand it passes under."""
 BAND_POINTS = 10
 """Points the cloud must have along each strand beside a crossing for :func:`cloud_on_top` to
 judge it: fewer, and the chain does not lie on the rope there (or an arm hides it)."""
+CROWD = 8.0
+"""Crossings closer than this many rope radii in plan are not read from the cloud
+(:func:`cloud_on_top`): each one's window of four radii then takes in the strands of the other,
+bent up over it or down under it, beside the crossing asked about. In a knot's core (the tail
+under the loop's first side, the loop's far side over the tail 3-4 cm on) the cloud was right
+on 52 % of such crossing-frames in development repeats, against 94 % for crossings alone, and
+turned a crossing the tracker held rightly the other way round after the arm let go."""
 KEEP_AGE = 3
 """Frames a crossing must have been held before it is remembered unseen, or matched from twice
 ``MATCH_NODES`` away: a chain that wavers across itself for a frame or two makes crossings that
@@ -161,6 +169,18 @@ def _direction(P: np.ndarray, f: float, span: int = 2) -> np.ndarray:
     return d / max(math.hypot(float(d[0]), float(d[1])), 1e-12)
 
 
+def _crowded(V: np.ndarray, found: list[tuple[float, float]], near: float) -> list[bool]:
+    """Per crossing of ``found`` (fractional node indices on the chain V (N, 3)): whether another
+    one lies within ``near`` of it in plan."""
+    if len(found) < 2:
+        return [False] * len(found)
+    P = V[:, :2]
+    pts = np.array([[_at(P[:, d], fa) + _at(P[:, d], fb) for d in (0, 1)] for fa, fb in found]) / 2.0
+    D = scipy.spatial.distance.squareform(scipy.spatial.distance.pdist(pts))
+    np.fill_diagonal(D, np.inf)
+    return [bool(d < near) for d in D.min(axis=1)]
+
+
 def cloud_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius: float) -> float | None:
     """Which strand the cloud shows on top at the crossing of the chain V (N, 3) at fractional
     indices fa and fb, both in the view frame (z towards the camera): how much higher, metres,
@@ -211,7 +231,8 @@ def keep_over_under(
     over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a row
     (a strand dragged under the other, which the held order would keep above it); not within
     ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
-    beside them)."""
+    beside them), nor where another crossing lies within ``CROWD`` radii (the cloud beside one
+    shows the other's strands bent over or under it)."""
     R = view_frame(X, camera)
     V = X @ R.T
     C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
@@ -242,7 +263,8 @@ def keep_over_under(
         found = _found(V)
         new_held = []
         used = set()
-        for fa, fb in found:
+        crowded = _crowded(V, found, CROWD * radius) if C is not None else [False] * len(found)
+        for (fa, fb), crowd in zip(found, crowded, strict=True):
             match = _match(held, fa, fb, MATCH_NODES, set()) or _match(
                 established, fa, fb, 2 * MATCH_NODES, used
             )
@@ -251,7 +273,7 @@ def keep_over_under(
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
                 against = match.against
-                seen = seen_on_top(fa, fb) if match.age >= KEEP_AGE else None
+                seen = seen_on_top(fa, fb) if match.age >= KEEP_AGE and not crowd else None
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
                     against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:

@@ -186,6 +186,50 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     assert kept[0].a == pytest.approx(3.0)
 
 
+def test_crossings_close_together_are_not_turned_over_by_the_cloud(monkeypatch):
+    """Two crossings 4 cm apart (one strand under a straight one and back under it, as strands
+    crowd in a knot's core): beside either, the cloud shows the other's strands too, so neither
+    is read from it, however long it shows the other strand on top; with the rule off they do
+    turn over (as a crossing alone does)."""
+    from ropecpd import self_crossings
+    from ropecpd.self_crossings import CROWD, FLIP_FRAMES, _crowded
+
+    # A along x at y = 0; B runs down across it at x = -0.02, turns below, runs back up at +0.02
+    a = np.column_stack([np.linspace(-0.1, 0.1, 11), np.zeros(11)])
+    link = np.array([[0.1, 0.05], [0.06, 0.1], [0.02, 0.1], [-0.02, 0.1]])
+    down = np.column_stack([np.full(6, -0.02), np.linspace(0.08, -0.02, 6)])
+    t = np.linspace(math.pi, 2 * math.pi, 5)[1:-1]
+    turn = np.column_stack([0.02 * np.cos(t), -0.02 + 0.02 * np.sin(t)])
+    up = np.column_stack([np.full(6, 0.02), np.linspace(-0.02, 0.08, 6)])
+    B = np.vstack([down, turn, up])
+    X = np.vstack(
+        [
+            np.column_stack([a, np.full(len(a), 0.016)]),
+            np.column_stack([np.vstack([link, B]), np.full(len(link) + len(B), R)]),
+        ]
+    )
+    fs = [(c.i + c.s, c.j + c.t) for c in ropecpd.topology.crossings(X)]
+    assert len(fs) == 2 and all(fa < 10 < fb for fa, fb in fs)
+    assert _crowded(X, fs, CROWD * R) == [True, True] and _crowded(X, fs, 0.03) == [False, False]
+
+    def strand_top(P: np.ndarray, z: float) -> np.ndarray:  # points along the axis, 1 mm apart
+        k = np.linspace(0.0, len(P) - 1, 40 * len(P))
+        Q = np.column_stack([np.interp(k, np.arange(len(P)), P[:, d]) for d in (0, 1)])
+        return np.column_stack([Q, np.full(len(Q), z)])
+
+    cloud = np.vstack([strand_top(a, 2 * R), strand_top(B, 4 * R)])  # B a diameter above A
+
+    def tracked() -> list[HeldCrossing]:
+        held = [HeldCrossing(fa, fb, 0, 10) for fa, fb in fs]  # A on top, as held
+        for _ in range(2 * FLIP_FRAMES):
+            _, held = keep_over_under(X, held, R, cloud=cloud)
+        return held
+
+    assert [c.a < 10 for c in tracked()] == [True, True]  # A still on top at both
+    monkeypatch.setattr(self_crossings, "CROWD", 0.0)
+    assert [c.a < 10 for c in tracked()] == [False, False]  # read from the cloud: B on top
+
+
 def test_the_geodesic_kernel_decouples_strands_far_apart_along_the_rope():
     rest = np.full(49, 0.02)
     G = _geodesic_kernel(rest, 0.98, 0.15)
