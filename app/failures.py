@@ -335,8 +335,9 @@ def assess(
     # flagged: below 80 % against every taught step, or the planner asked for a recovery all the
     # same (the most similar step crosses otherwise than the rope: ``Planner``'s crossing rule)
     asked = first.status in ("needs_recovery", "recovered") and first.kind == "step"
-    flagged = best_step < 0.8 or asked
-    out["flagged_by"] = "similarity" if best_step < 0.8 else ("crossings" if asked else None)
+    low = best_step < 0.8
+    flagged = low or asked
+    out["flagged_by"] = "similarity" if low else ("crossings" if asked else None)
     chose_recovery = first.step in recovery_names and first.kind == "recovery"
     out["best_step_similarity"] = best_step
     out["chosen"] = first.step

@@ -169,13 +169,18 @@ def _direction(P: np.ndarray, f: float, span: int = 2) -> np.ndarray:
     return d / max(math.hypot(float(d[0]), float(d[1])), 1e-12)
 
 
+def _midpoint(P: np.ndarray, fa: float, fb: float) -> np.ndarray:
+    """(2,) the plan point of the crossing of the chain P (N, 2) at fractional indices fa and fb:
+    midway between the two strands' places there."""
+    return 0.5 * np.array([_at(P[:, 0], fa) + _at(P[:, 0], fb), _at(P[:, 1], fa) + _at(P[:, 1], fb)])
+
+
 def _crowded(V: np.ndarray, found: list[tuple[float, float]], near: float) -> list[bool]:
     """Per crossing of ``found`` (fractional node indices on the chain V (N, 3)): whether another
     one lies within ``near`` of it in plan."""
     if len(found) < 2:
         return [False] * len(found)
-    P = V[:, :2]
-    pts = np.array([[_at(P[:, d], fa) + _at(P[:, d], fb) for d in (0, 1)] for fa, fb in found]) / 2.0
+    pts = np.array([_midpoint(V[:, :2], fa, fb) for fa, fb in found])
     D = scipy.spatial.distance.squareform(scipy.spatial.distance.pdist(pts))
     np.fill_diagonal(D, np.inf)
     return [bool(d < near) for d in D.min(axis=1)]
@@ -195,7 +200,7 @@ def cloud_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius:
     This reads the order from the camera's points alone, not from the chain's own heights,
     which the held order itself set."""
     P = V[:, :2]
-    p = 0.5 * np.array([_at(P[:, 0], fa) + _at(P[:, 0], fb), _at(P[:, 1], fa) + _at(P[:, 1], fb)])
+    p = _midpoint(P, fa, fb)
     da, db = _direction(P, fa), _direction(P, fb)
     Q = cloud[:, :2] - p
     near = np.einsum("nd,nd->n", Q, Q) < (4.0 * radius) ** 2
