@@ -14,15 +14,20 @@ above it, or level with it. So, after each frame's fit:
   shows beside it (:func:`_beside`: the strands two nodes either side of the crossing, outside
   each other's width and seen, the upper one bent up over the lower), and is not held while
   the strands lie level there (within half a radius);
-* where the frame's cloud is given and shows both strands beside a crossing held for
-  ``KEEP_AGE`` frames, it says which is on top (:func:`cloud_on_top`: the seen surface of the
-  upper strand lies higher there), rather than the chain's heights, which the held order set:
-  the crossing turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other
-  strand on top (an arm drags a strand under another as often as over it); not where another
-  crossing lies within ``CROWD`` radii, whose strands the cloud beside this one shows. A new crossing is
-  read from the chain as above: a chain wavering across a rope that lies beside itself makes
-  crossings for a frame or two, and read from the cloud they were held where the chain's level
-  strands hold none (bench/track_real.py, DLO2 at 30 Hz: 0.44 -> 0.47 cm, two frames over 5 cm);
+* where the frame's cloud is given and shows both strands beside a crossing, it says which is on
+  top (:func:`cloud_on_top`: the seen surface of the upper strand lies higher there), rather
+  than the chain's heights, which the held order set: a crossing held for ``KEEP_AGE`` frames
+  turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other strand on top
+  (an arm drags a strand under another as often as over it); a new crossing, or one held fewer
+  frames, takes the cloud's order at once. Its order came from the chain's heights alone, and
+  where strands come out from under an arm those are no evidence: the hidden strand's nodes,
+  catching up with the rope, land on the upper strand's points and lie on top (in knot repeats
+  the loop's far side laid over the tail under the arm was held the other way round, seeds
+  48000 and 48002). Not where another crossing lies within ``CROWD`` radii, whose strands the
+  cloud beside this one shows. A crossing the chain holds none of (its strands level) is not
+  made from the cloud: a chain wavering across a rope that lies beside itself makes crossings
+  for a frame or two, and read from the cloud they were held where the chain's level strands
+  hold none (bench/track_real.py, DLO2 at 30 Hz: 0.44 -> 0.47 cm, two frames over 5 cm);
 * where the strand on top is less than two radii above the lower one (the tubes would
   intersect), the two are pushed apart along the view direction until they are not, the push
   shared in proportion to 1 / (1 + posterior mass) of each (the hidden strand, which saw no
@@ -186,7 +191,9 @@ def _crowded(V: np.ndarray, found: list[tuple[float, float]], near: float) -> li
     return [bool(d < near) for d in D.min(axis=1)]
 
 
-def cloud_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius: float) -> float | None:
+def cloud_on_top(
+    cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius: float, whole: bool = False
+) -> float | None:
     """Which strand the cloud shows on top at the crossing of the chain V (N, 3) at fractional
     indices fa and fb, both in the view frame (z towards the camera): how much higher, metres,
     the seen surface of strand a is than that of strand b beside the crossing (positive: a on
@@ -211,6 +218,13 @@ def cloud_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius:
     on_b = (off_b < 0.7 * radius) & (off_a > 1.2 * radius)
     if np.count_nonzero(on_a) < BAND_POINTS or np.count_nonzero(on_b) < BAND_POINTS:
         return None
+    if whole:  # each strand seen on both sides of the other
+        along_a = Q[:, 0] * da[0] + Q[:, 1] * da[1]
+        along_b = Q[:, 0] * db[0] + Q[:, 1] * db[1]
+        half = BAND_POINTS // 2
+        for band, along in ((on_a, along_a), (on_b, along_b)):
+            if np.count_nonzero(band & (along > 0)) < half or np.count_nonzero(band & (along < 0)) < half:
+                return None
     return float(np.median(z[on_a]) - np.median(z[on_b]))
 
 
@@ -234,7 +248,8 @@ def keep_over_under(
     cloud says which strand is on top where it shows both beside a crossing
     (:func:`cloud_on_top`, by at least half ``radius``): a crossing held ``KEEP_AGE`` frames turns
     over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a row
-    (a strand dragged under the other, which the held order would keep above it); not within
+    (a strand dragged under the other, which the held order would keep above it), a younger
+    one (its order read from the chain's heights) takes the cloud's at once; not within
     ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
     beside them), nor where another crossing lies within ``CROWD`` radii (the cloud beside one
     shows the other's strands bent over or under it)."""
@@ -243,19 +258,19 @@ def keep_over_under(
     C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
     lifted = np.array(sorted(held_nodes), dtype=float)
 
-    read: dict[tuple[float, float], float | None] = {}
+    read: dict[tuple[float, float, bool], float | None] = {}
 
     def judged(f: float) -> bool:
         return not lifted.size or float(np.abs(lifted - f).min()) > HOLD_REACH
 
-    def seen_on_top(fa: float, fb: float) -> float | None:
+    def seen_on_top(fa: float, fb: float, whole: bool = False) -> float | None:
         """cloud_on_top where the cloud is asked, once a crossing: the rounds push heights only,
         so a crossing's places in plan, and what the cloud shows there, stay as they are."""
         if C is None or not (judged(fa) and judged(fb)):
             return None
-        if (fa, fb) not in read:
-            read[fa, fb] = cloud_on_top(C, V, fa, fb, radius)
-        return read[fa, fb]
+        if (fa, fb, whole) not in read:
+            read[fa, fb, whole] = cloud_on_top(C, V, fa, fb, radius, whole)
+        return read[fa, fb, whole]
 
     N = len(X)
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
@@ -278,9 +293,12 @@ def keep_over_under(
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
                 against = match.against
-                seen = seen_on_top(fa, fb) if match.age >= KEEP_AGE and not crowd else None
+                seen = None if crowd else seen_on_top(fa, fb)
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
-                    against = against + 1 if (seen > 0.0) != a_on_top else 0
+                    if match.age < KEEP_AGE and seen_on_top(fa, fb, whole=True) is not None:
+                        a_on_top, against = seen > 0.0, 0  # its order was the chain's: the cloud's now
+                    else:
+                        against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:
                     a_on_top, against = not a_on_top, 0
             else:
@@ -288,6 +306,9 @@ def keep_over_under(
                 if abs(side) < 0.5 * radius:  # the strands lie level beside it: nothing to hold yet
                     continue
                 a_on_top = side > 0.0
+                seen = None if crowd else seen_on_top(fa, fb, whole=True)
+                if seen is not None and abs(seen) >= 0.5 * radius:
+                    a_on_top = seen > 0.0  # the chain's heights, where it came from hiding, are no evidence
             up, low = (fa, fb) if a_on_top else (fb, fa)
             new_held.append(HeldCrossing(up, low, 0, 1 if match is None else match.age + 1, against))
             gap = _at(V[:, 2], up) - _at(V[:, 2], low)

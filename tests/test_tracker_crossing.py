@@ -163,7 +163,11 @@ def test_the_cloud_says_which_strand_is_on_top(first_on_top):
 def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top_for_flip_frames():
     """A strand dragged under the other: the held order (the first strand on top) gives way to
     the cloud's after FLIP_FRAMES frames in a row, not before; a crossing not yet held KEEP_AGE
-    frames, and a new one, are read from the chain; without a cloud the held order stays."""
+    frames, and a new one, whose order only the chain's heights gave, take the cloud's at once
+    where it shows the whole crossing (strands coming out from under an arm: the lower strand's
+    nodes catch up with the rope on the upper strand's points); where the cloud shows the strands
+    level, or a strand on one side only, the chain's order stays; without a cloud the held order
+    stays."""
     from ropecpd.self_crossings import FLIP_FRAMES, KEEP_AGE
 
     cloud = seen_cloud(first_on_top=False)
@@ -175,11 +179,22 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     out, held = keep_over_under(X, held, R, cloud=cloud)
     assert held[0].a == pytest.approx(17.0) and out[17, 2] - out[3, 2] >= 2 * R - 1e-9
     _, new = keep_over_under(X, [], R, cloud=cloud)
-    assert new[0].a == pytest.approx(3.0)  # a new crossing is read from the chain
-    young = [HeldCrossing(3.0, 17.0, 0, 1)]
-    for _ in range(KEEP_AGE - 1):  # not yet held KEEP_AGE frames: the cloud is not asked
-        _, young = keep_over_under(X, young, R, cloud=cloud)
-    assert young[0].a == pytest.approx(3.0) and young[0].against == 0
+    assert new[0].a == pytest.approx(17.0)  # a new crossing: the cloud's order, not the chain's
+    young = [HeldCrossing(3.0, 17.0, 0, KEEP_AGE - 1)]
+    _, young = keep_over_under(X, young, R, cloud=cloud)  # one frame of the cloud turns it
+    assert young[0].a == pytest.approx(17.0) and young[0].against == 0
+    level = seen_cloud(first_on_top=False)
+    level[:, 2] = np.minimum(level[:, 2], 2 * R)  # both strands' tops at one height: no order
+    _, new = keep_over_under(X, [], R, cloud=level)
+    assert new[0].a == pytest.approx(3.0)  # read from the chain
+    # a cloud that shows one strand on one side of the other only (an arm, an occluder over the
+    # rest) turns a young crossing over no sooner than a held one
+    half = cloud[(np.abs(cloud[:, 0]) > 1.5 * R) | (cloud[:, 1] > 0)]
+    young = [HeldCrossing(3.0, 17.0, 0, KEEP_AGE - 1)]
+    _, young = keep_over_under(X, young, R, cloud=half)
+    assert young[0].a == pytest.approx(3.0) and young[0].against == 1
+    _, new = keep_over_under(X, [], R, cloud=half)
+    assert new[0].a == pytest.approx(3.0)
     kept = [HeldCrossing(3.0, 17.0, 0, 10)]
     for _ in range(2 * FLIP_FRAMES):
         _, kept = keep_over_under(X, kept, R)
