@@ -109,6 +109,9 @@ class TrialResult:
     seconds: float = 0.0
     recording: str = ""
     injected: dict[str, Any] | None = None
+    tracked: dict[str, Any] | None = None
+    """The same judge on the tracked rope after the last decision (what the cell's camera says of
+    the result; a real cell has nothing else): {'success', 'detail', 'knot'}."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -248,6 +251,9 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         tol = tasks.tolerance(goal, [s.state for s in steps])
         verdict = tasks.judge(spec, goal, final, tol)
         result.distance, result.loop = verdict.distance, verdict.loop
+        last = station.latest
+        seen = tasks.judge(spec, goal, last.nodes if last is not None else station.state(), tol)
+        result.tracked = {"success": bool(done and seen.success), "detail": seen.detail, "knot": seen.knot}
         if done:
             result.success = verdict.success
             result.reason = verdict.detail if verdict.success else f"goal not reached: {verdict.detail}"
@@ -341,6 +347,7 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
             for r in results
             if not r.success
         ],
+        "tracked_verdict": agreement(results),
         "refusals": [
             {"trial": r.index, "seed": r.seed, "step": s.step, "detail": s.detail}
             for r in results
@@ -358,11 +365,25 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
                 "seconds": r.seconds,
                 "steps": [asdict(s) for s in r.steps],
                 "recording": r.recording,
+                "tracked_verdict": r.tracked,
                 **({"injected": r.injected} if r.injected is not None else {}),
             }
             for r in results
         ],
         "seconds": seconds,
+    }
+
+
+def agreement(results: list[TrialResult]) -> dict[str, int]:
+    """How the judge on the tracked rope (``TrialResult.tracked``) compares with the judge on the
+    simulator's: trials both call a success, the simulator's only, the tracked rope's only,
+    neither."""
+    pairs = [(r.success, bool(r.tracked and r.tracked["success"])) for r in results]
+    return {
+        "both": sum(a and b for a, b in pairs),
+        "simulator_only": sum(a and not b for a, b in pairs),
+        "tracked_only": sum(b and not a for a, b in pairs),
+        "neither": sum(not (a or b) for a, b in pairs),
     }
 
 
@@ -493,6 +514,11 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  similarity at {name:<16} mean {v['mean']:.0%}  min {v['min']:.0%}  ({v['count']} plans)")
     for f in s["failures"]:
         print(f"  trial {f['trial']} (seed {f['seed']}) failed: {f['reason']}")
+    v = s["tracked_verdict"]
+    print(
+        f"  judged on the tracked rope instead of the simulator's: {v['both']} successes on both, "
+        f"{v['simulator_only']} on the simulator's only, {v['tracked_only']} on the tracked rope's only"
+    )
     if s["refusals"]:
         print(f"  {len(s['refusals'])} step(s) refused before moving (workspace limits)")
     if "injected" in s:

@@ -153,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
         for name, v in s["similarities"].items():
             row(f"similarity at {name} (mean / min)", f"{v['mean']:.0%} / {v['min']:.0%}", "", None)
+        v = s["tracked_verdict"]
+        agree = f"{v['both'] + v['neither']}/{s['trials']}"
+        row("the same judge on the tracked rope agrees", agree, "", None)
         for f in s["failures"]:
             print(f"    trial {f['trial']} (seed {f['seed']}): {f['reason']}")
         print(f"    recordings: {s['recordings']}")

@@ -117,7 +117,11 @@ def test_repeat_cli_runs_real_trials_and_records_them(shipped: Path, capsys: pyt
     assert [s["eta"] for s in alone["steps"]] == [s["eta"] for s in twin["steps"]]
     assert "repeat z_shape" in out.err
     assert report["successes"] >= 1
+    # the same judge on the tracked rope, beside the simulator's, trial by trial and counted
+    seen = report["tracked_verdict"]
+    assert sum(seen.values()) == 2 and seen["both"] + seen["simulator_only"] == report["successes"]
     for t in report["per_trial"]:
+        assert isinstance(t["tracked_verdict"]["success"], bool) and t["tracked_verdict"]["detail"]
         names = [s["step"] for s in t["steps"]]
         assert names[0] == "fold-left"
         assert all(0.0 <= s["eta"] <= 1.0 for s in t["steps"])
