@@ -18,7 +18,12 @@ above it, or level with it. So, after each frame's fit:
   top (:func:`cloud_on_top`: the seen surface of the upper strand lies higher there), rather
   than the chain's heights, which the held order set: a crossing held for ``KEEP_AGE`` frames
   turns over after ``FLIP_FRAMES`` frames in a row of the cloud showing the other strand on top
-  (an arm drags a strand under another as often as over it); a new crossing, or one held fewer
+  (an arm drags a strand under another as often as over it), frames in which the chain lay still
+  there (within a radius of the frame before): a chain still catching up with the rope after an
+  arm has left it crosses where the rope no longer does, beside other strands the rope has laid
+  over or under it, which the cloud shows (seed 48001: the loop's closing crossing turned the
+  wrong way round in the three frames after the arm left, beside the loop's far side rising over
+  the tail, which the chain had not yet reached); a new crossing, or one held fewer
   frames, takes the cloud's order at once. Its order came from the chain's heights alone, and
   where strands come out from under an arm those are no evidence: the hidden strand's nodes,
   catching up with the rope, land on the upper strand's points and lie on top (in knot repeats
@@ -238,6 +243,7 @@ def keep_over_under(
     rounds: int = 3,
     cloud: np.ndarray | None = None,
     held_nodes: Iterable[int] = (),
+    previous: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[HeldCrossing]]:
     """The chain X (N, 3), metres, with every crossing in its held order and the strand on top at
     least 2 ``radius`` above the lower one (module docstring), and the crossings to hold from now
@@ -252,11 +258,24 @@ def keep_over_under(
     one (its order read from the chain's heights) takes the cloud's at once; not within
     ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
     beside them), nor where another crossing lies within ``CROWD`` radii (the cloud beside one
-    shows the other's strands bent over or under it)."""
+    shows the other's strands bent over or under it). previous: (N, 3) the chain of the frame
+    before (None: taken as still); a held crossing's strands that moved a ``radius`` or more
+    since are not turned over by the cloud in that frame (module docstring)."""
     R = view_frame(X, camera)
     V = X @ R.T
     C = None if cloud is None or len(cloud) == 0 else np.asarray(cloud, float) @ R.T
     lifted = np.array(sorted(held_nodes), dtype=float)
+    moved = None if previous is None else np.linalg.norm(np.asarray(X, float) - previous, axis=1)
+
+    def resting(f: float) -> bool:
+        """Whether the chain lay still this frame at fractional index f (within a radius, over
+        the nodes beside it): a chain still catching up with the rope (an arm has just left it)
+        crosses where the rope does not, and the cloud beside such a crossing shows other
+        strands."""
+        if moved is None:
+            return True
+        c = int(round(f))
+        return float(moved[max(c - 1, 0) : c + 2].max()) < radius
 
     read: dict[tuple[float, float, bool], float | None] = {}
 
@@ -297,7 +316,7 @@ def keep_over_under(
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
                     if match.age < KEEP_AGE and seen_on_top(fa, fb, whole=True) is not None:
                         a_on_top, against = seen > 0.0, 0  # its order was the chain's: the cloud's now
-                    else:
+                    elif resting(fa) and resting(fb):
                         against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:
                     a_on_top, against = not a_on_top, 0

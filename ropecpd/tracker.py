@@ -1277,7 +1277,14 @@ class Tracker:
         r_sep = self._strand_radius() if cfg.over_under else None
         if r_sep is not None:
             out, st.held = keep_over_under(
-                out, st.held, r_sep, self._camera, P1, cloud=cloud, held_nodes=anchors or ()
+                out,
+                st.held,
+                r_sep,
+                self._camera,
+                P1,
+                cloud=cloud,
+                held_nodes=anchors or (),
+                previous=st.nodes,
             )
 
         sigma2 = sig2 * L**2

@@ -199,6 +199,16 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     for _ in range(2 * FLIP_FRAMES):
         _, kept = keep_over_under(X, kept, R)
     assert kept[0].a == pytest.approx(3.0)
+    # a chain still catching up with the rope (it moved over a radius at the crossing since the
+    # frame before: an arm has just left it) is not turned over by what the cloud shows beside it
+    behind = X + np.array([2 * R, 0.0, 0.0])
+    moving = [HeldCrossing(3.0, 17.0, 0, 10)]
+    for _ in range(2 * FLIP_FRAMES):
+        _, moving = keep_over_under(X, moving, R, cloud=cloud, previous=behind)
+    assert moving[0].a == pytest.approx(3.0) and moving[0].against == 0
+    for _ in range(FLIP_FRAMES):  # at rest, it turns over as above
+        _, moving = keep_over_under(X, moving, R, cloud=cloud, previous=X)
+    assert moving[0].a == pytest.approx(17.0)
 
 
 def test_crossings_close_together_are_not_turned_over_by_the_cloud(monkeypatch):
