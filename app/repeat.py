@@ -240,19 +240,18 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         if not done:
             result.reason = _why_not(reports, 2 * len(steps) + 2 + MAX_RECOVERY_MOVES)
         truth = cell.ground_truth()
-        final = truth if truth is not None else station.state()
-        if truth is not None:
-            obs = station.latest
-            if obs is not None:
-                rec.truth(Observation(cloud=obs.cloud, nodes=truth, time=obs.time))
+        latest = station.latest
+        tracked = station.state() if truth is None or latest is None else latest.nodes
+        final = truth if truth is not None else tracked
+        if truth is not None and latest is not None:
+            rec.truth(Observation(cloud=latest.cloud, nodes=truth, time=latest.time))
         goal = trial.task.goal
         if goal is None:
             raise RuntimeError(f"task {spec.name!r} has no goal shape: teach it again")
         tol = tasks.tolerance(goal, [s.state for s in steps])
         verdict = tasks.judge(spec, goal, final, tol)
         result.distance, result.loop = verdict.distance, verdict.loop
-        last = station.latest
-        seen = tasks.judge(spec, goal, last.nodes if last is not None else station.state(), tol)
+        seen = verdict if truth is None else tasks.judge(spec, goal, tracked, tol)
         result.tracked = {"success": bool(done and seen.success), "detail": seen.detail, "knot": seen.knot}
         if done:
             result.success = verdict.success
