@@ -6,7 +6,8 @@ the grasp's strength, 100 N, moved along a straight line with the cell's quintic
 peak speed of 0.1-0.3 m/s, the arms' ``move_speed`` range) and drags it across A:
 
 * ``over``: the held node is lifted 0.5-5 cm while it goes; the leg hangs from it onto A and
-  must slide over it (at the low lifts the held node itself runs into A's side);
+  must slide over it (at the low lifts the held node itself runs into A's side, and below about a
+  centimetre it may push A ahead of it over the table instead);
 * ``under``: A is first held up at two nodes 2.5-5 cm above the table (a bridge), and the leg is
   dragged along the table under it.
 
@@ -20,14 +21,31 @@ followed from step to step (the crossing of segments (i, j) continues as one of 
 strands that pass through each other show as a followed crossing whose upper strand changes (the
 sign of the height between them flips while they still overlap in plan view). Crossings may appear
 and vanish (at a strand's end, or two at once as a strand slides over another); that is no
-pass-through. Also reported: the least height between the strands at any crossing (two spheres of
-radius r lying on one another are 2r apart; where one strand's node sits in the gap between two of
-the other's, a little less), and the least distance between the centres of any two nodes more
-than two apart along the rope (2r when touching; a sphere slipping through the 4 mm gap between
-two neighbours of the other strand would come within 1.25 r of both).
+pass-through. Also reported: the least height between the strands at any crossing (two strands of
+radius r lying on one another are 2r apart; with the rope colliding as spheres, where one strand's
+node sits in the gap between two of the other's, a little less), and the least distance between
+the centres of any two nodes more than two apart along the rope (2r when touching; a sphere
+slipping through the 4 mm gap between two neighbours of the other strand would come within 1.25 r
+of both).
 
-    .venv/bin/python bench/rope_crossing.py                 # 100 drags at the cell's settings
+**Knots pulled tight** (``--pulls``). A strand pressed onto another while rope is drawn along
+them can also sink through it slowly, with no upper strand ever changing: it settles level with
+the lower one (where it lies over the gap between two of the other strand's spheres, four spheres
+overlap by only 1.9 mm at the same height), and the two slide apart from there, the crossing gone
+in plan view. This was first seen in the knot task's repeats, in the move that drags the loop's
+far side over the tail while the loop's closing crossing holds it: that crossing sank level in
+0.3 s and was gone before anything had moved a centimetre (seed 48007). So each pull lays a loose
+overhand knot (``app.sim.shapes.overhand_knot``, the rope in the knot, its weave, its turn and
+place drawn from the pull's seed), lets it settle, holds the two end capsules and draws them
+5-15 cm further apart at 0.05-0.2 m/s, lets go and settles again. Reported: the knots that are
+still trefoils after it (``ropecpd.topology.knot_type``), the least height between the strands at a
+crossing while it is drawn, and crossing-steps at which strands crossing in plan view lie within a
+rope radius of level (each then overlaps the other by more than half of itself: sinking through).
+
+    .venv/bin/python bench/rope_crossing.py                 # 100 drags and 40 pulls at the cell's settings
     .venv/bin/python bench/rope_crossing.py --drags 40 --settings   # and at other settings
+    .venv/bin/python bench/rope_crossing.py --setting "cell (default)" \
+        --setting "spheres, not capsules (the cell before)"   # the two rope collision shapes
 """
 
 from __future__ import annotations
@@ -41,7 +59,8 @@ import numpy as np
 import pybullet as pb
 
 from app.sim import SimCell, SimConfig
-from ropecpd.topology import Crossing, crossings
+from app.sim.shapes import overhand_knot
+from ropecpd.topology import Crossing, crossings, knot_type
 
 HOLD_FORCE = 100.0
 """Strength of a hold, newtons: the cell's grasp constraint's."""
@@ -50,7 +69,7 @@ MODES = ("over", "under")
 
 @dataclass(frozen=True)
 class Drag:
-    """What one drag did: the mode, its peak speed (m/s), the crossings followed (``followed``:
+    """What one drag did: the mode, its peak speed (m/s) and lift (m), the crossings followed (``followed``:
     crossing-steps), how many of them changed their upper strand (``flips``: pass-throughs), the
     least height between strands at a crossing and the least distance between nodes more than two
     apart (metres), and the crossings left at the end."""
@@ -58,6 +77,7 @@ class Drag:
     seed: int
     mode: str
     speed: float
+    lift: float
     followed: int
     flips: int
     min_height: float
@@ -178,11 +198,83 @@ def drag(cell: SimCell, seed: int, mode: str) -> Drag:
         seed=seed,
         mode=mode,
         speed=speed,
+        lift=lift,
         followed=watch.followed,
         flips=watch.flips,
         min_height=float(watch.min_height),
         min_gap=float(watch.min_gap),
         end_crossings=len(last),
+    )
+
+
+@dataclass(frozen=True)
+class Pull:
+    """What one knot pull did: whether the knot is still a trefoil after it, the least height
+    between strands at a crossing while it was drawn (metres), crossing-steps within a radius of
+    level (``sunk``) out of those seen (``followed``), and the upper strand changes (``flips``)."""
+
+    seed: int
+    kept: bool
+    min_height: float
+    sunk: int
+    followed: int
+    flips: int
+
+
+def tighten(cell: SimCell, seed: int) -> Pull:
+    """One seeded pull of a loose overhand knot's two ends (see the module docstring)."""
+    rng = np.random.default_rng([seed, 7])
+    cfg = cell.config
+    knot = overhand_knot(
+        n_nodes=cfg.rope_nodes,
+        length=cfg.rope_length,
+        radius=cfg.rope_radius,
+        loop_length=float(rng.uniform(0.5, 0.65)),
+        weave=float(rng.uniform(0.3, 0.45)),
+    )
+    yaw = rng.uniform(-np.pi, np.pi)
+    c, si = np.cos(yaw), np.sin(yaw)
+    knot[:, :2] = knot[:, :2] @ np.array([[c, si], [-si, c]]) + rng.uniform(-0.05, 0.05, 2)
+    cell.reset(seed, nodes=knot)
+    cell.step(1.0)
+    dt = cfg.time_step
+    X = cell.ground_truth()
+    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
+    out /= np.linalg.norm(out)
+    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
+    distance = float(rng.uniform(0.05, 0.15))
+    watch = CrossingWatch()
+    sunk = 0
+    for u in _profile(distance, float(rng.uniform(0.05, 0.2)), dt):
+        for hold, away in ends:
+            hold.move(hold.start + u * distance * away)
+        cell.step(dt)
+        sunk += sum(abs(x.height) < cfg.rope_radius for x in watch.see(cell.ground_truth()))
+    for hold, _ in ends:
+        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+    cell.step(0.5)
+    return Pull(
+        seed=seed,
+        kept=knot_type(cell.ground_truth()) == "trefoil",
+        min_height=float(watch.min_height),
+        sunk=sunk,
+        followed=watch.followed,
+        flips=watch.flips,
+    )
+
+
+def pulls(config: SimConfig, count: int, first_seed: int = 0) -> list[Pull]:
+    """``count`` knot pulls from seeds ``first_seed`` on, in one cell."""
+    with SimCell(config) as cell:
+        return [tighten(cell, first_seed + k) for k in range(count)]
+
+
+def pull_summary(name: str, out: list[Pull], seconds: float) -> str:
+    return (
+        f"  {name:<34} pulls {len(out):>3}  still a trefoil {sum(p.kept for p in out):>3}  "
+        f"sank level {sum(p.sunk > 0 for p in out):>3} ({sum(p.sunk for p in out)} crossing-steps of "
+        f"{sum(p.followed for p in out)})  flips {sum(p.flips for p in out)}  "
+        f"least height {min(p.min_height for p in out) * 1000:5.1f} mm  {seconds:5.1f} s"
     )
 
 
@@ -209,7 +301,7 @@ SETTINGS = {
     "cell (default)": {},
     "1/60 s step": {"time_step": 1.0 / 60.0},
     "10 solver iterations": {"solver_iterations": 10},
-    "capsules, not spheres": {"rope_spheres": False},
+    "spheres, not capsules (the cell before)": {"rope_spheres": True},
     "1/30 s step": {"time_step": 1.0 / 30.0},
     "4 mm radius (12 mm gaps)": {"rope_radius": 0.004},
 }
@@ -218,19 +310,27 @@ SETTINGS = {
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--drags", type=int, default=100)
+    ap.add_argument("--pulls", type=int, default=40, help="knots pulled tight (0: none)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--settings", action="store_true", help="also at other physics settings")
+    ap.add_argument("--setting", action="append", choices=list(SETTINGS), help="only these settings")
     args = ap.parse_args()
     base = SimConfig()
-    names = list(SETTINGS) if args.settings else list(SETTINGS)[:1]
-    print(f"{args.drags} drags from seed {args.seed} (half over, half under)")
+    names = args.setting or (list(SETTINGS) if args.settings else list(SETTINGS)[:1])
+    print(f"{args.drags} drags from seed {args.seed} (half over, half under), {args.pulls} knot pulls")
     for name in names:
+        config = dataclasses.replace(base, **SETTINGS[name])
         t = time.perf_counter()
-        out = run(dataclasses.replace(base, **SETTINGS[name]), args.drags, args.seed)
-        print(summary(name, out, time.perf_counter() - t), flush=True)
-        for mode in MODES:
-            part = [d for d in out if d.mode == mode]
-            print(summary(f"  {mode}", part, 0.0).rstrip("0. s"))
+        if args.drags:
+            out = run(config, args.drags, args.seed)
+            print(summary(name, out, time.perf_counter() - t), flush=True)
+            for mode in MODES:
+                part = [d for d in out if d.mode == mode]
+                print(summary(f"  {mode}", part, 0.0).rstrip("0. s"))
+        if args.pulls:
+            t = time.perf_counter()
+            done = pulls(config, args.pulls, args.seed)
+            print(pull_summary(name, done, time.perf_counter() - t), flush=True)
 
 
 if __name__ == "__main__":

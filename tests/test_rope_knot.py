@@ -13,7 +13,7 @@ from app.cell import Sync, Waypoint
 from app.sim import SimCell, SimConfig
 from app.sim.shapes import overhand_knot
 from app.teaching import tool_down
-from bench.rope_crossing import MODES, CrossingWatch, Hold, run
+from bench.rope_crossing import MODES, CrossingWatch, Hold, pulls, run
 from ropecpd import topology
 
 
@@ -43,11 +43,26 @@ def test_strands_dragged_over_and_under_one_another_never_pass_through() -> None
     drags = run(cfg, 100, first_seed=0)
     assert {d.mode for d in drags} == set(MODES)
     assert sum(d.flips for d in drags) == 0
-    # they met: every drag ends with a strand across another, and contact was made
-    assert all(d.end_crossings > 0 for d in drags)
+    # they met: a drag ends with a strand across another, and contact was made; a leg held less
+    # than a centimetre up may push the strand ahead of it over the table instead of riding over
+    # it (4 of the 100, lifts 5-9 mm), and every drag lifted more, or under a bridge, crosses
+    assert all(d.end_crossings > 0 for d in drags if d.mode == "under" or d.lift >= 0.01)
+    assert sum(d.end_crossings > 0 for d in drags) >= 90
     assert min(d.min_height for d in drags) < 2.5 * cfg.rope_radius
     # and no sphere went deeper into another than a quarter of their two radii (touching: 2 r)
     assert min(d.min_gap for d in drags) > 1.25 * cfg.rope_radius
+
+
+def test_a_knot_pulled_tight_keeps_its_strands_on_one_another() -> None:
+    # rope drawn through a crossing under tension: a strand colliding as spheres sank level with
+    # the one under it through the gap between two of its spheres (seeds 0-7, 7.1-7.9 mm apart at
+    # a crossing); as capsules no strand comes within a radius of level
+    cfg = SimConfig()
+    out = pulls(cfg, 3, first_seed=0)
+    assert all(p.kept for p in out)
+    assert sum(p.followed for p in out) > 0 and sum(p.sunk for p in out) == 0
+    assert min(p.min_height for p in out) > 1.5 * cfg.rope_radius
+    assert sum(p.flips for p in out) == 0
 
 
 def test_a_loose_overhand_knot_lies_still_for_ten_seconds() -> None:

@@ -11,7 +11,9 @@ Simplifications, stated: a grasp is a fixed constraint between the hand and the 
 created when the gripper closes within ``grasp_radius`` of a capsule centre. By default the
 fingers and the hand do not collide with the rope (``SimConfig.gripper_contact`` makes them, but
 for the capsules a gripper holds and their neighbours); the other arm links do collide with it. Each
-capsule collides as the sphere at its centre. Neighbouring capsules do not collide; bending
+capsule collides as a capsule (``SimConfig.rope_spheres`` makes it the sphere at its centre, which
+lets a strand pulled across another sink through it: ``bench/rope_crossing.py``). Neighbouring
+capsules do not collide; bending
 beyond ``kink_angle`` per link meets a torque, so the rope curves freely but does not fold into
 hairpins.
 
@@ -92,9 +94,14 @@ class SimConfig:
     workspace: where ropes are placed ((x_min, x_max), (y_min, y_max)).
     rope_nodes, rope_length, rope_radius, rope_mass: the rope (mass of the whole rope).
     rope_friction, rope_damping: lateral friction with the table, linear and angular damping.
-    rope_spheres: collide each capsule as the sphere at its centre (drawn as a capsule): one table
-    contact per node instead of two, about 30 % less time per step; spheres 2 cm apart with 8 mm
-    radii leave no gap anything in the cell fits through.
+    rope_spheres: collide each capsule as the sphere at its centre (drawn as a capsule) rather than
+    as the capsule: one table contact per node instead of two, but the spheres of a strand leave
+    4 mm between neighbours, and a strand lying over that gap, pressed onto it while rope is drawn
+    along them (a knot pulled tight, a loop's far side dragged over its tail), sinks level with it
+    and the two slide apart: the crossing is gone with no upper strand ever changing. Capsules of
+    neighbours overlap, so a strand has no gap (``bench/rope_crossing.py --pulls``: as spheres 9
+    of 10 pulled knots sank within a radius of level, as capsules none, strands at least 12.8 mm
+    apart at a crossing).
     rope_inertia: rotational inertia of each capsule, kg m^2 (about 20 times a solid capsule's:
     heavier rotation keeps the constraint chain and the kink torques stable at this time step).
     link_force: maximum force of each point-to-point link, newtons.
@@ -134,7 +141,7 @@ class SimConfig:
     rope_damping: float = 0.5
     link_force: float = 200.0
     rope_inertia: float = 2e-5
-    rope_spheres: bool = True
+    rope_spheres: bool = False
     kink_angle: float = np.deg2rad(25.0)
     kink_stiffness: float = 0.01
     grasp_radius: float = 0.03
