@@ -53,6 +53,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,6 +222,26 @@ class Pull:
     flips: int
 
 
+def draw_ends_apart(
+    cell: SimCell, each: float, fractions: Iterable[float], on_step: Callable[[], None] | None = None
+) -> None:
+    """Hold the rope's two end capsules and draw each ``each`` metres outwards along the line
+    through them, on the table: one physics step per fraction of the way (``on_step`` after
+    each); then let go."""
+    X = cell.ground_truth()
+    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
+    out /= np.linalg.norm(out)
+    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
+    for u in fractions:
+        for hold, away in ends:
+            hold.move(hold.start + u * each * away)
+        cell.step(cell.config.time_step)
+        if on_step is not None:
+            on_step()
+    for hold, _ in ends:
+        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+
+
 def tighten(cell: SimCell, seed: int) -> Pull:
     """One seeded pull of a loose overhand knot's two ends (see the module docstring)."""
     rng = np.random.default_rng([seed, 7])
@@ -237,21 +258,15 @@ def tighten(cell: SimCell, seed: int) -> Pull:
     knot[:, :2] = knot[:, :2] @ np.array([[c, si], [-si, c]]) + rng.uniform(-0.05, 0.05, 2)
     cell.reset(seed, nodes=knot)
     cell.step(1.0)
-    dt = cfg.time_step
-    X = cell.ground_truth()
-    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
-    out /= np.linalg.norm(out)
-    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
     distance = float(rng.uniform(0.05, 0.15))
     watch = CrossingWatch()
     sunk = 0
-    for u in _profile(distance, float(rng.uniform(0.05, 0.2)), dt):
-        for hold, away in ends:
-            hold.move(hold.start + u * distance * away)
-        cell.step(dt)
+
+    def look() -> None:
+        nonlocal sunk
         sunk += sum(abs(x.height) < cfg.rope_radius for x in watch.see(cell.ground_truth()))
-    for hold, _ in ends:
-        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+
+    draw_ends_apart(cell, distance, _profile(distance, float(rng.uniform(0.05, 0.2)), cfg.time_step), look)
     cell.step(0.5)
     return Pull(
         seed=seed,

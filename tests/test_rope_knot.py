@@ -5,7 +5,6 @@ and measures it at other settings)."""
 from __future__ import annotations
 
 import numpy as np
-import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -13,7 +12,7 @@ from app.cell import Sync, Waypoint
 from app.sim import SimCell, SimConfig
 from app.sim.shapes import overhand_knot
 from app.teaching import tool_down
-from bench.rope_crossing import MODES, CrossingWatch, Hold, pulls, run
+from bench.rope_crossing import MODES, CrossingWatch, Hold, draw_ends_apart, pulls, run
 from ropecpd import topology
 
 
@@ -236,17 +235,8 @@ def test_a_two_arm_move_out_of_reach_is_refused_before_anything_moves() -> None:
 def pull_ends_apart(cell: SimCell, distance: float, speed: float = 0.05) -> np.ndarray:
     """Hold the rope's two end capsules and draw them ``distance`` metres further apart along the
     line through them, on the table, at ``speed`` m/s each; let go, settle. The final rope (N, 3)."""
-    X = cell.ground_truth()
-    out = (X[-1] - X[0]) * [1.0, 1.0, 0.0]
-    out /= np.linalg.norm(out)
-    ends = [(Hold(cell, 0), -out), (Hold(cell, len(X) - 1), out)]
     steps = int(np.ceil(0.5 * distance / speed / cell.config.time_step))
-    for k in range(1, steps + 1):
-        for hold, away in ends:
-            hold.move(hold.start + 0.5 * distance * k / steps * away)
-        cell.step(cell.config.time_step)
-    for hold, _ in ends:
-        pb.removeConstraint(hold.cid, physicsClientId=hold.client)
+    draw_ends_apart(cell, 0.5 * distance, np.arange(1, steps + 1) / steps)
     cell.step(0.5)
     return cell.ground_truth()
 

@@ -99,8 +99,8 @@ class SimConfig:
     4 mm between neighbours, and a strand lying over that gap, pressed onto it while rope is drawn
     along them (a knot pulled tight, a loop's far side dragged over its tail), sinks level with it
     and the two slide apart: the crossing is gone with no upper strand ever changing. Capsules of
-    neighbours overlap, so a strand has no gap (``bench/rope_crossing.py --pulls``: as spheres 9
-    of 10 pulled knots sank within a radius of level, as capsules none, strands at least 12.8 mm
+    neighbours overlap, so a strand has no gap (``bench/rope_crossing.py --pulls``: as spheres 33
+    of 40 pulled knots sank within a radius of level, as capsules none, strands at least 12.8 mm
     apart at a crossing).
     rope_inertia: rotational inertia of each capsule, kg m^2 (about 20 times a solid capsule's:
     heavier rotation keeps the constraint chain and the kink torques stable at this time step).
