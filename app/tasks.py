@@ -134,7 +134,11 @@ TASKS: dict[str, TaskSpec] = {
                 grasp=(0.1, -0.15),
                 via=((0.2, -0.15),),
                 place=(0.28, -0.08),
-                lift=0.015,
+                # 3 cm: carried 1.5 cm up, the capsule rope's end (3 nodes past the grasp) came
+                # to rest folded ahead of the grasp rather than trailing it (seeds 12004, 12008),
+                # and "cross" then laid it out past the loop: 16/20 on 12000-12019 (15/20 taught
+                # again on capsules); 3 cm: 20/20
+                lift=0.03,
                 from_end=3,
             ),
             Move(
