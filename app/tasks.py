@@ -100,7 +100,9 @@ class TaskSpec:
     """A shipped task: its name, its steps as scripted moves, whether its goal is a loop, the knot
     it ties (judged by topology alone: ``Judge``) and how its rope is tracked (``tracker``, a name
     of ``server.library.TRACKERS``, kept in the task's library file; a rope that crosses itself
-    needs "crossing")."""
+    needs "crossing"). taught_on_spheres: ``teach_shipped`` teaches it on the rope colliding as
+    spheres (``SimConfig.rope_spheres``), the cell its scripted moves were laid out on; it is
+    repeated on the cell's capsule rope like every task."""
 
     name: str
     moves: tuple[Move, ...]
@@ -108,6 +110,7 @@ class TaskSpec:
     description: str = ""
     knot: str | None = None
     tracker: str = "default"
+    taught_on_spheres: bool = False
 
 
 FOLD_LEFT = Move(
@@ -174,6 +177,10 @@ TASKS: dict[str, TaskSpec] = {
         description="an overhand knot in seven steps of one arm (Fig. 10): a loop curled and closed, "
         "the tail laid round beside it, the loop's far side over the tail, the end out over the loop",
         knot="trefoil",
+        # the moves' points were laid out on the sphere rope; taught on the capsule rope they
+        # round the loop taller and close it only in "close", with two crossings where one was
+        # taught, and the library ties 5/20 (50000-50019) against 17/20 (README, "The knot")
+        taught_on_spheres=True,
     ),
 }
 
@@ -381,14 +388,14 @@ def teach_shipped(name: str, out: Path, seed: int = 0) -> Path:
     A task judged by shape keeps the simulator's rope after the last step as its goal (the judge
     compares the simulator's ropes); a task that ties a knot (``TaskSpec.knot``), judged by
     topology, keeps the tracked goal, so that every state its planner matches comes from the
-    tracker."""
+    tracker. A task ``taught_on_spheres`` is taught on the rope colliding as spheres."""
     from app.scenes import training_rope
-    from app.sim import SimCell
+    from app.sim import SimCell, SimConfig
 
     task = spec(name)
     work = Path(tempfile.mkdtemp(prefix=f"ropecpd-teach-{name}-"))
     library = Library(work).load()
-    with SimCell(seed=seed) as cell:
+    with SimCell(SimConfig(rope_spheres=task.taught_on_spheres), seed=seed) as cell:
         cell.reset(seed, nodes=training_rope(cell.config.rope_nodes, cell.config.rope_length))
         station = Station(cell)
         settle(station)
