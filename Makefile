@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 test: $(STAMP)
 	$(BIN)/ruff check ropecpd server app tests bench
 	$(BIN)/ruff format --check ropecpd server app tests bench
-	$(BIN)/python -m pytest -q -n auto
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4
 
 # every benchmark, each printing its figures beside the peers of the same run (about 45 minutes);
 # one alone: make bench BENCH=cpd_speed
