@@ -138,9 +138,9 @@ TASKS: dict[str, TaskSpec] = {
                 via=((0.2, -0.15),),
                 place=(0.28, -0.08),
                 # 3 cm: carried 1.5 cm up, the capsule rope's end (3 nodes past the grasp) came
-                # to rest folded ahead of the grasp rather than trailing it (seeds 12004, 12008),
-                # and "cross" then laid it out past the loop: 16/20 on 12000-12019 (15/20 taught
-                # again on capsules); 3 cm: 20/20
+                # to rest folded ahead of the grasp in some trials (seeds 12004, 12008), and
+                # "cross" then laid it out past the loop: taught on capsules so, 15/20 on
+                # 12000-12019; at 3 cm, 20/20 (12004's end trails again; 12008's still folds)
                 lift=0.03,
                 from_end=3,
             ),
