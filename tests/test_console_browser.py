@@ -85,6 +85,23 @@ def page(console: object) -> Iterator[object]:
         browser.close()
 
 
+@pytest.fixture(autouse=True)
+def _no_modal_left_open(console: object, page: object) -> Iterator[None]:
+    """A test that fails with a modal open would leave its overlay over every button of the tests
+    after it (they share the page): after each test, what the page shows is printed if a modal is
+    still open, and the console's modals are closed."""
+    yield
+    modal = page.locator(".mantine-Modal-content")
+    if modal.count():
+        print("a modal was left open:", modal.first.inner_text(timeout=10_000)[:500])
+    rp = console.repeat_panel
+    if rp.recovery_modal is not None and not rp.recovery_modal.closed:
+        rp.recovery_modal.close()
+        rp.recovery_modal = None
+    console.actions.answer(False)
+    _until("the modals to close", lambda: not page.locator(".mantine-Modal-overlay").count())
+
+
 def _screen_point(console: object, box: dict, point: np.ndarray) -> np.ndarray:
     """Where a world point appears in the page: the browser's camera (pose and vertical field of
     view as its client reports them, OpenCV axes: x right, y down, z forward) over the canvas."""
@@ -201,7 +218,9 @@ def test_console_teach_repeat_recover(console: object, page: object, tmp_path: P
     _until("the reset to finish", lambda: "Resetting" in console.actions.finished)
     page.get_by_role("button", name="Repeat one step").click()
     page.get_by_text("Recovery needed").wait_for(timeout=60_000)
-    page.get_by_text("Teach recovery now").wait_for(timeout=5_000)
+    # the modal's title can come several seconds before its buttons on a loaded machine (each
+    # element is a message of its own, and software WebGL holds the page's frames)
+    page.get_by_role("button", name="Teach recovery now").wait_for()
     assert console.library.failures("demo"), "the failure was not recorded"
     page.get_by_role("button", name="Teach recovery now").click()
     _until(
