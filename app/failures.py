@@ -3,10 +3,12 @@
 Two kinds of failure, each made the same way every time it happens (the same part of the rope,
 the same moment), on whatever trial rope the trial started from:
 
-* **slip**: while the first step runs, the rope slips out of the gripper once the gripper has
-  carried it ``SLIP_DISTANCE`` across the table, or half the way from where it closes to where
-  the step lays the rope down where that is shorter (the gripper opens; the arm carries on
-  without the rope), leaving the move half made;
+* **slip**: while the step with the longest carry runs (the farthest its taught gripper takes
+  the rope from where it closed, of the steps a later step follows, so that a decision sees what
+  the slip left: ``slip_step``), the rope slips out of the gripper once the gripper has carried
+  it ``SLIP_DISTANCE`` across the table, or half the way from where it closes to where the step
+  lays the rope down where that is shorter (the gripper opens; the arm carries on without the
+  rope), leaving the move half made;
 * **knock**: just before the second step is planned, something knocks the middle of the rope
   sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
   ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
@@ -77,10 +79,32 @@ after it starts from there)."""
 
 @dataclass(frozen=True)
 class Injection:
-    """One failure: its kind and the decision of the trial it strikes at (0: the first step)."""
+    """One failure: its kind and the taught step it strikes (0: the first step; a slip strikes
+    while that step runs, a knock just before it is planned); None: a slip's ``slip_step``."""
 
     kind: str
-    decision: int
+    decision: int | None = None
+
+
+def slip_step(steps: list[ropecpd.Scenario]) -> int:
+    """The step a slip strikes: of the steps a later step follows, the one whose taught grippers
+    carry the rope farthest (in plan) from where they close; the first of equals. A short carry
+    slipping half way leaves the rope much as the step found it, and the step is simply run
+    again (a knot's first step carries it 7 cm, its fifth 21 cm)."""
+
+    def carry(step: ropecpd.Scenario) -> float:
+        far = 0.0
+        for tr in step.trajectories.values():
+            wps = tr.waypoints
+            closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
+            if closed:
+                at = wps[closed[0]].position[:2]
+                held = np.array([w.position[:2] for w in wps[closed[0] : closed[-1] + 1]])
+                far = max(far, float(np.linalg.norm(held - at, axis=1).max()))
+        return far
+
+    carries = [carry(s) for s in steps[:-1]] or [0.0]
+    return int(np.argmax(carries))
 
 
 def knock(
@@ -112,6 +136,7 @@ class Injector:
     injection: Injection
     fired: bool = False
     decision: int = -1
+    struck: int | None = None  # the decision it struck at (None: the injection's step, as a decision)
     grasped_at: np.ndarray | None = None
     carry: float = SLIP_DISTANCE  # how far the gripper carries the rope before it slips, metres
     outcome: dict[str, Any] = field(default_factory=dict)
@@ -119,16 +144,26 @@ class Injector:
     def before_plan(self, trial: Trial, k: int) -> None:
         self.decision = k
         inj = self.injection
+        if inj.decision is None:
+            step = slip_step(trial.task.steps) if inj.kind == "slip" else 1
+            inj = self.injection = Injection(inj.kind, step)
         if inj.kind == "knock" and not self.fired and k == inj.decision:
             knock(trial.cell)
             settle(trial.station)
-            self.fired = True
+            self.fired, self.struck = True, k
 
     def on_plan(self, trial: Trial, rp: RepeatPlan) -> None:
-        """The decision the slip strikes at: it slips half way along the carry, if that is
-        shorter than ``SLIP_DISTANCE`` (a knot's moves carry the rope 5-15 cm)."""
-        if self.injection.kind != "slip" or self.decision != self.injection.decision:
+        """The decision the slip strikes at: the first that runs its step (a step run again, or a
+        recovery before it, puts it later than the step's place in the task). It slips half way
+        along the carry, if that is shorter than ``SLIP_DISTANCE`` (a knot's moves carry the
+        rope 7-21 cm)."""
+        inj = self.injection
+        if inj.kind != "slip" or self.struck is not None or rp.plan.kind != "step":
             return
+        steps = trial.task.steps
+        if inj.decision is None or inj.decision >= len(steps) or rp.plan.step != steps[inj.decision].name:
+            return
+        self.struck = self.decision
         for wps in rp.trajectories.values():
             closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
             if closed:
@@ -139,8 +174,7 @@ class Injector:
                 self.carry = min(SLIP_DISTANCE, 0.5 * reach)
 
     def on_frame(self, trial: Trial, obs: Observation) -> None:
-        inj = self.injection
-        if inj.kind != "slip" or self.fired or self.decision != inj.decision:
+        if self.injection.kind != "slip" or self.fired or self.decision != self.struck:
             return
         cell = trial.cell
         held = [arm for arm in cell.arms if cell.holding(arm)]
@@ -325,11 +359,12 @@ def assess(
 ) -> dict[str, Any]:
     """What became of the injected failure in a finished trial."""
     inj = injector.injection
-    out: dict[str, Any] = {"kind": inj.kind, "decision": inj.decision, "fired": injector.fired}
-    after = inj.decision + 1 if inj.kind == "slip" else inj.decision
-    if not injector.fired or after >= len(result.steps):
+    at = injector.struck if injector.struck is not None else inj.decision
+    out: dict[str, Any] = {"kind": inj.kind, "step": inj.decision, "decision": at, "fired": injector.fired}
+    if not injector.fired or at is None or at + (inj.kind == "slip") >= len(result.steps):
         out.update(flagged=None, detected=None, missed=None, recovered_automatically=None)
         return out
+    after = at + 1 if inj.kind == "slip" else at
     first = result.steps[after]
     best_step = max((v for k, v in first.similarities.items() if k in step_names), default=0.0)
     # flagged: below 80 % against every taught step, or the planner asked for a recovery all the
@@ -364,7 +399,7 @@ class Injections:
 
     def hooks(self, index: int) -> TrialHooks:
         kind = KINDS[index % len(KINDS)]
-        injector = self.injectors[index] = Injector(Injection(kind, 0 if kind == "slip" else 1))
+        injector = self.injectors[index] = Injector(Injection(kind, None if kind == "slip" else 1))
         self.had[index] = kind in self.recoveries.taught
         return TrialHooks(
             injector.on_frame,

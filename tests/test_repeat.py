@@ -143,6 +143,7 @@ def test_injected_failures_are_flagged_and_a_taught_recovery_is_picked_next_time
     s = failures.repeat_with_failures("z_shape", 3, seed=21, progress=False)
     first, knock, second = (t["injected"] for t in s["per_trial"])
     assert first["kind"] == "slip" and knock["kind"] == "knock" and second["kind"] == "slip"
+    assert first["step"] == first["decision"] == 0 and knock["decision"] == 1  # fold-left slips
     for x in (first, knock, second):
         assert x["flagged"], x  # below 80 % against every taught step
     assert first["taught"] == "recover-slip" and not first["had_recovery"]
@@ -152,6 +153,17 @@ def test_injected_failures_are_flagged_and_a_taught_recovery_is_picked_next_time
     assert c["repeats_after_recovery"] == 1
     # the recoveries went into the run's working library, linked to their failures
     assert not read_task(shipped / "z_shape.mcap").recoveries
+
+
+def test_a_slip_strikes_the_longest_carry_a_later_step_can_see() -> None:
+    """z_shape and loop slip in their first step (a fold across the table, 53 cm); the knot in
+    its fifth (the end carried 21 cm round the loop), not its first (7 cm: half of it leaves the
+    rope as the step found it); never in the last step, which no decision follows."""
+    steps = {name: read_task(SHIPPED / f"{name}.mcap").steps for name in ("z_shape", "loop", "knot")}
+    picked = {name: s[failures.slip_step(s)].name for name, s in steps.items()}
+    assert picked == {"z_shape": "fold-left", "loop": "fold-left", "knot": "tail-round"}
+    one = steps["z_shape"][:1]
+    assert failures.slip_step(one) == 0  # a task of one step: nothing follows it, nothing to pick
 
 
 def _bumped(offsets: list[float]) -> tuple[np.ndarray, list[np.ndarray]]:
