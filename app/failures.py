@@ -9,16 +9,20 @@ the same moment), on whatever trial rope the trial started from:
   it ``SLIP_DISTANCE`` across the table, or half the way from where it closes to where the step
   lays the rope down where that is shorter (the gripper opens; the arm carries on without the
   rope), leaving the move half made;
+* **miss** (tasks that tie a knot, ``TaskSpec.knot``: "the end misses the loop"): the same step
+  as a slip lays the rope down ``MISS_DISTANCE`` to the side of where it was planned to, on the
+  side away from the rest of the rope (the gripper's path is bent there gradually from where it
+  closes; it opens where it was to), so the end lies outside where the next step expects it;
 * **knock**: just before the second step is planned, something knocks the middle of the rope
   sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
   ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
 
-The planner must flag either instead of acting: best similarity to every taught step below 80 %,
+The planner must flag each instead of acting: best similarity to every taught step below 80 %,
 or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
 a recovery then too; ``flagged_by`` says which).
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
 teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state the failed step
-should have reached (slip) or the start of the step about to run (knock); each grasps the node
+should have reached (slip, miss) or the start of the step about to run (knock); each grasps the node
 farthest from where that state, placed rigidly on the rope, has it, and lays it there, until the
 rope is ``RECOVERED`` similar to that state (acting again as soon as the planner would, at 80 %,
 leaves the fold-right of a slipped rope 0.35-0.41 from the goal; the finer moves matter). Each
@@ -56,6 +60,11 @@ from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_do
 from server.library import Library, step_record
 
 KINDS = ("slip", "knock")
+KNOT_KINDS = ("slip", "knock", "miss")
+"""The kinds injected into a task that ties a knot, in turn."""
+MISS_DISTANCE = 0.08
+"""How far to the side of its planned place a missed step lays the rope down, metres (five rope
+diameters: beside where the end was to lie, not on it)."""
 SLIP_DISTANCE = 0.25
 """The rope slips once the gripper has carried it this far across the table, metres (checked at
 every tracked frame, ``app.loop.FRAME_EVERY_MOVING`` apart)."""
@@ -129,6 +138,38 @@ def knock(
     cell.step(0.5)
 
 
+def miss(rp: RepeatPlan, rope: np.ndarray, distance: float = MISS_DISTANCE) -> bool:
+    """Bend the plan's held path so that it lays the rope down ``distance`` metres to the side of
+    where it was planned to: sideways to the carry (where the gripper closes to where it opens),
+    away from the rest of the rope ``rope`` (N, 3) there, growing from nothing where the gripper
+    closes to all of it where it opens, and kept for the rise after. False (nothing changed)
+    when no arm carries the rope in this plan."""
+    done = False
+    for arm, wps in rp.trajectories.items():
+        closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
+        if not closed:
+            continue
+        c0, c1 = closed[0], closed[-1] + 1  # c1: the sample where the gripper opens
+        c1 = min(c1, len(wps) - 1)
+        start, end = wps[c0].position[:2], wps[c1].position[:2]
+        carry = end - start
+        if float(np.linalg.norm(carry)) < 1e-6:
+            continue
+        side = np.array([-carry[1], carry[0]]) / float(np.linalg.norm(carry))
+        rest = rope[:, :2].mean(axis=0) - end
+        if float(side @ rest) > 0.0:
+            side = -side  # away from the rest of the rope
+        s = np.array([float(np.linalg.norm(w.position[:2] - start)) for w in wps[c0 : c1 + 1]])
+        ramp = np.clip(np.maximum.accumulate(s) / max(float(s.max()), 1e-9), 0.0, 1.0)
+        for k in range(c0, len(wps)):
+            w = wps[k]
+            f = ramp[k - c0] if k <= c1 else 1.0
+            at = w.position + np.r_[f * distance * side, 0.0]
+            wps[k] = ropecpd.Waypoint(arm, at, w.rotation, w.gripper)
+        done = True
+    return done
+
+
 @dataclass
 class Injector:
     """Makes one failure happen in one trial and records what the planner made of it."""
@@ -145,7 +186,7 @@ class Injector:
         self.decision = k
         inj = self.injection
         if inj.decision is None:
-            step = slip_step(trial.task.steps) if inj.kind == "slip" else 1
+            step = slip_step(trial.task.steps) if inj.kind in ("slip", "miss") else 1
             inj = self.injection = Injection(inj.kind, step)
         if inj.kind == "knock" and not self.fired and k == inj.decision:
             knock(trial.cell)
@@ -153,17 +194,20 @@ class Injector:
             self.fired, self.struck = True, k
 
     def on_plan(self, trial: Trial, rp: RepeatPlan) -> None:
-        """The decision the slip strikes at: the first that runs its step (a step run again, or a
-        recovery before it, puts it later than the step's place in the task). It slips half way
-        along the carry, if that is shorter than ``SLIP_DISTANCE`` (a knot's moves carry the
-        rope 7-21 cm)."""
+        """The decision a slip or a miss strikes at: the first that runs its step (a step run
+        again, or a recovery before it, puts it later than the step's place in the task). A
+        slip slips half way along the carry, if that is shorter than ``SLIP_DISTANCE`` (a knot's
+        moves carry the rope 7-21 cm); a miss bends the planned path (``miss``)."""
         inj = self.injection
-        if inj.kind != "slip" or self.struck is not None or rp.plan.kind != "step":
+        if inj.kind not in ("slip", "miss") or self.struck is not None or rp.plan.kind != "step":
             return
         steps = trial.task.steps
         if inj.decision is None or inj.decision >= len(steps) or rp.plan.step != steps[inj.decision].name:
             return
         self.struck = self.decision
+        if inj.kind == "miss":
+            self.fired = miss(rp, trial.cell.ground_truth())
+            return
         for wps in rp.trajectories.values():
             closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
             if closed:
@@ -327,7 +371,7 @@ def make_on_failure(
             return False
         steps = trial.task.steps
         # the state the rope should be in: after the slipped step, or before the knocked one
-        k = inj.decision + 1 if inj.kind == "slip" else inj.decision
+        k = inj.decision + 1 if inj.kind in ("slip", "miss") else inj.decision
         target = steps[k].state if k < len(steps) else trial.task.goal
         taught = teach_recovery(
             trial.station, trial.library, trial.spec.name, plan.failure, target, f"recover-{inj.kind}"
@@ -361,10 +405,11 @@ def assess(
     inj = injector.injection
     at = injector.struck if injector.struck is not None else inj.decision
     out: dict[str, Any] = {"kind": inj.kind, "step": inj.decision, "decision": at, "fired": injector.fired}
-    if not injector.fired or at is None or at + (inj.kind == "slip") >= len(result.steps):
+    later = inj.kind in ("slip", "miss")  # seen at the decision after the one it struck
+    if not injector.fired or at is None or at + later >= len(result.steps):
         out.update(flagged=None, detected=None, missed=None, recovered_automatically=None)
         return out
-    after = at + 1 if inj.kind == "slip" else at
+    after = at + 1 if inj.kind in ("slip", "miss") else at
     first = result.steps[after]
     best_step = max((v for k, v in first.similarities.items() if k in step_names), default=0.0)
     # flagged: below 80 % against every taught step, or the planner asked for a recovery all the
@@ -374,11 +419,16 @@ def assess(
     flagged = low or asked
     out["flagged_by"] = "similarity" if low else ("crossings" if asked else None)
     chose_recovery = first.step in recovery_names and first.kind == "recovery"
+    # retried: a slipped or missed step chosen again at once (the planner saw it undone, and ran
+    # it again rather than asking: not flagged, but not acted on as if it had worked either)
+    struck = result.steps[at]
+    retried = later and not flagged and first.kind == "step" and first.step == struck.step
     out["best_step_similarity"] = best_step
     out["chosen"] = first.step
     out["flagged"] = flagged
-    out["detected"] = flagged or chose_recovery
-    out["missed"] = not (flagged or chose_recovery)
+    out["retried"] = bool(retried)
+    out["detected"] = flagged or chose_recovery or retried
+    out["missed"] = not (flagged or chose_recovery or retried)
     out["had_recovery"] = had_recovery
     out["taught"] = injector.outcome.get("taught")
     out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
@@ -388,18 +438,21 @@ def assess(
 
 class Injections:
     """The failure campaign of a run (``app.repeat.Campaign``): trial i suffers one failure,
-    slip and knock alternating; the first of each kind that is flagged is answered by a scripted
+    the kinds in turn (slip, knock; and miss where the task ties a knot); the first of each kind
+    that is flagged is answered by a scripted
     recovery; the run's report counts what the planner made of them (``count``)."""
 
     def __init__(self, task: str) -> None:
         self.desc = f"repeat {task} with failures"
+        self.kinds = KNOT_KINDS if tasks.spec(task).knot is not None else KINDS
         self.recoveries = Recoveries()
         self.injectors: dict[int, Injector] = {}
         self.had: dict[int, bool] = {}
 
     def hooks(self, index: int) -> TrialHooks:
-        kind = KINDS[index % len(KINDS)]
-        injector = self.injectors[index] = Injector(Injection(kind, None if kind == "slip" else 1))
+        kinds = self.kinds
+        kind = kinds[index % len(kinds)]
+        injector = self.injectors[index] = Injector(Injection(kind, None if kind in ("slip", "miss") else 1))
         self.had[index] = kind in self.recoveries.taught
         return TrialHooks(
             injector.on_frame,
@@ -425,8 +478,8 @@ def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) 
 
 def count(results: list[TrialResult]) -> dict[str, Any]:
     """Failure counts over trials: injected, flagged (below 80 % against every taught step, or
-    refused for its crossings: ``assess``),
-    detected (flagged, or answered by its recovery), missed, recoveries taught, repeats after a
+    refused for its crossings: ``assess``), retried (a slipped or missed step run again at once),
+    detected (flagged, answered by its recovery, or retried), missed, recoveries taught, repeats after a
     recovery was taught and how many of those were recovered with no help, and trials stopped at
     the cap on recovery moves (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
@@ -436,6 +489,7 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "flagged": sum(x["flagged"] for x in inj),
         "detected": sum(x["detected"] for x in inj),
         "missed": sum(x["missed"] for x in inj),
+        "retried": sum(x.get("retried", False) for x in inj),
         "recoveries_taught": sum(1 for x in inj if x.get("taught")),
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),

@@ -523,8 +523,8 @@ def print_summary(s: dict[str, Any]) -> None:
     if "injected" in s:
         c = s["injected"]
         print(
-            f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['detected']} detected, "
-            f"{c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
+            f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['retried']} retried, "
+            f"{c['detected']} detected, {c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
             f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered "
             f"automatically; {c['capped']} stopped at the cap on recovery moves"
         )

@@ -166,6 +166,29 @@ def test_a_slip_strikes_the_longest_carry_a_later_step_can_see() -> None:
     assert failures.slip_step(one) == 0  # a task of one step: nothing follows it, nothing to pick
 
 
+def test_a_missed_step_lays_the_rope_down_to_the_side_away_from_the_rest_of_it() -> None:
+    """``failures.miss`` bends the held path: where the gripper closes nothing moves, where it
+    opens (and in the rise after) the path lies MISS_DISTANCE sideways to the carry, on the side
+    away from the rope's other nodes; a plan that carries nothing is left as it is."""
+    from types import SimpleNamespace
+
+    down = ropecpd.Waypoint("left", [0.0, 0.0, 0.1], np.eye(3)).rotation
+    path = [((0.0, 0.0, 0.1), "open"), ((0.0, 0.0, 0.02), "closed"), ((0.1, 0.0, 0.06), "closed")]
+    path += [((0.2, 0.0, 0.02), "open"), ((0.2, 0.0, 0.1), "open")]
+    wps = [ropecpd.Waypoint("left", p, down, g) for p, g in path]
+    rope = np.c_[np.zeros((50, 1)), np.linspace(0.1, 0.5, 50), np.full(50, 0.008)]  # all at y > 0
+    rp = SimpleNamespace(trajectories={"left": list(wps)})
+    assert failures.miss(rp, rope)  # type: ignore[arg-type]
+    moved = np.array([w.position for w in rp.trajectories["left"]]) - np.array([w.position for w in wps])
+    d = failures.MISS_DISTANCE
+    np.testing.assert_allclose(moved[:2], 0.0, atol=1e-12)  # down and closing: where it was planned
+    np.testing.assert_allclose(moved[2], [0.0, -0.5 * d, 0.0], atol=1e-12)  # half way: half of it
+    np.testing.assert_allclose(moved[3:], [[0.0, -d, 0.0]] * 2, atol=1e-12)  # away from the rope
+    assert [w.gripper for w in rp.trajectories["left"]] == [g for _, g in path]
+    idle = SimpleNamespace(trajectories={"left": [wps[0], wps[4]]})
+    assert not failures.miss(idle, rope)  # type: ignore[arg-type]
+
+
 def _bumped(offsets: list[float]) -> tuple[np.ndarray, list[np.ndarray]]:
     """The straight training rope and that rope with its middle pushed sideways by each offset (m)."""
     target = np.c_[training_rope(), np.full(50, 0.008)]
@@ -293,6 +316,27 @@ def test_a_failure_the_planner_refuses_for_its_crossings_counts_as_flagged() -> 
     assert crossed["flagged"] and crossed["flagged_by"] == "crossings" and crossed["detected"]
     assert low["flagged"] and low["flagged_by"] == "similarity"
     assert not acted["flagged"] and acted["flagged_by"] is None and acted["missed"]
+
+
+def test_a_slipped_step_run_again_at_once_counts_as_retried_not_missed() -> None:
+    """A slip the planner answers by running the slipped step again is retried (detected, not
+    flagged, not missed); one it answers with the next step is missed."""
+    from app.repeat import StepRecord, TrialResult
+
+    def after_slip(then: str) -> dict:
+        steps = [
+            StepRecord("fold-left", "step", 0.99, {"fold-left": 0.99, "fold-right": 0.5}, "done"),
+            StepRecord(then, "step", 0.9, {"fold-left": 0.9, "fold-right": 0.85}, "done"),
+        ]
+        r = TrialResult(0, 0, success=True, reason="", steps=steps)
+        inj = failures.Injector(failures.Injection("slip", 0), fired=True, struck=0)
+        return failures.assess(inj, r, {"fold-left", "fold-right"}, set(), False)
+
+    again, on = after_slip("fold-left"), after_slip("fold-right")
+    assert again["retried"] and again["detected"] and not again["flagged"] and not again["missed"]
+    assert not on["retried"] and on["missed"] and not on["detected"]
+    c = failures.count([TrialResult(0, 0, True, "", injected=x) for x in (again, on)])
+    assert c["retried"] == 1 and c["missed"] == 1 and c["flagged"] == 0
 
 
 def test_runs_started_in_the_same_second_get_folders_of_their_own(
