@@ -28,8 +28,10 @@ above it, or level with it. So, after each frame's fit:
   where strands come out from under an arm those are no evidence: the hidden strand's nodes,
   catching up with the rope, land on the upper strand's points and lie on top (in knot repeats
   the loop's far side laid over the tail under the arm was held the other way round, seeds
-  48000 and 48002). Not where another crossing lies within ``CROWD`` radii, whose strands the
-  cloud beside this one shows. A crossing the chain holds none of (its strands level) is not
+  48000 and 48002). Where another crossing lies within ``CROWD`` radii, whose strands the
+  cloud beside this one shows, the cloud is read at the crossing itself instead
+  (:func:`surface_on_top`: the top layer of the seen surface there runs along the upper
+  strand). A crossing the chain holds none of (its strands level) is not
   made from the cloud: a chain wavering across a rope that lies beside itself makes crossings
   for a frame or two, and read from the cloud they were held where the chain's level strands
   hold none (bench/track_real.py, DLO2 at 30 Hz: 0.44 -> 0.47 cm, two frames over 5 cm);
@@ -78,12 +80,14 @@ BAND_POINTS = 10
 """Points the cloud must have along each strand beside a crossing for :func:`cloud_on_top` to
 judge it: fewer, and the chain does not lie on the rope there (or an arm hides it)."""
 CROWD = 8.0
-"""Crossings closer than this many rope radii in plan are not read from the cloud
+"""Crossings closer than this many rope radii in plan are not read from the cloud beside them
 (:func:`cloud_on_top`): each one's window of four radii then takes in the strands of the other,
 bent up over it or down under it, beside the crossing asked about. In a knot's core (the tail
-under the loop's first side, the loop's far side over the tail 3-4 cm on) the cloud was right
-on 52 % of such crossing-frames in development repeats, against 94 % for crossings alone, and
-turned a crossing the tracker held rightly the other way round after the arm let go."""
+under the loop's first side, the loop's far side over the tail 3-4 cm on) the cloud beside them
+was right on 52 % of such crossing-frames in development repeats, against 94 % for crossings
+alone, and turned a crossing the tracker held rightly the other way round after the arm let go.
+They are read at themselves instead (:func:`surface_on_top`): on the final frames of 100 knot
+repeats, 147 of 171 crossings right, against 137 for the order the tracker held."""
 KEEP_AGE = 3
 """Frames a crossing must have been held before it is remembered unseen, or matched from twice
 ``MATCH_NODES`` away: a chain that wavers across itself for a frame or two makes crossings that
@@ -233,6 +237,37 @@ def cloud_on_top(
     return float(np.median(z[on_a]) - np.median(z[on_b]))
 
 
+SURFACE_REACH = 1.5
+"""Radii from a crossing's plan point within which :func:`surface_on_top` takes the seen surface."""
+SURFACE_LAYER = 0.75
+"""Radii below the highest of those points that the top layer reaches."""
+SURFACE_POINTS = 8
+"""Points the top layer must have for :func:`surface_on_top` to judge."""
+
+
+def surface_on_top(cloud: np.ndarray, V: np.ndarray, fa: float, fb: float, radius: float) -> float | None:
+    """Which strand the cloud shows on top at the crossing itself, for crossings too crowded for
+    :func:`cloud_on_top`: the seen surface within ``SURFACE_REACH`` radii of the crossing's plan
+    point, its top ``SURFACE_LAYER`` radii, is the upper strand's, and runs along it. Returns
+    |u . d_a| - |u . d_b| for u the principal plan direction of those points and d the two
+    strands' directions (positive: a on top), or None where fewer than ``SURFACE_POINTS`` are
+    seen. cloud and V in the view frame (z towards the camera)."""
+    P = V[:, :2]
+    p = _midpoint(P, fa, fb)
+    Q = cloud[:, :2] - p
+    near = np.einsum("nd,nd->n", Q, Q) < (SURFACE_REACH * radius) ** 2
+    if np.count_nonzero(near) < SURFACE_POINTS:
+        return None
+    z = cloud[near, 2]
+    top = Q[near][z > z.max() - SURFACE_LAYER * radius]
+    if len(top) < SURFACE_POINTS:
+        return None
+    top = top - top.mean(axis=0)
+    _, vecs = np.linalg.eigh(top.T @ top)
+    u = vecs[:, -1]
+    return float(abs(u @ _direction(P, fa)) - abs(u @ _direction(P, fb)))
+
+
 def keep_over_under(
     X: np.ndarray,
     held: list[HeldCrossing],
@@ -277,19 +312,25 @@ def keep_over_under(
         c = int(round(f))
         return float(moved[max(c - 1, 0) : c + 2].max()) < radius
 
-    read: dict[tuple[float, float, bool], float | None] = {}
+    read: dict[tuple[float, float, bool, bool], float | None] = {}
 
     def judged(f: float) -> bool:
         return not lifted.size or float(np.abs(lifted - f).min()) > HOLD_REACH
 
-    def seen_on_top(fa: float, fb: float, whole: bool = False) -> float | None:
+    def seen_on_top(fa: float, fb: float, whole: bool = False, crowd: bool = False) -> float | None:
         """cloud_on_top where the cloud is asked, once a crossing: the rounds push heights only,
-        so a crossing's places in plan, and what the cloud shows there, stay as they are."""
+        so a crossing's places in plan, and what the cloud shows there, stay as they are. A
+        crowded crossing is read at itself (``surface_on_top``), in units of a radius where its
+        direction test is sure (by half), else None."""
         if C is None or not (judged(fa) and judged(fb)):
             return None
-        if (fa, fb, whole) not in read:
-            read[fa, fb, whole] = cloud_on_top(C, V, fa, fb, radius, whole)
-        return read[fa, fb, whole]
+        if (fa, fb, whole, crowd) not in read:
+            if crowd:
+                t = surface_on_top(C, V, fa, fb, radius)
+                read[fa, fb, whole, crowd] = None if t is None or abs(t) < 0.5 else math.copysign(radius, t)
+            else:
+                read[fa, fb, whole, crowd] = cloud_on_top(C, V, fa, fb, radius, whole)
+        return read[fa, fb, whole, crowd]
 
     N = len(X)
     w = 1.0 / (1.0 + (np.zeros(N) if mass is None else np.asarray(mass, float)))
@@ -312,9 +353,9 @@ def keep_over_under(
                 used.add(id(match))
                 a_on_top = abs(match.a - fa) + abs(match.b - fb) <= abs(match.a - fb) + abs(match.b - fa)
                 against = match.against
-                seen = None if crowd else seen_on_top(fa, fb)
+                seen = seen_on_top(fa, fb, crowd=crowd)
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
-                    if match.age < KEEP_AGE and seen_on_top(fa, fb, whole=True) is not None:
+                    if match.age < KEEP_AGE and (crowd or seen_on_top(fa, fb, whole=True) is not None):
                         a_on_top, against = seen > 0.0, 0  # its order was the chain's: the cloud's now
                     elif resting(fa) and resting(fb):
                         against = against + 1 if (seen > 0.0) != a_on_top else 0
@@ -325,7 +366,7 @@ def keep_over_under(
                 if abs(side) < 0.5 * radius:  # the strands lie level beside it: nothing to hold yet
                     continue
                 a_on_top = side > 0.0
-                seen = None if crowd else seen_on_top(fa, fb, whole=True)
+                seen = seen_on_top(fa, fb, whole=True, crowd=crowd)
                 if seen is not None and abs(seen) >= 0.5 * radius:
                     a_on_top = seen > 0.0  # the chain's heights, where it came from hiding, are no evidence
             up, low = (fa, fb) if a_on_top else (fb, fa)

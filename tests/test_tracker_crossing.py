@@ -211,13 +211,13 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     assert moving[0].a == pytest.approx(17.0)
 
 
-def test_crossings_close_together_are_not_turned_over_by_the_cloud(monkeypatch):
-    """Two crossings 4 cm apart (one strand under a straight one and back under it, as strands
-    crowd in a knot's core): beside either, the cloud shows the other's strands too, so neither
-    is read from it, however long it shows the other strand on top; with the rule off they do
-    turn over (as a crossing alone does)."""
-    from ropecpd import self_crossings
-    from ropecpd.self_crossings import CROWD, FLIP_FRAMES, _crowded
+def test_crossings_close_together_are_read_at_themselves():
+    """Two crossings 4 cm apart, a strand B woven under then over a straight strand A (as strands
+    crowd in a knot's core), both held the wrong way (A on top). Beside either crossing the cloud
+    shows the other's strands too, so it is not read there (``cloud_on_top``); the seen surface
+    at each crossing itself, its top layer running along the upper strand (``surface_on_top``),
+    turns each over to what the cloud shows. With no points there, nothing turns over."""
+    from ropecpd.self_crossings import CROWD, FLIP_FRAMES, _crowded, surface_on_top
 
     # A along x at y = 0; B runs down across it at x = -0.02, turns below, runs back up at +0.02
     a = np.column_stack([np.linspace(-0.1, 0.1, 11), np.zeros(11)])
@@ -237,22 +237,32 @@ def test_crossings_close_together_are_not_turned_over_by_the_cloud(monkeypatch):
     assert len(fs) == 2 and all(fa < 10 < fb for fa, fb in fs)
     assert _crowded(X, fs, CROWD * R) == [True, True] and _crowded(X, fs, 0.03) == [False, False]
 
-    def strand_top(P: np.ndarray, z: float) -> np.ndarray:  # points along the axis, 1 mm apart
+    def strand_top(P: np.ndarray, lift_at: float, axis: int) -> np.ndarray:
+        """The seen top of a strand through the points P (plan), 1 mm apart: a radius above the
+        table, a diameter higher where it passes over the other strand (coordinate ``axis`` of the
+        point at ``lift_at``), the part within a radius of the upper strand there hidden."""
         k = np.linspace(0.0, len(P) - 1, 40 * len(P))
         Q = np.column_stack([np.interp(k, np.arange(len(P)), P[:, d]) for d in (0, 1)])
-        return np.column_stack([Q, np.full(len(Q), z)])
+        bump = np.exp(-0.5 * ((Q[:, axis] - lift_at) / 0.008) ** 2)
+        return np.column_stack([Q, 2 * R + 2 * R * bump])
 
-    cloud = np.vstack([strand_top(a, 2 * R), strand_top(B, 4 * R)])  # B a diameter above A
+    top_a = strand_top(a, 0.02, 0)  # A passes over B at x = +0.02
+    top_b = strand_top(B, 0.0, 1)  # B over A where its down run crosses y = 0, not its up run
+    top_b[top_b[:, 0] > 0.0, 2] = 2 * R
+    hidden_a = (np.abs(top_a[:, 0] + 0.02) < R) & (top_a[:, 2] < 3 * R)  # under B at -0.02
+    hidden_b = (np.abs(top_b[:, 1]) < R) & (np.abs(top_b[:, 0] - 0.02) < 0.005)  # under A at +0.02
+    cloud = np.vstack([top_a[~hidden_a], top_b[~hidden_b]])
+    (fa0, fb0), (fa1, fb1) = sorted(fs)  # by A's index: the crossing at x = -0.02 first
+    assert surface_on_top(cloud, X, fa0, fb0, R) < 0 < surface_on_top(cloud, X, fa1, fb1, R)
 
-    def tracked() -> list[HeldCrossing]:
-        held = [HeldCrossing(fa, fb, 0, 10) for fa, fb in fs]  # A on top, as held
+    def tracked(cloud: np.ndarray) -> list[HeldCrossing]:
+        held = [HeldCrossing(fa, fb, 0, 10) for fa, fb in sorted(fs)]  # A on top at both, as held
         for _ in range(2 * FLIP_FRAMES):
             _, held = keep_over_under(X, held, R, cloud=cloud)
-        return held
+        return sorted(held, key=lambda c: min(c.a, c.b))
 
-    assert [c.a < 10 for c in tracked()] == [True, True]  # A still on top at both
-    monkeypatch.setattr(self_crossings, "CROWD", 0.0)
-    assert [c.a < 10 for c in tracked()] == [False, False]  # read from the cloud: B on top
+    assert [c.a < 10 for c in tracked(cloud)] == [False, True]  # B over at -0.02, A over at +0.02
+    assert [c.a < 10 for c in tracked(cloud[:3])] == [True, True]  # too few points: as held
 
 
 def test_the_geodesic_kernel_decouples_strands_far_apart_along_the_rope():
