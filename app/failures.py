@@ -1,7 +1,8 @@
 """Failures injected into repeats, the planner's answer to them, and scripted recoveries.
 
-Two kinds of failure, each made the same way every time it happens (the same part of the rope,
-the same moment), on whatever trial rope the trial started from:
+Three kinds of failure (the third, miss, only in a task that ties a knot), each made the same
+way every time it happens (the same part of the rope, the same moment), on whatever trial rope
+the trial started from:
 
 * **slip**: while the step with the longest carry runs (the farthest its taught gripper takes
   the rope from where it closed, of the steps a later step follows, so that a decision sees what
@@ -88,8 +89,8 @@ after it starts from there)."""
 
 @dataclass(frozen=True)
 class Injection:
-    """One failure: its kind and the taught step it strikes (0: the first step; a slip strikes
-    while that step runs, a knock just before it is planned); None: a slip's ``slip_step``."""
+    """One failure: its kind and the taught step it strikes (0: the first step; a slip or a
+    miss strikes while that step runs, a knock just before it is planned); None: ``slip_step``."""
 
     kind: str
     decision: int | None = None
@@ -499,9 +500,12 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
     out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0
     by_kind: dict[str, dict[str, int]] = {}
     for x in inj:
-        k = by_kind.setdefault(x["kind"], {"injected": 0, "flagged": 0, "repeats": 0, "recovered": 0})
+        k = by_kind.setdefault(
+            x["kind"], {"injected": 0, "flagged": 0, "retried": 0, "repeats": 0, "recovered": 0}
+        )
         k["injected"] += 1
         k["flagged"] += int(x["flagged"])
+        k["retried"] += int(x.get("retried", False))
         k["repeats"] += int(x["had_recovery"])
         k["recovered"] += int(x["recovered_automatically"])
     out["by_kind"] = by_kind

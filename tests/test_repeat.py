@@ -337,6 +337,7 @@ def test_a_slipped_step_run_again_at_once_counts_as_retried_not_missed() -> None
     assert not on["retried"] and on["missed"] and not on["detected"]
     c = failures.count([TrialResult(0, 0, True, "", injected=x) for x in (again, on)])
     assert c["retried"] == 1 and c["missed"] == 1 and c["flagged"] == 0
+    assert c["by_kind"]["slip"]["retried"] == 1
 
 
 def test_runs_started_in_the_same_second_get_folders_of_their_own(
