@@ -45,7 +45,7 @@ missed.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,6 +63,9 @@ from server.library import Library, step_record
 KINDS = ("slip", "knock")
 KNOT_KINDS = ("slip", "knock", "miss")
 """The kinds injected into a task that ties a knot, in turn."""
+DURING_STEP = ("slip", "miss")
+"""The kinds that strike while a step runs (``slip_step``), seen at the decision after it; a
+knock strikes before a step is planned, seen at that decision."""
 MISS_DISTANCE = 0.08
 """How far to the side of its planned place a missed step lays the rope down, metres (five rope
 diameters: beside where the end was to lie, not on it)."""
@@ -96,25 +99,32 @@ class Injection:
     decision: int | None = None
 
 
+def _held(wps: Sequence[ropecpd.Waypoint]) -> tuple[int, int] | None:
+    """The first and the last of the waypoints at which the gripper is closed (None: it never
+    closes)."""
+    closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
+    return (closed[0], closed[-1]) if closed else None
+
+
+def carried(wps: Sequence[ropecpd.Waypoint]) -> float | None:
+    """How far (in plan) one arm's waypoints carry the rope from where the gripper closes, at
+    most, metres (None: the gripper never closes)."""
+    held = _held(wps)
+    if held is None:
+        return None
+    at = wps[held[0]].position[:2]
+    return max(float(np.linalg.norm(w.position[:2] - at)) for w in wps[held[0] : held[1] + 1])
+
+
 def slip_step(steps: list[ropecpd.Scenario]) -> int:
     """The step a slip strikes: of the steps a later step follows, the one whose taught grippers
     carry the rope farthest (in plan) from where they close; the first of equals. A short carry
     slipping half way leaves the rope much as the step found it, and the step is simply run
     again (a knot's first step carries it 7 cm, its fifth 21 cm)."""
-
-    def carry(step: ropecpd.Scenario) -> float:
-        far = 0.0
-        for tr in step.trajectories.values():
-            wps = tr.waypoints
-            closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
-            if closed:
-                at = wps[closed[0]].position[:2]
-                held = np.array([w.position[:2] for w in wps[closed[0] : closed[-1] + 1]])
-                far = max(far, float(np.linalg.norm(held - at, axis=1).max()))
-        return far
-
-    carries = [carry(s) for s in steps[:-1]] or [0.0]
-    return int(np.argmax(carries))
+    carries = [
+        max((carried(tr.waypoints) or 0.0 for tr in s.trajectories.values()), default=0.0) for s in steps[:-1]
+    ]
+    return int(np.argmax(carries or [0.0]))
 
 
 def knock(
@@ -147,11 +157,10 @@ def miss(rp: RepeatPlan, rope: np.ndarray, distance: float = MISS_DISTANCE) -> b
     when no arm carries the rope in this plan."""
     done = False
     for arm, wps in rp.trajectories.items():
-        closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
-        if not closed:
+        held = _held(wps)
+        if held is None:
             continue
-        c0, c1 = closed[0], closed[-1] + 1  # c1: the sample where the gripper opens
-        c1 = min(c1, len(wps) - 1)
+        c0, c1 = held[0], min(held[1] + 1, len(wps) - 1)  # c1: the sample where the gripper opens
         start, end = wps[c0].position[:2], wps[c1].position[:2]
         carry = end - start
         if float(np.linalg.norm(carry)) < 1e-6:
@@ -187,7 +196,7 @@ class Injector:
         self.decision = k
         inj = self.injection
         if inj.decision is None:
-            step = slip_step(trial.task.steps) if inj.kind in ("slip", "miss") else 1
+            step = slip_step(trial.task.steps) if inj.kind in DURING_STEP else 1
             inj = self.injection = Injection(inj.kind, step)
         if inj.kind == "knock" and not self.fired and k == inj.decision:
             knock(trial.cell)
@@ -200,7 +209,7 @@ class Injector:
         slip slips half way along the carry, if that is shorter than ``SLIP_DISTANCE`` (a knot's
         moves carry the rope 7-21 cm); a miss bends the planned path (``miss``)."""
         inj = self.injection
-        if inj.kind not in ("slip", "miss") or self.struck is not None or rp.plan.kind != "step":
+        if inj.kind not in DURING_STEP or self.struck is not None or rp.plan.kind != "step":
             return
         steps = trial.task.steps
         if inj.decision is None or inj.decision >= len(steps) or rp.plan.step != steps[inj.decision].name:
@@ -210,12 +219,8 @@ class Injector:
             self.fired = miss(rp, trial.cell.ground_truth())
             return
         for wps in rp.trajectories.values():
-            closed = [k for k, w in enumerate(wps) if w.gripper == "closed"]
-            if closed:
-                grasp = wps[closed[0]].position[:2]
-                reach = max(
-                    float(np.linalg.norm(w.position[:2] - grasp)) for w in wps[closed[0] : closed[-1] + 1]
-                )
+            reach = carried(wps)
+            if reach is not None:
                 self.carry = min(SLIP_DISTANCE, 0.5 * reach)
 
     def on_frame(self, trial: Trial, obs: Observation) -> None:
@@ -372,7 +377,7 @@ def make_on_failure(
             return False
         steps = trial.task.steps
         # the state the rope should be in: after the slipped step, or before the knocked one
-        k = inj.decision + 1 if inj.kind in ("slip", "miss") else inj.decision
+        k = inj.decision + 1 if inj.kind in DURING_STEP else inj.decision
         target = steps[k].state if k < len(steps) else trial.task.goal
         taught = teach_recovery(
             trial.station, trial.library, trial.spec.name, plan.failure, target, f"recover-{inj.kind}"
@@ -406,11 +411,11 @@ def assess(
     inj = injector.injection
     at = injector.struck if injector.struck is not None else inj.decision
     out: dict[str, Any] = {"kind": inj.kind, "step": inj.decision, "decision": at, "fired": injector.fired}
-    later = inj.kind in ("slip", "miss")  # seen at the decision after the one it struck
+    later = inj.kind in DURING_STEP  # seen at the decision after the one it struck
     if not injector.fired or at is None or at + later >= len(result.steps):
         out.update(flagged=None, detected=None, missed=None, recovered_automatically=None)
         return out
-    after = at + 1 if inj.kind in ("slip", "miss") else at
+    after = at + later
     first = result.steps[after]
     best_step = max((v for k, v in first.similarities.items() if k in step_names), default=0.0)
     # flagged: below 80 % against every taught step, or the planner asked for a recovery all the
@@ -453,7 +458,7 @@ class Injections:
     def hooks(self, index: int) -> TrialHooks:
         kinds = self.kinds
         kind = kinds[index % len(kinds)]
-        injector = self.injectors[index] = Injector(Injection(kind, None if kind in ("slip", "miss") else 1))
+        injector = self.injectors[index] = Injector(Injection(kind, None if kind in DURING_STEP else 1))
         self.had[index] = kind in self.recoveries.taught
         return TrialHooks(
             injector.on_frame,
