@@ -55,7 +55,7 @@ import ropecpd
 from app import tasks
 from app.cell import KinematicCell
 from app.loop import clear_view, settle
-from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, repeat
+from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, missed_goal, repeat
 from app.sim import SimCell
 from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
 from server.library import Library, step_record
@@ -429,12 +429,16 @@ def assess(
     # it again rather than asking: not flagged, but not acted on as if it had worked either)
     struck = result.steps[at]
     retried = later and not flagged and first.kind == "step" and first.step == struck.step
+    # caught at the goal: the run went on to its last step, but the camera found the rope not at
+    # the goal there (``app.loop.goal_check``), so the run did not end as if it had worked
+    caught = missed_goal(result) and not (flagged or chose_recovery or retried)
     out["best_step_similarity"] = best_step
     out["chosen"] = first.step
     out["flagged"] = flagged
     out["retried"] = bool(retried)
-    out["detected"] = flagged or chose_recovery or retried
-    out["missed"] = not (flagged or chose_recovery or retried)
+    out["caught_at_goal"] = caught
+    out["detected"] = flagged or chose_recovery or retried or caught
+    out["missed"] = not (flagged or chose_recovery or retried or caught)
     out["had_recovery"] = had_recovery
     out["taught"] = injector.outcome.get("taught")
     out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
@@ -485,9 +489,10 @@ def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) 
 def count(results: list[TrialResult]) -> dict[str, Any]:
     """Failure counts over trials: injected, flagged (below 80 % against every taught step, or
     refused for its crossings: ``assess``), retried (a slipped or missed step run again at once),
-    detected (flagged, answered by its recovery, or retried), missed, recoveries taught, repeats after a
-    recovery was taught and how many of those were recovered with no help, and trials stopped at
-    the cap on recovery moves (``capped``)."""
+    caught at the goal (neither, but the goal check after the last step found the rope not at the
+    goal), detected (flagged, answered by its recovery, retried or caught at the goal), missed,
+    recoveries taught, repeats after a recovery was taught and how many of those were recovered
+    with no help, and trials stopped at the cap on recovery moves (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
     repeats = [x for x in inj if x["had_recovery"]]
     out: dict[str, Any] = {
@@ -496,6 +501,7 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "detected": sum(x["detected"] for x in inj),
         "missed": sum(x["missed"] for x in inj),
         "retried": sum(x.get("retried", False) for x in inj),
+        "caught_at_goal": sum(x.get("caught_at_goal", False) for x in inj),
         "recoveries_taught": sum(1 for x in inj if x.get("taught")),
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),

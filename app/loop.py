@@ -45,6 +45,8 @@ from app.cell import (
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
+from ropecpd.planner import Planner, crossing_conflicts, sure_crossings
+from ropecpd.similarity import TemplateSet
 from server.library import TRACKERS, Failure, Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
@@ -391,6 +393,8 @@ class Repeater:
         """Recovery moves run (or tried) since :meth:`begin`; see :meth:`capped`."""
         self.in_a_row: tuple[str | None, int] = (None, 0)
         """The scenario the last decisions since :meth:`begin` ran, and how many in a row."""
+        self.checks: list[GoalCheck] = []
+        """The goal checks of the last run, one each time its last taught step ran (``run_task``)."""
 
     def stop(self) -> None:
         """Stop a running step or task from any thread: the cell stops the arms within a control
@@ -407,6 +411,13 @@ class Repeater:
         self.after = None
         self.recovery_moves = 0
         self.in_a_row = (None, 0)
+        self.checks = []
+
+    @property
+    def end(self) -> GoalCheck | None:
+        """The last run's last goal check (None: its last taught step never ran, or the task has
+        no goal)."""
+        return self.checks[-1] if self.checks else None
 
     def capped(self, rp: RepeatPlan) -> str | None:
         """Why ``rp`` must not run: a recovery move after ``MAX_RECOVERY_MOVES`` of them in this
@@ -646,13 +657,25 @@ class Repeater:
         return self.decide(task)
 
     def run_task(self, task: str, max_steps: int | None = None) -> list[StepReport]:
-        """Step after step until the task's last taught step has run; stops early at a failure,
-        a needed recovery that ``on_failure`` does not answer, ``stop``, or a recovery move
-        beyond ``MAX_RECOVERY_MOVES``. max_steps: decisions at most (default 2 x steps + 2, plus
-        the recovery moves allowed). Returns one report per decision."""
+        """Step after step until the task's last taught step has run and the rope is at the
+        task's goal; stops early at a failure, a needed recovery that ``on_failure`` does not
+        answer, ``stop``, or a recovery move beyond ``MAX_RECOVERY_MOVES``. max_steps: decisions
+        at most (default 2 x steps + 2, plus the recovery moves allowed). Returns one report per
+        decision.
+
+        Each time the last taught step has run, the camera checks the rope against the goal
+        (:func:`goal_check`, kept in ``checks``; a task without a goal ends there unchecked).
+        When a taught step's start is more like the rope than the goal and reaches the threshold
+        (``GoalCheck.undone``: the planner would run that step now), the run goes on deciding as
+        before instead of ending as if the task had worked; otherwise it ends there, the check
+        saying whether the camera sees the goal reached. A rope like nothing taught, the goal
+        included, ends the run rather than asking for a recovery: on the knot the tracked rope
+        is then often a tied knot the camera reads poorly (seed 60010: tied, 75 % like the goal),
+        and a run that asked would count it as a failure; the check reports it (``end``)."""
         self.begin()
         self.track_for(task)
-        steps = self.library.task(task).steps
+        t = self.library.task(task)
+        steps = t.steps
         last = steps[-1].name if steps else None
         limit = max_steps if max_steps is not None else 2 * len(steps) + 2 + MAX_RECOVERY_MOVES
         reports: list[StepReport] = []
@@ -668,18 +691,98 @@ class Repeater:
             reports.append(report)
             if report.status == "recovered":
                 continue
-            if report.status != "done" or (report.plan.plan.kind == "step" and report.step == last):
+            if report.status != "done":
                 break
+            if report.plan.plan.kind == "step" and report.step == last:
+                if t.goal is None:
+                    break
+                self.checks.append(goal_check(self.library, task, self.station.observe().nodes))
+                if not self.checks[-1].undone or self._stop.is_set():
+                    break
         return reports
+
+
+@dataclass(frozen=True)
+class GoalCheck:
+    """What the camera says of a run's end: the tracked rope against the task's goal (the state
+    taught after its last step) and against every taught step's start (``goal_check``).
+
+    similarity: eq. (12) eta of the goal on the rope; step / step_similarity: the taught start
+    most like the rope; reached: the goal is at least ``threshold`` like the rope and more like
+    it than any taught start (the planner's own rule, eq. 12, with the goal as one more scenario).
+    crosses_otherwise: the rope crosses itself the other way round from the goal somewhere
+    (``ropecpd.planner.crossing_conflicts``), reported but not part of ``reached``: the goal of a
+    knot is the rope as tracked when teaching ended, and the shipped knot's reads one of its
+    three crossings the other way round from the simulator's rope (it reads as an unknot), so
+    that 8 of 12 tied repeats (seeds 59100-59111) would cross otherwise than it."""
+
+    similarity: float
+    step: str
+    step_similarity: float
+    crosses_otherwise: bool
+    threshold: float
+
+    @property
+    def reached(self) -> bool:
+        return self.similarity >= self.threshold and self.similarity >= self.step_similarity
+
+    @property
+    def undone(self) -> bool:
+        """The goal is not reached and a taught step's start is more like the rope than the goal
+        and at least ``threshold`` like it: that step's work is undone, and the loop runs it again."""
+        return self.threshold <= self.step_similarity and self.similarity < self.step_similarity
+
+    @property
+    def reason(self) -> str:
+        """Why the goal was not reached, in a sentence ('' when it was)."""
+        if self.undone:
+            return (
+                f"the rope is more like {self.step}'s start ({self.step_similarity:.0%}) than the goal "
+                f"({self.similarity:.0%})"
+            )
+        if self.similarity < self.threshold:
+            return f"the rope is {self.similarity:.0%} like the goal, below {self.threshold:.0%}"
+        return ""
+
+
+def goal_check(library: Library, task: str, nodes: np.ndarray) -> GoalCheck:
+    """The tracked rope ``nodes`` (N, 3) against ``task``'s goal and taught starts, scored as the
+    planner scores scenarios (eq. 12, its sigma and crossing rule). ``ValueError`` for a task
+    with no goal or no steps."""
+    t = library.task(task)
+    if t.goal is None or not t.steps:
+        raise ValueError(f"task {task!r} has no goal or no steps to check a run's end against")
+    p = Planner(t.steps, threshold=t.threshold)
+    Y = np.asarray(nodes, dtype=np.float64)
+    sims = p.similarities(Y)
+    step = max(sims, key=lambda k: sims[k])
+    goal = TemplateSet.from_states([t.goal]).compare(Y, sigma_fraction=p.sigma_fraction, mu=p.mu)[0]
+    crossed = False
+    if p.crossing_height is not None:
+        crossed = crossing_conflicts(
+            sure_crossings(t.goal, p.crossing_height),
+            sure_crossings(Y, p.crossing_height),
+            len(Y) - 1,
+            reversed=goal.reversed,
+        )
+    return GoalCheck(
+        similarity=float(goal.eta),
+        step=step,
+        step_similarity=float(sims[step]),
+        crosses_otherwise=bool(crossed),
+        threshold=p.threshold,
+    )
 
 
 def _needs(rp: RepeatPlan) -> str:
     return f"{rp.plan.reason}: teach a recovery"
 
 
-def finished(reports: Sequence[StepReport], last: str) -> bool:
-    """Whether a run's reports end with the task's last taught step done."""
+def finished(reports: Sequence[StepReport], last: str, end: GoalCheck | None = None) -> bool:
+    """Whether a run's reports end with the task's last taught step done (and, given the run's
+    goal check ``end``, with no step's work undone: ``GoalCheck.undone``)."""
     if not reports:
         return False
     r = reports[-1]
-    return r.status == "done" and r.plan.plan.kind == "step" and r.step == last
+    done = r.status == "done" and r.plan.plan.kind == "step" and r.step == last
+    return done and (end is None or not end.undone)

@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from app import tasks
 from app.cell import Cell, ImageCell
-from app.loop import MAX_RECOVERY_MOVES, Repeater, RepeatPlan, StepReport, finished
+from app.loop import MAX_RECOVERY_MOVES, GoalCheck, Repeater, RepeatPlan, StepReport, finished, goal_check
 from app.scenes import training_rope, trial_rope
 from app.sim import SimCell
 from app.station import Observation, Station
@@ -111,7 +111,12 @@ class TrialResult:
     injected: dict[str, Any] | None = None
     tracked: dict[str, Any] | None = None
     """The same judge on the tracked rope after the last decision (what the cell's camera says of
-    the result; a real cell has nothing else): {'success', 'detail', 'knot'}."""
+    the result; a real cell has nothing else): {'success', 'detail', 'knot'}, and the loop's goal
+    check on it (``app.loop.goal_check``): 'goal_similarity', 'nearest_step',
+    'nearest_step_similarity', 'crosses_otherwise', 'goal_reached'."""
+    goal_checks: int = 0
+    """How many times the last taught step ran and the loop checked the goal (more than one:
+    a step's work was found undone there and the run went on)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -236,9 +241,9 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         reports = repeater.run_task(spec.name)
         result.steps = [StepRecord.of(r) for r in reports]
         steps = trial.task.steps
-        done = finished(reports, steps[-1].name)
+        done = finished(reports, steps[-1].name, repeater.end)
         if not done:
-            result.reason = _why_not(reports, 2 * len(steps) + 2 + MAX_RECOVERY_MOVES)
+            result.reason = _why_not(reports, 2 * len(steps) + 2 + MAX_RECOVERY_MOVES, repeater.end)
         truth = cell.ground_truth()
         latest = station.latest
         tracked = station.state() if truth is None or latest is None else latest.nodes
@@ -252,7 +257,18 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
         verdict = tasks.judge(spec, goal, final, tol)
         result.distance, result.loop = verdict.distance, verdict.loop
         seen = verdict if truth is None else tasks.judge(spec, goal, tracked, tol)
-        result.tracked = {"success": bool(done and seen.success), "detail": seen.detail, "knot": seen.knot}
+        end = repeater.end or goal_check(trial.library, spec.name, tracked)
+        result.goal_checks = len(repeater.checks)
+        result.tracked = {
+            "success": bool(done and seen.success),
+            "detail": seen.detail,
+            "knot": seen.knot,
+            "goal_similarity": end.similarity,
+            "nearest_step": end.step,
+            "nearest_step_similarity": end.step_similarity,
+            "crosses_otherwise": end.crosses_otherwise,
+            "goal_reached": end.reached,
+        }
         if done:
             result.success = verdict.success
             result.reason = verdict.detail if verdict.success else f"goal not reached: {verdict.detail}"
@@ -262,9 +278,12 @@ def run_trial(trial: Trial, index: int, seed: int, hooks: TrialHooks | None = No
     return result
 
 
-def _why_not(reports: list[StepReport], limit: int) -> str:
-    """Why a trial's run ended before its last step ran."""
+def _why_not(reports: list[StepReport], limit: int, end: GoalCheck | None = None) -> str:
+    """Why a trial's run ended before its last step ran, or with the goal not reached (``end``:
+    the run's last goal check)."""
     last = reports[-1] if reports else None
+    if last is not None and last.status == "done" and end is not None and end.undone:
+        return f"the goal was not reached within {limit} decisions: {end.reason}"
     if last is None or last.status in ("done", "recovered"):
         return f"the last step did not run within {limit} decisions"
     if last.status == "needs_recovery":
@@ -321,6 +340,13 @@ def _run_folder(task: str, out: Path | None) -> Path:
     raise AssertionError("unreachable")
 
 
+def missed_goal(r: TrialResult) -> bool:
+    """The loop's goal check found the goal not reached at least once after the last taught step
+    ran (a step's work undone, the run going on; or the run ending with the goal unconfirmed)."""
+    reached = bool(r.tracked and r.tracked.get("goal_reached"))
+    return r.goal_checks > 1 or (r.goal_checks == 1 and not reached)
+
+
 def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, Any]:
     """The JSON report of a run."""
     n = len(results)
@@ -347,6 +373,11 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
             if not r.success
         ],
         "tracked_verdict": agreement(results),
+        "goal_checks": {
+            "trials_checked": sum(r.goal_checks > 0 for r in results),
+            "not_reached_at_first": sum(missed_goal(r) for r in results),
+            "not_reached_at_first_but_succeeded": sum(missed_goal(r) and r.success for r in results),
+        },
         "refusals": [
             {"trial": r.index, "seed": r.seed, "step": s.step, "detail": s.detail}
             for r in results
@@ -365,6 +396,7 @@ def summary(results: list[TrialResult], task: str, seconds: float) -> dict[str, 
                 "steps": [asdict(s) for s in r.steps],
                 "recording": r.recording,
                 "tracked_verdict": r.tracked,
+                "goal_checks": r.goal_checks,
                 **({"injected": r.injected} if r.injected is not None else {}),
             }
             for r in results
@@ -518,12 +550,18 @@ def print_summary(s: dict[str, Any]) -> None:
         f"  judged on the tracked rope instead of the simulator's: {v['both']} successes on both, "
         f"{v['simulator_only']} on the simulator's only, {v['tracked_only']} on the tracked rope's only"
     )
+    g = s["goal_checks"]
+    print(
+        f"  goal checked after the last step in {g['trials_checked']} trial(s): not reached at first "
+        f"in {g['not_reached_at_first']} ({g['not_reached_at_first_but_succeeded']} succeeded in the end)"
+    )
     if s["refusals"]:
         print(f"  {len(s['refusals'])} step(s) refused before moving (workspace limits)")
     if "injected" in s:
         c = s["injected"]
         print(
             f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['retried']} retried, "
+            f"{c.get('caught_at_goal', 0)} caught at the goal, "
             f"{c['detected']} detected, {c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
             f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered "
             f"automatically; {c['capped']} stopped at the cap on recovery moves"

@@ -9,8 +9,9 @@ import pytest
 
 from app import repeat, tasks
 from app.cell import Waypoint
-from app.loop import Repeater, clear_view
+from app.loop import Repeater, clear_view, finished, goal_check, settle
 from app.teaching import tool_down
+from ropecpd.planner import CROSSING_HEIGHT, sure_crossings
 
 SHIPPED = Path(__file__).resolve().parent.parent / "recordings"
 
@@ -173,3 +174,81 @@ def test_a_run_of_the_whole_task_chooses_first_from_its_first_step(trial: repeat
     assert repeater.following("z_shape") == [trial.task.steps[0].name]
     repeater.after = trial.task.steps[0].name  # a recovery under way is followed instead
     assert repeater.following("z_shape") is None
+
+
+def test_the_goal_check_tells_a_finished_rope_from_one_a_step_short_of_it(trial: repeat.Trial) -> None:
+    """``goal_check``: the goal itself, moved on the table, is reached; the last step's start is
+    not (it is more like that start than the goal); a rope crossing itself the other way round
+    from a goal that crosses itself is said to, though its plan view is the goal's."""
+    t = trial.library.task("z_shape")
+    c, s = np.cos(0.3), np.sin(0.3)
+    moved = t.goal @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + [0.03, -0.02, 0]
+    end = goal_check(trial.library, "z_shape", moved)
+    assert end.reached and end.reason == "" and end.similarity > 0.95
+    short = goal_check(trial.library, "z_shape", t.steps[-1].state)
+    assert not short.reached and short.step == t.steps[-1].name and t.steps[-1].name in short.reason
+
+    loop, _ = repeat.open_library("loop", SHIPPED)
+    goal = loop.task("loop").goal
+    assert goal_check(loop, "loop", goal).reached
+    over = sure_crossings(goal, CROSSING_HEIGHT)
+    assert over  # the loop's goal has a strand lying on the other
+    i, j, top = over[0]
+    low = j if top == i else i
+    flipped = goal.copy()  # the strand below lifted over the one on top: the same plan view
+    off = np.abs(np.arange(len(goal)) - low)
+    near = off <= 3
+    flipped[near, 2] += 2.5 * (goal[top, 2] - goal[low, 2]) * (1 - off[near] / 4)
+    assert sure_crossings(flipped, CROSSING_HEIGHT)[0][2] != top
+    wrong = goal_check(loop, "loop", flipped)
+    assert wrong.crosses_otherwise and not goal_check(loop, "loop", goal).crosses_otherwise
+
+
+def test_the_goal_is_checked_after_the_last_step_and_an_undone_step_runs_again(trial: repeat.Trial) -> None:
+    """After the last taught step the loop checks the rope against the goal (``goal_check``):
+    reached, the run ends there. Put the rope back as it was before the last step once that has
+    run: the rope is more like the last step's start than the goal (its work undone), so the run
+    does not end as if it had worked: it runs the last step again and ends at the goal. Swap the
+    goal for a rope nothing leads to: the run ends, the check saying the goal is not confirmed."""
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 4)
+    station.restart_tracking()
+    repeater = Repeater(station, library)
+    reports = repeater.run_task("z_shape")
+    assert [r.status for r in reports] == ["done", "done"]
+    assert len(repeater.checks) == 1 and repeater.end.reached
+    assert finished(reports, "fold-right", repeater.end)
+
+    goal = library.task("z_shape").goal
+    kept: dict[str, np.ndarray] = {}
+
+    def put_back(report) -> None:  # the first fold-right's work undone: its rope laid again
+        if report.step == "fold-right" and "undone" not in kept:
+            kept["undone"] = kept["before"]
+            cell.reset(4, nodes=kept["before"][:, :2])
+            station.restart_tracking()
+            settle(station)
+
+    def before(k: int) -> None:  # the rope as fold-right found it
+        if k == 1:
+            kept.setdefault("before", cell.ground_truth())
+
+    repeat.lay_trial_rope(cell, 4)
+    station.restart_tracking()
+    undoing = Repeater(station, library, after_step=put_back, before_plan=before)
+    reports = undoing.run_task("z_shape")
+    assert [r.step for r in reports] == ["fold-left", "fold-right", "fold-right"], [r.detail for r in reports]
+    assert [c.undone for c in undoing.checks] == [True, False] and undoing.end.reached
+    assert "fold-right's start" in undoing.checks[0].reason
+    assert finished(reports, "fold-right", undoing.end)
+
+    s = np.linspace(0.0, 1.0, len(goal))
+    other = np.c_[0.25 * np.cos(3 * s), 0.25 * np.sin(3 * s), np.full_like(s, goal[0, 2])]  # a wide arc
+    library.set_goal("z_shape", other)
+    try:
+        result = repeat.run_trial(trial, 0, 4)
+        assert [s.step for s in result.steps] == ["fold-left", "fold-right"]
+        assert result.goal_checks == 1 and result.tracked["goal_reached"] is False
+        assert repeat.missed_goal(result)
+    finally:
+        library.set_goal("z_shape", goal)

@@ -208,13 +208,23 @@ class RepeatPanel(Panel):
         for r in reports[:-1]:
             log.info("repeat: %s %s", r.plan.plan.step, r.status)
         t = self.library.task(task)
-        if t.steps and finished(reports, t.steps[-1].name):
+        end = self.repeater.end
+        seen = ""
+        if end is not None:
+            seen = f" The camera sees the rope {end.similarity:.0%} like the goal" + (
+                "." if end.reached else f": the goal is not confirmed ({end.reason})."
+            )
+        if t.steps and finished(reports, t.steps[-1].name, end):
             with self.station.lock:
                 self.last_verdict = verdict(t, self.station.cell, self.station.state())
             ok, why = self.last_verdict
             head = {True: "Task done: success", False: "Task done: failure", None: "Task done"}[ok]
-            self.text.content = plan_text(reports[-1].plan) + f"\n\n**{head}**. {why}"
+            self.text.content = plan_text(reports[-1].plan) + f"\n\n**{head}**. {why}.{seen}"
             return f"{len(reports)} decision(s); task done: {why}"
+        if end is not None and end.undone and reports[-1].status == "done":
+            why = f"the last step ran but the goal was not reached: {end.reason}"
+            self.text.content = plan_text(reports[-1].plan) + f"\n\n**Goal not reached**: {end.reason}"
+            raise RuntimeError(why)
         return self.after(reports[-1], count=len(reports))
 
     def after(self, report: StepReport, count: int = 1) -> str:
