@@ -439,6 +439,9 @@ def assess(
     out["caught_at_goal"] = caught
     out["detected"] = flagged or chose_recovery or retried or caught
     out["missed"] = not (flagged or chose_recovery or retried or caught)
+    # absorbed: missed, but the task succeeded all the same (the failure did no harm the judge
+    # sees: a knot still tied); missed and failed is what the planner let through
+    out["absorbed"] = bool(out["missed"] and result.success)
     out["had_recovery"] = had_recovery
     out["taught"] = injector.outcome.get("taught")
     out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
@@ -491,8 +494,9 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
     refused for its crossings: ``assess``), retried (a slipped or missed step run again at once),
     caught at the goal (neither, but the goal check after the last step found the rope not at the
     goal), detected (flagged, answered by its recovery, retried or caught at the goal), missed,
-    recoveries taught, repeats after a recovery was taught and how many of those were recovered
-    with no help, and trials stopped at the cap on recovery moves (``capped``)."""
+    absorbed (missed, but the trial succeeded all the same), recoveries taught, repeats after a
+    recovery was taught and how many of those were recovered with no help, and trials stopped at
+    the cap on recovery moves (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
     repeats = [x for x in inj if x["had_recovery"]]
     out: dict[str, Any] = {
@@ -502,6 +506,7 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "missed": sum(x["missed"] for x in inj),
         "retried": sum(x.get("retried", False) for x in inj),
         "caught_at_goal": sum(x.get("caught_at_goal", False) for x in inj),
+        "absorbed": sum(x.get("absorbed", False) for x in inj),
         "recoveries_taught": sum(1 for x in inj if x.get("taught")),
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),
@@ -511,9 +516,9 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
     out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0
     by_kind: dict[str, dict[str, int]] = {}
     for x in inj:
-        k = by_kind.setdefault(
-            x["kind"], {"injected": 0, "flagged": 0, "retried": 0, "repeats": 0, "recovered": 0}
-        )
+        zero = {"injected": 0, "flagged": 0, "retried": 0, "absorbed": 0, "repeats": 0, "recovered": 0}
+        k = by_kind.setdefault(x["kind"], zero)
+        k["absorbed"] += int(x.get("absorbed", False))
         k["injected"] += 1
         k["flagged"] += int(x["flagged"])
         k["retried"] += int(x.get("retried", False))

@@ -562,7 +562,8 @@ def print_summary(s: dict[str, Any]) -> None:
         print(
             f"  failures: {c['injected']} injected, {c['flagged']} flagged, {c['retried']} retried, "
             f"{c.get('caught_at_goal', 0)} caught at the goal, "
-            f"{c['detected']} detected, {c['missed']} missed; {c['recoveries_taught']} recoveries taught; "
+            f"{c['detected']} detected, {c['missed']} missed ({c.get('absorbed', 0)} of them with the task "
+            f"done all the same); {c['recoveries_taught']} recoveries taught; "
             f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered "
             f"automatically; {c['capped']} stopped at the cap on recovery moves"
         )

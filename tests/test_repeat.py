@@ -323,21 +323,28 @@ def test_a_slipped_step_run_again_at_once_counts_as_retried_not_missed() -> None
     flagged, not missed); one it answers with the next step is missed."""
     from app.repeat import StepRecord, TrialResult
 
-    def after_slip(then: str) -> dict:
+    def after_slip(then: str, success: bool = True, checks: int = 1, reached: bool = True) -> dict:
         steps = [
             StepRecord("fold-left", "step", 0.99, {"fold-left": 0.99, "fold-right": 0.5}, "done"),
             StepRecord(then, "step", 0.9, {"fold-left": 0.9, "fold-right": 0.85}, "done"),
         ]
-        r = TrialResult(0, 0, success=True, reason="", steps=steps)
+        r = TrialResult(0, 0, success=success, reason="", steps=steps, goal_checks=checks)
+        r.tracked = {"goal_reached": reached}
         inj = failures.Injector(failures.Injection("slip", 0), fired=True, struck=0)
         return failures.assess(inj, r, {"fold-left", "fold-right"}, set(), False)
 
     again, on = after_slip("fold-left"), after_slip("fold-right")
     assert again["retried"] and again["detected"] and not again["flagged"] and not again["missed"]
-    assert not on["retried"] and on["missed"] and not on["detected"]
-    c = failures.count([TrialResult(0, 0, True, "", injected=x) for x in (again, on)])
-    assert c["retried"] == 1 and c["missed"] == 1 and c["flagged"] == 0
-    assert c["by_kind"]["slip"]["retried"] == 1
+    assert not on["retried"] and on["missed"] and not on["detected"] and on["absorbed"]
+    # the goal check after the last step found the rope off the goal: caught there, not missed
+    late = after_slip("fold-right", success=False, reached=False)
+    assert late["caught_at_goal"] and late["detected"] and not late["missed"] and not late["flagged"]
+    through = after_slip("fold-right", success=False)  # let through: missed, and the task failed
+    assert through["missed"] and not through["absorbed"] and not through["caught_at_goal"]
+    c = failures.count([TrialResult(0, 0, True, "", injected=x) for x in (again, on, late, through)])
+    assert c["retried"] == 1 and c["missed"] == 2 and c["flagged"] == 0
+    assert c["caught_at_goal"] == 1 and c["absorbed"] == 1 and c["detected"] == 2
+    assert c["by_kind"]["slip"]["retried"] == 1 and c["by_kind"]["slip"]["absorbed"] == 1
 
 
 def test_runs_started_in_the_same_second_get_folders_of_their_own(
