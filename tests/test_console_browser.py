@@ -365,6 +365,33 @@ def test_buttons_are_disabled_while_a_step_repeats_and_the_status_advances(
     assert any("part" in s for s in seen)
 
 
+def test_repeat_whole_task_ends_with_what_the_camera_says_of_the_goal(
+    console: object, page: object, tmp_path: Path
+) -> None:
+    """'Repeat whole task' on a trial rope runs the shipped task to its end, and the page says
+    the verdict and how like the goal the camera sees the rope (the loop's goal check)."""
+    panel = console.repeat_panel
+    console.choose_task("z_shape")
+    page.get_by_role("tab", name="Repeat").click()
+    reset = console.actions.start("Resetting", lambda: panel.reset(1, "trial"))
+    assert reset is not None
+    reset.result(timeout=120)
+    runs = console.actions.finished.count("Repeating the task")
+    page.get_by_role("button", name="Repeat whole task").click()
+    _until(
+        "the whole task to run",
+        lambda: console.actions.finished.count("Repeating the task") == runs + 1,
+        timeout=400,
+    )
+    end = console.repeater.end
+    assert end is not None and end.reached, end
+    page.get_by_text("like the goal").first.wait_for(timeout=60_000)
+    said = panel.text.content
+    assert "Task done: success" in said and f"{end.similarity:.0%} like the goal" in said
+    if os.environ.get("ROPECPD_SHOTS"):
+        page.screenshot(path=str(Path(os.environ["ROPECPD_SHOTS"]) / "whole_task.png"))
+
+
 def test_plan_previews_the_motion_with_ghost_arms(console: object, page: object, tmp_path: Path) -> None:
     panel = console.repeat_panel
     page.get_by_role("button", name="Send arms home").click()
