@@ -156,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
         v = s["tracked_verdict"]
         agree = f"{v['both'] + v['neither']}/{s['trials']}"
         row("the same judge on the tracked rope agrees", agree, "", None)
+        g = s["goal_checks"]
+        confirmed = f"{g['trials_checked'] - g['not_reached_at_first']}/{g['trials_checked']}"
+        row("goal confirmed by the camera at the first check", confirmed, "", None)
         for f in s["failures"]:
             print(f"    trial {f['trial']} (seed {f['seed']}): {f['reason']}")
         print(f"    recordings: {s['recordings']}")
@@ -166,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         c = s["injected"]
         print(
             f"{task} with injected failures ({args.failure_trials} trials, kinds alternating: "
-            f"{', '.join(failures.KINDS)})"
+            f"{', '.join(failures.Injections(task).kinds)})"
         )
         flagged = f"{c['flagged_rate']:.0%} ({c['flagged']}/{c['injected']})"
         row(
@@ -175,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
             f">= {FLAGGED_TARGET:.0%}",
             c["flagged_rate"] >= FLAGGED_TARGET,
         )
+        row("retried (the struck step run again at once)", f"{c['retried']}", "", None)
+        row("caught by the goal check after the last step", f"{c.get('caught_at_goal', 0)}", "", None)
         row("missed (acted as if nothing happened)", f"{c['missed']}", "0", c["missed"] == 0)
+        row("  of them with the task done all the same", f"{c.get('absorbed', 0)}", "", None)
         row("recoveries taught (scripted)", f"{c['recoveries_taught']}", "", None)
         row("stopped at the cap on recovery moves", f"{c['capped']}", "", None)
         row(
@@ -189,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         row("time per trial (mean / max)", secs, f"<= {SECONDS_TARGET:.0f} s", t["max"] <= SECONDS_TARGET)
         for kind, k in c["by_kind"].items():
             print(
-                f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, "
-                f"repeats {k['repeats']}, recovered {k['recovered']}"
+                f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, retried {k['retried']}, "
+                f"absorbed {k.get('absorbed', 0)}, repeats {k['repeats']}, recovered {k['recovered']}"
             )
         print(f"    recordings: {s['recordings']}")
     if args.json:
