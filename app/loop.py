@@ -443,16 +443,17 @@ class Repeater:
         later if the operator chooses to teach a recovery from there). Raises ``ValueError`` (the
         library's reason) e.g. for a task without steps."""
         obs = self.station.observe()
-        cell = self.station.cell
-        table = cell.table if isinstance(cell, TableCell) else TABLE
-        kw = {"cloud": obs.cloud.points, "grid": (*table.corners(), GRID_SPACING)}
         try:
-            plan = None
-            among = self.following(task)
-            if among is not None:
-                plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
-            if plan is None or plan.needs_recovery:
-                plan = self.library.plan(task, obs.nodes, record_failure=record, **kw)
+            plan = self._decision_on(task, obs, record=False)
+            if plan.needs_recovery and plan.crossed:
+                # a crossing the other way round from every step alike: watch the rope a while
+                # longer first (the tracker's order of a crossing can lag the cloud's by a few
+                # frames after an arm has left it), and decide on what it shows then
+                settle(self.station, CLEAR_FRAMES, self.on_frame, self._stop)
+                obs = self.station.observe()
+                plan = self._decision_on(task, obs, record=False)
+            if plan.needs_recovery and record:
+                plan = self._decision_on(task, obs, record=True)
         except LibraryError as exc:
             raise ValueError(exc.detail) from None
         taught = {arm: tr.positions for arm, tr in plan.scenario.trajectories.items()}
@@ -485,6 +486,21 @@ class Repeater:
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
+
+    def _decision_on(self, task: str, obs: Observation, record: bool) -> Plan:
+        """The library's decision on the frame ``obs``: first among ``following``'s scenarios
+        where it names some, else (or when none of them will do) among all; with ``record``, a
+        decision that needs a recovery keeps the frame as a failure."""
+        cell = self.station.cell
+        table = cell.table if isinstance(cell, TableCell) else TABLE
+        kw = {"cloud": obs.cloud.points, "grid": (*table.corners(), GRID_SPACING)}
+        plan = None
+        among = self.following(task)
+        if among is not None:
+            plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
+        if plan is None or plan.needs_recovery:
+            plan = self.library.plan(task, obs.nodes, record_failure=record, **kw)
+        return plan
 
     def check(self, rp: RepeatPlan) -> Refusal | None:
         """The worst workspace limit the plan's whole motion would break (``motion``); None when

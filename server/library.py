@@ -165,6 +165,7 @@ class Plan:
     failure: str | None
     seconds: float
     reason: str = ""  # why a recovery is needed ("" when the step can run)
+    crossed: bool = False  # a recovery is needed because the most similar step crosses otherwise
 
     @property
     def syncs(self) -> tuple[ropecpd.Sync, ...]:
@@ -569,6 +570,7 @@ class Library:
                 failure=failure_id,
                 seconds=time.perf_counter() - t0,
                 reason=decision.reason,
+                crossed=bool(decision.needs_recovery and chosen.name in decision.crossed_otherwise),
             )
 
     def record_failure(self, task_name: str, failure: Failure) -> str:

@@ -390,6 +390,10 @@ def test_repeat_whole_task_ends_with_what_the_camera_says_of_the_goal(
     assert "Task done: success" in said and f"{end.similarity:.0%} like the goal" in said
     if os.environ.get("ROPECPD_SHOTS"):
         page.screenshot(path=str(Path(os.environ["ROPECPD_SHOTS"]) / "whole_task.png"))
+    # leave a rope the first step matches for the tests after this one (a finished Z matches none)
+    again = console.actions.start("Resetting", lambda: panel.reset(0, "trial"))
+    assert again is not None
+    again.result(timeout=120)
 
 
 def test_plan_previews_the_motion_with_ghost_arms(console: object, page: object, tmp_path: Path) -> None:

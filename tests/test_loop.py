@@ -252,3 +252,25 @@ def test_the_goal_is_checked_after_the_last_step_and_an_undone_step_runs_again(t
         assert repeat.missed_goal(result)
     finally:
         library.set_goal("z_shape", goal)
+
+
+def test_a_decision_refused_for_its_crossings_says_so() -> None:
+    """``Plan.crossed``: the knot's ``tuck`` start with one of its crossings turned over (the
+    strand below lifted over the other: the same plan view) needs a recovery because of its
+    crossings, which the loop then looks at again before asking (``Repeater.plan``); the start
+    as taught does not, and a rope like nothing taught needs one for its similarity alone."""
+    library, _ = repeat.open_library("knot", SHIPPED)
+    tuck = library.task("knot").find("tuck").state
+    assert not library.plan("knot", tuck, record_failure=False).crossed
+    i, j, top = sure_crossings(tuck, CROSSING_HEIGHT)[-1]
+    low = j if top == i else i
+    off = np.abs(np.arange(len(tuck)) - low)
+    near = off <= 3
+    flipped = tuck.copy()
+    flipped[near, 2] += 2.5 * (tuck[top, 2] - tuck[low, 2]) * (1 - off[near] / 4)
+    plan = library.plan("knot", flipped, record_failure=False)
+    assert plan.needs_recovery and plan.crossed and "crosses otherwise" in plan.reason
+    s = np.linspace(0.0, 1.0, len(tuck))
+    far = np.c_[0.6 * s, 0.15 * np.sin(2 * np.pi * s), np.full_like(s, tuck[0, 2])]  # an S: like no step
+    plan = library.plan("knot", far, record_failure=False)
+    assert plan.needs_recovery and not plan.crossed

@@ -192,15 +192,20 @@ def test_one_arm_holds_a_strand_up_while_the_other_passes_the_free_end_under_it(
         cell.reset(1, nodes=_corner_rope())
         moves, syncs = _pass_under(cell)
         assert cell.check_motion(moves, syncs) is None  # within reach, the arms apart, above the table
+        lying = cell.ground_truth()[:, 2].max()  # the rope's centres, lying on the table
         lifted = cell.ground_truth()[HOLD, 2] + 0.004 + LIFT
         watch, early = CrossingWatch(), []
+        up: set[int] = set()  # nodes held clear of the table (two diameters) while the end passed
 
         def tick() -> None:
-            watch.see(cell.ground_truth())
+            rope = cell.ground_truth()
+            watch.see(rope)
             tool = cell.pose("right").position
             passing = tool[0] < 0.04 and tool[1] > -0.1 and tool[2] < 0.1
             if passing and cell.pose("left").position[2] < lifted - 0.01:
                 early.append(cell.time)  # the right arm went under before the strand was up
+            if passing:
+                up.update(np.flatnonzero(rope[:, 2] > lying + 4 * cell.config.rope_radius).tolist())
 
         out = cell.execute(moves, syncs=syncs, on_tick=tick, tick_every=cell.config.time_step)
         final = cell.ground_truth()
@@ -209,9 +214,12 @@ def test_one_arm_holds_a_strand_up_while_the_other_passes_the_free_end_under_it(
     assert grasps == [("left", True), ("right", True)]
     assert not early
     assert watch.flips == 0  # nothing passed through anything on the way
-    # the strand the right arm dragged now lies under the one the left arm held up
-    under = [c for c in topology.crossings(final) if abs(c.over - HOLD) <= 8 and c.under >= HOLD + 12]
-    assert under, topology.crossings(final)
+    # the strand the right arm dragged now lies under the one the left arm held up: a crossing
+    # whose upper segment was held clear of the table while the end passed, whose lower one lies
+    # beyond the held strand, towards the free end
+    assert HOLD in up
+    under = [c for c in topology.crossings(final) if {c.over, c.over + 1} & up and c.under >= HOLD + 12]
+    assert under, (topology.crossings(final), sorted(up))
 
 
 def test_a_two_arm_move_out_of_reach_is_refused_before_anything_moves() -> None:
