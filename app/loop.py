@@ -713,6 +713,11 @@ class Repeater:
                 if t.goal is None:
                     break
                 self.checks.append(goal_check(self.library, task, self.station.observe().nodes))
+                if self.checks[-1].undone and self.plan(task, record=False).plan.needs_recovery:
+                    # nothing would run on it (63117: a tied knot more like tuck's start than the
+                    # goal, tuck refused for its crossings): the run ends, the goal unconfirmed,
+                    # rather than asking for a recovery on a rope the last step has made
+                    self.checks[-1] = replace(self.checks[-1], runnable=False)
                 if not self.checks[-1].undone or self._stop.is_set():
                     break
         return reports
@@ -737,6 +742,9 @@ class GoalCheck:
     step_similarity: float
     crosses_otherwise: bool
     threshold: float
+    runnable: bool = True
+    """Whether the planner would run a step now (False: the decision on the rope needs a recovery,
+    so a step that looks undone is not run again: ``run_task``)."""
 
     @property
     def reached(self) -> bool:
@@ -745,8 +753,10 @@ class GoalCheck:
     @property
     def undone(self) -> bool:
         """The goal is not reached and a taught step's start is more like the rope than the goal
-        and at least ``threshold`` like it: that step's work is undone, and the loop runs it again."""
-        return self.threshold <= self.step_similarity and self.similarity < self.step_similarity
+        and at least ``threshold`` like it: that step's work is undone, and the loop runs it again
+        (unless no step would run on the rope now: ``runnable``)."""
+        more = self.threshold <= self.step_similarity and self.similarity < self.step_similarity
+        return self.runnable and more
 
     @property
     def reason(self) -> str:
@@ -755,6 +765,11 @@ class GoalCheck:
             return (
                 f"the rope is more like {self.step}'s start ({self.step_similarity:.0%}) than the goal "
                 f"({self.similarity:.0%})"
+            )
+        if self.threshold <= self.step_similarity and self.similarity < self.step_similarity:
+            return (
+                f"the rope is more like {self.step}'s start ({self.step_similarity:.0%}) than the goal "
+                f"({self.similarity:.0%}), but no step would run on it now"
             )
         if self.similarity < self.threshold:
             return f"the rope is {self.similarity:.0%} like the goal, below {self.threshold:.0%}"

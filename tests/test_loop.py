@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -187,6 +188,9 @@ def test_the_goal_check_tells_a_finished_rope_from_one_a_step_short_of_it(trial:
     assert end.reached and end.reason == "" and end.similarity > 0.95
     short = goal_check(trial.library, "z_shape", t.steps[-1].state)
     assert not short.reached and short.step == t.steps[-1].name and t.steps[-1].name in short.reason
+    assert short.undone  # the last step's work looks undone: the loop runs it again...
+    stuck = replace(short, runnable=False)  # ...unless no step would run on the rope now
+    assert not stuck.undone and not stuck.reached and "no step would run" in stuck.reason
 
     loop, _ = repeat.open_library("loop", SHIPPED)
     goal = loop.task("loop").goal
