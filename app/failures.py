@@ -518,10 +518,10 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
     for x in inj:
         zero = {"injected": 0, "flagged": 0, "retried": 0, "absorbed": 0, "repeats": 0, "recovered": 0}
         k = by_kind.setdefault(x["kind"], zero)
-        k["absorbed"] += int(x.get("absorbed", False))
         k["injected"] += 1
         k["flagged"] += int(x["flagged"])
         k["retried"] += int(x.get("retried", False))
+        k["absorbed"] += int(x.get("absorbed", False))
         k["repeats"] += int(x["had_recovery"])
         k["recovered"] += int(x["recovered_automatically"])
     out["by_kind"] = by_kind

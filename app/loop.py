@@ -442,20 +442,7 @@ class Repeater:
         needs a recovery, unless ``record`` is False (a preview: ``record_failure`` keeps it
         later if the operator chooses to teach a recovery from there). Raises ``ValueError`` (the
         library's reason) e.g. for a task without steps."""
-        obs = self.station.observe()
-        try:
-            plan = self._decision_on(task, obs, record=False)
-            if plan.needs_recovery and plan.crossed:
-                # a crossing the other way round from every step alike: watch the rope a while
-                # longer first (the tracker's order of a crossing can lag the cloud's by a few
-                # frames after an arm has left it), and decide on what it shows then
-                settle(self.station, CLEAR_FRAMES, self.on_frame, self._stop)
-                obs = self.station.observe()
-                plan = self._decision_on(task, obs, record=False)
-            if plan.needs_recovery and record:
-                plan = self._decision_on(task, obs, record=True)
-        except LibraryError as exc:
-            raise ValueError(exc.detail) from None
+        plan, obs = self._decide(task, record)
         taught = {arm: tr.positions for arm, tr in plan.scenario.trajectories.items()}
         warped = {arm: tr.positions for arm, tr in plan.trajectories.items()}
         trajectories, at = {}, {}
@@ -486,6 +473,25 @@ class Repeater:
         if self.on_plan is not None:
             self.on_plan(rp)
         return rp
+
+    def _decide(self, task: str, record: bool) -> tuple[Plan, Observation]:
+        """The library's decision on the rope as the camera sees it now, and the frame it was made
+        on (``plan`` without the warp, the reach fitting and the ``on_plan`` hook)."""
+        obs = self.station.observe()
+        try:
+            plan = self._decision_on(task, obs, record=False)
+            if plan.needs_recovery and plan.crossed:
+                # a crossing the other way round from every step alike: watch the rope a while
+                # longer first (the tracker's order of a crossing can lag the cloud's by a few
+                # frames after an arm has left it), and decide on what it shows then
+                settle(self.station, CLEAR_FRAMES, self.on_frame, self._stop)
+                obs = self.station.observe()
+                plan = self._decision_on(task, obs, record=False)
+            if plan.needs_recovery and record:
+                plan = self._decision_on(task, obs, record=True)
+        except LibraryError as exc:
+            raise ValueError(exc.detail) from None
+        return plan, obs
 
     def _decision_on(self, task: str, obs: Observation, record: bool) -> Plan:
         """The library's decision on the frame ``obs``: first among ``following``'s scenarios
@@ -713,7 +719,7 @@ class Repeater:
                 if t.goal is None:
                     break
                 self.checks.append(goal_check(self.library, task, self.station.observe().nodes))
-                if self.checks[-1].undone and self.plan(task, record=False).plan.needs_recovery:
+                if self.checks[-1].undone and self._decide(task, record=False)[0].needs_recovery:
                     # nothing would run on it (63117: a tied knot more like tuck's start than the
                     # goal, tuck refused for its crossings): the run ends, the goal unconfirmed,
                     # rather than asking for a recovery on a rope the last step has made
@@ -751,25 +757,24 @@ class GoalCheck:
         return self.similarity >= self.threshold and self.similarity >= self.step_similarity
 
     @property
+    def like_a_start(self) -> bool:
+        """A taught step's start is more like the rope than the goal, and at least ``threshold``
+        like it."""
+        return self.threshold <= self.step_similarity and self.similarity < self.step_similarity
+
+    @property
     def undone(self) -> bool:
-        """The goal is not reached and a taught step's start is more like the rope than the goal
-        and at least ``threshold`` like it: that step's work is undone, and the loop runs it again
-        (unless no step would run on the rope now: ``runnable``)."""
-        more = self.threshold <= self.step_similarity and self.similarity < self.step_similarity
-        return self.runnable and more
+        """``like_a_start``, and a step would run on the rope now (``runnable``): that step's
+        work is undone, and the loop runs it again."""
+        return self.runnable and self.like_a_start
 
     @property
     def reason(self) -> str:
         """Why the goal was not reached, in a sentence ('' when it was)."""
-        if self.undone:
+        if self.like_a_start:
             return (
                 f"the rope is more like {self.step}'s start ({self.step_similarity:.0%}) than the goal "
-                f"({self.similarity:.0%})"
-            )
-        if self.threshold <= self.step_similarity and self.similarity < self.step_similarity:
-            return (
-                f"the rope is more like {self.step}'s start ({self.step_similarity:.0%}) than the goal "
-                f"({self.similarity:.0%}), but no step would run on it now"
+                f"({self.similarity:.0%})" + ("" if self.runnable else ", but no step would run on it now")
             )
         if self.similarity < self.threshold:
             return f"the rope is {self.similarity:.0%} like the goal, below {self.threshold:.0%}"
