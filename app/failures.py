@@ -20,7 +20,9 @@ the trial started from:
 
 The planner must flag each instead of acting: best similarity to every taught step below 80 %,
 or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
-a recovery then too; ``flagged_by`` says which).
+a recovery then too), or, for a failure that strikes while a step runs, the loop finding that
+step astray (``app.loop.astray``: the rope not where the step's warp was to leave it; the next
+decision then runs that step again or a recovery, or asks for one); ``flagged_by`` says which.
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
 teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state the failed step
 should have reached (slip, miss) or the start of the step about to run (knock); each grasps the node
@@ -422,13 +424,16 @@ def assess(
     # same (the most similar step crosses otherwise than the rope: ``Planner``'s crossing rule)
     asked = first.status in ("needs_recovery", "recovered") and first.kind == "step"
     low = best_step < 0.8
-    flagged = low or asked
-    out["flagged_by"] = "similarity" if low else ("crossings" if asked else None)
+    struck = result.steps[at]
+    # astray: the step the failure struck left the rope off course (``app.loop.astray``), and the
+    # loop said so: the decision after it ran that step again or a recovery, or asked for one
+    strayed = later and bool(struck.astray)
+    flagged = low or asked or strayed
+    out["flagged_by"] = "similarity" if low else ("astray" if strayed else ("crossings" if asked else None))
     chose_recovery = first.step in recovery_names and first.kind == "recovery"
     # retried: a slipped or missed step chosen again at once (the planner saw it undone, and ran
-    # it again rather than asking: not flagged, but not acted on as if it had worked either)
-    struck = result.steps[at]
-    retried = later and not flagged and first.kind == "step" and first.step == struck.step
+    # it again rather than asking); flagged too when the loop found the step astray
+    retried = later and not (low or asked) and first.kind == "step" and first.step == struck.step
     # caught at the goal: the run went on to its last step, but the camera found the rope not at
     # the goal there (``app.loop.goal_check``), so the run did not end as if it had worked
     caught = missed_goal(result) and not (flagged or chose_recovery or retried)
@@ -490,13 +495,14 @@ def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) 
 
 
 def count(results: list[TrialResult]) -> dict[str, Any]:
-    """Failure counts over trials: injected, flagged (below 80 % against every taught step, or
-    refused for its crossings: ``assess``), retried (a slipped or missed step run again at once),
-    caught at the goal (neither, but the goal check after the last step found the rope not at the
-    goal), detected (flagged, answered by its recovery, retried or caught at the goal), missed,
-    absorbed (missed, but the trial succeeded all the same), recoveries taught, repeats after a
-    recovery was taught and how many of those were recovered with no help, and trials stopped at
-    the cap on recovery moves (``capped``)."""
+    """Failure counts over trials: injected, flagged (below 80 % against every taught step,
+    refused for its crossings, or the struck step found astray by the loop: ``assess``),
+    retried (a slipped or missed step run again at once), caught at the goal (neither, but the
+    goal check after the last step found the rope not at the goal), detected (flagged, answered
+    by its recovery, retried or caught at the goal), missed, absorbed (missed, but the trial
+    succeeded all the same), recoveries taught, repeats after a recovery was taught and how many
+    of those were recovered with no help, and trials stopped at the cap on recovery moves
+    (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
     repeats = [x for x in inj if x["had_recovery"]]
     out: dict[str, Any] = {

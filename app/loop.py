@@ -45,7 +45,7 @@ from app.cell import (
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
-from ropecpd.planner import Planner, crossing_conflicts, sure_crossings
+from ropecpd.planner import Planner, crossing_conflicts, off_course, sure_crossings
 from ropecpd.similarity import TemplateSet
 from server.library import TRACKERS, Failure, Library, LibraryError, Plan
 
@@ -69,6 +69,17 @@ MAX_RECOVERY_MOVES = 8
 planner re-plans after every move, so a rope that a move leaves in its own start state, or two
 moves that undo each other, would otherwise be recovered forever. Planning one more is refused
 before anything moves and reported ``capped``."""
+
+OFF_COURSE_SPACINGS = 2.5
+"""A taught step has gone astray when ``OFF_COURSE_NODES`` nodes of where it should have left the
+rope lie farther than this many node spacings (the rope's length over its nodes less one, the
+longest chain known: ``astray``) from the rope tracked after it (``ropecpd.planner.off_course``).
+Chosen from knot runs on seeds used in development (60000-60009, 59000-59011): the third-farthest
+node of a step that worked lay at most 1.9 spacings off, of a slip half way through a carry
+3.4-5.6."""
+OFF_COURSE_NODES = 3
+"""Nodes that must be off course together: a stretch of rope two spacings long, not one node the
+tracker placed poorly."""
 
 MAX_RUNS_IN_A_ROW = 3
 """Most times one run of a task runs the same taught step in a row. A step that leaves the rope as
@@ -133,6 +144,12 @@ class StepReport:
     seconds: float = 0.0
     failure: str | None = None
     refusal: Refusal | None = None
+    off_course: np.ndarray | None = None
+    """(N,) for a taught step that ran: how far each node of where it should have left the rope
+    (``Plan.expected``) lies from the rope tracked once the view cleared after it, metres
+    (``ropecpd.planner.off_course``)."""
+    astray: Astray | None = None
+    """The step went astray (``astray``): the next decision runs it again or a recovery."""
 
     @property
     def failure_id(self) -> str | None:
@@ -143,6 +160,42 @@ class StepReport:
     def step(self) -> str:
         """The chosen step's or recovery's name."""
         return self.plan.step
+
+
+@dataclass(frozen=True)
+class Astray:
+    """A taught step that left the rope off course (``astray``): its name, how far off
+    (``OFF_COURSE_NODES``-th largest of ``off_course``, metres), the limit, and the node farthest."""
+
+    step: str
+    distance: float
+    limit: float
+    node: int
+
+    @property
+    def text(self) -> str:
+        return (
+            f"{self.step} left the rope {100 * self.distance:.1f} cm from where it should lie "
+            f"(around node {self.node}; more than {100 * self.limit:.1f} cm counts as astray)"
+        )
+
+
+def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
+    """Whether a taught step went astray: ``OFF_COURSE_NODES`` of its ``off`` (N,) distances
+    (``ropecpd.planner.off_course``) beyond ``OFF_COURSE_SPACINGS`` node spacings, the spacing
+    of the longest of ``ropes`` (each (N, 3): the rope as tracked after the step, the step's
+    taught start, where it should have left the rope; a tracker shortens a chain where the rope
+    crowds, as in a knot, and a warp can shrink one, but neither lengthens it) (None: on
+    course). A slip that leaves the carry half made, a grasp on the wrong strand, a rope the
+    move dragged along behind it; the next decision then runs the step again or a recovery,
+    never the step after it as if it had worked (``Repeater.following``)."""
+    off = np.asarray(off, dtype=float)
+    if len(off) < OFF_COURSE_NODES:
+        return None
+    spacing = max(float(np.linalg.norm(np.diff(r, axis=0), axis=1).sum()) / max(len(r) - 1, 1) for r in ropes)
+    limit = OFF_COURSE_SPACINGS * spacing
+    d = float(np.sort(off)[-OFF_COURSE_NODES])
+    return Astray(step, d, limit, int(np.argmax(off))) if d > limit else None
 
 
 @dataclass(frozen=True)
@@ -395,6 +448,9 @@ class Repeater:
         """The scenario the last decisions since :meth:`begin` ran, and how many in a row."""
         self.checks: list[GoalCheck] = []
         """The goal checks of the last run, one each time its last taught step ran (``run_task``)."""
+        self.astray: Astray | None = None
+        """The taught step that ran last went astray (``astray``); the next decision chooses
+        between it and the recoveries (``following``)."""
 
     def stop(self) -> None:
         """Stop a running step or task from any thread: the cell stops the arms within a control
@@ -412,6 +468,7 @@ class Repeater:
         self.recovery_moves = 0
         self.in_a_row = (None, 0)
         self.checks = []
+        self.astray = None
 
     @property
     def end(self) -> GoalCheck | None:
@@ -504,9 +561,23 @@ class Repeater:
         among = self.following(task)
         if among is not None:
             plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
+            if self.astray is not None:  # the step again or a recovery; nothing else will do
+                return self._astray_plan(plan, obs, record) if plan.needs_recovery else plan
         if plan is None or plan.needs_recovery:
             plan = self.library.plan(task, obs.nodes, record_failure=record, **kw)
         return plan
+
+    def _astray_plan(self, plan: Plan, obs: Observation, record: bool) -> Plan:
+        """A decision after a step that went astray that found neither the step nor a recovery
+        like the rope: it needs a recovery, and says why (kept as a failure with ``record``)."""
+        assert self.astray is not None
+        reason = f"{self.astray.text}, and {plan.reason}" if plan.reason else self.astray.text
+        plan = replace(plan, reason=reason, crossed=False)
+        if not record:
+            return plan
+        return replace(
+            plan, failure=self.library.record_failure(plan.task, _failure(plan, obs, "planning", reason))
+        )
 
     def check(self, rp: RepeatPlan) -> Refusal | None:
         """The worst workspace limit the plan's whole motion would break (``motion``); None when
@@ -518,19 +589,8 @@ class Repeater:
         """Keep the decision's rope (its frame's tracked state and cloud) as a failure of the task
         (a preview the operator teaches a recovery from; a step whose execution failed); its id."""
         p = rp.plan
-        obs = rp.observation
-        failure = Failure(
-            id="",
-            time=time.time(),
-            state=obs.nodes,
-            cloud=obs.cloud.points,
-            similarities=dict(p.similarities),
-            best_step=p.step,
-            best_similarity=p.similarity,
-            kind=kind,
-            detail=detail or (_needs(rp) if p.needs_recovery else ""),
-        )
-        return self.library.record_failure(p.task, failure)
+        detail = detail or (_needs(rp) if p.needs_recovery else "")
+        return self.library.record_failure(p.task, _failure(p, rp.observation, kind, detail))
 
     def following(self, task: str) -> list[str] | None:
         """The scenarios the next decision chooses from first (when none of them reaches the
@@ -539,8 +599,12 @@ class Repeater:
         the first decision of a run of the whole task (``starting``), its first step, so that a
         run starts where the task starts when the rope is like it (a trial rope bent a little
         is as like the start of a step that only bent the rope a little, which the run would
-        skip); None otherwise: every scenario, the most similar chosen (eq. 12)."""
+        skip); None otherwise: every scenario, the most similar chosen (eq. 12). After a taught
+        step that went astray (``astray``), that step and the recoveries, and nothing else: when
+        none of them reaches the threshold the decision needs a recovery (``_decision_on``)."""
         t = self.library.task(task)
+        if self.astray is not None:
+            return [self.astray.step] + [s.name for s in t.recoveries]
         if self.starting and self.after is None and t.steps:
             return [t.steps[0].name]
         last = t.find(self.after) if self.after is not None else None
@@ -646,6 +710,7 @@ class Repeater:
         if self.before_plan is not None:
             self.before_plan(k)
         rp = self.plan(task)
+        self.astray = None  # it has had its say in this decision
         if rp.plan.needs_recovery:
             if self.on_failure is not None and self.on_failure(rp):
                 report = StepReport(
@@ -664,6 +729,13 @@ class Repeater:
             if report.status != "stopped":
                 self._progress(task, "clearing", rp)
                 self.clear_view()
+                seen = self.station.latest
+                if report.status == "done" and rp.plan.expected is not None and seen is not None:
+                    off = off_course(rp.plan.expected, seen.nodes)
+                    ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
+                    self.astray = astray(rp.plan.step, off, *ropes)
+                    detail = report.detail + (f"; {self.astray.text}" if self.astray else "")
+                    report = replace(report, off_course=off, astray=self.astray, detail=detail)
         report = replace(report, seconds=time.perf_counter() - t0)
         if self.after_step is not None:
             self.after_step(report)
@@ -807,6 +879,21 @@ def goal_check(library: Library, task: str, nodes: np.ndarray) -> GoalCheck:
         step_similarity=float(sims[step]),
         crosses_otherwise=bool(crossed),
         threshold=p.threshold,
+    )
+
+
+def _failure(plan: Plan, obs: Observation, kind: str, detail: str) -> Failure:
+    """A failure of ``plan``'s task on the frame ``obs`` (its id is made when it is kept)."""
+    return Failure(
+        id="",
+        time=time.time(),
+        state=obs.nodes,
+        cloud=obs.cloud.points,
+        similarities=dict(plan.similarities),
+        best_step=plan.step,
+        best_similarity=plan.similarity,
+        kind=kind,
+        detail=detail,
     )
 
 

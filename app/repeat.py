@@ -80,10 +80,16 @@ class StepRecord:
     status: str
     detail: str = ""
     seconds: float = 0.0
+    off_course: list[float] | None = None
+    """A taught step that ran: how far each node of where it should have left the rope lies
+    from the rope tracked after it, metres (``app.loop.StepReport.off_course``)."""
+    astray: str = ""
+    """Why the step counts as gone astray (``app.loop.astray``; "" when it did not)."""
 
     @staticmethod
     def of(report: StepReport) -> StepRecord:
         p = report.plan.plan
+        off = report.off_course
         return StepRecord(
             step=p.step,
             kind=p.kind,
@@ -92,6 +98,8 @@ class StepRecord:
             status=report.status,
             detail=report.detail,
             seconds=report.seconds,
+            off_course=None if off is None else [round(float(v), 4) for v in off],
+            astray=report.astray.text if report.astray is not None else "",
         )
 
 

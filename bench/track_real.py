@@ -536,9 +536,9 @@ def realsense() -> None:
             refd.append(e)
             # distance of the reference nodes to our chain's polyline: fair even where the reference
             # is missing part of the rope (frame 005: 34 nodes, 0.92 m, 667 cloud points > 3 cm away)
-            from ropecpd.initialize import _polyline_distance
+            from ropecpd.initialize import polyline_distance
 
-            line = float(np.median(_polyline_distance(R, nodes)))
+            line = float(np.median(polyline_distance(R, nodes)))
             ref_len = float(np.linalg.norm(np.diff(R, axis=0), axis=1).sum())
             r = f"{e * 1e3:.1f}"
             extra = f"{line * 1e3:22.1f} {ref_len:13.3f}"

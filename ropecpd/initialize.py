@@ -235,7 +235,7 @@ def find_chain(
     curve = spline(np.linspace(0.0, t_max, max(20 * n_nodes, 200)))
     nodes = resample_chain(curve, n_nodes)
     length = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).sum())  # the dense curve carries noise
-    resid = _polyline_distance(P, nodes)
+    resid = polyline_distance(P, nodes)
     spacing = length / (n_nodes - 1)
     return ChainFit(
         nodes, length, spacing, int(len(P)), int(n_in - len(P)), float(np.median(resid)), through is not None
@@ -328,10 +328,10 @@ def _along(P: np.ndarray, W: np.ndarray, width: float) -> tuple[np.ndarray, np.n
     hi = np.where(i0 == len(W) - 1, 2.0 * width, 0.5 * width)
     t = sw[i0] + np.clip(along, lo, hi)
     t -= t[keep].min() if keep.any() else t.min()
-    return np.maximum(t, 0.0), keep, _polyline_distance(P, W)
+    return np.maximum(t, 0.0), keep, polyline_distance(P, W)
 
 
-def _polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+def polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     """(K,) distance of each point of P (K, D) to the polyline through X (N, D)."""
     A, B = X[:-1], X[1:]
     AB = B - A

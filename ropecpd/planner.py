@@ -21,6 +21,7 @@ from . import em
 from .checks import as_points, non_negative, positive, positive_int, unit_interval
 from .cpd import Frame, Registration
 from .fast import AutoEStep
+from .initialize import polyline_distance
 from .similarity import (
     MU,
     SIGMA_FRACTION,
@@ -148,6 +149,14 @@ class Decision:
         """Similarity of the chosen scenario."""
         return self.similarities[self.step]
 
+    def expected(self, end: np.ndarray) -> np.ndarray:
+        """Where the chosen scenario should leave the rope: ``end`` (N, 3), the state its
+        demonstration left the template in (for a taught step, the next step's start or the
+        goal), carried through the same registration that warps its trajectories (the warp lays
+        the rope where it maps the taught place, eq. 13)."""
+        Z = as_points("end", end, dims=(3,), min_points=2)
+        return np.asarray(self.registration.transform(Z), dtype=float)
+
     def trajectories(self, spacing: float | None = None, on_rope: bool = True) -> dict[str, Trajectory]:
         """The chosen scenario's trajectories warped onto the current state, per arm (eqs.
         13-14). on_rope: each grasp then moved onto the rope where the taught one held it, along
@@ -164,6 +173,21 @@ class Decision:
         return {
             arm: grasps_on_rope(out[arm], tr, X, self.current, reg.reversed, TX) for arm, tr in taught.items()
         }
+
+
+def off_course(expected: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+    """(N,) how far each node of ``expected`` (N, 3), where a step should have left the rope
+    (``Decision.expected``), lies from the rope ``tracked`` (M, 3) as the camera sees it after
+    the step (the polyline through its nodes), metres.
+
+    Node order plays no part: the tracker's chain slides along the rope while an arm carries
+    it (after the knot's ``over-tail`` the tracked nodes lie some five nodes along from where
+    the taught states number them), so a node-for-node distance reads a step that worked as
+    10 cm off. The price: an end laid onto another strand instead of its own place reads as on
+    course where the two lie."""
+    E = as_points("expected", expected, dims=(3,), min_points=1)
+    T = as_points("tracked", tracked, dims=(3,), min_points=2)
+    return polyline_distance(E, T)
 
 
 def _sampled(tr: Trajectory, spacing: float | None) -> Trajectory:

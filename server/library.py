@@ -166,6 +166,10 @@ class Plan:
     seconds: float
     reason: str = ""  # why a recovery is needed ("" when the step can run)
     crossed: bool = False  # a recovery is needed because the most similar step crosses otherwise
+    expected: np.ndarray | None = field(default=None, repr=False)
+    """(N, 3) where a taught step should leave the rope: the next step's start (the goal after
+    the last step) carried through the registration that warped its trajectories
+    (``ropecpd.Decision.expected``); None for a recovery, or a decision that needs one."""
 
     @property
     def syncs(self) -> tuple[ropecpd.Sync, ...]:
@@ -556,6 +560,10 @@ class Library:
                         detail=decision.reason,
                     ),
                 )
+            expected = None
+            if chosen.kind == "step" and not decision.needs_recovery:
+                end = _end_of(task, chosen)
+                expected = None if end is None else decision.expected(end)
             return Plan(
                 task=task.name,
                 step=chosen.name,
@@ -571,6 +579,7 @@ class Library:
                 seconds=time.perf_counter() - t0,
                 reason=decision.reason,
                 crossed=bool(decision.needs_recovery and chosen.name in decision.crossed_otherwise),
+                expected=expected,
             )
 
     def record_failure(self, task_name: str, failure: Failure) -> str:
@@ -778,6 +787,16 @@ def check_grid(lower: np.ndarray, upper: np.ndarray, spacing: float) -> None:
             f"a grid of spacing {spacing} over that box has {int(np.prod(counts))} nodes, "
             f"above the limit of {MAX_GRID_POINTS}",
         )
+
+
+def _end_of(task: Task, step: ropecpd.Scenario) -> np.ndarray | None:
+    """The state a taught step's demonstration left the rope in: the next step's start, or the
+    goal after the last step (None: a last step with no goal yet)."""
+    names = [s.name for s in task.steps]
+    k = names.index(step.name) if step.name in names else -1
+    if k < 0:
+        return None
+    return task.steps[k + 1].state if k + 1 < len(task.steps) else task.goal
 
 
 def _grid_lines(registration: Any, lower: np.ndarray, upper: np.ndarray, spacing: float) -> list[np.ndarray]:

@@ -278,3 +278,61 @@ def test_a_decision_refused_for_its_crossings_says_so() -> None:
     far = np.c_[0.6 * s, 0.15 * np.sin(2 * np.pi * s), np.full_like(s, tuck[0, 2])]  # an S: like no step
     plan = library.plan("knot", far, record_failure=False)
     assert plan.needs_recovery and not plan.crossed
+
+
+def test_a_step_counts_as_astray_only_where_a_stretch_of_rope_is_off_course() -> None:
+    """``astray``: three nodes beyond 2.5 node spacings of where the step should have left the
+    rope; one node off (a tracker's glitch) or the whole rope a little off is on course."""
+    from app.loop import astray
+
+    s = np.linspace(0.0, 1.0, 50)
+    rope = np.c_[s, np.zeros_like(s), np.zeros_like(s)]  # spacing 1/49 m: limit 5.1 cm
+    off = np.full(50, 0.03)
+    assert astray("fold", off, rope) is None
+    off[7] = 0.2
+    assert astray("fold", off, rope) is None
+    off[:3] = 0.06
+    a = astray("fold", off, rope)
+    assert a is not None and a.step == "fold" and a.node == 7
+    assert a.distance == pytest.approx(0.06) and a.limit == pytest.approx(2.5 / 49)
+    assert "fold left the rope 6.0 cm from where it should lie" in a.text
+
+
+def test_a_step_the_rope_slips_out_of_is_astray_and_never_followed_by_the_next(trial: repeat.Trial) -> None:
+    """The rope slips from the gripper half way through z_shape's first fold: the loop finds
+    the step astray (``Repeater.astray``: the rope not where its warp was to leave it), and the
+    decision after it chooses only between that fold and the recoveries: the fold runs again, or
+    a recovery is asked for, saying why; never the second fold as if the first had worked. A fold
+    that ran as taught is on course."""
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 4)
+    station.restart_tracking()
+    reports = Repeater(station, library).run_task("z_shape")
+    assert [r.status for r in reports] == ["done", "done"]
+    assert all(r.astray is None and r.off_course is not None for r in reports)
+
+    grasped: dict[str, np.ndarray] = {}
+
+    def slip(obs) -> None:  # the rope slips once the gripper has carried it 8 cm in the first fold
+        held = [arm for arm in cell.arms if cell.holding(arm)]
+        if grasped.get("done") is not None or not held:
+            return
+        at = cell.pose(held[0]).position[:2]
+        start = grasped.setdefault("at", at.copy())
+        if np.linalg.norm(at - start) >= 0.08:
+            for arm in held:
+                cell.open_gripper(arm)
+            grasped["done"] = at
+
+    repeat.lay_trial_rope(cell, 4)
+    station.restart_tracking()
+    repeater = Repeater(station, library, on_frame=slip)
+    reports = repeater.run_task("z_shape", max_steps=2)
+    assert "done" in grasped
+    first = reports[0]
+    assert first.step == "fold-left" and first.astray is not None, first.off_course
+    assert "fold-left left the rope" in first.detail
+    second = reports[1]
+    assert second.step == "fold-left" or (
+        second.status == "needs_recovery" and "from where it should lie" in second.detail
+    ), (second.step, second.status, second.detail)

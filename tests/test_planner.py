@@ -170,3 +170,32 @@ def test_a_crossing_seen_only_half_is_no_evidence_either_way():
     sure = Planner([Scenario("straight", STRAIGHT), Scenario("loop over", _lifted(LOOP, later=True))])
     mirrored = sure.plan(moved(_lifted(LOOP, later=False), 10, [0.02, 0.0, 0.0], noise=0.0005))
     assert mirrored.needs_recovery and "crosses otherwise" in mirrored.reason
+
+
+def test_where_a_step_should_leave_the_rope_is_its_end_carried_through_the_warp():
+    """``Decision.expected``: the taught end (here the next step's start) moved by the same
+    registration as the trajectories: a rope turned and shifted on the table is expected to end
+    turned and shifted alike."""
+    G = Rotation.from_euler("z", 20, degrees=True)
+    shift = np.array([0.05, -0.03, 0.0])
+    d = Planner(steps()).plan(G.apply(STRAIGHT) + shift)
+    assert d.step == "straight"
+    np.testing.assert_allclose(d.expected(HOOK), G.apply(HOOK) + shift, atol=5e-3)
+
+
+def test_off_course_is_how_far_each_expected_node_lies_from_the_tracked_rope():
+    """``off_course``: zero for the rope itself, numbered either way or slid along itself; an
+    end laid 8 cm to the side reads 8 cm at the end; bad input is named."""
+    from ropecpd.planner import off_course
+
+    assert np.allclose(off_course(LOOP, LOOP), 0.0)
+    assert np.allclose(off_course(LOOP, LOOP[::-1]), 0.0)
+    assert off_course(LOOP, np.r_[LOOP[1:], LOOP[-1:]])[1:].max() < 1e-9  # node 0 is past the slid end
+    moved_end = STRAIGHT.copy()
+    moved_end[:10, 1] += 0.08
+    off = off_course(STRAIGHT, moved_end)
+    assert off[:6] == pytest.approx(np.full(6, 0.08), abs=1e-6) and off[14:].max() < 1e-9
+    with pytest.raises(ValueError, match="expected"):
+        off_course(np.full_like(STRAIGHT, np.nan), STRAIGHT)
+    with pytest.raises(ValueError, match="tracked"):
+        off_course(STRAIGHT, STRAIGHT[:1])
