@@ -496,7 +496,8 @@ def repeat_with_failures(task: str, trials: int, seed: int = 0, **options: Any) 
 
 def count(results: list[TrialResult]) -> dict[str, Any]:
     """Failure counts over trials: injected, flagged (below 80 % against every taught step,
-    refused for its crossings, or the struck step found astray by the loop: ``assess``),
+    refused for its crossings, or the struck step found astray by the loop: ``assess``; how
+    many by each in ``flagged_by``),
     retried (a slipped or missed step run again at once), caught at the goal (neither, but the
     goal check after the last step found the rope not at the goal), detected (flagged, answered
     by its recovery, retried or caught at the goal), missed, absorbed (missed, but the trial
@@ -517,6 +518,9 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),
         "capped": sum(x["capped"] for x in inj),
+    }
+    out["flagged_by"] = {
+        why: sum(x.get("flagged_by") == why for x in inj) for why in ("similarity", "crossings", "astray")
     }
     out["flagged_rate"] = out["flagged"] / len(inj) if inj else 0.0
     out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0

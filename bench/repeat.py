@@ -172,8 +172,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{', '.join(failures.Injections(task).kinds)})"
         )
         flagged = f"{c['flagged_rate']:.0%} ({c['flagged']}/{c['injected']})"
+        by = ", ".join(f"{k} {v}" for k, v in c.get("flagged_by", {}).items())
         row(
-            "failures flagged (best similarity < 80 %)",
+            f"failures flagged (< 80 %, crossings, or the step astray: {by or 'none'})",
             flagged,
             f">= {FLAGGED_TARGET:.0%}",
             c["flagged_rate"] >= FLAGGED_TARGET,
