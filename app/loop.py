@@ -46,7 +46,7 @@ from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
 from ropecpd.planner import Planner, crossing_conflicts, off_course, sure_crossings
-from ropecpd.similarity import TemplateSet
+from ropecpd.similarity import TemplateSet, rope_length
 from server.library import TRACKERS, Failure, Library, LibraryError, Plan
 
 AT_WAYPOINT = 0.01
@@ -192,7 +192,7 @@ def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
     off = np.asarray(off, dtype=float)
     if len(off) < OFF_COURSE_NODES:
         return None
-    spacing = max(float(np.linalg.norm(np.diff(r, axis=0), axis=1).sum()) / max(len(r) - 1, 1) for r in ropes)
+    spacing = max(rope_length(r) / (len(r) - 1) for r in ropes)
     limit = OFF_COURSE_SPACINGS * spacing
     d = float(np.sort(off)[-OFF_COURSE_NODES])
     return Astray(step, d, limit, int(np.argmax(off))) if d > limit else None
