@@ -34,6 +34,8 @@ __all__ = [
     "radius_outlier_mask",
     "cross_section_spread",
     "seen_radius",
+    "view_scores",
+    "seen_camera",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -513,3 +515,142 @@ def seen_radius(
     mean = np.bincount(node, s, minlength=len(X)) / np.maximum(count, 1)
     s = s - mean[node]
     return float(np.sqrt(3.0 * np.mean(s * s)))
+
+
+def _sphere_directions(n: int) -> FloatArray:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    azimuth = np.pi * (1.0 + np.sqrt(5.0)) * i
+    s = np.sin(polar)
+    return np.stack([np.cos(azimuth) * s, np.sin(azimuth) * s, np.cos(polar)], axis=1)
+
+
+VIEW_DIRECTIONS = 2000
+"""Directions :func:`seen_camera` tries (about 4.5 degrees apart)."""
+
+VIEW_POINTS = 800
+"""Points of a cloud :func:`view_scores` looks at, at most (every k-th beyond that)."""
+
+VIEW_CONFIDENT = -0.1
+""":func:`seen_camera` names a camera only where the best correlation is at most this (a
+camera's side gives -0.2 to -0.6 on one frame of a depth camera's cloud; no side at all, 0)."""
+
+
+def view_scores(
+    nodes: npt.ArrayLike,
+    points: npt.ArrayLike,
+    directions: npt.ArrayLike | None = None,
+    eyes: npt.ArrayLike | None = None,
+    keep: float = 0.9,
+) -> FloatArray:
+    """(K,) how well each of K candidate cameras explains how a rope cloud lies on the tube: the
+    correlation, over the points beside the chain ``nodes`` (N, 3) (the ``keep`` share nearest
+    it), each taken about its own node's points, between a point's offset along the line of
+    sight (across the rope) and its squared offset across both the rope and the line of sight.
+    Candidates are ``directions`` (K, 3) towards a distant camera, or camera centres ``eyes``
+    (K, 3).
+
+    A camera sees the tube's near half: in the middle of its projected width the surface lies
+    nearest the camera, at its sides up to a radius farther off, so the two offsets correlate
+    negatively (about -0.97 with no noise) for the camera's side, positively for the side
+    opposite, and not at all at right angles to it. Depth noise (along the line of sight) and
+    voxels weaken the correlation but do not turn it. A camera looking along the rope's tangent
+    says nothing there (weighted by how far it is not). Lower is better.
+    """
+    if (directions is None) == (eyes is None):
+        raise ValueError("give either directions or eyes")
+    X, Y, off, T, node = _beside(nodes, points, keep, 8, "too few points across the rope to see its side")
+    if len(Y) > VIEW_POINTS:
+        pick = np.linspace(0, len(Y) - 1, VIEW_POINTS).round().astype(np.int64)
+        Y, off, T, node = Y[pick], off[pick], T[pick], node[pick]
+    along = np.einsum("md,md->m", off, T)
+    across2 = np.einsum("md,md->m", off, off) - along**2
+    if directions is not None:
+        D = _as_points(directions, "directions")
+        D = D / np.maximum(np.linalg.norm(D, axis=1, keepdims=True), 1e-12)
+        td = T @ D.T  # (M, K)
+        od = off @ D.T
+    else:
+        E = _as_points(eyes, "eyes")
+        V = E[None, :, :] - Y[:, None, :]  # (M, K, 3)
+        V /= np.maximum(np.linalg.norm(V, axis=2, keepdims=True), 1e-12)
+        td = np.einsum("md,mkd->mk", T, V)
+        od = np.einsum("md,mkd->mk", off, V)
+    w = np.sqrt(np.maximum(1.0 - td**2, 0.0))
+    h = (od - td * along[:, None]) / np.maximum(w, 1e-6)
+    x2 = np.maximum(across2[:, None] - h**2, 0.0)
+    onehot = np.zeros((len(X), len(Y)))
+    onehot[node, np.arange(len(Y))] = 1.0
+    count = np.maximum(onehot @ w, 1e-12)
+
+    def about_node(a: FloatArray) -> FloatArray:
+        return a - ((onehot @ (w * a)) / count)[node]
+
+    hc, xc = about_node(h), about_node(x2)
+    num = (w * hc * xc).sum(axis=0)
+    den = np.sqrt((w * hc * hc).sum(axis=0) * (w * xc * xc).sum(axis=0))
+    return np.where(den > 0, num / np.maximum(den, 1e-300), 0.0)
+
+
+VIEW_BENT = 0.1
+"""The ropes' tangents spread this much (1 - the largest eigenvalue of their mean outer product:
+0 for a straight rope, 0.5 for a half circle; 0.1 is about 18 degrees either way) or more before
+:func:`seen_camera` says where along the rope the camera looks from."""
+
+
+def seen_camera(
+    frames: list[tuple[npt.ArrayLike, npt.ArrayLike]], keep: float = 0.9
+) -> tuple[FloatArray, float, bool] | None:
+    """Where the camera that saw a rope is, from how its clouds lie on the tube: ``frames`` are
+    (nodes (N, 3), points (M, 3)) pairs, a chain fitted to each cloud (no bias removed). Returns
+    (camera centre (3,), score, bent) or None when the clouds do not say (the best mean
+    correlation of :func:`view_scores` above ``VIEW_CONFIDENT``, or no frame with points across
+    the rope). ``bent``: the ropes bend enough (``VIEW_BENT``) for the clouds to say where along
+    the rope the camera looks from; a straight rope's cloud says only the side it is seen from
+    across the rope, and the camera is then put square to the rope on that side, 20 m away.
+
+    The side comes first: the direction, of ``VIEW_DIRECTIONS`` over the sphere, whose distant
+    camera explains the clouds best (the mean of :func:`view_scores` over the frames). Then the
+    distance: centres within 15 degrees of that direction, 0.25 to 20 m from the ropes' centre,
+    scored the same way (a near camera sees the rope's parts from different directions). What
+    the clouds cannot tell (how far a camera looking square onto a straight rope is, or where
+    along the rope's tangent it looks from) changes neither the seen side of the tube nor the
+    radius read off it (:func:`seen_radius`), which is what a tracker needs the camera for.
+    """
+    coarse = _sphere_directions(VIEW_DIRECTIONS // 4)
+    used: list[tuple[FloatArray, FloatArray]] = []
+    total = np.zeros(len(coarse))
+    for nodes, points in frames:
+        try:
+            total += view_scores(nodes, points, directions=coarse, keep=keep)
+        except ValueError:
+            continue
+        used.append((_as_points(nodes, "nodes"), _as_points(points)))
+    if not used:
+        return None
+    # then the finer directions about the coarse best
+    D = _sphere_directions(VIEW_DIRECTIONS)
+    D = D[D @ coarse[int(np.argmin(total))] >= np.cos(np.radians(12.0))]
+    mean = sum(view_scores(X, Y, directions=D, keep=keep) for X, Y in used) / len(used)
+    k = int(np.argmin(mean))
+    if mean[k] > VIEW_CONFIDENT:
+        return None
+    d = D[k]
+    centre = np.mean([X.mean(axis=0) for X, _ in used], axis=0)
+    tangents = np.concatenate([np.diff(X, axis=0) for X, _ in used])
+    tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
+    spread, axes = np.linalg.eigh(tangents.T @ tangents / len(tangents))
+    if 1.0 - spread[-1] < VIEW_BENT:  # along the rope the clouds say nothing: square to it
+        square = d - (d @ axes[:, -1]) * axes[:, -1]
+        return centre + 20.0 * square / max(float(np.linalg.norm(square)), 1e-12), float(mean[k]), False
+    near = D[D @ d >= np.cos(np.radians(15.0))]
+    eyes = (centre + np.geomspace(0.25, 20.0, 12)[:, None, None] * near[None]).reshape(-1, 3)
+    score = np.zeros(len(eyes))
+    for X, Y in used:
+        score += view_scores(X, Y, eyes=eyes, keep=keep)
+    score /= len(used)
+    best = int(np.argmin(score))
+    if score[best] > mean[k]:
+        return centre + 20.0 * d, float(mean[k]), True
+    return eyes[best], float(score[best]), True

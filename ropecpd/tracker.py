@@ -63,7 +63,7 @@ from .checks import finite_rows
 from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
-from .perception import cross_section_spread, seen_radius
+from .perception import VIEW_POINTS, cross_section_spread, seen_camera, seen_radius
 from .self_crossings import HeldCrossing, keep_over_under
 
 __all__ = [
@@ -135,6 +135,16 @@ class TrackerConfig:
         tracker reads the radius off the first frames' clouds (:func:`ropecpd.perception.seen_radius`,
         the median over ``LEARN_FRAMES`` well-fitted frames) and uses it from then on, for the
         bias as for everything else that needs it. view_offset: pi / 4 for depth cameras.
+    find_camera: not told the camera, find where it is from how the first ``LEARN_FRAMES``
+        well-fitted frames' clouds lie on the tube (:func:`ropecpd.perception.seen_camera`: the
+        middle of the seen half lies nearest the camera, its sides farther off), and from then on
+        track as if told it (the seen-half bias removed, the radius read off the clouds); where
+        those frames do not say (a thin rope under coarse voxels), the next ``LEARN_FRAMES`` are
+        tried, ``CAMERA_TRIES`` times in all; found on a rope too straight to say where along it
+        the camera looks from, it is put square to the rope and looked for again while tries
+        remain. A camera is taken only once two runs in a row agree (``CAMERA_AGREE``). The
+        camera found is :attr:`Tracker.camera`; it removes the bias and reads the radius, but
+        which strand is on top at a crossing is still read from above (+z) unless told.
     occlusion_margin: with a :class:`DepthImage` given to ``update``, a predicted node with a
         surface more than this in front of it (metres along the optical axis) starts to count as
         hidden, and with twice this as hidden (default: 3 radius, or 2 cm without a radius).
@@ -180,6 +190,7 @@ class TrackerConfig:
     predict: float = 0.0
     radius: float | None = None
     camera: tuple[float, float, float] | None = None
+    find_camera: bool = True
     view_offset: float = math.pi / 4
     occlusion_margin: float | None = None
     target_points: int = 600
@@ -230,6 +241,23 @@ LEARN_FRAMES = 5
 (with a camera) or takes how far they spread across the rope as its sigma^2 floor (without):
 the median over these, from the first frames on (the first one read against the estimate the
 tracker starts from, before it is fitted)."""
+
+CAMERA_TRIES = 6
+"""Runs of ``LEARN_FRAMES`` well-fitted frames a tracker not told the camera looks for it in
+(``TrackerConfig.find_camera``) before it tracks on without one."""
+
+CAMERA_AGREE = 20.0
+"""Degrees: a camera found is taken only once two runs of ``LEARN_FRAMES`` frames in a row find it
+this close (as seen from the rope). One run can be led astray: a thick rope under voxels about
+its radius lies on the voxel grid, whose rows the cross-section's shape can follow; the grid
+stays where it is as the rope moves, the camera's side of the rope moves with the rope."""
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Degrees between two vectors."""
+    c = float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
 
 LENGTH_FRAMES = 3
 """Frames after :meth:`Tracker.initialize` on a rope crossing itself (``ChainFit.crossed``) in
@@ -932,6 +960,12 @@ class Tracker:
         # the same rope): radii (with a camera) or cross-section spreads (without), m and m^2
         self._seen_radii: list[float] = []
         self._spreads: list[float] = []
+        # not told the camera: (chain, cloud) pairs of well-fitted frames to find it from, and
+        # how many runs of them have been tried (``TrackerConfig.find_camera``)
+        self._views: list[tuple[np.ndarray, np.ndarray]] = []
+        self._view_tries = 0
+        self._camera_settled = self._camera is not None  # told, or found on a bent rope
+        self._camera_candidate: np.ndarray | None = None  # the last run's, from the rope's centre
 
     # ---- state
 
@@ -959,6 +993,15 @@ class Tracker:
             return self.config.radius
         return float(np.median(self._seen_radii)) if self._seen_radii else None
 
+    @property
+    def camera(self) -> np.ndarray | None:
+        """(3,) the camera centre, m: as told, or as found from the clouds (``find_camera``), or
+        None (not yet found, or the clouds did not say)."""
+        return None if self._camera is None else self._camera.copy()
+
+    def _seeking_camera(self) -> bool:
+        return not self._camera_settled and self.config.find_camera and self._view_tries < CAMERA_TRIES
+
     def _floor(self) -> float:
         """The sigma^2 floor, m^2 (``TrackerConfig.sigma2_min``)."""
         cfg = self.config
@@ -980,10 +1023,25 @@ class Tracker:
             return r
         return 3.0 * math.sqrt(float(np.median(self._spreads))) if self._spreads else None
 
-    def _learn(self, nodes: np.ndarray, Y: np.ndarray) -> None:
+    def _learn(self, nodes: np.ndarray, Y: np.ndarray, fitted: bool = True) -> None:
         """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
-        well-fitted frame, for the first ``LEARN_FRAMES`` of them (``TrackerConfig``); only for a
-        tracker not told the radius (its callers check)."""
+        well-fitted frame, for the first ``LEARN_FRAMES`` of them (``TrackerConfig``), for a
+        tracker not told the radius; and, not told the camera, keep the frame (``fitted``: the
+        chain was fitted to this cloud) to find the camera from (``find_camera``)."""
+        if fitted and self._seeking_camera():
+            step = max(1, len(Y) // VIEW_POINTS)
+            self._views.append((nodes.copy(), Y[::step].copy()))
+            if len(self._views) >= LEARN_FRAMES:
+                found = seen_camera(self._views, keep=1.0 - self.config.mu)
+                self._views, self._view_tries = [], self._view_tries + 1
+                if found is not None:
+                    seen, before = found[0] - nodes.mean(axis=0), self._camera_candidate
+                    self._camera_candidate = seen
+                    if before is not None and _angle_between(seen, before) <= CAMERA_AGREE:
+                        # on a straight rope, for now: a bent one says more
+                        self._camera, self._camera_settled = found[0], found[2]
+        if self.config.radius is not None:
+            return
         try:
             if self._camera is not None:
                 if len(self._seen_radii) < LEARN_FRAMES:
@@ -1104,10 +1162,10 @@ class Tracker:
         if len(Y) < cfg.min_points:
             return self._hold(dropped, len(Y), f"too few points ({len(Y)} < {cfg.min_points})")
         if cfg.radius is None and not (self._seen_radii or self._spreads):
-            self._learn(st.nodes, Y)  # the first frame: from the estimate it starts from
+            self._learn(st.nodes, Y, fitted=False)  # the first frame: from the estimate it starts from
         nodes, q = self._register(Y, dropped, anchors, visible)
         out = self._accept(nodes, q)
-        if cfg.radius is None and q.ok and not self._state.lost:
+        if (cfg.radius is None or self._seeking_camera()) and q.ok and not self._state.lost:
             self._learn(out, Y)
         return out
 
@@ -1280,7 +1338,7 @@ class Tracker:
                 out,
                 st.held,
                 r_sep,
-                self._camera,
+                None if cfg.camera is None else self._camera,  # a found camera only for the bias
                 P1,
                 cloud=cloud,
                 held_nodes=anchors or (),

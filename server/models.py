@@ -93,7 +93,8 @@ class TrackerParams(Strict):
     camera: Vec3 | None = Field(
         None,
         description="camera centre in the clouds' frame, m: the nodes are placed on the rope's axis, "
-        "not on the side the camera sees (the radius is read off the clouds unless given)",
+        "not on the side the camera sees (the radius is read off the clouds unless given); left out, "
+        "the tracker finds it from how the first clouds lie on the rope (give it where it is known)",
     )
     reinitialize: bool | None = Field(None, description="find the rope again when the track is lost")
 

@@ -259,7 +259,10 @@ def track_file(
         raise TrackError(f"bad tracker settings: {exc}") from None
     report = TrackReport(path, output, topic, topics[topic])
     if guess.position is None:
-        report.notes.append(f"camera not known ({guess.source}): pass --camera X,Y,Z or --camera-frame NAME")
+        report.notes.append(
+            f"camera not known ({guess.source}): found from the clouds unless they do not say; "
+            "pass --camera X,Y,Z or --camera-frame NAME where it is known"
+        )
     else:
         x, y, z = guess.position
         report.notes.append(f"camera at ({x:.3f}, {y:.3f}, {z:.3f}) m in the clouds' frame: {guess.source}")
@@ -308,6 +311,12 @@ def track_file(
             )
             messages.log(out, "/rope/estimate", estimate, t)
     bar.close()
+    found = tracker.camera
+    if guess.position is None:
+        report.notes.append(
+            "camera found from how the clouds lie on the rope: "
+            + ("({:.3f}, {:.3f}, {:.3f}) m".format(*found) if found is not None else "they did not say")
+        )
     if reader.truncated:
         report.truncated = reader.stop_reason
     if report.tracked == 0:

@@ -252,24 +252,119 @@ def test_cross_section_spread_is_the_tubes_thickness_per_dimension() -> None:
         P.cross_section_spread(nodes, np.full((5, 3), np.nan))
 
 
-def test_seen_radius_reads_the_radius_off_the_seen_width_whatever_the_depth_noise() -> None:
-    rng = np.random.default_rng(12)
-    s = np.linspace(0.0, 1.0, 2000)
-    axis = np.stack([0.8 * s, 0.15 * np.sin(5 * s), np.zeros_like(s)], 1)
-    eye = np.array([0.3, -0.2, 1.0])
+def _seen_half(
+    axis: np.ndarray, eye: np.ndarray, r: float, noise: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A depth camera's cloud of a tube of radius r round ``axis`` (K, 3) seen from ``eye``: the
+    near half, even in its projected width, noise along the line of sight; and the chain a
+    tracker not told the camera fits to it (on the seen surface's centroid)."""
     T = np.gradient(axis, axis=0)
     T /= np.linalg.norm(T, axis=1, keepdims=True)
     V = eye - axis
     V -= np.einsum("nd,nd->n", V, T)[:, None] * T
     V /= np.linalg.norm(V, axis=1, keepdims=True)
     B = np.cross(T, V)
+    u = rng.uniform(-1.0, 1.0, len(axis))
+    cloud = axis + r * (u[:, None] * B + np.sqrt(1 - u * u)[:, None] * V)
+    ray = (cloud - eye) / np.linalg.norm(cloud - eye, axis=1, keepdims=True)
+    cloud += rng.normal(0.0, noise, (len(cloud), 1)) * ray
+    pick = np.linspace(0, len(axis) - 1, 50).round().astype(int)
+    return cloud, axis[pick] + np.pi / 4 * r * V[pick]
+
+
+def test_seen_radius_reads_the_radius_off_the_seen_width_whatever_the_depth_noise() -> None:
+    rng = np.random.default_rng(12)
+    s = np.linspace(0.0, 1.0, 2000)
+    axis = np.stack([0.8 * s, 0.15 * np.sin(5 * s), np.zeros_like(s)], 1)
+    eye = np.array([0.3, -0.2, 1.0])
     for r, noise in ((0.005, 0.001), (0.012, 0.004)):
-        u = rng.uniform(-1.0, 1.0, len(axis))  # even in the projected width, as pixels are
-        cloud = axis + r * (u[:, None] * B + np.sqrt(1 - u * u)[:, None] * V)
-        ray = (cloud - eye) / np.linalg.norm(cloud - eye, axis=1, keepdims=True)
-        cloud += rng.normal(0.0, noise, (len(cloud), 1)) * ray  # depth noise along the line of sight
-        # the chain a tracker fits lies on the seen surface's centroid, off the axis towards the camera
-        nodes = axis[:: len(axis) // 50][:50] + np.pi / 4 * r * V[:: len(axis) // 50][:50]
+        cloud, nodes = _seen_half(axis, eye, r, noise, rng)
         assert P.seen_radius(nodes, cloud, eye) == pytest.approx(r, rel=0.15)
     with pytest.raises(ValueError, match="camera"):
         P.seen_radius(nodes, cloud, [0.0, np.nan, 1.0])
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_seen_camera_finds_the_side_a_camera_saw_the_rope_from(seed: int) -> None:
+    rng = np.random.default_rng([21, seed])
+    s = np.linspace(0.0, 1.0, 1500)
+    axis = np.stack([0.7 * s, 0.2 * np.sin(4 * s + seed), 0.05 * np.cos(3 * s)], 1)
+    elevation, azimuth = np.radians(rng.uniform(35, 90)), rng.uniform(0, 2 * np.pi)
+    eye = axis.mean(axis=0) + rng.uniform(0.8, 1.6) * np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+    )
+    frames = [_seen_half(axis, eye, 0.008, 0.002, rng) for _ in range(3)]
+    found = P.seen_camera([(nodes, cloud) for cloud, nodes in frames])
+    assert found is not None and found[2]  # bent enough to say where along the rope
+    centre = axis.mean(axis=0)
+    assert _angle(found[0] - centre, eye - centre) < 12.0
+    # a camera on the far side explains the clouds the other way round; one square to the view, not at all
+    cloud, nodes = frames[0]
+    view = (eye - centre) / np.linalg.norm(eye - centre)
+    square = np.cross(view, [1.0, 0.0, 0.0])
+    score = P.view_scores(nodes, cloud, directions=np.stack([view, -view, square]))
+    assert score[0] < -0.3 and score[1] == pytest.approx(-score[0]) and abs(score[2]) < 0.5 * abs(score[0])
+
+
+def test_seen_camera_says_nothing_where_the_cloud_fills_the_tube() -> None:
+    rng = np.random.default_rng(22)
+    s = np.linspace(0.0, 1.0, 1500)
+    axis = np.stack([0.7 * s, 0.2 * np.sin(4 * s), np.zeros_like(s)], 1)
+    nodes = axis[np.linspace(0, len(s) - 1, 50).round().astype(int)]
+    # points all round the tube and through it: no side is seen
+    d = rng.normal(size=(len(s), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cloud = axis + 0.008 * rng.uniform(0, 1, (len(s), 1)) ** (1 / 3) * d
+    assert P.seen_camera([(nodes, cloud)]) is None
+    assert P.seen_camera([]) is None
+    assert P.seen_camera([(nodes, cloud[:3])]) is None  # too few points across the rope
+    with pytest.raises(ValueError, match="either"):
+        P.view_scores(nodes, cloud)
+
+
+def test_a_tracker_not_told_the_camera_finds_it_and_tracks_the_axis_not_the_seen_surface() -> None:
+    import ropecpd
+    from ropecpd.initialize import polyline_distance
+
+    rng = np.random.default_rng(23)
+    s = np.linspace(0.0, 1.0, 1500)
+    pick = np.linspace(0, len(s) - 1, 50).round().astype(int)
+    eye = np.array([0.9, -0.6, 0.9])  # oblique: 45 degrees up, off to one side
+    r = 0.01
+    axes = [np.stack([0.7 * s, 0.2 * np.sin(4 * s + 0.02 * k), 0.05 * np.cos(3 * s)], 1) for k in range(24)]
+    clouds = [_seen_half(axis, eye, r, 0.002, rng)[0] for axis in axes]
+    error = {}
+    for find in (True, False):
+        tracker = ropecpd.Tracker(50, find_camera=find)
+        tracker.reset(axes[0][pick])
+        out = [tracker.update(cloud) for cloud in clouds]
+        # how far off the axis (along it the chain may slide on a tube with no ends to see)
+        late = zip(out[-6:], axes[-6:], strict=True)
+        error[find] = np.mean([polyline_distance(X, a).mean() for X, a in late])
+        if find:
+            centre = axes[-1].mean(axis=0)
+            assert tracker.camera is not None and _angle(tracker.camera - centre, eye - centre) < 12.0
+            # the radius, read off the clouds once the camera is known
+            assert tracker.radius == pytest.approx(r, rel=0.25)
+        else:
+            assert tracker.camera is None
+    # the seen surface's centroid lies pi / 4 r off the axis; found, the camera takes most of it away
+    assert error[False] > 0.6 * r
+    assert error[True] < 0.25 * error[False]
+
+
+def test_seen_camera_on_a_straight_rope_puts_the_camera_square_to_it_on_the_seen_side() -> None:
+    rng = np.random.default_rng(24)
+    s = np.linspace(0.0, 1.0, 1500)
+    axis = np.stack([0.7 * s, np.zeros_like(s), np.zeros_like(s)], 1)
+    eye = np.array([0.9, -0.5, 0.8])  # ahead along the rope, to one side, above
+    frames = [_seen_half(axis, eye, 0.008, 0.002, rng) for _ in range(3)]
+    found = P.seen_camera([(nodes, cloud) for cloud, nodes in frames])
+    assert found is not None and not found[2]
+    look = found[0] - axis.mean(axis=0)
+    assert abs(look[0]) < 1e-6 * np.linalg.norm(look)  # square to the rope
+    assert _angle(look, np.array([0.0, -0.5, 0.8])) < 12.0  # the side it was seen from
