@@ -397,6 +397,7 @@ class _State:
         0  # frames in a row in which the quick past-the-ends test did not spare cloud_span
     )
     length_frames: int = 0  # frames left in which the rest length may grow (LENGTH_FRAMES)
+    good: np.ndarray | None = None  # (N, 3) the estimate of the last well-fitted frame
 
 
 # --------------------------------------------------------------------------------------------
@@ -1154,8 +1155,13 @@ class Tracker:
                 fit = None
             if fit is not None:
                 nodes = fit.nodes
-                # keep the end order of the last good estimate
-                if np.linalg.norm(nodes[0] - st.nodes[0]) > np.linalg.norm(nodes[-1] - st.nodes[0]):
+                # keep the end order of the last good estimate (the poor frames before the track
+                # was lost may have dragged an end across the rope)
+                last = st.nodes if st.good is None else st.good
+                if (
+                    np.linalg.norm(nodes - last, axis=1).mean()
+                    > np.linalg.norm(nodes[::-1] - last, axis=1).mean()
+                ):
                     nodes = nodes[::-1].copy()
                 self.reset(nodes, fit.length)
                 st = self._state
@@ -1208,6 +1214,7 @@ class Tracker:
         if q.ok:
             st.bad = 0
             st.lost = False
+            st.good = nodes
         else:
             st.bad += 1
             st.lost = st.lost or st.bad >= self.config.lost_after

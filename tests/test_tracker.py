@@ -185,6 +185,21 @@ def test_far_cloud_is_flagged_then_lost_then_reinitialized():
     assert chain_error(nodes, rope(0.0)) < 0.02
 
 
+def test_a_lost_track_found_again_keeps_the_end_order_of_the_last_good_fit():
+    rng = np.random.default_rng(6)
+    tr = make(lost_after=2)
+    start = resample_chain(rope(0.0), 40)
+    tr.reset(start)
+    good = tr.update(seen_cloud(rope(0.0), rng))
+    assert tr.quality.ok
+    # poor frames dragged the estimate round until its ends swapped, then the track was lost
+    tr._state.nodes = good[::-1].copy()
+    tr._state.lost = True
+    nodes = tr.update(seen_cloud(rope(0.0), rng))
+    assert not tr.lost
+    assert np.linalg.norm(nodes - good, axis=1).mean() < 0.02  # node 0 at the good fit's node 0
+
+
 def test_malformed_input_raises_clear_errors():
     tr = make()
     with pytest.raises(RuntimeError, match="initialize"):
