@@ -242,6 +242,12 @@ LEARN_FRAMES = 5
 the median over these, from the first frames on (the first one read against the estimate the
 tracker starts from, before it is fitted)."""
 
+VIEW_FRAMES = 5
+"""Well-fitted frames in each run a tracker not told the camera finds it from. Three (the camera
+found from the sixth frame on) gave 0.02-0.04 cm less on bench/track_real.py's rows of seed 11
+but 0.49 cm against 0.34 on track_crossing's circle: two runs of three frames agreed on the wrong
+side of a thick rope under voxels about its radius."""
+
 CAMERA_TRIES = 6
 """Runs of ``LEARN_FRAMES`` well-fitted frames a tracker not told the camera looks for it in
 (``TrackerConfig.find_camera``) before it tracks on without one."""
@@ -1032,7 +1038,7 @@ class Tracker:
         if fitted and self._seeking_camera():
             step = max(1, len(Y) // VIEW_POINTS)
             self._views.append((nodes.copy(), Y[::step].copy()))
-            if len(self._views) >= LEARN_FRAMES:
+            if len(self._views) >= VIEW_FRAMES:
                 found = seen_camera(self._views, keep=1.0 - self.config.mu)
                 self._views, self._view_tries = [], self._view_tries + 1
                 if found is not None:
