@@ -412,6 +412,10 @@ class Repeater:
     the threshold, it chooses among every scenario as usual (``following``).
     """
 
+    FOLLOW_ON_COURSE = True
+    """After a taught step that left the rope where its warp was to (``on_course``), the next
+    decision tries the task's next step first (``following``)."""
+
     def __init__(
         self,
         station: Station,
@@ -451,6 +455,9 @@ class Repeater:
         self.astray: Astray | None = None
         """The taught step that ran last went astray (``astray``); the next decision chooses
         between it and the recoveries (``following``)."""
+        self.on_course: str | None = None
+        """The taught step that ran last and left the rope where its warp was to (not astray);
+        the next decision tries the step after it first (``following``)."""
 
     def stop(self) -> None:
         """Stop a running step or task from any thread: the cell stops the arms within a control
@@ -469,6 +476,7 @@ class Repeater:
         self.in_a_row = (None, 0)
         self.checks = []
         self.astray = None
+        self.on_course = None
 
     @property
     def end(self) -> GoalCheck | None:
@@ -601,10 +609,20 @@ class Repeater:
         is as like the start of a step that only bent the rope a little, which the run would
         skip); None otherwise: every scenario, the most similar chosen (eq. 12). After a taught
         step that went astray (``astray``), that step and the recoveries, and nothing else: when
-        none of them reaches the threshold the decision needs a recovery (``_decision_on``)."""
+        none of them reaches the threshold the decision needs a recovery (``_decision_on``).
+        After a taught step that ran on course (``on_course``, ``FOLLOW_ON_COURSE``), the task's
+        next step: the rope lies where that step's warp was to leave it, which is the next
+        step's start carried onto the table, so a step further on that looks as like the rope
+        in plan (the knot's ``tuck`` after ``tail-round``, ``over-tail`` not yet run) is not
+        run in its place."""
         t = self.library.task(task)
         if self.astray is not None:
             return [self.astray.step] + [s.name for s in t.recoveries]
+        if self.on_course is not None and self.FOLLOW_ON_COURSE:
+            names = [s.name for s in t.steps]
+            k = names.index(self.on_course) if self.on_course in names else len(names)
+            if k + 1 < len(names):
+                return [names[k + 1]]
         if self.starting and self.after is None and t.steps:
             return [t.steps[0].name]
         last = t.find(self.after) if self.after is not None else None
@@ -710,7 +728,7 @@ class Repeater:
         if self.before_plan is not None:
             self.before_plan(k)
         rp = self.plan(task)
-        self.astray = None  # it has had its say in this decision
+        self.astray = self.on_course = None  # they have had their say in this decision
         if rp.plan.needs_recovery:
             if self.on_failure is not None and self.on_failure(rp):
                 report = StepReport(
@@ -734,6 +752,7 @@ class Repeater:
                     off = off_course(rp.plan.expected, seen.nodes)
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
                     self.astray = astray(rp.plan.step, off, *ropes)
+                    self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
                     detail = report.detail + (f"; {self.astray.text}" if self.astray else "")
                     report = replace(report, off_course=off, astray=self.astray, detail=detail)
         report = replace(report, seconds=time.perf_counter() - t0)

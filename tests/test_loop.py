@@ -177,6 +177,18 @@ def test_a_run_of_the_whole_task_chooses_first_from_its_first_step(trial: repeat
     assert repeater.following("z_shape") is None
 
 
+def test_after_a_step_that_ran_on_course_the_next_step_is_tried_first(trial: repeat.Trial) -> None:
+    repeater = Repeater(trial.station, trial.library)
+    first, second = (s.name for s in trial.task.steps)
+    repeater.on_course = first
+    assert repeater.following("z_shape") == [second]
+    repeater.on_course = second  # the last step: the goal check decides what comes after it
+    assert repeater.following("z_shape") is None
+    repeater.on_course = first
+    repeater.FOLLOW_ON_COURSE = False
+    assert repeater.following("z_shape") is None
+
+
 def test_the_goal_check_tells_a_finished_rope_from_one_a_step_short_of_it(trial: repeat.Trial) -> None:
     """``goal_check``: the goal itself, moved on the table, is reached; the last step's start is
     not (it is more like that start than the goal); a rope crossing itself the other way round
