@@ -96,6 +96,10 @@ class TrackerParams(Strict):
         "not on the side the camera sees (the radius is read off the clouds unless given); left out, "
         "the tracker finds it from how the first clouds lie on the rope (give it where it is known)",
     )
+    find_camera: bool | None = Field(
+        None,
+        description="without a camera, find it from how the first clouds lie on the rope (default true)",
+    )
     reinitialize: bool | None = Field(None, description="find the rope again when the track is lost")
 
 

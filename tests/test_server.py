@@ -127,6 +127,13 @@ def test_a_tracker_follows_json_and_raw_frames(client):
     assert any(t["id"] == tid for t in client.get("/trackers").json())
 
 
+def test_a_tracker_keeps_whether_it_finds_the_camera_itself(client):
+    tid = new_tracker(client, params={"find_camera": False})
+    assert client.get(f"/trackers/{tid}").json()["params"]["find_camera"] is False
+    r = client.post("/trackers", json={"n_nodes": 50, "params": {"find_camera": "sometimes"}})
+    assert r.status_code == 422 and "find_camera" in r.text
+
+
 def test_a_tracker_can_find_the_rope_in_a_first_cloud_or_in_its_first_frame(client):
     r = client.post("/trackers", json={"n_nodes": 30, "cloud": cloud_of(rope()).tolist()})
     assert r.status_code == 201, r.text
