@@ -147,6 +147,14 @@ class TrackerOut(BaseModel):
     fit: Fit | None = None
     params: TrackerParams
     session: str | None = None
+    radius: float | None = Field(
+        None, description="the rope's radius, m: as told, or as read off the clouds (None: not yet)"
+    )
+    camera: Vec3 | None = Field(
+        None,
+        description="the camera centre in the clouds' frame, m: as told, or as found from the clouds "
+        "(params.find_camera; None: not yet, or the clouds did not say)",
+    )
 
 
 class FrameIn(Strict):

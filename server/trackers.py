@@ -96,6 +96,11 @@ class LiveTracker:
             nodes = self.tracker.nodes if self.started else None
             return nodes, fit_of(self.tracker.quality), self.frames
 
+    def seen(self) -> tuple[float | None, np.ndarray | None]:
+        """The rope's radius and the camera, as told or as read off the clouds so far."""
+        with self.lock:
+            return self.tracker.radius, self.tracker.camera
+
 
 class TrackerRegistry:
     """Trackers by id, at most ``limit`` alive."""

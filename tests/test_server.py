@@ -129,7 +129,10 @@ def test_a_tracker_follows_json_and_raw_frames(client):
 
 def test_a_tracker_keeps_whether_it_finds_the_camera_itself(client):
     tid = new_tracker(client, params={"find_camera": False})
-    assert client.get(f"/trackers/{tid}").json()["params"]["find_camera"] is False
+    got = client.get(f"/trackers/{tid}").json()
+    assert got["params"]["find_camera"] is False and got["camera"] is None
+    told = client.get(f"/trackers/{new_tracker(client, params={'camera': [0, 0, 1], 'radius': 0.01})}").json()
+    assert told["camera"] == [0.0, 0.0, 1.0] and told["radius"] == 0.01  # as told
     r = client.post("/trackers", json={"n_nodes": 50, "params": {"find_camera": "sometimes"}})
     assert r.status_code == 422 and "find_camera" in r.text
 

@@ -47,6 +47,7 @@ def _live(service: Service, id: str) -> LiveTracker:
 
 def _out(live: LiveTracker) -> TrackerOut:
     nodes, fit, frames = live.snapshot()
+    radius, camera = live.seen()
     return TrackerOut(
         id=live.id,
         n_nodes=live.n_nodes,
@@ -55,6 +56,8 @@ def _out(live: LiveTracker) -> TrackerOut:
         fit=Fit(**fit) if fit else None,
         params=TrackerParams(**{k: (list(v) if k == "camera" else v) for k, v in live.params.items()}),
         session=live.session,
+        radius=radius,
+        camera=None if camera is None else camera.tolist(),
     )
 
 
