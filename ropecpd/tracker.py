@@ -135,11 +135,11 @@ class TrackerConfig:
         tracker reads the radius off the first frames' clouds (:func:`ropecpd.perception.seen_radius`,
         the median over ``LEARN_FRAMES`` well-fitted frames) and uses it from then on, for the
         bias as for everything else that needs it. view_offset: pi / 4 for depth cameras.
-    find_camera: not told the camera, find where it is from how the first ``LEARN_FRAMES``
+    find_camera: not told the camera, find where it is from how the first ``VIEW_FRAMES``
         well-fitted frames' clouds lie on the tube (:func:`ropecpd.perception.seen_camera`: the
         middle of the seen half lies nearest the camera, its sides farther off), and from then on
         track as if told it (the seen-half bias removed, the radius read off the clouds); where
-        those frames do not say (a thin rope under coarse voxels), the next ``LEARN_FRAMES`` are
+        those frames do not say (a thin rope under coarse voxels), the next ``VIEW_FRAMES`` are
         tried, ``CAMERA_TRIES`` times in all; found on a rope too straight to say where along it
         the camera looks from, it is put square to the rope and looked for again while tries
         remain. A camera is taken only once two runs in a row agree (``CAMERA_AGREE``). The
@@ -249,11 +249,11 @@ but 0.49 cm against 0.34 on track_crossing's circle: two runs of three frames ag
 side of a thick rope under voxels about its radius."""
 
 CAMERA_TRIES = 6
-"""Runs of ``LEARN_FRAMES`` well-fitted frames a tracker not told the camera looks for it in
+"""Runs of ``VIEW_FRAMES`` well-fitted frames a tracker not told the camera looks for it in
 (``TrackerConfig.find_camera``) before it tracks on without one."""
 
 CAMERA_AGREE = 20.0
-"""Degrees: a camera found is taken only once two runs of ``LEARN_FRAMES`` frames in a row find it
+"""Degrees: a camera found is taken only once two runs of ``VIEW_FRAMES`` frames in a row find it
 this close (as seen from the rope). One run can be led astray: a thick rope under voxels about
 its radius lies on the voxel grid, whose rows the cross-section's shape can follow; the grid
 stays where it is as the rope moves, the camera's side of the rope moves with the rope."""

@@ -311,8 +311,8 @@ def track_file(
             )
             messages.log(out, "/rope/estimate", estimate, t)
     bar.close()
-    found = tracker.camera
     if guess.position is None:
+        found = tracker.camera
         report.notes.append(
             "camera found from how the clouds lie on the rope: "
             + ("({:.3f}, {:.3f}, {:.3f}) m".format(*found) if found is not None else "they did not say")
