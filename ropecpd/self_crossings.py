@@ -136,11 +136,13 @@ def _beside(h: np.ndarray, f: float, reach: int = 2) -> float:
 
 
 @functools.lru_cache(maxsize=8)
-def _apart(n: int) -> np.ndarray:
-    """Positions in scipy's condensed pair order (pdist) of the pairs of n nodes three or more
-    apart along the chain."""
+def _apart(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the n segments of a chain, in scipy's condensed pair order (pdist): the positions of
+    the pairs two or more apart along the chain (neighbours share a node and never cross), and
+    the two segments of each of those pairs."""
     i, j = np.triu_indices(n, k=1)
-    return np.flatnonzero(j - i >= 3)
+    k = np.flatnonzero(j - i >= 2)
+    return k, i[k], j[k]
 
 
 def _match(
@@ -163,15 +165,15 @@ def _match(
 
 def _found(V: np.ndarray) -> list[tuple[float, float]]:
     """(fa, fb) per plan crossing of V (N, 3) in the view frame: fractional node indices fa < fb
-    of the two strands there. Two segments no longer than l that cross have ends within 2 l of
-    each other in projection, so a chain with no such pair of nodes three or more apart along
-    it has none (checked first: most frames; segments two apart cross only where the chain
-    folds back within a node, which a rope does not)."""
+    of the two strands there. Two segments cross in plan only where their midpoints lie within
+    the sum of their half lengths, so a chain with no such pair of segments (most frames) has
+    none; that is checked first, in one pass over the pairs."""
     P = V[:, :2]
     seg = np.diff(P, axis=0)
-    reach = 2.0 * float(np.sqrt(np.einsum("sd,sd->s", seg, seg)).max())
-    d2 = scipy.spatial.distance.pdist(P, "sqeuclidean")
-    if not (d2[_apart(len(P))] <= reach * reach).any():
+    half = 0.5 * np.sqrt(np.einsum("sd,sd->s", seg, seg))
+    k, i, j = _apart(len(seg))
+    d2 = scipy.spatial.distance.pdist(P[:-1] + 0.5 * seg, "sqeuclidean")[k]
+    if not (d2 <= (half[i] + half[j]) ** 2).any():
         return []
     return [(c.i + c.s, c.j + c.t) for c in _plan_crossings(V)]
 

@@ -966,7 +966,9 @@ class Tracker:
         # what the clouds say of the rope where the tracker was not told (kept through resets:
         # the same rope): radii (with a camera) or cross-section spreads (without), m and m^2
         self._seen_radii: list[float] = []
+        self._seen_radius: float | None = None  # their median, kept as they come (read every frame)
         self._spreads: list[float] = []
+        self._spread: float | None = None  # theirs
         # not told the camera: (chain, cloud) pairs of well-fitted frames to find it from, and
         # how many runs of them have been tried (``TrackerConfig.find_camera``)
         self._views: list[tuple[np.ndarray, np.ndarray]] = []
@@ -998,7 +1000,7 @@ class Tracker:
         first well-fitted frame), or None."""
         if self.config.radius is not None:
             return self.config.radius
-        return float(np.median(self._seen_radii)) if self._seen_radii else None
+        return self._seen_radius
 
     @property
     def camera(self) -> np.ndarray | None:
@@ -1017,7 +1019,7 @@ class Tracker:
         r = self.radius
         if r is not None:
             return (0.5 * r) ** 2
-        return float(np.median(self._spreads)) if self._spreads else 1e-6
+        return 1e-6 if self._spread is None else self._spread
 
     def _strand_radius(self) -> float | None:
         """The radius that keeps crossing strands apart, m: :attr:`radius` where known; else from
@@ -1028,7 +1030,7 @@ class Tracker:
         r = self.radius
         if r is not None:
             return r
-        return 3.0 * math.sqrt(float(np.median(self._spreads))) if self._spreads else None
+        return None if self._spread is None else 3.0 * math.sqrt(self._spread)
 
     def _learn(self, nodes: np.ndarray, Y: np.ndarray, fitted: bool = True) -> None:
         """Read the rope's radius (with a camera) or the cloud's spread across it (without) off a
@@ -1053,8 +1055,10 @@ class Tracker:
             if self._camera is not None:
                 if len(self._seen_radii) < LEARN_FRAMES:
                     self._seen_radii.append(seen_radius(nodes, Y, self._camera, keep=1.0 - self.config.mu))
+                    self._seen_radius = float(np.median(self._seen_radii))
             elif len(self._spreads) < LEARN_FRAMES:
                 self._spreads.append(cross_section_spread(nodes, Y, keep=1.0 - self.config.mu))
+                self._spread = float(np.median(self._spreads))
         except ValueError:  # too few points across the rope to say: another frame will
             pass
 
