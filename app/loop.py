@@ -322,8 +322,11 @@ def reacquire(station: Station) -> bool:
     if it explains the cloud better and orders the rope as the estimate does (``reorders``; an
     estimate that misses more than ``REORDER_UNEXPLAINED`` of the cloud is given up either way),
     numbered as the estimate and with its crossings' order (which strand is on top, which a
-    chain found afresh cannot see where the lower strand is hidden). Uses the camera only; True
-    when the tracker was reset; otherwise the tracker is left as it was."""
+    chain found afresh cannot see where the lower strand is hidden). Then, kept or not, an end
+    that went astray is laid again along the rope the cloud shows past the rest of the chain
+    (``ropecpd.Tracker.mend``): a strand laid over an end drags the end's nodes along with it,
+    and a chain found afresh through the crossings of a knot is often not kept. Uses the camera
+    only; True when the tracker was reset; otherwise the tracker is left as it was."""
     obs = station.latest
     if obs is None:
         return False
@@ -333,16 +336,23 @@ def reacquire(station: Station) -> bool:
         return False
     tracker = station.tracker
     old, rest = tracker.nodes, tracker.rest_length
+    reset = False
     try:
         found = tracker.find(cloud)  # as the first frame: find_chain, seen-half corrected
     except ValueError:
-        return False
-    if unexplained(cloud, found) >= before or (before <= REORDER_UNEXPLAINED and reorders(old, found)):
-        return False
-    if np.linalg.norm(found - old[::-1], axis=1).sum() < np.linalg.norm(found - old, axis=1).sum():
-        found = found[::-1]  # numbered as before, node 0 at the same end
-    tracker.reset(found, rest, keep_crossings=True)  # which strand is on top, as tracked
-    return True
+        found = None
+    if found is not None and not (
+        unexplained(cloud, found) >= before or (before <= REORDER_UNEXPLAINED and reorders(old, found))
+    ):
+        if np.linalg.norm(found - old[::-1], axis=1).sum() < np.linalg.norm(found - old, axis=1).sum():
+            found = found[::-1]  # numbered as before, node 0 at the same end
+        tracker.reset(found, rest, keep_crossings=True)  # which strand is on top, as tracked
+        reset = True
+    mended, _ = tracker.mend(cloud)
+    if np.any(mended != tracker.nodes):
+        tracker.reset(mended, rest, keep_crossings=True)
+        reset = True
+    return reset
 
 
 def reorders(old: np.ndarray, new: np.ndarray, slide: int | None = None) -> bool:

@@ -343,3 +343,117 @@ def polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
         C = A[None] + u[..., None] * AB[None]
         best[lo : lo + 4096] = np.sqrt(((Q[:, None, :] - C) ** 2).sum(-1).min(axis=1))
     return best
+
+
+def _segment_distances(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(K, N - 1) distance of each point of P (K, 3) to each segment of the chain X (N, 3)."""
+    A, AB = X[:-1], np.diff(X, axis=0)
+    L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-18)
+    u = np.clip(np.einsum("ksd,sd->ks", P[:, None, :] - A[None], AB) / L2, 0.0, 1.0)
+    C = A[None] + u[..., None] * AB[None]
+    return np.sqrt(((P[:, None, :] - C) ** 2).sum(-1))
+
+
+MEND_BIN = 0.5
+"""Width of the bins, in node spacings, in which :func:`mend_ends` averages the points it lays
+an end along (about a rope thickness: the points of one bin lie round one place on the rope)."""
+
+
+def _regrow(
+    anchor: np.ndarray, P: np.ndarray, spacing: float, k: int, hop: float, first: float
+) -> np.ndarray | None:
+    """(k, 3) nodes from ``anchor`` (3,) along the points P (K, 3) that it reaches by steps of at
+    most ``hop`` (the first, from the anchor, up to ``first``; Dijkstra over the points), one
+    spacing apart along that way: each the mean of the points about its distance along it,
+    interpolated over bins the points leave empty (a stretch hidden under another strand). None
+    where the points reached do not go on for k spacings (less half of one) or reach nothing."""
+    if len(P) == 0:
+        return None
+    n = len(P)
+    pairs = cKDTree(P).query_pairs(hop, output_type="ndarray")
+    d0 = np.linalg.norm(P - anchor, axis=1)
+    start = np.flatnonzero(d0 <= first)
+    if len(start) == 0:
+        return None
+    i = np.concatenate([pairs[:, 0] + 1, np.zeros(len(start), int)])
+    j = np.concatenate([pairs[:, 1] + 1, start + 1])
+    Q = np.vstack([anchor[None], P])
+    w = np.linalg.norm(Q[i] - Q[j], axis=1)
+    G = scipy.sparse.coo_matrix((w, (i, j)), shape=(n + 1, n + 1)).tocsr()
+    t = dijkstra(G, directed=False, indices=0)[1:]
+    seen = np.isfinite(t)
+    if float(t[seen].max()) < (k - 0.5) * spacing:
+        return None
+    t, R = t[seen], P[seen]
+    width = MEND_BIN * spacing
+    b = np.floor(t / width).astype(int)
+    used = np.unique(b)
+    centres = np.array([R[b == u].mean(axis=0) for u in used])
+    at = np.concatenate([[0.0], [float(t[b == u].mean()) for u in used]])
+    line = np.vstack([anchor[None], centres])
+    want = spacing * np.arange(1, k + 1)
+    return np.column_stack([np.interp(want, at, line[:, d]) for d in range(3)])
+
+
+def mend_ends(
+    nodes: np.ndarray,
+    cloud: np.ndarray,
+    spacing: float,
+    far: float,
+    most: int | None = None,
+    gain: float | None = None,
+) -> tuple[np.ndarray, int]:
+    """The chain ``nodes`` (N, 3), metres, with an end that went astray laid along the rope the
+    cloud (M, 3) shows past the rest of the chain, and how many of the cloud's points then lie
+    more than ``far`` metres from it (the mended chain's; the chain as it was when no mend
+    helps). Nodes and cloud in the same frame: the chain where its points lie.
+
+    A tracked end can come away from its rope and stay away: a strand carried over it drags its
+    nodes along, and CPD takes the points it left for outliers. The rest of the chain still
+    follows the rope, and the end's points are the ones it leaves unexplained. So, for each end
+    and each k up to ``most`` (default N // 5): drop the end's k nodes; take the points farther
+    than ``far`` from the rest of the chain that its new last node reaches by steps of at most
+    a spacing (the first step up to two: the end may pass under a strand there); lay the k
+    nodes along them a ``spacing`` apart (:func:`_regrow`). The k that leaves the fewest points
+    unexplained, the fewer nodes on a tie, is kept when it explains at least ``gain`` more points
+    than before (default half a node's worth, M / 2N: a mend must take up rope, not a few stray
+    points). The order along the rope and the spacing are kept; the nodes inside are not moved."""
+    X = np.asarray(nodes, dtype=np.float64)
+    Y = _finite_cloud(cloud)
+    N = len(X)
+    most = max(1, N // 5) if most is None else int(most)
+    spacing = positive("spacing", spacing)
+    far = positive("far", far)
+    if N < 4 or len(Y) == 0:
+        return X.copy(), 0
+    gain = 0.5 * len(Y) / N if gain is None else float(gain)
+    D = _segment_distances(Y, X)  # (M, N - 1)
+    # distance to the chain without its last k nodes (segments 0 .. N - 2 - k), and without its first k
+    to_head = np.minimum.accumulate(D, axis=1)  # [:, s]: segments 0 .. s
+    to_tail = np.minimum.accumulate(D[:, ::-1], axis=1)[:, ::-1]  # [:, s]: segments s .. N - 2
+    whole = to_head[:, -1]
+    best = X.copy()
+    for end in ("tail", "head"):
+        base = int(np.count_nonzero(whole > far))
+        pick, pick_u = None, base - gain + 1e-9
+        for k in range(1, min(most, N - 3) + 1):
+            if end == "tail":
+                kept_d, anchor, inner = to_head[:, N - 2 - k], best[N - 1 - k], best[: N - k]
+            else:
+                kept_d, anchor, inner = to_tail[:, k], best[k], best[k:]
+            loose = kept_d > far
+            grown = _regrow(anchor, Y[loose], spacing, k, spacing, 2.0 * spacing)
+            if grown is None:
+                continue
+            Z = np.vstack([inner, grown]) if end == "tail" else np.vstack([grown[::-1], inner])
+            to_grown = _segment_distances(Y, np.vstack([anchor[None], grown])).min(axis=1)
+            u = int(np.count_nonzero(np.minimum(kept_d, to_grown) > far))
+            if u < pick_u:
+                pick, pick_u = Z, u
+        if pick is not None:
+            best = pick
+            D = _segment_distances(Y, best)
+            to_head = np.minimum.accumulate(D, axis=1)
+            to_tail = np.minimum.accumulate(D[:, ::-1], axis=1)[:, ::-1]
+            whole = to_head[:, -1]
+    return best, int(np.count_nonzero(whole > far))

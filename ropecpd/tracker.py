@@ -62,7 +62,7 @@ from . import em
 from .checks import finite_rows
 from .fast import Float32EStep
 from .fast import augmented as _augmented
-from .initialize import ChainFit, _voxel_centroids, find_chain, resample_chain
+from .initialize import ChainFit, _voxel_centroids, find_chain, mend_ends, resample_chain
 from .perception import VIEW_POINTS, cross_section_spread, seen_camera, seen_radius
 from .self_crossings import HeldCrossing, keep_over_under
 
@@ -1124,6 +1124,33 @@ class Tracker:
             nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * r)
             fit = replace(fit, nodes=nodes)
         return fit
+
+    def mend(self, cloud: np.ndarray, far: float | None = None) -> tuple[np.ndarray, int]:
+        """The estimate with an end that went astray laid again along the rope the cloud shows
+        past the rest of the chain (:func:`ropecpd.initialize.mend_ends`), and how many of the
+        cloud's points then lie more than ``far`` metres from its seen surface; the tracker is
+        left as it is (to weigh against the estimate before starting from it). The chain is
+        compared with the cloud where its points lie (shifted towards the camera by the seen-half
+        bias where the camera and radius are known). far: default two radii (a node spacing
+        before the radius is known)."""
+        if self._state is None:
+            raise RuntimeError("the tracker has no estimate yet")
+        cfg = self.config
+        X = self._state.nodes
+        spacing = float(self._state.rest.sum()) / (cfg.n_nodes - 1)
+        r = self.radius
+        far = (2.0 * r if r is not None else spacing) if far is None else far
+        shift = None
+        if self._camera is not None and r is not None and cfg.view_offset > 0:
+            shift = _view_shift(X, self._camera, cfg.view_offset * r)
+        S = X if shift is None else X + shift
+        Z, left = mend_ends(S, cloud, spacing, far)
+        if shift is not None:  # the nodes laid again, back from the seen surface to the axis
+            moved = np.any(Z != S, axis=1)
+            out = X.copy()
+            out[moved] = (Z - _view_shift(Z, self._camera, cfg.view_offset * r))[moved]
+            Z = out
+        return Z, left
 
     # ---- per frame
 

@@ -84,3 +84,53 @@ def test_real_depth_cloud_matches_reference_nodes():
     ref = d["reference_nodes"].astype(float)
     fit = find_chain(d["points"], len(ref))
     assert chain_error(fit.nodes, ref) < 0.02
+
+
+def _laid_rope(n: int = 50) -> tuple[np.ndarray, np.ndarray, float]:
+    """A rope lying on the table in a bend: its (n, 3) nodes, a dense centreline and the spacing."""
+    t = np.linspace(0.0, 1.0, 3000)
+    curve = np.stack([0.5 * t, 0.12 * np.sin(3.0 * t), np.full_like(t, 0.008)], axis=1)
+    X = resample_chain(curve, n)
+    return X, curve, float(np.linalg.norm(np.diff(X, axis=0), axis=1).mean())
+
+
+def test_mend_ends_lays_an_end_dragged_off_its_rope_back_along_it():
+    from ropecpd.initialize import mend_ends
+
+    rng = np.random.default_rng(3)
+    X, curve, sp = _laid_rope()
+    cloud = tube_cloud(curve, 0.008, 3, rng) + rng.normal(0.0, 0.001, size=(len(curve) * 3, 3))
+    # the rope under another strand two spacings past node 43 is hidden from the camera
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+    s_node = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
+    hidden = np.repeat((s > s_node[43] + 0.3 * sp) & (s < s_node[43] + 1.3 * sp), 3)
+    cloud = cloud[~hidden]
+    # the last six nodes dragged off sideways, as a strand carried over the end takes them along
+    T = X.copy()
+    off = np.array([-0.4, 1.0, 0.0]) / np.hypot(0.4, 1.0)
+    T[44:] = X[43] + np.outer(np.arange(1, 7) * sp, off)
+    Z, left = mend_ends(T, cloud, sp, far=0.016)
+    assert np.array_equal(Z[:40], T[:40])  # the nodes inside are not moved
+    assert np.linalg.norm(Z - X, axis=1).max() < 0.5 * sp
+    assert left <= 0.01 * len(cloud)
+    # either end, numbered the other way
+    Z2, _ = mend_ends(T[::-1], cloud, sp, far=0.016)
+    assert np.linalg.norm(Z2[::-1] - X, axis=1).max() < 0.5 * sp
+
+
+def test_mend_ends_leaves_a_chain_on_its_rope_and_stray_points_alone():
+    from ropecpd.initialize import mend_ends
+
+    rng = np.random.default_rng(4)
+    X, curve, sp = _laid_rope()
+    cloud = tube_cloud(curve, 0.008, 3, rng)
+    Z, left = mend_ends(X, cloud, sp, far=0.016)
+    assert np.array_equal(Z, X) and left == 0
+    # a few stray points past an end are not rope to lay an end along
+    stray = X[-1] + np.array([0.02, 0.03, 0.0]) + rng.normal(0.0, 0.002, size=(4, 3))
+    Z, left = mend_ends(X, np.vstack([cloud, stray]), sp, far=0.016)
+    assert np.array_equal(Z, X) and left == 4
+    with pytest.raises(ValueError, match="spacing"):
+        mend_ends(X, cloud, 0.0, far=0.016)
+    Z, left = mend_ends(X, np.empty((0, 3)), sp, far=0.016)
+    assert np.array_equal(Z, X) and left == 0

@@ -735,3 +735,28 @@ def test_hidden_nodes_beside_the_hand_keep_within_the_ropes_reach_where_the_fit_
     assert gaps.max() <= spacing * 1.05
     assert np.abs(out[1:16, 1]).max() < 0.75 * 0.2  # drawn in from the fit's bulge
     assert np.linalg.norm(out[-1] - cloud[-1]) < 0.25 * spacing  # the end node at the rope's end
+
+
+def test_mend_lays_a_dragged_end_back_on_the_axis_from_the_seen_half_of_the_rope():
+    from clouds import Sampling, seen_half_cloud
+
+    t = np.linspace(0.0, 1.0, 400)
+    C = np.stack([0.5 * t, 0.12 * np.sin(3.0 * t), np.full_like(t, 0.008)], axis=1)
+    X = resample_chain(C, 50)
+    sp = float(np.linalg.norm(np.diff(X, axis=0), axis=1).mean())
+    eye = np.array([0.3, -0.4, 1.0])
+    cloud = seen_half_cloud(
+        C, eye, Sampling(noise=0.001, voxel=0.004, outliers=0.0), np.random.default_rng(5)
+    )
+    tr = ropecpd.Tracker(50, camera=tuple(eye), radius=0.008)
+    T = X.copy()
+    T[45:] = X[44] + np.outer(np.arange(1, 6) * sp, [0.0, 1.0, 0.0])
+    tr.reset(T)
+    Z, left = tr.mend(cloud)
+    assert np.array_equal(tr.nodes, T)  # the tracker is left as it is
+    assert np.array_equal(Z[:40], T[:40])
+    # on the axis, not on the seen surface: within a third of a spacing of the true nodes
+    assert np.linalg.norm(Z - X, axis=1).max() < sp / 3
+    assert left < 0.02 * len(cloud)
+    with pytest.raises(RuntimeError):
+        ropecpd.Tracker(50).mend(cloud)
