@@ -354,6 +354,10 @@ def _segment_distances(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     return np.sqrt(((P[:, None, :] - C) ** 2).sum(-1))
 
 
+MEND_POINTS = 4000
+"""Clouds larger than this are voxel-downsampled for :func:`mend_ends` (a quarter spacing, then
+coarser until they fit): its distances are points by segments."""
+
 MEND_BIN = 0.5
 """Width of the bins, in node spacings, in which :func:`mend_ends` averages the points it lays
 an end along (about a rope thickness: the points of one bin lie round one place on the rope)."""
@@ -417,7 +421,9 @@ def mend_ends(
     nodes along them a ``spacing`` apart (:func:`_regrow`). The k that leaves the fewest points
     unexplained, the fewer nodes on a tie, is kept when it explains at least ``gain`` more points
     than before (default half a node's worth, M / 2N: a mend must take up rope, not a few stray
-    points). The order along the rope and the spacing are kept; the nodes inside are not moved."""
+    points). The order along the rope and the spacing are kept; the nodes inside are not moved.
+    Clouds of more than ``MEND_POINTS`` points are voxel-downsampled first (the count returned
+    is then of voxels)."""
     X = np.asarray(nodes, dtype=np.float64)
     Y = _finite_cloud(cloud)
     N = len(X)
@@ -426,6 +432,10 @@ def mend_ends(
     far = positive("far", far)
     if N < 4 or len(Y) == 0:
         return X.copy(), 0
+    size = 0.25 * spacing
+    while len(Y) > MEND_POINTS:
+        Y = _voxel_centroids(Y, size)
+        size *= 1.5
     gain = 0.5 * len(Y) / N if gain is None else float(gain)
     D = _segment_distances(Y, X)  # (M, N - 1)
     # distance to the chain without its last k nodes (segments 0 .. N - 2 - k), and without its first k

@@ -134,3 +134,18 @@ def test_mend_ends_leaves_a_chain_on_its_rope_and_stray_points_alone():
         mend_ends(X, cloud, 0.0, far=0.016)
     Z, left = mend_ends(X, np.empty((0, 3)), sp, far=0.016)
     assert np.array_equal(Z, X) and left == 0
+
+
+def test_mend_ends_on_a_huge_cloud_downsamples_and_still_mends():
+    from ropecpd.initialize import MEND_POINTS, mend_ends
+
+    rng = np.random.default_rng(6)
+    X, curve, sp = _laid_rope()
+    cloud = tube_cloud(curve, 0.008, 60, rng)  # 180,000 points
+    T = X.copy()
+    T[45:] = X[44] + np.outer(np.arange(1, 6) * sp, [0.0, 1.0, 0.0])
+    Z, left = mend_ends(T, np.vstack([cloud, [[np.nan, 0.0, 0.0]]]), sp, far=0.016)  # a NaN row is dropped
+    assert np.linalg.norm(Z - X, axis=1).max() < 0.5 * sp
+    assert left < 0.02 * MEND_POINTS  # counted over the voxels
+    with pytest.raises(ValueError):
+        mend_ends(T, np.zeros((10, 2)), sp, far=0.016)
