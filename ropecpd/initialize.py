@@ -331,22 +331,8 @@ def _along(P: np.ndarray, W: np.ndarray, width: float) -> tuple[np.ndarray, np.n
     return np.maximum(t, 0.0), keep, polyline_distance(P, W)
 
 
-def polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """(K,) distance of each point of P (K, D) to the polyline through X (N, D)."""
-    A, B = X[:-1], X[1:]
-    AB = B - A
-    L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-18)
-    best = np.full(len(P), np.inf)
-    for lo in range(0, len(P), 4096):
-        Q = P[lo : lo + 4096]
-        u = np.clip(((Q[:, None, :] - A[None]) * AB[None]).sum(-1) / L2, 0.0, 1.0)
-        C = A[None] + u[..., None] * AB[None]
-        best[lo : lo + 4096] = np.sqrt(((Q[:, None, :] - C) ** 2).sum(-1).min(axis=1))
-    return best
-
-
 def _segment_distances(P: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """(K, N - 1) distance of each point of P (K, 3) to each segment of the chain X (N, 3)."""
+    """(K, N - 1) distance of each point of P (K, D) to each segment of the chain X (N, D)."""
     A, AB = X[:-1], np.diff(X, axis=0)
     L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-18)
     u = np.clip(np.einsum("ksd,sd->ks", P[:, None, :] - A[None], AB) / L2, 0.0, 1.0)
@@ -354,9 +340,24 @@ def _segment_distances(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     return np.sqrt(((P[:, None, :] - C) ** 2).sum(-1))
 
 
+def polyline_distance(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(K,) distance of each point of P (K, D) to the polyline through X (N, D)."""
+    best = np.empty(len(P))
+    for lo in range(0, len(P), 4096):
+        best[lo : lo + 4096] = _segment_distances(P[lo : lo + 4096], X).min(axis=1)
+    return best
+
+
 MEND_POINTS = 4000
 """Clouds larger than this are voxel-downsampled for :func:`mend_ends` (a quarter spacing, then
 coarser until they fit): its distances are points by segments."""
+
+
+def _without_ends(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """From D (M, N - 1), points by segments of a chain: (M, N - 1) each point's distance to
+    segments 0 .. s, and to segments s .. N - 2 (the chain without its last, or first, nodes)."""
+    return np.minimum.accumulate(D, axis=1), np.minimum.accumulate(D[:, ::-1], axis=1)[:, ::-1]
+
 
 MEND_BIN = 0.5
 """Width of the bins, in node spacings, in which :func:`mend_ends` averages the points it lays
@@ -437,10 +438,9 @@ def mend_ends(
         Y = _voxel_centroids(Y, size)
         size *= 1.5
     gain = 0.5 * len(Y) / N if gain is None else float(gain)
-    D = _segment_distances(Y, X)  # (M, N - 1)
-    # distance to the chain without its last k nodes (segments 0 .. N - 2 - k), and without its first k
-    to_head = np.minimum.accumulate(D, axis=1)  # [:, s]: segments 0 .. s
-    to_tail = np.minimum.accumulate(D[:, ::-1], axis=1)[:, ::-1]  # [:, s]: segments s .. N - 2
+    # distance to the chain without its last k nodes (to_head[:, N - 2 - k]) and without its
+    # first k (to_tail[:, k])
+    to_head, to_tail = _without_ends(_segment_distances(Y, X))
     whole = to_head[:, -1]
     best = X.copy()
     for end in ("tail", "head"):
@@ -456,14 +456,12 @@ def mend_ends(
             if grown is None:
                 continue
             Z = np.vstack([inner, grown]) if end == "tail" else np.vstack([grown[::-1], inner])
-            to_grown = _segment_distances(Y, np.vstack([anchor[None], grown])).min(axis=1)
+            to_grown = polyline_distance(Y, np.vstack([anchor[None], grown]))
             u = int(np.count_nonzero(np.minimum(kept_d, to_grown) > far))
             if u < pick_u:
                 pick, pick_u = Z, u
         if pick is not None:
             best = pick
-            D = _segment_distances(Y, best)
-            to_head = np.minimum.accumulate(D, axis=1)
-            to_tail = np.minimum.accumulate(D[:, ::-1], axis=1)[:, ::-1]
+            to_head, to_tail = _without_ends(_segment_distances(Y, best))
             whole = to_head[:, -1]
     return best, int(np.count_nonzero(whole > far))
