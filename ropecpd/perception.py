@@ -560,12 +560,28 @@ def view_scores(
     """
     if (directions is None) == (eyes is None):
         raise ValueError("give either directions or eyes")
+    return _view_scores(_view_geometry(nodes, points, keep), directions, eyes)
+
+
+def _view_geometry(nodes: npt.ArrayLike, points: npt.ArrayLike, keep: float) -> tuple:
+    """What :func:`view_scores` reads off one frame whatever the camera: (nodes (N, 3), points
+    (M, 3) beside them, at most ``VIEW_POINTS``, their offsets from the chain, its tangents
+    there, their nodes, offsets along the rope, squared offsets across it, the (N, M) one-hot
+    of the points' nodes). ValueError where too few points lie across the rope."""
     X, Y, off, T, node = _beside(nodes, points, keep, 8, "too few points across the rope to see its side")
     if len(Y) > VIEW_POINTS:
         pick = np.linspace(0, len(Y) - 1, VIEW_POINTS).round().astype(np.int64)
         Y, off, T, node = Y[pick], off[pick], T[pick], node[pick]
     along = np.einsum("md,md->m", off, T)
     across2 = np.einsum("md,md->m", off, off) - along**2
+    onehot = np.zeros((len(X), len(Y)))
+    onehot[node, np.arange(len(Y))] = 1.0
+    return X, Y, off, T, node, along, across2, onehot
+
+
+def _view_scores(geometry: tuple, directions: npt.ArrayLike | None, eyes: npt.ArrayLike | None) -> FloatArray:
+    """:func:`view_scores` of one frame's :func:`_view_geometry` for the candidate cameras."""
+    _, Y, off, T, node, along, across2, onehot = geometry
     if directions is not None:
         D = _as_points(directions, "directions")
         D = D / np.maximum(np.linalg.norm(D, axis=1, keepdims=True), 1e-12)
@@ -580,8 +596,6 @@ def view_scores(
     w = np.sqrt(np.maximum(1.0 - td**2, 0.0))
     h = (od - td * along[:, None]) / np.maximum(w, 1e-6)
     x2 = np.maximum(across2[:, None] - h**2, 0.0)
-    onehot = np.zeros((len(X), len(Y)))
-    onehot[node, np.arange(len(Y))] = 1.0
     count = np.maximum(onehot @ w, 1e-12)
 
     def about_node(a: FloatArray) -> FloatArray:
@@ -619,26 +633,25 @@ def seen_camera(
     radius read off it (:func:`seen_radius`), which is what a tracker needs the camera for.
     """
     coarse = _sphere_directions(VIEW_DIRECTIONS // 4)
-    used: list[tuple[FloatArray, FloatArray]] = []
-    total = np.zeros(len(coarse))
+    used = []  # each frame's _view_geometry, read once for all the candidates
     for nodes, points in frames:
         try:
-            total += view_scores(nodes, points, directions=coarse, keep=keep)
+            used.append(_view_geometry(nodes, points, keep))
         except ValueError:
             continue
-        used.append((_as_points(nodes, "nodes"), _as_points(points)))
     if not used:
         return None
+    total = sum(_view_scores(g, coarse, None) for g in used)
     # then the finer directions about the coarse best
     D = _sphere_directions(VIEW_DIRECTIONS)
     D = D[D @ coarse[int(np.argmin(total))] >= np.cos(np.radians(12.0))]
-    mean = sum(view_scores(X, Y, directions=D, keep=keep) for X, Y in used) / len(used)
+    mean = sum(_view_scores(g, D, None) for g in used) / len(used)
     k = int(np.argmin(mean))
     if mean[k] > VIEW_CONFIDENT:
         return None
     d = D[k]
-    centre = np.mean([X.mean(axis=0) for X, _ in used], axis=0)
-    tangents = np.concatenate([np.diff(X, axis=0) for X, _ in used])
+    centre = np.mean([g[0].mean(axis=0) for g in used], axis=0)
+    tangents = np.concatenate([np.diff(g[0], axis=0) for g in used])
     tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
     spread, axes = np.linalg.eigh(tangents.T @ tangents / len(tangents))
     if 1.0 - spread[-1] < VIEW_BENT:  # along the rope the clouds say nothing: square to it
@@ -647,8 +660,8 @@ def seen_camera(
     near = D[D @ d >= np.cos(np.radians(15.0))]
     eyes = (centre + np.geomspace(0.25, 20.0, 12)[:, None, None] * near[None]).reshape(-1, 3)
     score = np.zeros(len(eyes))
-    for X, Y in used:
-        score += view_scores(X, Y, eyes=eyes, keep=keep)
+    for g in used:
+        score += _view_scores(g, None, eyes)
     score /= len(used)
     best = int(np.argmin(score))
     if score[best] > mean[k]:
