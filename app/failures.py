@@ -21,8 +21,11 @@ the trial started from:
 The planner must flag each instead of acting: best similarity to every taught step below 80 %,
 or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
 a recovery then too), or, for a failure that strikes while a step runs, the loop finding that
-step astray (``app.loop.astray``: the rope not where the step's warp was to leave it; the next
-decision then runs that step again or a recovery, or asks for one); ``flagged_by`` says which.
+step astray (``app.loop.astray``: the rope, or one of its ends, not where the step's warp was to
+leave it; the next decision then runs that step again or a recovery, or asks for one), or, for
+one that strikes between decisions, the loop finding the rope disturbed (``app.loop.disturbed``:
+moved since the last step left it, with no arm holding it; the decision then chooses only among
+the steps already run and the recoveries, or asks for one); ``flagged_by`` says which.
 The first time a kind is flagged, a scripted operator teaches a recovery through the console's
 teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state the failed step
 should have reached (slip, miss) or the start of the step about to run (knock); each grasps the node
@@ -428,8 +431,16 @@ def assess(
     # astray: the step the failure struck left the rope off course (``app.loop.astray``), and the
     # loop said so: the decision after it ran that step again or a recovery, or asked for one
     strayed = later and bool(struck.astray)
-    flagged = low or asked or strayed
-    out["flagged_by"] = "similarity" if low else ("astray" if strayed else ("crossings" if asked else None))
+    # disturbed: the rope had moved since the decision before left it, with no arm holding it
+    # (``app.loop.disturbed``), and the decision chose only among the steps already run and the
+    # recoveries, or asked for a recovery
+    moved = bool(first.disturbed)
+    flagged = low or asked or strayed or moved
+    out["flagged_by"] = (
+        "similarity"
+        if low
+        else ("astray" if strayed else ("disturbed" if moved else ("crossings" if asked else None)))
+    )
     chose_recovery = first.step in recovery_names and first.kind == "recovery"
     # retried: a slipped or missed step chosen again at once (the planner saw it undone, and ran
     # it again rather than asking); flagged too when the loop found the step astray
@@ -450,6 +461,9 @@ def assess(
     out["had_recovery"] = had_recovery
     out["taught"] = injector.outcome.get("taught")
     out["recovered_automatically"] = bool(had_recovery and chose_recovery and result.success)
+    # recovered with no help, whichever way: after its kind's one recovery was taught, the failure
+    # was detected and the task done with nothing taught (its recovery run, or the step again)
+    out["recovered_unaided"] = bool(had_recovery and out["detected"] and result.success and not out["taught"])
     out["capped"] = any(s.status == "capped" for s in result.steps)
     return out
 
@@ -502,8 +516,10 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
     goal check after the last step found the rope not at the goal), detected (flagged, answered
     by its recovery, retried or caught at the goal), missed, absorbed (missed, but the trial
     succeeded all the same), recoveries taught, repeats after a recovery was taught and how many
-    of those were recovered with no help, and trials stopped at the cap on recovery moves
-    (``capped``)."""
+    of those were recovered by it (``recovered_automatically``: the taught recovery chosen, the
+    task done) and with no help at all (``recovered_unaided``: detected, the task done with
+    nothing taught, by the recovery or by the step run again), and trials stopped at the cap on
+    recovery moves (``capped``)."""
     inj = [r.injected for r in results if r.injected and r.injected.get("flagged") is not None]
     repeats = [x for x in inj if x["had_recovery"]]
     out: dict[str, Any] = {
@@ -517,16 +533,27 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         "recoveries_taught": sum(1 for x in inj if x.get("taught")),
         "repeats_after_recovery": len(repeats),
         "recovered_automatically": sum(x["recovered_automatically"] for x in repeats),
+        "recovered_unaided": sum(x.get("recovered_unaided", False) for x in repeats),
         "capped": sum(x["capped"] for x in inj),
     }
     out["flagged_by"] = {
-        why: sum(x.get("flagged_by") == why for x in inj) for why in ("similarity", "crossings", "astray")
+        why: sum(x.get("flagged_by") == why for x in inj)
+        for why in ("similarity", "crossings", "astray", "disturbed")
     }
     out["flagged_rate"] = out["flagged"] / len(inj) if inj else 0.0
     out["recovered_rate"] = out["recovered_automatically"] / len(repeats) if repeats else 0.0
+    out["unaided_rate"] = out["recovered_unaided"] / len(repeats) if repeats else 0.0
     by_kind: dict[str, dict[str, int]] = {}
     for x in inj:
-        zero = {"injected": 0, "flagged": 0, "retried": 0, "absorbed": 0, "repeats": 0, "recovered": 0}
+        zero = {
+            "injected": 0,
+            "flagged": 0,
+            "retried": 0,
+            "absorbed": 0,
+            "repeats": 0,
+            "recovered": 0,
+            "unaided": 0,
+        }
         k = by_kind.setdefault(x["kind"], zero)
         k["injected"] += 1
         k["flagged"] += int(x["flagged"])
@@ -534,5 +561,6 @@ def count(results: list[TrialResult]) -> dict[str, Any]:
         k["absorbed"] += int(x.get("absorbed", False))
         k["repeats"] += int(x["had_recovery"])
         k["recovered"] += int(x["recovered_automatically"])
+        k["unaided"] += int(x.get("recovered_unaided", False))
     out["by_kind"] = by_kind
     return out

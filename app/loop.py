@@ -45,7 +45,7 @@ from app.cell import (
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
-from ropecpd.planner import Planner, crossing_conflicts, off_course, sure_crossings
+from ropecpd.planner import Planner, crossing_conflicts, ends_off, off_course, sure_crossings
 from ropecpd.similarity import TemplateSet, rope_length
 from server.library import TRACKERS, Failure, Library, LibraryError, Plan
 
@@ -150,6 +150,13 @@ class StepReport:
     (``ropecpd.planner.off_course``)."""
     astray: Astray | None = None
     """The step went astray (``astray``): the next decision runs it again or a recovery."""
+    ends_off: np.ndarray | None = None
+    """(2,) for a taught step that ran: how far the rope's ends lie from where it should have
+    left them, metres (``ropecpd.planner.ends_off``)."""
+    disturbed: Disturbed | None = None
+    """The rope had moved, with no arm holding it, since the decision before this one left it
+    (``disturbed``): this decision chose only among the steps already run and the recoveries,
+    or needed a recovery."""
 
     @property
     def failure_id(self) -> str | None:
@@ -188,7 +195,11 @@ def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
     crowds, as in a knot, and a warp can shrink one, but neither lengthens it) (None: on
     course). A slip that leaves the carry half made, a grasp on the wrong strand, a rope the
     move dragged along behind it; the next decision then runs the step again or a recovery,
-    never the step after it as if it had worked (``Repeater.following``)."""
+    never the step after it as if it had worked (``Repeater.following``).
+
+    The rope's ends are not checked apart (``StepReport.ends_off`` reports them): on the knot,
+    ``tail-round`` runs that went on to tie leave the tail end 5.2-6.5 cm from its expected
+    place (65000-65019), as far as one that lays it 8 cm to the side (4.1-6.3 cm, 67100-67111)."""
     off = np.asarray(off, dtype=float)
     if len(off) < OFF_COURSE_NODES:
         return None
@@ -196,6 +207,43 @@ def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
     limit = OFF_COURSE_SPACINGS * spacing
     d = float(np.sort(off)[-OFF_COURSE_NODES])
     return Astray(step, d, limit, int(np.argmax(off))) if d > limit else None
+
+
+@dataclass(frozen=True)
+class Disturbed:
+    """The rope moved between two decisions with no arm holding it (``disturbed``): since
+    ``after`` left it, ``OFF_COURSE_NODES`` of its nodes moved ``distance`` metres or more
+    (more than ``limit``), the farthest ``node``."""
+
+    after: str
+    distance: float
+    limit: float
+    node: int
+
+    @property
+    def text(self) -> str:
+        return (
+            f"the rope moved {100 * self.distance:.1f} cm (around node {self.node}) since {self.after} "
+            f"left it, with no arm holding it (more than {100 * self.limit:.1f} cm counts as disturbed)"
+        )
+
+
+def disturbed(after: str, left: np.ndarray, nodes: np.ndarray) -> Disturbed | None:
+    """Whether the rope ``nodes`` (N, 3), as tracked when a decision is made, has moved from
+    where the decision before left it, ``left`` (N, 3), tracked once the arms had cleared the
+    view: ``OFF_COURSE_NODES`` nodes of ``left`` farther than ``OFF_COURSE_SPACINGS`` node
+    spacings from the rope now (``ropecpd.planner.off_course``, blind to the chain's numbering,
+    which can slide along the rope when a tracker re-acquires it) (None: it lies where it was
+    left). Nothing moves the rope between decisions but the world: something knocked it, it
+    slid off an edge, someone moved it. The decision then chooses only among the steps already
+    run and the recoveries, or asks for a recovery (``Repeater.following``), instead of going on
+    with the task as if the step's work were still there."""
+    off = off_course(left, nodes)
+    if len(off) < OFF_COURSE_NODES:
+        return None
+    limit = OFF_COURSE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in (left, nodes))
+    d = float(np.sort(off)[-OFF_COURSE_NODES])
+    return Disturbed(after, d, limit, int(np.argmax(off))) if d > limit else None
 
 
 @dataclass(frozen=True)
@@ -468,6 +516,16 @@ class Repeater:
         self.on_course: str | None = None
         """The taught step that ran last and left the rope where its warp was to (not astray);
         the next decision tries the step after it first (``following``)."""
+        self.watching = False
+        """A run of the whole task is under way (``run_task``): what a decision leaves is kept
+        in ``left``."""
+        self.left: tuple[str, np.ndarray] | None = None
+        """In a run of the task (``run_task``): the scenario that ran last and the rope as
+        tracked once the view cleared after it; the next decision checks that the rope still
+        lies there (``disturbed``)."""
+        self.disturbed: Disturbed | None = None
+        """The rope moved since the last decision left it (``disturbed``): the decision being
+        made chooses only among the steps already run and the recoveries (``following``)."""
 
     def stop(self) -> None:
         """Stop a running step or task from any thread: the cell stops the arms within a control
@@ -487,6 +545,7 @@ class Repeater:
         self.checks = []
         self.astray = None
         self.on_course = None
+        self.left = self.disturbed = None
 
     @property
     def end(self) -> GoalCheck | None:
@@ -553,6 +612,7 @@ class Repeater:
         """The library's decision on the rope as the camera sees it now, and the frame it was made
         on (``plan`` without the warp, the reach fitting and the ``on_plan`` hook)."""
         obs = self.station.observe()
+        self.disturbed = None if self.left is None else disturbed(*self.left, obs.nodes)
         try:
             plan = self._decision_on(task, obs, record=False)
             if plan.needs_recovery and plan.crossed:
@@ -577,20 +637,28 @@ class Repeater:
         kw = {"cloud": obs.cloud.points, "grid": (*table.corners(), GRID_SPACING)}
         plan = None
         among = self.following(task)
+        if self.disturbed is not None:  # back to a step already run, or a recovery; never on
+            if among:
+                plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
+                if not plan.needs_recovery:
+                    return plan
+            if plan is None:
+                plan = self.library.plan(task, obs.nodes, record_failure=False, **kw)
+            return self._needs_plan(plan, obs, record, self.disturbed.text)
         if among is not None:
             plan = self.library.plan(task, obs.nodes, record_failure=False, among=among, **kw)
             if self.astray is not None:  # the step again or a recovery; nothing else will do
-                return self._astray_plan(plan, obs, record) if plan.needs_recovery else plan
+                return self._needs_plan(plan, obs, record, self.astray.text) if plan.needs_recovery else plan
         if plan is None or plan.needs_recovery:
             plan = self.library.plan(task, obs.nodes, record_failure=record, **kw)
         return plan
 
-    def _astray_plan(self, plan: Plan, obs: Observation, record: bool) -> Plan:
-        """A decision after a step that went astray that found neither the step nor a recovery
-        like the rope: it needs a recovery, and says why (kept as a failure with ``record``)."""
-        assert self.astray is not None
-        reason = f"{self.astray.text}, and {plan.reason}" if plan.reason else self.astray.text
-        plan = replace(plan, reason=reason, crossed=False)
+    def _needs_plan(self, plan: Plan, obs: Observation, record: bool, why: str) -> Plan:
+        """A decision that found none of the scenarios it may choose from like the rope (after a
+        step that went astray: neither the step nor a recovery; after a disturbance: no
+        recovery): it needs a recovery, and says why (kept as a failure with ``record``)."""
+        reason = f"{why}, and {plan.reason}" if plan.reason else why
+        plan = replace(plan, reason=reason, crossed=False, needs_recovery=True, expected=None)
         if not record:
             return plan
         return replace(
@@ -620,12 +688,20 @@ class Repeater:
         skip); None otherwise: every scenario, the most similar chosen (eq. 12). After a taught
         step that went astray (``astray``), that step and the recoveries, and nothing else: when
         none of them reaches the threshold the decision needs a recovery (``_decision_on``).
+        After the rope moved between decisions with no arm holding it (``disturbed``), the
+        steps up to the one that ran last (the world may have undone its work, or an earlier
+        one's) and the recoveries, never a step further on: when none of them reaches the
+        threshold the decision needs a recovery (``_decision_on``).
         After a taught step that ran on course (``on_course``, ``FOLLOW_ON_COURSE``), the task's
         next step: the rope lies where that step's warp was to leave it, which is the next
         step's start carried onto the table, so a step further on that looks as like the rope
         in plan (the knot's ``tuck`` after ``tail-round``, ``over-tail`` not yet run) is not
         run in its place."""
         t = self.library.task(task)
+        if self.disturbed is not None:
+            names = [s.name for s in t.steps]
+            k = names.index(self.disturbed.after) if self.disturbed.after in names else -1
+            return names[: k + 1] + [s.name for s in t.recoveries]
         if self.astray is not None:
             return [self.astray.step] + [s.name for s in t.recoveries]
         if self.on_course is not None and self.FOLLOW_ON_COURSE:
@@ -738,7 +814,9 @@ class Repeater:
         if self.before_plan is not None:
             self.before_plan(k)
         rp = self.plan(task)
-        self.astray = self.on_course = None  # they have had their say in this decision
+        moved = self.disturbed
+        self.astray = self.on_course = self.disturbed = None  # they have had their say in this decision
+        self.left = None
         if rp.plan.needs_recovery:
             if self.on_failure is not None and self.on_failure(rp):
                 report = StepReport(
@@ -758,14 +836,19 @@ class Repeater:
                 self._progress(task, "clearing", rp)
                 self.clear_view()
                 seen = self.station.latest
+                if report.status == "done" and seen is not None and self.watching:
+                    self.left = (rp.plan.step, seen.nodes.copy())
                 if report.status == "done" and rp.plan.expected is not None and seen is not None:
                     off = off_course(rp.plan.expected, seen.nodes)
+                    ends = ends_off(rp.plan.expected, seen.nodes)
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
                     self.astray = astray(rp.plan.step, off, *ropes)
                     self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
                     detail = report.detail + (f"; {self.astray.text}" if self.astray else "")
-                    report = replace(report, off_course=off, astray=self.astray, detail=detail)
-        report = replace(report, seconds=time.perf_counter() - t0)
+                    report = replace(report, off_course=off, ends_off=ends, astray=self.astray, detail=detail)
+        report = replace(report, seconds=time.perf_counter() - t0, disturbed=moved)
+        if moved is not None:
+            report = replace(report, detail=f"{moved.text}; {report.detail}" if report.detail else moved.text)
         if self.after_step is not None:
             self.after_step(report)
         return report
@@ -797,6 +880,14 @@ class Repeater:
         and a run that asked would count it as a failure; the check reports it (``end``)."""
         self.begin()
         self.track_for(task)
+        self.watching = True
+        try:
+            return self._run_task(task, max_steps)
+        finally:
+            self.watching = False
+            self.left = None
+
+    def _run_task(self, task: str, max_steps: int | None) -> list[StepReport]:
         t = self.library.task(task)
         steps = t.steps
         last = steps[-1].name if steps else None

@@ -85,6 +85,12 @@ class StepRecord:
     from the rope tracked after it, metres (``app.loop.StepReport.off_course``)."""
     astray: str = ""
     """Why the step counts as gone astray (``app.loop.astray``; "" when it did not)."""
+    ends_off: list[float] | None = None
+    """A taught step that ran: how far the rope's ends lie from where it should have left them,
+    metres (``app.loop.StepReport.ends_off``)."""
+    disturbed: str = ""
+    """Why the rope counts as moved since the decision before left it, with no arm holding it
+    (``app.loop.disturbed``; "" when it had not)."""
 
     @staticmethod
     def of(report: StepReport) -> StepRecord:
@@ -100,6 +106,8 @@ class StepRecord:
             seconds=report.seconds,
             off_course=None if off is None else [round(float(v), 4) for v in off],
             astray=report.astray.text if report.astray is not None else "",
+            ends_off=None if report.ends_off is None else [round(float(v), 4) for v in report.ends_off],
+            disturbed=report.disturbed.text if report.disturbed is not None else "",
         )
 
 
@@ -572,8 +580,9 @@ def print_summary(s: dict[str, Any]) -> None:
             f"{c.get('caught_at_goal', 0)} caught at the goal, "
             f"{c['detected']} detected, {c['missed']} missed ({c.get('absorbed', 0)} of them with the task "
             f"done all the same); {c['recoveries_taught']} recoveries taught; "
-            f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered "
-            f"automatically; {c['capped']} stopped at the cap on recovery moves"
+            f"{c['recovered_automatically']} of {c['repeats_after_recovery']} repeats recovered by "
+            f"their taught recovery, {c.get('recovered_unaided', 0)} with no help at all; "
+            f"{c['capped']} stopped at the cap on recovery moves"
         )
     print(f"  recordings: {s.get('recordings', '')}")
 

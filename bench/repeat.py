@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         flagged = f"{c['flagged_rate']:.0%} ({c['flagged']}/{c['injected']})"
         by = ", ".join(f"{k} {v}" for k, v in c.get("flagged_by", {}).items())
         row(
-            f"failures flagged (< 80 %, crossings, or the step astray: {by or 'none'})",
+            f"failures flagged (< 80 %, crossings, the step astray or the rope disturbed: {by or 'none'})",
             flagged,
             f">= {FLAGGED_TARGET:.0%}",
             c["flagged_rate"] >= FLAGGED_TARGET,
@@ -186,10 +186,16 @@ def main(argv: list[str] | None = None) -> int:
         row("recoveries taught (scripted)", f"{c['recoveries_taught']}", "", None)
         row("stopped at the cap on recovery moves", f"{c['capped']}", "", None)
         row(
-            "repeats recovered without help",
+            "repeats recovered by their taught recovery",
             f"{c['recovered_rate']:.0%} ({c['recovered_automatically']}/{c['repeats_after_recovery']})",
             f">= {RECOVERED_TARGET:.0%}",
             c["recovered_rate"] >= RECOVERED_TARGET,
+        )
+        row(
+            "repeats recovered with no help (the recovery or the step again)",
+            f"{c['unaided_rate']:.0%} ({c['recovered_unaided']}/{c['repeats_after_recovery']})",
+            f">= {RECOVERED_TARGET:.0%}",
+            c["unaided_rate"] >= RECOVERED_TARGET,
         )
         t = s["seconds_per_trial"]
         secs = f"{t['mean']:.1f} / {t['max']:.1f} s"
@@ -197,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         for kind, k in c["by_kind"].items():
             print(
                 f"    {kind}: injected {k['injected']}, flagged {k['flagged']}, retried {k['retried']}, "
-                f"absorbed {k.get('absorbed', 0)}, repeats {k['repeats']}, recovered {k['recovered']}"
+                f"absorbed {k.get('absorbed', 0)}, repeats {k['repeats']}, recovered {k['recovered']} "
+                f"({k.get('unaided', 0)} with no help)"
             )
         print(f"    recordings: {s['recordings']}")
     if args.json:

@@ -190,6 +190,21 @@ def off_course(expected: np.ndarray, tracked: np.ndarray) -> np.ndarray:
     return polyline_distance(E, T)
 
 
+def ends_off(expected: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+    """(2,) how far the first and the last node of ``expected`` (N, 3) lie from the ends of the
+    chain ``tracked`` (M, 3), metres, each end paired with the tracked end nearer it: first
+    with first and last with last, or the other way round, whichever pairing is nearer in all.
+
+    What ``off_course`` does not see: an end laid to the side of its place, onto or beside
+    another strand, lies near the tracked rope all the same. The chain's ends are the rope's
+    ends however its nodes slide along it, so they can be compared directly."""
+    E = as_points("expected", expected, dims=(3,), min_points=2)
+    T = as_points("tracked", tracked, dims=(3,), min_points=2)
+    same = np.linalg.norm(E[[0, -1]] - T[[0, -1]], axis=1)
+    turned = np.linalg.norm(E[[0, -1]] - T[[-1, 0]], axis=1)
+    return same if same.sum() <= turned.sum() else turned
+
+
 def _sampled(tr: Trajectory, spacing: float | None) -> Trajectory:
     """``tr`` sampled every ``spacing`` metres (``Trajectory.sample``; None: ``tr`` itself), so
     that the warp carries the path between waypoints too (``warp_trajectory``'s ``spacing``) and

@@ -348,3 +348,70 @@ def test_a_step_the_rope_slips_out_of_is_astray_and_never_followed_by_the_next(t
     assert second.step == "fold-left" or (
         second.status == "needs_recovery" and "from where it should lie" in second.detail
     ), (second.step, second.status, second.detail)
+
+
+def test_the_ends_are_compared_with_the_tracked_chains_ends_whatever_its_numbering() -> None:
+    """``ends_off`` pairs each end of where the step should have left the rope with the tracked
+    chain's end nearer it (either numbering): an end folded back beside the rope reads far off
+    though every node of it lies near some part of the tracked rope."""
+    from ropecpd.planner import ends_off, off_course
+
+    s = np.linspace(0.0, 1.0, 50)
+    expected = np.c_[s, np.zeros_like(s), np.zeros_like(s)]
+    assert np.allclose(ends_off(expected, expected[::-1]), 0.0)
+    tracked = expected.copy()
+    tracked[-4:] = expected[-8:-4][::-1] + [0.0, 0.01, 0.0]  # the end folded back beside the rope
+    assert off_course(expected, tracked).max() < 0.1
+    e = ends_off(expected, tracked)
+    assert e[0] == pytest.approx(0.0) and e[1] > 0.1
+    e = ends_off(expected, tracked[::-1])
+    assert e[0] == pytest.approx(0.0) and e[1] > 0.1
+    with pytest.raises(ValueError):
+        ends_off(expected[:1], tracked)
+
+
+def test_a_rope_that_moved_between_decisions_is_disturbed_and_a_still_one_is_not() -> None:
+    """``disturbed``: three nodes of where the last decision left the rope farther than 2.5
+    spacings from the rope now; the same rope renumbered from the other end, or tracked again
+    with a few millimetres of noise, is where it was left."""
+    from app.loop import disturbed
+
+    s = np.linspace(0.0, 1.0, 50)
+    left = np.c_[s, 0.1 * np.sin(3 * s), np.zeros_like(s)]
+    rng = np.random.default_rng(0)
+    assert disturbed("bend", left, left[::-1] + rng.normal(0.0, 0.003, left.shape)) is None
+    knocked = left.copy()
+    knocked[20:35, 1] += 0.15 * np.cos(np.linspace(-1.2, 1.2, 15)) ** 2
+    d = disturbed("bend", left, knocked)
+    assert d is not None and 20 <= d.node < 35 and d.distance > d.limit
+    assert "since bend left it, with no arm holding it" in d.text
+
+
+def test_a_rope_knocked_between_two_steps_is_not_taken_on_as_if_nothing_happened(trial: repeat.Trial) -> None:
+    """Something sweeps the rope's middle across the table after z_shape's first fold, before
+    the second is planned: the loop finds the rope disturbed (``Repeater.disturbed``: not where
+    the fold left it) and the decision chooses only among the first fold and the recoveries, or
+    asks for a recovery saying why; never the second fold. In a run where nothing touches it, no
+    decision is disturbed."""
+    from app import failures
+
+    cell, station, library = trial.cell, trial.station, trial.library
+    repeat.lay_trial_rope(cell, 5)
+    station.restart_tracking()
+    reports = Repeater(station, library).run_task("z_shape")
+    assert [r.status for r in reports] == ["done", "done"]
+    assert all(r.disturbed is None for r in reports)
+
+    def knock(k: int) -> None:
+        if k == 1:
+            failures.knock(cell)
+            settle(station)
+
+    repeat.lay_trial_rope(cell, 5)
+    station.restart_tracking()
+    reports = Repeater(station, library, before_plan=knock).run_task("z_shape", max_steps=2)
+    assert reports[0].disturbed is None
+    second = reports[1]
+    assert second.disturbed is not None, [r.detail for r in reports]
+    assert "with no arm holding it" in second.detail
+    assert second.step != "fold-right" or second.status == "needs_recovery", second.detail

@@ -357,3 +357,49 @@ def test_runs_started_in_the_same_second_get_folders_of_their_own(
     a, b, c = (repeat._run_folder("knot", None) for _ in range(3))
     assert a.name == "repeat-knot-20261224-000000" and b.name == a.name + "-2" and c.name == a.name + "-3"
     assert all(p.is_dir() for p in (a, b, c))
+
+
+def test_a_knock_the_loop_found_the_rope_disturbed_by_counts_as_flagged() -> None:
+    """A knock whose decision found the rope moved since the step before left it (``disturbed``)
+    is flagged by that even where a step still reached 80 %; without it, the same decision is
+    not flagged."""
+    from app.repeat import StepRecord, TrialResult
+
+    def first(disturbed: str) -> dict:
+        steps = [
+            StepRecord("bend", "step", 0.99, {"bend": 0.99, "arc": 0.3}, "done"),
+            StepRecord("bend", "step", 0.85, {"bend": 0.85, "arc": 0.82}, "done", disturbed=disturbed),
+        ]
+        r = TrialResult(0, 0, success=True, reason="", steps=steps)
+        inj = failures.Injector(failures.Injection("knock", 1), fired=True)
+        return failures.assess(inj, r, {"bend", "arc"}, set(), False)
+
+    moved, still = first("the rope moved 10.2 cm (around node 18) since bend left it"), first("")
+    assert moved["flagged"] and moved["flagged_by"] == "disturbed" and moved["detected"]
+    assert not still["flagged"] and still["flagged_by"] is None
+    c = failures.count([TrialResult(0, 0, True, "", injected=x) for x in (moved, still)])
+    assert c["flagged"] == 1 and c["flagged_by"]["disturbed"] == 1
+
+
+def test_a_repeat_recovered_by_running_the_step_again_counts_as_recovered_with_no_help() -> None:
+    """After a slip's recovery was taught, a slip answered by running the step again and a knot
+    done counts as recovered with no help (``recovered_unaided``), though not by its taught
+    recovery (``recovered_automatically``); a repeat that failed counts as neither."""
+    from app.repeat import StepRecord, TrialResult
+
+    def repeat_of_slip(success: bool) -> dict:
+        steps = [
+            StepRecord(
+                "fold-left", "step", 0.99, {"fold-left": 0.99, "fold-right": 0.5}, "done", astray="off"
+            ),
+            StepRecord("fold-left", "step", 0.9, {"fold-left": 0.9, "fold-right": 0.6}, "done"),
+        ]
+        r = TrialResult(0, 0, success=success, reason="", steps=steps)
+        inj = failures.Injector(failures.Injection("slip", 0), fired=True, struck=0)
+        return failures.assess(inj, r, {"fold-left", "fold-right"}, {"recover-slip"}, True)
+
+    done, failed = repeat_of_slip(True), repeat_of_slip(False)
+    assert done["flagged"] and done["recovered_unaided"] and not done["recovered_automatically"]
+    assert not failed["recovered_unaided"]
+    c = failures.count([TrialResult(0, 0, s, "", injected=x) for s, x in ((True, done), (False, failed))])
+    assert c["recovered_unaided"] == 1 and c["unaided_rate"] == 0.5 and c["recovered_rate"] == 0.0
