@@ -47,7 +47,7 @@ from app.station import Observation, Station
 from ropecpd.checks import positive
 from ropecpd.planner import Planner, crossing_conflicts, ends_off, off_course, sure_crossings
 from ropecpd.similarity import TemplateSet, rope_length
-from server.library import TRACKERS, Failure, Library, LibraryError, Plan
+from server.library import TRACKERS, Failure, Library, LibraryError, Plan, Task
 
 AT_WAYPOINT = 0.01
 """An arm within this distance (metres) of a waypoint is there (its gripper may act)."""
@@ -516,6 +516,11 @@ class Repeater:
         self.on_course: str | None = None
         """The taught step that ran last and left the rope where its warp was to (not astray);
         the next decision tries the step after it first (``following``)."""
+        self.resume: str | None = None
+        """The taught step the run is due to run: the one after the last taught step that ran on
+        course, or a step that went astray itself (None: none yet, or the last has run)."""
+        self.taught = False
+        """The last decision needed a recovery, and one was taught and demonstrated there."""
         self.watching = False
         """A run of the whole task is under way (``run_task``): what a decision leaves is kept
         in ``left``."""
@@ -546,6 +551,8 @@ class Repeater:
         self.astray = None
         self.on_course = None
         self.left = self.disturbed = None
+        self.resume = None
+        self.taught = False
 
     @property
     def end(self) -> GoalCheck | None:
@@ -696,7 +703,8 @@ class Repeater:
         next step: the rope lies where that step's warp was to leave it, which is the next
         step's start carried onto the table, so a step further on that looks as like the rope
         in plan (the knot's ``tuck`` after ``tail-round``, ``over-tail`` not yet run) is not
-        run in its place."""
+        run in its place. Once a recovery is done, the step the run was due to run and the one
+        after it (``_resuming``)."""
         t = self.library.task(task)
         if self.disturbed is not None:
             names = [s.name for s in t.steps]
@@ -713,11 +721,34 @@ class Repeater:
             return [t.steps[0].name]
         last = t.find(self.after) if self.after is not None else None
         if last is None or last.kind != "recovery":
-            return None
+            return self._resuming(t) if self.taught else None
         failure = t.failures.get(last.failure or "")
         moves = failure.recoveries if failure is not None else []
         after = moves[moves.index(last.name) + 1 :][:1] if last.name in moves else []
+        if not after:  # the recovery's last move has run
+            return self._resuming(t) or [s.name for s in t.steps]
         return [s.name for s in t.steps] + after
+
+    def _due(self, task: str, step: str, strayed: bool) -> str | None:
+        """The step due after taught ``step`` ran: itself if it went astray, else the next."""
+        names = [s.name for s in self.library.task(task).steps]
+        if strayed or step not in names:
+            return step if step in names else None
+        k = names.index(step)
+        return names[k + 1] if k + 1 < len(names) else None
+
+    def _resuming(self, t: Task) -> list[str] | None:
+        """Once a recovery is done (its last move run, or taught and demonstrated just now): the
+        step the run was due to run (``resume``) and the one after it (a recovery restores the
+        rope either for the step that failed or for the one that step was to lead to), so that
+        the run takes up the task where it left it rather than wherever a start looks alike (the
+        knot's ``tuck`` after a recovery, ``over-tail`` skipped; ``over-tail`` after a knock's
+        recovery, ``arc`` not yet run). None: the run has no step due."""
+        names = [s.name for s in t.steps]
+        if self.resume not in names:
+            return None
+        k = names.index(self.resume)
+        return names[k : k + 2]
 
     def execute(self, rp: RepeatPlan, timeout: float = 60.0) -> StepReport:
         """Run the plan's warped trajectories (refused when the plan needs a recovery, or when the
@@ -817,8 +848,10 @@ class Repeater:
         moved = self.disturbed
         self.astray = self.on_course = self.disturbed = None  # they have had their say in this decision
         self.left = None
+        self.taught = False
         if rp.plan.needs_recovery:
             if self.on_failure is not None and self.on_failure(rp):
+                self.taught = True
                 report = StepReport(
                     status="recovered", plan=rp, detail="a recovery was taught and demonstrated"
                 )
@@ -844,6 +877,8 @@ class Repeater:
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
                     self.astray = astray(rp.plan.step, off, *ropes)
                     self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
+                    if rp.plan.kind == "step":
+                        self.resume = self._due(task, rp.plan.step, self.astray is not None)
                     detail = report.detail + (f"; {self.astray.text}" if self.astray else "")
                     report = replace(report, off_course=off, ends_off=ends, astray=self.astray, detail=detail)
         report = replace(report, seconds=time.perf_counter() - t0, disturbed=moved)

@@ -189,6 +189,25 @@ def test_after_a_step_that_ran_on_course_the_next_step_is_tried_first(trial: rep
     assert repeater.following("z_shape") is None
 
 
+def test_once_a_recovery_is_done_the_run_takes_up_the_step_it_was_due_to_run(trial: repeat.Trial) -> None:
+    """After a recovery was taught and demonstrated (``taught``), the next decision tries first
+    the step the run was due to run (``resume``) and the one after it; with no step due, or no
+    recovery just done, every scenario as usual."""
+    repeater = Repeater(trial.station, trial.library)
+    first, second = (s.name for s in trial.task.steps)
+    repeater.taught, repeater.resume = True, first
+    assert repeater.following("z_shape") == [first, second]
+    repeater.resume = second
+    assert repeater.following("z_shape") == [second]
+    repeater.resume = None
+    assert repeater.following("z_shape") is None
+    repeater.taught, repeater.resume = False, first
+    assert repeater.following("z_shape") is None
+    assert repeater._due("z_shape", first, strayed=False) == second
+    assert repeater._due("z_shape", first, strayed=True) == first
+    assert repeater._due("z_shape", second, strayed=False) is None
+
+
 def test_the_goal_check_tells_a_finished_rope_from_one_a_step_short_of_it(trial: repeat.Trial) -> None:
     """``goal_check``: the goal itself, moved on the table, is reached; the last step's start is
     not (it is more like that start than the goal); a rope crossing itself the other way round
