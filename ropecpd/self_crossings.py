@@ -71,7 +71,11 @@ FLIP_FRAMES = 3
 """Frames in a row in which the cloud must show the other strand on top before a held crossing
 turns over (:func:`cloud_on_top`): a strand the arm drags can slide under the other one, which
 no held order foresees; one frame's evidence, with the chain a little off the rope, is not
-enough."""
+enough. Only frames in which no gripper holds the rope count: pulled round a loop, a rope can
+show its lower strand higher beside the crossing (knot seed 70019: 3-7 mm for the frames of
+``tail-round``'s carry, the gripper 12-15 cm off, the simulator's rope the right way round
+throughout; ``over-tail`` was then refused for it), and a strand dragged under still shows so
+once the rope lies still."""
 HOLD_REACH = 6
 """Nodes along the rope either side of a node a gripper holds within which :func:`cloud_on_top`
 is not asked: the gripper lifts the rope there, and a strand lifted beside a crossing lies higher
@@ -290,7 +294,8 @@ def keep_over_under(
     cloud: (M, 3) the frame's points, metres (None: the chain's heights alone). With it, the
     cloud says which strand is on top where it shows both beside a crossing
     (:func:`cloud_on_top`, by at least half ``radius``): a crossing held ``KEEP_AGE`` frames turns
-    over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a row
+    over once the cloud has shown the other strand on top ``FLIP_FRAMES`` frames in a row with
+    nothing in ``held_nodes``
     (a strand dragged under the other, which the held order would keep above it), a younger
     one (its order read from the chain's heights) takes the cloud's at once; not within
     ``HOLD_REACH`` nodes along the rope of ``held_nodes`` (nodes a gripper holds, lifting the rope
@@ -359,7 +364,7 @@ def keep_over_under(
                 if seen is not None and abs(seen) >= 0.5 * radius:  # else level: no order to read
                     if match.age < KEEP_AGE and (crowd or seen_on_top(fa, fb, whole=True) is not None):
                         a_on_top, against = seen > 0.0, 0  # its order was the chain's: the cloud's now
-                    elif resting(fa) and resting(fb):
+                    elif resting(fa) and resting(fb) and not lifted.size:  # not while pulled
                         against = against + 1 if (seen > 0.0) != a_on_top else 0
                 if against >= FLIP_FRAMES:
                     a_on_top, against = not a_on_top, 0

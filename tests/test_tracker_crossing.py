@@ -209,6 +209,16 @@ def test_a_held_crossing_turns_over_once_the_cloud_shows_the_other_strand_on_top
     for _ in range(FLIP_FRAMES):  # at rest, it turns over as above
         _, moving = keep_over_under(X, moving, R, cloud=cloud, previous=X)
     assert moving[0].a == pytest.approx(17.0)
+    # while a gripper holds the rope (node 10, far from the crossing), the cloud beside a held
+    # crossing is not counted against its order: pulled round a loop, a rope showed its lower
+    # strand higher there (knot seed 70019); once nothing holds it, it turns over as above
+    pulled = [HeldCrossing(3.0, 17.0, 0, 10)]
+    for _ in range(2 * FLIP_FRAMES):
+        _, pulled = keep_over_under(X, pulled, R, cloud=cloud, held_nodes=(10,))
+    assert pulled[0].a == pytest.approx(3.0) and pulled[0].against == 0
+    for _ in range(FLIP_FRAMES):
+        _, pulled = keep_over_under(X, pulled, R, cloud=cloud)
+    assert pulled[0].a == pytest.approx(17.0)
 
 
 def test_crossings_close_together_are_read_at_themselves():
