@@ -21,8 +21,8 @@ the trial started from:
 The planner must flag each instead of acting: best similarity to every taught step below 80 %,
 or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
 a recovery then too), or, for a failure that strikes while a step runs, the loop finding that
-step astray (``app.loop.astray``: the rope, or one of its ends, not where the step's warp was to
-leave it; the next decision then runs that step again or a recovery, or asks for one), or, for
+step astray (``app.loop.astray``: the rope not where the step's warp was to leave it; the next
+decision then runs that step again or a recovery, or asks for one), or, for
 one that strikes between decisions, the loop finding the rope disturbed (``app.loop.disturbed``:
 moved since the last step left it, with no arm holding it; the decision then chooses only among
 the steps already run and the recoveries, or asks for one); ``flagged_by`` says which.

@@ -200,13 +200,21 @@ def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
     The rope's ends are not checked apart (``StepReport.ends_off`` reports them): on the knot,
     ``tail-round`` runs that went on to tie leave the tail end 5.2-6.5 cm from its expected
     place (65000-65019), as far as one that lays it 8 cm to the side (4.1-6.3 cm, 67100-67111)."""
+    far = _off_stretch(off, ropes)
+    return None if far is None else Astray(step, *far)
+
+
+def _off_stretch(off: np.ndarray, ropes: Sequence[np.ndarray]) -> tuple[float, float, int] | None:
+    """(distance, limit, node) where ``OFF_COURSE_NODES`` of the ``off`` (N,) distances lie
+    beyond ``OFF_COURSE_SPACINGS`` node spacings of the longest of ``ropes`` (the
+    ``OFF_COURSE_NODES``-th largest distance, the limit, the node farthest off); None where they
+    do not: the test ``astray`` and ``disturbed`` share."""
     off = np.asarray(off, dtype=float)
     if len(off) < OFF_COURSE_NODES:
         return None
-    spacing = max(rope_length(r) / (len(r) - 1) for r in ropes)
-    limit = OFF_COURSE_SPACINGS * spacing
+    limit = OFF_COURSE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in ropes)
     d = float(np.sort(off)[-OFF_COURSE_NODES])
-    return Astray(step, d, limit, int(np.argmax(off))) if d > limit else None
+    return (d, limit, int(np.argmax(off))) if d > limit else None
 
 
 @dataclass(frozen=True)
@@ -238,12 +246,8 @@ def disturbed(after: str, left: np.ndarray, nodes: np.ndarray) -> Disturbed | No
     slid off an edge, someone moved it. The decision then chooses only among the steps already
     run and the recoveries, or asks for a recovery (``Repeater.following``), instead of going on
     with the task as if the step's work were still there."""
-    off = off_course(left, nodes)
-    if len(off) < OFF_COURSE_NODES:
-        return None
-    limit = OFF_COURSE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in (left, nodes))
-    d = float(np.sort(off)[-OFF_COURSE_NODES])
-    return Disturbed(after, d, limit, int(np.argmax(off))) if d > limit else None
+    far = _off_stretch(off_course(left, nodes), (left, nodes))
+    return None if far is None else Disturbed(after, *far)
 
 
 @dataclass(frozen=True)
