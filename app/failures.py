@@ -10,10 +10,12 @@ the trial started from:
   it ``SLIP_DISTANCE`` across the table, or half the way from where it closes to where the step
   lays the rope down where that is shorter (the gripper opens; the arm carries on without the
   rope), leaving the move half made;
-* **miss** (tasks that tie a knot, ``TaskSpec.knot``: "the end misses the loop"): the same step
-  as a slip lays the rope down ``MISS_DISTANCE`` to the side of where it was planned to, on the
-  side away from the rest of the rope (the gripper's path is bent there gradually from where it
-  closes; it opens where it was to), so the end lies outside where the next step expects it;
+* **miss** (tasks that tie a knot, ``TaskSpec.knot``: "the end misses the loop"): the last step
+  that lays the rope across itself (``miss_step``: the knot's ``over-tail``, which lays the loop's
+  far side over the tail) lays the rope down ``MISS_DISTANCE`` to the side of where it was
+  planned to, on the side away from the rest of the rope (the gripper's path is bent there
+  gradually from where it closes; ``miss``), so the strand lies beside the one it was to cover
+  and the end is not held in the loop;
 * **knock**: just before the second step is planned, something knocks the middle of the rope
   sideways: the ``KNOCK_NODES`` nodes around the rope's node ``KNOCK_CENTRE`` are swept
   ``KNOCK_DISTANCE`` across the table, perpendicular to the rope, in ``KNOCK_TIME``.
@@ -21,8 +23,9 @@ the trial started from:
 The planner must flag each instead of acting: best similarity to every taught step below 80 %,
 or a most similar step whose crossings are ordered otherwise than the rope's (the planner asks for
 a recovery then too), or, for a failure that strikes while a step runs, the loop finding that
-step astray (``app.loop.astray``: the rope not where the step's warp was to leave it; the next
-decision then runs that step again or a recovery, or asks for one), or, for
+step astray (``app.loop.astray``: the rope not where the step's warp was to leave it, or
+``app.loop.misplaced``: no rope where a gripper let go of it; the next decision then runs that
+step again or a recovery, or asks for one), or, for
 one that strikes between decisions, the loop finding the rope disturbed (``app.loop.disturbed``:
 moved since the last step left it, with no arm holding it; the decision then chooses only among
 the steps already run and the recoveries, or asks for one); ``flagged_by`` says which.
@@ -63,6 +66,7 @@ from app.loop import clear_view, settle
 from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, missed_goal, repeat
 from app.sim import SimCell
 from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
+from ropecpd import topology
 from server.library import Library, step_record
 
 KINDS = ("slip", "knock")
@@ -98,7 +102,8 @@ after it starts from there)."""
 @dataclass(frozen=True)
 class Injection:
     """One failure: its kind and the taught step it strikes (0: the first step; a slip or a
-    miss strikes while that step runs, a knock just before it is planned); None: ``slip_step``."""
+    miss strikes while that step runs, a knock just before it is planned); None: ``slip_step``
+    for a slip, ``miss_step`` for a miss."""
 
     kind: str
     decision: int | None = None
@@ -132,6 +137,22 @@ def slip_step(steps: list[ropecpd.Scenario]) -> int:
     return int(np.argmax(carries or [0.0]))
 
 
+def miss_step(steps: list[ropecpd.Scenario]) -> int:
+    """The step a miss strikes: the last of the steps a later step follows whose taught move lays
+    the rope across itself (the next step's start, as tracked when it was taught, crosses itself
+    in plan more often than the step's own start); ``slip_step`` where none does. On the knot,
+    ``over-tail`` (one crossing before, three after): the loop's far side laid over the tail, and
+    missed, the tail lies beside the loop instead of through it. A miss in the longest carry
+    (``tail-round``, as a slip) only laid the end further along its own line, and the knot tied
+    all the same after 9 of the 11 misses so on 70100-70111, 70300-70311 and 73100-73111."""
+    more = [
+        k
+        for k in range(len(steps) - 1)
+        if len(topology.crossings(steps[k + 1].state)) > len(topology.crossings(steps[k].state))
+    ]
+    return more[-1] if more else slip_step(steps)
+
+
 def knock(
     cell: SimCell,
     centre: int = KNOCK_CENTRE,
@@ -156,9 +177,11 @@ def knock(
 
 def miss(rp: RepeatPlan, rope: np.ndarray, distance: float = MISS_DISTANCE) -> bool:
     """Bend the plan's held path so that it lays the rope down ``distance`` metres to the side of
-    where it was planned to: sideways to the carry (where the gripper closes to where it opens),
-    away from the rest of the rope ``rope`` (N, 3) there, growing from nothing where the gripper
-    closes to all of it where it opens, and kept for the rise after. False (nothing changed)
+    where it was planned to: sideways to the carry's last leg (the last ``distance`` of the held
+    path before the gripper opens, the way the rope trailing the gripper lies there; sideways to
+    the whole carry, a carry bent round a via point would be missed along that leg), away from
+    the rest of the rope ``rope`` (N, 3) there, growing from nothing where the gripper closes to
+    all of it where it opens, and kept for the rise after. False (nothing changed)
     when no arm carries the rope in this plan."""
     done = False
     for arm, wps in rp.trajectories.items():
@@ -167,10 +190,13 @@ def miss(rp: RepeatPlan, rope: np.ndarray, distance: float = MISS_DISTANCE) -> b
             continue
         c0, c1 = held[0], min(held[1] + 1, len(wps) - 1)  # c1: the sample where the gripper opens
         start, end = wps[c0].position[:2], wps[c1].position[:2]
-        carry = end - start
-        if float(np.linalg.norm(carry)) < 1e-6:
+        if float(np.linalg.norm(end - start)) < 1e-6:
             continue
-        side = np.array([-carry[1], carry[0]]) / float(np.linalg.norm(carry))
+        # the carry's last leg: from the last held sample at least ``distance`` short of where it
+        # opens (the rope trails the gripper along it, so that is the way the end will lie)
+        back = [k for k in range(c0, c1) if np.linalg.norm(wps[k].position[:2] - end) >= distance]
+        leg = end - wps[back[-1] if back else c0].position[:2]
+        side = np.array([-leg[1], leg[0]]) / max(float(np.linalg.norm(leg)), 1e-9)
         rest = rope[:, :2].mean(axis=0) - end
         if float(side @ rest) > 0.0:
             side = -side  # away from the rest of the rope
@@ -201,7 +227,8 @@ class Injector:
         self.decision = k
         inj = self.injection
         if inj.decision is None:
-            step = slip_step(trial.task.steps) if inj.kind in DURING_STEP else 1
+            steps = trial.task.steps
+            step = {"slip": slip_step, "miss": miss_step}[inj.kind](steps) if inj.kind in DURING_STEP else 1
             inj = self.injection = Injection(inj.kind, step)
         if inj.kind == "knock" and not self.fired and k == inj.decision:
             knock(trial.cell)

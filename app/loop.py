@@ -45,8 +45,10 @@ from app.cell import (
 from app.reach import fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
+from ropecpd.initialize import polyline_distance
 from ropecpd.planner import Planner, crossing_conflicts, ends_off, off_course, sure_crossings
 from ropecpd.similarity import TemplateSet, rope_length
+from ropecpd.task import Trajectory
 from server.library import TRACKERS, Failure, Library, LibraryError, Plan, Task
 
 AT_WAYPOINT = 0.01
@@ -80,6 +82,20 @@ node of a step that worked lay at most 1.9 spacings off, of a slip half way thro
 OFF_COURSE_NODES = 3
 """Nodes that must be off course together: a stretch of rope two spacings long, not one node the
 tracker placed poorly."""
+PLACE_SPACINGS = 2.0
+"""A move has also gone astray when, once the view has cleared after it, the tracked rope passes
+farther than this many node spacings (of the same longest chain as ``OFF_COURSE_SPACINGS``) from
+a point where its warped trajectory opens a gripper that held the rope (``released``): a gripper
+lays the rope where it opens, so the rope lies there to within the tracker's error and the
+gripper's width, wherever the rest of it went. Where the rest of the rope should lie is known only
+as well as the warp predicts it (``OFF_COURSE_SPACINGS``); where the gripper let go, far better.
+It sees a strand laid beside its place that lies along another strand of where the step should
+have left the rope, which ``off_course`` takes for on course. Measured on the knot, every release
+of 40 trials with nothing injected (75000-75019, 75200-75219, never used before): at most 3.3 cm
+(``tuck``, whose gripper holds the end) and 1.3 cm for ``over-tail``, whose gripper holds the
+middle; the one release farther off (4.5 cm) was a ``tuck`` run again in a trial already lost.
+An ``over-tail`` missed by 8 cm (``app.failures.miss``, 75100-75111 and 75300-75311): 3.4-6.0 cm,
+5 of 8 beyond the limit."""
 
 MAX_RUNS_IN_A_ROW = 3
 """Most times one run of a task runs the same taught step in a row. A step that leaves the rope as
@@ -149,10 +165,13 @@ class StepReport:
     (``Plan.expected``) lies from the rope tracked once the view cleared after it, metres
     (``ropecpd.planner.off_course``)."""
     astray: Astray | None = None
-    """The step went astray (``astray``): the next decision runs it again or a recovery."""
+    """The step went astray (``astray``, or ``misplaced``): the next decision runs it again or a recovery."""
     ends_off: np.ndarray | None = None
     """(2,) for a taught step that ran: how far the rope's ends lie from where it should have
     left them, metres (``ropecpd.planner.ends_off``)."""
+    place_off: dict[str, np.ndarray] | None = None
+    """{arm: (K,)} for a taught step that ran: how far the rope tracked after it lies from each
+    point where that arm's gripper laid it down, metres (``place_off``, ``misplaced``)."""
     disturbed: Disturbed | None = None
     """The rope had moved, with no arm holding it, since the decision before this one left it
     (``disturbed``): this decision chose only among the steps already run and the recoveries,
@@ -172,15 +191,24 @@ class StepReport:
 @dataclass(frozen=True)
 class Astray:
     """A taught step that left the rope off course (``astray``): its name, how far off
-    (``OFF_COURSE_NODES``-th largest of ``off_course``, metres), the limit, and the node farthest."""
+    (``OFF_COURSE_NODES``-th largest of ``off_course``, metres), the limit, and the node farthest;
+    or, with ``arm`` (``misplaced``), how far the rope lies from where that arm's gripper let it
+    go (node: the release, counted from 0 along the trajectory)."""
 
     step: str
     distance: float
     limit: float
     node: int
+    arm: str | None = None
 
     @property
     def text(self) -> str:
+        if self.arm is not None:
+            return (
+                f"{self.step} left no rope where the {self.arm} gripper laid it down: the rope lies "
+                f"{100 * self.distance:.1f} cm from there "
+                f"(more than {100 * self.limit:.1f} cm counts as astray)"
+            )
         return (
             f"{self.step} left the rope {100 * self.distance:.1f} cm from where it should lie "
             f"(around node {self.node}; more than {100 * self.limit:.1f} cm counts as astray)"
@@ -202,6 +230,43 @@ def astray(step: str, off: np.ndarray, *ropes: np.ndarray) -> Astray | None:
     place (65000-65019), as far as one that lays it 8 cm to the side (4.1-6.3 cm, 67100-67111)."""
     far = _off_stretch(off, ropes)
     return None if far is None else Astray(step, *far)
+
+
+def released(trajectories: Mapping[str, Trajectory]) -> dict[str, np.ndarray]:
+    """{arm: (K, 3)} the points where each trajectory opens a gripper that was closed (the
+    waypoint that opens it: where the move lays the rope down), in order; arms that never let
+    go of anything are left out."""
+    out = {}
+    for arm, tr in trajectories.items():
+        wps = tr.waypoints
+        at = [
+            w.position
+            for a, w in zip(wps[:-1], wps[1:], strict=True)
+            if (a.gripper, w.gripper) == ("closed", "open")
+        ]
+        if at:
+            out[arm] = np.array(at, dtype=float)
+    return out
+
+
+def place_off(places: Mapping[str, np.ndarray], nodes: np.ndarray) -> dict[str, np.ndarray]:
+    """{arm: (K,)} how far, in plan, the rope ``nodes`` (N, 3) passes from each of ``places``
+    (``released``), metres."""
+    X = np.asarray(nodes, dtype=float)[:, :2]
+    return {arm: polyline_distance(np.asarray(P, dtype=float)[:, :2], X) for arm, P in places.items()}
+
+
+def misplaced(step: str, off: Mapping[str, np.ndarray], *ropes: np.ndarray) -> Astray | None:
+    """Whether a move left no rope where a gripper laid it down: the rope tracked after it
+    farther than ``PLACE_SPACINGS`` node spacings (of the longest of ``ropes``, as ``astray``)
+    from a point where a gripper opened (``off``: ``place_off``) (None: rope lies at every one).
+    A strand laid beside its place, an end that slipped out on the way."""
+    if not off or not ropes:
+        return None
+    limit = PLACE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in ropes)
+    arm, k = max(((a, int(np.argmax(d))) for a, d in off.items()), key=lambda ak: off[ak[0]][ak[1]])
+    d = float(off[arm][k])
+    return Astray(step, d, limit, k, arm) if d > limit else None
 
 
 def _off_stretch(off: np.ndarray, ropes: Sequence[np.ndarray]) -> tuple[float, float, int] | None:
@@ -879,12 +944,20 @@ class Repeater:
                     off = off_course(rp.plan.expected, seen.nodes)
                     ends = ends_off(rp.plan.expected, seen.nodes)
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
-                    self.astray = astray(rp.plan.step, off, *ropes)
+                    placed = place_off(released(rp.plan.trajectories), seen.nodes)
+                    self.astray = astray(rp.plan.step, off, *ropes) or misplaced(rp.plan.step, placed, *ropes)
                     self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
                     if rp.plan.kind == "step":
                         self.resume = self._due(task, rp.plan.step, self.astray is not None)
                     detail = report.detail + (f"; {self.astray.text}" if self.astray else "")
-                    report = replace(report, off_course=off, ends_off=ends, astray=self.astray, detail=detail)
+                    report = replace(
+                        report,
+                        off_course=off,
+                        ends_off=ends,
+                        place_off=placed,
+                        astray=self.astray,
+                        detail=detail,
+                    )
         report = replace(report, seconds=time.perf_counter() - t0, disturbed=moved)
         if moved is not None:
             report = replace(report, detail=f"{moved.text}; {report.detail}" if report.detail else moved.text)

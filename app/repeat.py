@@ -88,6 +88,9 @@ class StepRecord:
     ends_off: list[float] | None = None
     """A taught step that ran: how far the rope's ends lie from where it should have left them,
     metres (``app.loop.StepReport.ends_off``)."""
+    place_off: dict[str, list[float]] | None = None
+    """A taught step that ran: {arm: how far the rope tracked after it lies from each point where
+    that arm's gripper laid it down, metres} (``app.loop.StepReport.place_off``)."""
     disturbed: str = ""
     """Why the rope counts as moved since the decision before left it, with no arm holding it
     (``app.loop.disturbed``; "" when it had not)."""
@@ -108,6 +111,9 @@ class StepRecord:
             astray=report.astray.text if report.astray is not None else "",
             ends_off=None if report.ends_off is None else [round(float(v), 4) for v in report.ends_off],
             disturbed=report.disturbed.text if report.disturbed is not None else "",
+            place_off=None
+            if report.place_off is None
+            else {arm: [round(float(v), 4) for v in d] for arm, d in report.place_off.items()},
         )
 
 

@@ -329,6 +329,34 @@ def test_a_step_counts_as_astray_only_where_a_stretch_of_rope_is_off_course() ->
     assert "fold left the rope 6.0 cm from where it should lie" in a.text
 
 
+def test_a_move_that_left_no_rope_where_its_gripper_let_go_is_astray() -> None:
+    """``released`` finds where each held gripper opens; ``misplaced``: the rope tracked after
+    the move farther than 2 node spacings from such a point (in plan, wherever the rest of the
+    rope lies) counts as astray; a gripper that never held anything is not checked."""
+    from app.loop import misplaced, place_off, released
+    from ropecpd import Trajectory
+
+    down = tool_down("right")
+    path = [((0.3, 0.1, 0.1), "open"), ((0.3, 0.1, 0.01), "closed"), ((0.2, 0.2, 0.05), "closed")]
+    path += [((0.1, 0.2, 0.012), "open"), ((0.1, 0.2, 0.1), "open")]
+    move = Trajectory([Waypoint("right", p, down, g) for p, g in path])
+    idle = Trajectory([Waypoint("left", (0.0, -0.3, 0.1), tool_down("left"), "open")])
+    places = released({"right": move, "left": idle})
+    assert list(places) == ["right"]
+    np.testing.assert_allclose(places["right"], [[0.1, 0.2, 0.012]])
+    s = np.linspace(0.0, 1.0, 50)
+    rope = np.c_[s - 0.5, np.full_like(s, 0.2), np.full_like(s, 0.008)]  # through the place point
+    off = place_off(places, rope)
+    assert off["right"][0] == pytest.approx(0.0, abs=1e-9) and misplaced("lay", off, rope) is None
+    beside = rope + [0.0, 0.05, 0.0]  # laid 5 cm to the side: beyond 2 spacings (4.1 cm)
+    a = misplaced("lay", place_off(places, beside), beside)
+    assert a is not None and a.arm == "right" and a.distance == pytest.approx(0.05)
+    assert a.limit == pytest.approx(2.0 / 49)
+    assert "lay left no rope where the right gripper laid it down: the rope lies 5.0 cm" in a.text
+    near = rope + [0.0, 0.03, 0.0]  # 3 cm: the gripper's width and the tracker's error
+    assert misplaced("lay", place_off(places, near), near) is None
+
+
 def test_a_step_the_rope_slips_out_of_is_astray_and_never_followed_by_the_next(trial: repeat.Trial) -> None:
     """The rope slips from the gripper half way through z_shape's first fold: the loop finds
     the step astray (``Repeater.astray``: the rope not where its warp was to leave it), and the

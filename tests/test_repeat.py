@@ -166,6 +166,15 @@ def test_a_slip_strikes_the_longest_carry_a_later_step_can_see() -> None:
     assert failures.slip_step(one) == 0  # a task of one step: nothing follows it, nothing to pick
 
 
+def test_a_miss_strikes_the_last_step_that_lays_the_rope_across_itself() -> None:
+    """The knot misses ``over-tail`` (the loop's far side laid over the tail: one crossing in its
+    taught start, three in the next step's); tasks whose steps never cross the rope over itself
+    miss where they slip."""
+    steps = {name: read_task(SHIPPED / f"{name}.mcap").steps for name in ("z_shape", "loop", "knot")}
+    picked = {name: s[failures.miss_step(s)].name for name, s in steps.items()}
+    assert picked == {"z_shape": "fold-left", "loop": "fold-left", "knot": "over-tail"}
+
+
 def test_a_missed_step_lays_the_rope_down_to_the_side_away_from_the_rest_of_it() -> None:
     """``failures.miss`` bends the held path: where the gripper closes nothing moves, where it
     opens (and in the rise after) the path lies MISS_DISTANCE sideways to the carry, on the side
@@ -187,6 +196,24 @@ def test_a_missed_step_lays_the_rope_down_to_the_side_away_from_the_rest_of_it()
     assert [w.gripper for w in rp.trajectories["left"]] == [g for _, g in path]
     idle = SimpleNamespace(trajectories={"left": [wps[0], wps[4]]})
     assert not failures.miss(idle, rope)  # type: ignore[arg-type]
+
+
+def test_a_miss_lays_the_end_sideways_to_the_carrys_last_leg() -> None:
+    """A carry bent round a via point (out along x, then back along y) is missed sideways to its
+    last leg, the way the rope will lie there, not sideways to the whole carry."""
+    from types import SimpleNamespace
+
+    down = ropecpd.Waypoint("left", [0.0, 0.0, 0.1], np.eye(3)).rotation
+    legs = [(0.02 * k, 0.0) for k in range(11)] + [(0.2, 0.02 * k) for k in range(1, 11)]
+    path = [((0.0, 0.0, 0.1), "open")] + [((x, y, 0.05), "closed") for x, y in legs]
+    path += [((0.2, 0.2, 0.02), "open"), ((0.2, 0.2, 0.1), "open")]
+    wps = [ropecpd.Waypoint("left", p, down, g) for p, g in path]
+    rope = np.c_[np.linspace(-0.5, -0.1, 50), np.zeros((50, 1)), np.full(50, 0.008)]  # all at x < 0
+    rp = SimpleNamespace(trajectories={"left": list(wps)})
+    assert failures.miss(rp, rope)  # type: ignore[arg-type]
+    moved = np.array([w.position for w in rp.trajectories["left"]]) - np.array([w.position for w in wps])
+    # the last leg runs along +y: the end goes along x, away from the rope (+x), by MISS_DISTANCE
+    np.testing.assert_allclose(moved[-2:], [[failures.MISS_DISTANCE, 0.0, 0.0]] * 2, atol=1e-12)
 
 
 def _bumped(offsets: list[float]) -> tuple[np.ndarray, list[np.ndarray]]:
