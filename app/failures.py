@@ -67,6 +67,7 @@ from app.repeat import Trial, TrialHooks, TrialRecorder, TrialResult, missed_goa
 from app.sim import SimCell
 from app.teaching import Observation, RepeatPlan, Station, TeachSession, tool_down
 from ropecpd import topology
+from ropecpd.similarity import rope_length
 from server.library import Library, step_record
 
 KINDS = ("slip", "knock")
@@ -97,6 +98,34 @@ RECOVERED = 0.97
 """The scripted operator stops once the rope is this similar to the state it restores (a
 recovery repeated on another rope lands less precisely than its demonstration, and the step
 after it starts from there)."""
+
+
+@dataclass(frozen=True)
+class Aim:
+    """A move as it was planned: the arm, the node of the tracked rope its gripper closed on (the
+    tracker's numbering), and where it was to lay the rope down (the point where it opens)."""
+
+    arm: str
+    node: int
+    place: np.ndarray
+
+
+def aim_of(rp: RepeatPlan) -> Aim | None:
+    """The planned move of the arm that carries the rope farthest in ``rp`` (``carried``), from the
+    decision's warped trajectories (as planned, before anything bent them) and the rope it was
+    planned on; None when no gripper holds the rope."""
+    trs = rp.plan.trajectories
+    reach = {arm: carried(tr.waypoints) for arm, tr in trs.items()}
+    arms = [arm for arm, r in reach.items() if r is not None]
+    if not arms:
+        return None
+    arm = max(arms, key=lambda a: reach[a] or 0.0)
+    wps = trs[arm].waypoints
+    held = _held(wps)
+    assert held is not None
+    nodes = rp.observation.nodes
+    node = int(np.argmin(np.linalg.norm(nodes[:, :2] - wps[held[0]].position[:2], axis=1)))
+    return Aim(arm, node, wps[min(held[1] + 1, len(wps) - 1)].position.copy())
 
 
 @dataclass(frozen=True)
@@ -221,6 +250,7 @@ class Injector:
     struck: int | None = None  # the decision it struck at (None: the injection's step, as a decision)
     grasped_at: np.ndarray | None = None
     carry: float = SLIP_DISTANCE  # how far the gripper carries the rope before it slips, metres
+    aim: Aim | None = None  # the struck move as planned (a slip, a miss)
     outcome: dict[str, Any] = field(default_factory=dict)
 
     def before_plan(self, trial: Trial, k: int) -> None:
@@ -247,6 +277,7 @@ class Injector:
         if inj.decision is None or inj.decision >= len(steps) or rp.plan.step != steps[inj.decision].name:
             return
         self.struck = self.decision
+        self.aim = aim_of(rp)
         if inj.kind == "miss":
             self.fired = miss(rp, trial.cell.ground_truth())
             return
@@ -296,17 +327,22 @@ def placed_on(target: np.ndarray, failure: np.ndarray, rounds: int = 4) -> np.nd
 
 
 def recovery_move(
-    failure: np.ndarray, target: np.ndarray, arm: str | None = None
+    failure: np.ndarray, target: np.ndarray, arm: str | None = None, redo: Aim | None = None
 ) -> tuple[str, list[tuple[np.ndarray, np.ndarray, str]]]:
     """One grasp-and-place of the scripted operator from the tracked ``failure`` state towards
     ``target`` (both (N, 3) metres): the node farthest from where ``target``, placed rigidly on
-    the failure, has it is carried there. Returns the arm (``arm``, or the one on that side of the
-    table) and its waypoints."""
-    placed = placed_on(target, failure)
-    err = np.linalg.norm((failure - placed)[:, :2], axis=1)
-    err[:2] = err[-2:] = -1.0  # grasp a little way in from an end
-    k = int(np.argmax(err))
-    grasp, place = failure[k, :2], placed[k, :2]
+    the failure, has it is carried there; with ``redo``, the failed move made again: its node
+    carried to where that move was to lay it. Returns the arm (``arm``, or the one on that side
+    of the table) and its waypoints."""
+    if redo is not None:
+        k = min(max(redo.node, 2), len(failure) - 3)
+        grasp, place = failure[k, :2], np.asarray(redo.place, dtype=float)[:2]
+    else:
+        placed = placed_on(target, failure)
+        err = np.linalg.norm((failure - placed)[:, :2], axis=1)
+        err[:2] = err[-2:] = -1.0  # grasp a little way in from an end
+        k = int(np.argmax(err))
+        grasp, place = failure[k, :2], placed[k, :2]
     if arm is None:
         arm = "left" if (grasp[1] + place[1]) > 0 else "right"
     g = failure[k] + [0.0, 0.0, tasks.GRASP_DZ]
@@ -333,6 +369,7 @@ def teach_recovery(
     target: np.ndarray,
     name: str,
     moves: int = RECOVERY_MOVES,
+    redo: Aim | None = None,
 ) -> list[str]:
     """The scripted operator's recovery for a failure, taught one move at a time: up to ``moves``
     grasp-and-place moves towards ``target`` (``recovery_move``, chosen on the move's own X_s: the
@@ -341,7 +378,10 @@ def teach_recovery(
     as a recovery scenario of its own (``name``, then ``name-2``, ...). A move after which the rope is less
     similar to ``target`` than before is taken back from its draft and not saved (the rope stays
     where it left it; the next move starts from there); when the first move does not help, the
-    operator stops. Returns the names of the moves saved, in the order they were taught."""
+    operator stops. redo: the move that failed (a slip, a miss), made again first, as an operator
+    would: the node it held, where the rope lies now, laid where that move was to lay it (moved
+    only when it lies over a node spacing from there). Returns the names of the moves saved, in
+    the order they were taught."""
     cell = station.cell
     kin = cell.kinematics if isinstance(cell, KinematicCell) else None
     saved: list[str] = []
@@ -351,9 +391,10 @@ def teach_recovery(
             break
         teach = TeachSession(station, library)
         draft = teach.start_recovery(task, failure_id, name=f"{name}-{len(saved) + 1}" if saved else name)
-        first, _ = recovery_move(draft.state, target)
+        again = redo if not saved and redo is not None and _off_place(draft.state, redo) else None
+        first = again.arm if again is not None else recovery_move(draft.state, target)[0]
         for arm in (first, "right" if first == "left" else "left"):
-            arm, wps = recovery_move(draft.state, target, arm)
+            arm, wps = recovery_move(draft.state, target, arm, again)
             if kin is not None and not all(kin(arm).ik(p, R).success for p, R, _ in wps):
                 continue  # that arm cannot reach this move
             if _demonstrate_or_undo(teach, arm, wps):
@@ -371,6 +412,14 @@ def teach_recovery(
                 break
         before = after
     return saved
+
+
+def _off_place(state: np.ndarray, aim: Aim) -> bool:
+    """Whether the node ``aim`` held lies over a node spacing (in plan) from where its move was to
+    lay it."""
+    X = np.asarray(state, dtype=float)
+    k = min(max(aim.node, 0), len(X) - 1)
+    return float(np.linalg.norm(X[k, :2] - np.asarray(aim.place)[:2])) > rope_length(X) / (len(X) - 1)
 
 
 def _demonstrate_or_undo(teach: TeachSession, arm: str, wps: list) -> bool:
@@ -411,8 +460,9 @@ def make_on_failure(
         # the state the rope should be in: after the slipped step, or before the knocked one
         k = inj.decision + 1 if inj.kind in DURING_STEP else inj.decision
         target = steps[k].state if k < len(steps) else trial.task.goal
+        name = f"recover-{inj.kind}"
         taught = teach_recovery(
-            trial.station, trial.library, trial.spec.name, plan.failure, target, f"recover-{inj.kind}"
+            trial.station, trial.library, trial.spec.name, plan.failure, target, name, redo=injector.aim
         )
         if not taught:  # the operator found no move that helps
             return False

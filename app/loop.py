@@ -94,6 +94,7 @@ have left the rope, which ``off_course`` takes for on course. Measured on the kn
 of 40 trials with nothing injected (75000-75019, 75200-75219, never used before): at most 3.3 cm
 (``tuck``, whose gripper holds the end) and 1.3 cm for ``over-tail``, whose gripper holds the
 middle; the one release farther off (4.5 cm) was a ``tuck`` run again in a trial already lost.
+In a failure run a ``tuck`` that worked read 4.5 cm (75703: found astray, and the knot tied).
 An ``over-tail`` missed by 8 cm (``app.failures.miss``, 75100-75111 and 75300-75311): 3.4-6.0 cm,
 5 of 8 beyond the limit."""
 

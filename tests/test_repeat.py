@@ -166,6 +166,25 @@ def test_a_slip_strikes_the_longest_carry_a_later_step_can_see() -> None:
     assert failures.slip_step(one) == 0  # a task of one step: nothing follows it, nothing to pick
 
 
+def test_a_recovery_first_makes_the_failed_move_again_where_it_was_to_lay_the_rope() -> None:
+    """With ``redo`` (the failed move as planned: the node it held, where it was to lay it), the
+    scripted operator's move grasps that node where it lies now and lays it at that place, not
+    the node farthest from the target; the operator only redoes it when the node lies over a
+    spacing from there."""
+    target = np.c_[training_rope(), np.full(50, 0.008)]
+    failure = target.copy()
+    failure[35:45, 1] += 0.10  # farthest from the target: what the operator moves otherwise
+    failure[18:23, 1] += 0.05  # where the failed move left its node 20
+    aim = failures.Aim("right", 20, target[20] + [0.0, 0.01, 0.0])
+    arm, wps = failures.recovery_move(failure, target, "right", aim)
+    assert arm == "right"
+    np.testing.assert_allclose(wps[1][0][:2], failure[20, :2])  # closes on node 20 where it lies
+    np.testing.assert_allclose(wps[4][0][:2], aim.place[:2])  # opens where the move was to
+    _, other = failures.recovery_move(failure, target, "right")
+    assert np.linalg.norm(other[1][0][:2] - failure[20, :2]) > 0.05  # the farthest node instead
+    assert failures._off_place(failure, aim) and not failures._off_place(target, aim)
+
+
 def test_a_miss_strikes_the_last_step_that_lays_the_rope_across_itself() -> None:
     """The knot misses ``over-tail`` (the loop's far side laid over the tail: one crossing in its
     taught start, three in the next step's); tasks whose steps never cross the rope over itself
