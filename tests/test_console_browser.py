@@ -91,9 +91,15 @@ def _no_modal_left_open(console: object, page: object) -> Iterator[None]:
     after it (they share the page): after each test, what the page shows is printed if a modal is
     still open, and the console's modals are closed."""
     yield
+    from playwright.sync_api import Error as PlaywrightError
+
     modal = page.locator(".mantine-Modal-content")
     if modal.count():
-        print("a modal was left open:", modal.first.inner_text(timeout=10_000)[:500])
+        try:  # a modal on its way out (its closing animation) is gone before it can be read
+            text = modal.first.inner_text(timeout=2_000)[:500]
+        except PlaywrightError:
+            text = "(it closed before it could be read)"
+        print("a modal was left open:", text)
     rp = console.repeat_panel
     if rp.recovery_modal is not None and not rp.recovery_modal.closed:
         rp.recovery_modal.close()
