@@ -437,14 +437,18 @@ def reacquire(station: Station) -> bool:
     arm hid it (CPD takes points far from every node for outliers, so a lagging end never comes
     back). When more than ``MAX_UNEXPLAINED`` of the last cloud lies away from the estimate, find
     the chain afresh in that cloud (``ropecpd.find_chain``, as the first frame does) and keep it
-    if it explains the cloud better and orders the rope as the estimate does (``reorders``; an
-    estimate that misses more than ``REORDER_UNEXPLAINED`` of the cloud is given up either way),
+    if it explains the cloud better and orders the rope as the estimate does (``reorders``),
     numbered as the estimate and with its crossings' order (which strand is on top, which a
-    chain found afresh cannot see where the lower strand is hidden). Then, kept or not, an end
-    that went astray is laid again along the rope the cloud shows past the rest of the chain
-    (``ropecpd.Tracker.mend``): a strand laid over an end drags the end's nodes along with it,
-    and a chain found afresh through the crossings of a knot is often not kept. Uses the camera
-    only; True when the tracker was reset; otherwise the tracker is left as it was."""
+    chain found afresh cannot see where the lower strand is hidden). A fresh chain that orders
+    the rope otherwise took its own guess through the crossings: the estimate registered again
+    on its own path (``ropecpd.Tracker.refit``) is kept instead when it explains the cloud at
+    least as well and keeps the order; failing that, an estimate that misses more than
+    ``REORDER_UNEXPLAINED`` of the cloud is given up for the fresh chain. Then, unless refitted
+    (a refit mends its own), an end that went astray is laid again along the rope the cloud
+    shows past the rest of the chain (``ropecpd.Tracker.mend``): a strand laid over an end drags
+    the end's nodes along with it, and a chain found afresh through the crossings of a knot is
+    often not kept. Uses the camera only; True when the tracker was reset; otherwise the
+    tracker is left as it was."""
     obs = station.latest
     if obs is None:
         return False
@@ -459,9 +463,17 @@ def reacquire(station: Station) -> bool:
         found = tracker.find(cloud)  # as the first frame: find_chain, seen-half corrected
     except ValueError:
         found = None
-    if found is not None and not (
-        unexplained(cloud, found) >= before or (before <= REORDER_UNEXPLAINED and reorders(old, found))
-    ):
+    better = found is not None and unexplained(cloud, found) < before
+    if better and reorders(old, found):
+        # the fresh chain's path through the crossings is a guess: the estimate registered again,
+        # on its own path, is kept instead where it explains the cloud as well
+        refit = tracker.refit(cloud)
+        if unexplained(cloud, refit) <= unexplained(cloud, found) and not reorders(old, refit):
+            tracker.reset(refit, rest, keep_crossings=True)
+            return True
+        better = before > REORDER_UNEXPLAINED
+    if better:
+        assert found is not None
         if np.linalg.norm(found - old[::-1], axis=1).sum() < np.linalg.norm(found - old, axis=1).sum():
             found = found[::-1]  # numbered as before, node 0 at the same end
         tracker.reset(found, rest, keep_crossings=True)  # which strand is on top, as tracked

@@ -60,6 +60,7 @@ import scipy.spatial.distance
 
 from . import em
 from .checks import finite_rows
+from .cpd import register
 from .fast import Float32EStep
 from .fast import augmented as _augmented
 from .initialize import ChainFit, _voxel_centroids, find_chain, mend_ends, resample_chain
@@ -277,6 +278,14 @@ Three frames, not five: of bench/track_crossing.py's 18 init rows (circle, half 
 seeds 0-2; no hints and told) 15 were as good or better, the knot's seed 0 0.94 -> 0.75 cm (no
 hints; a chain found a little slid along the rope grew 2 % past the rope's length in five), and
 3 worse (half knot seed 0 0.82 -> 0.89 and told 0.74 -> 0.77, seed 1 told 5.88 -> 6.31)."""
+
+OCCLUSION_RADII = 3.0
+"""Default ``occlusion_margin``, in rope radii."""
+
+REFIT_BETA = 1.0
+"""Kernel width of :meth:`Tracker.refit`'s registration, in units of the cloud's RMS radius (the
+paper's normalisation): half the width of ``ropecpd.register``'s default, so that one stretch of
+a rope curled into a knot can move without the strands beside it."""
 
 LENGTH_STEP = 0.1
 """At most this share of the rest length is added in one frame (a few outlier points past an
@@ -1152,6 +1161,39 @@ class Tracker:
             Z = out
         return Z, left
 
+    def refit(self, cloud: np.ndarray) -> np.ndarray:
+        """The estimate, its astray ends mended (:meth:`mend`), registered again to ``cloud``
+        (M, 3) by nonrigid CPD (``ropecpd.register``, eqs. (1)-(10), sigma^2 started from every
+        pair as in a first registration, kernel width ``REFIT_BETA``), then laid out at even
+        spacing over the rest length along the result (its ends drawn out along their tangents:
+        CPD leaves its end nodes inside the rope's ends, at the mean of the points near them).
+        The tracker is left as it is. A frame's update starts sigma^2 from the points nearest
+        the estimate, so a stretch the estimate left a few centimetres behind (a strand carried
+        over another drags the nodes under it along) stays behind frame after frame; started
+        wide, the registration pulls it in. Unlike a chain found afresh (:meth:`find`), it keeps
+        the estimate's path through the rope's crossings. Compared in the seen-surface frame as
+        :meth:`mend` is; a large cloud is downsampled as a frame's is (``target_points``).
+        Raises ValueError for a cloud that is not a numeric (M, 3) array, or that has fewer
+        than ``min_points`` finite points."""
+        if self._state is None:
+            raise RuntimeError("the tracker has no estimate yet")
+        Y, _ = finite_rows(cloud)
+        cfg = self.config
+        if len(Y) < max(cfg.min_points, 2):
+            raise ValueError(f"too few finite points to refit ({len(Y)} < {max(cfg.min_points, 2)})")
+        X, _ = self.mend(Y)
+        voxel = self._state.voxel  # the frames' own voxel size, as it was
+        Y = self._downsample(Y, float(self._state.rest.sum()) / (cfg.n_nodes - 1))
+        self._state.voxel = voxel
+        r = self.radius
+        view = self._camera is not None and r is not None and cfg.view_offset > 0
+        S = X + _view_shift(X, self._camera, cfg.view_offset * r) if view else X
+        fit = register(S, Y, beta=REFIT_BETA, lam=3.0, mu=cfg.mu).points
+        Z = resample_to_length(fit, cfg.n_nodes, float(self._state.rest.sum()))
+        if view:
+            Z = Z - _view_shift(Z, self._camera, cfg.view_offset * r)
+        return Z
+
     # ---- per frame
 
     def update(
@@ -1281,7 +1323,7 @@ class Tracker:
         prior = None
         if isinstance(visible, DepthImage):
             radius = self.radius
-            margin = cfg.occlusion_margin or (3.0 * radius if radius else 0.02)
+            margin = cfg.occlusion_margin or (OCCLUSION_RADII * radius if radius else 0.02)
             visible = visible.visibility(Xc, margin)
         if visible is not None and float(visible.sum()) > 0 and float(visible.min()) < 1:
             # mixture weights relative to the uniform 1 / N, spread over the seen nodes

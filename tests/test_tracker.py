@@ -760,3 +760,52 @@ def test_mend_lays_a_dragged_end_back_on_the_axis_from_the_seen_half_of_the_rope
     assert left < 0.02 * len(cloud)
     with pytest.raises(RuntimeError):
         ropecpd.Tracker(50).mend(cloud)
+
+
+def _loop_rope() -> tuple[np.ndarray, np.ndarray]:
+    """A rope curled once round over itself (a trochoid: it crosses itself once), its centreline
+    (K, 3) and 50 nodes on it."""
+    t = np.linspace(0.0, 2.0 * np.pi, 800)
+    C = np.stack([0.3 * t / np.pi - 0.12 * np.sin(t), 0.12 * np.cos(t), np.full_like(t, 0.008)], axis=1)
+    return C, resample_chain(C, 50)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_refit_pulls_a_stretch_left_behind_back_onto_the_rope_and_keeps_the_order(seed: int) -> None:
+    # a strand carried over another drags the nodes under it a few centimetres along with it;
+    # registered again from the estimate, started wide, the stretch comes back, each node on its
+    # own part of the rope through the crossing
+    from clouds import Sampling, seen_half_cloud
+
+    C, X = _loop_rope()
+    eye = np.array([0.2, -0.3, 1.0])
+    cloud = seen_half_cloud(
+        C, eye, Sampling(noise=0.001, voxel=0.004, outliers=0.0), np.random.default_rng(seed)
+    )
+    d = np.gradient(X, axis=0)
+    side = np.stack([-d[:, 1], d[:, 0], np.zeros(50)], axis=1)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    bump = np.exp(-(((np.arange(50) - 30) / 3.0) ** 2))
+    T = X + 0.035 * bump[:, None] * side  # nodes 26-34 up to 3.5 cm off to one side
+    tr = ropecpd.Tracker(50, camera=tuple(eye), radius=0.008)
+    tr.reset(T)
+    Z = tr.refit(cloud)
+    assert np.array_equal(tr.nodes, T)  # the tracker is left as it is
+    err = np.linalg.norm(Z - X, axis=1)
+    assert err.max() < 0.012 and err.mean() < 0.003  # the stretch back, nodes where they belong
+    sp = float(np.linalg.norm(np.diff(X, axis=0), axis=1).mean())
+    assert np.abs(np.linalg.norm(np.diff(Z, axis=0), axis=1) - sp).max() < 0.1 * sp  # even spacing
+
+
+def test_refit_needs_an_estimate_and_a_cloud() -> None:
+    C, X = _loop_rope()
+    with pytest.raises(RuntimeError):
+        ropecpd.Tracker(50).refit(C)
+    tr = ropecpd.Tracker(50)
+    tr.reset(X)
+    with pytest.raises(ValueError, match="too few finite points"):
+        tr.refit(np.full((30, 3), np.nan))
+    with pytest.raises(ValueError, match="shape"):
+        tr.refit(np.zeros((30, 2)))
+    huge = np.repeat(C, 100, axis=0) + np.random.default_rng(0).normal(0.0, 0.001, (80_000, 3))
+    assert np.linalg.norm(tr.refit(huge) - X, axis=1).max() < 0.02  # downsampled, still on the rope
