@@ -280,7 +280,13 @@ hints; a chain found a little slid along the rope grew 2 % past the rope's lengt
 3 worse (half knot seed 0 0.82 -> 0.89 and told 0.74 -> 0.77, seed 1 told 5.88 -> 6.31)."""
 
 OCCLUSION_RADII = 3.0
-"""Default ``occlusion_margin``, in rope radii."""
+"""Default ``occlusion_margin``, in rope radii: a node counts as seen until a surface lies more
+than three radii in front of it, so depth noise and a node a little off its strand's axis do not
+hide it. Seen from above, a node on the lower strand of a crossing has the upper strand's surface
+about three radii in front (its axis two radii up, its surface one more), so it still counts as
+seen. 1.5 radii, which would hide it, was tried on the knot: 70/80 tied against 69/80 on four
+blocks of 20 in the same session, the cell's tracking the same (``bench/track_cell.py``, knot
+37000-37003: 1.36 cm mean, 16 % of frames with a node over 5 cm off, either way)."""
 
 REFIT_BETA = 1.0
 """Kernel width of :meth:`Tracker.refit`'s registration, in units of the cloud's RMS radius (the

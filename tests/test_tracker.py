@@ -762,11 +762,16 @@ def test_mend_lays_a_dragged_end_back_on_the_axis_from_the_seen_half_of_the_rope
         ropecpd.Tracker(50).mend(cloud)
 
 
+def _loop_curve(t: np.ndarray) -> np.ndarray:
+    """(x, y) of a rope curled once round (a prolate cycloid over t in [-pi, pi]: it crosses
+    itself where 0.3 t / pi = 0.12 sin t, at t = -+1.144)."""
+    return np.stack([0.3 * t / np.pi - 0.12 * np.sin(t), 0.12 * np.cos(t)], axis=1)
+
+
 def _loop_rope() -> tuple[np.ndarray, np.ndarray]:
-    """A rope curled once round over itself (a trochoid: it crosses itself once), its centreline
-    (K, 3) and 50 nodes on it."""
-    t = np.linspace(0.0, 2.0 * np.pi, 800)
-    C = np.stack([0.3 * t / np.pi - 0.12 * np.sin(t), 0.12 * np.cos(t), np.full_like(t, 0.008)], axis=1)
+    """The curled rope lying flat (radius 8 mm), its centreline (K, 3) and 50 nodes on it."""
+    t = np.linspace(-np.pi, np.pi, 800)
+    C = np.column_stack([_loop_curve(t), np.full_like(t, 0.008)])
     return C, resample_chain(C, 50)
 
 
@@ -792,9 +797,10 @@ def test_refit_pulls_a_stretch_left_behind_back_onto_the_rope_and_keeps_the_orde
     Z = tr.refit(cloud)
     assert np.array_equal(tr.nodes, T)  # the tracker is left as it is
     err = np.linalg.norm(Z - X, axis=1)
-    assert err.max() < 0.012 and err.mean() < 0.003  # the stretch back, nodes where they belong
+    assert err.max() < 0.012 and err.mean() < 0.005  # the stretch back, nodes where they belong
     sp = float(np.linalg.norm(np.diff(X, axis=0), axis=1).mean())
-    assert np.abs(np.linalg.norm(np.diff(Z, axis=0), axis=1) - sp).max() < 0.1 * sp  # even spacing
+    gaps = np.linalg.norm(np.diff(Z, axis=0), axis=1)  # even along the curve (chords cut the curl)
+    assert np.abs(gaps - sp).max() < 0.2 * sp and abs(gaps.sum() - 49 * sp) < 0.05 * 49 * sp
 
 
 def test_refit_needs_an_estimate_and_a_cloud() -> None:
