@@ -21,6 +21,7 @@ seconds of the cell's clock meanwhile.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -264,10 +265,16 @@ def misplaced(step: str, off: Mapping[str, np.ndarray], *ropes: np.ndarray) -> A
     A strand laid beside its place, an end that slipped out on the way."""
     if not off or not ropes:
         return None
-    limit = PLACE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in ropes)
+    limit = PLACE_SPACINGS * _spacing(ropes)
     arm, k = max(((a, int(np.argmax(d))) for a, d in off.items()), key=lambda ak: off[ak[0]][ak[1]])
     d = float(off[arm][k])
     return Astray(step, d, limit, k, arm) if d > limit else None
+
+
+def _spacing(ropes: Sequence[np.ndarray]) -> float:
+    """The node spacing of the longest of ``ropes`` (each (N, 3)), metres: the unit of the
+    off-course and place limits."""
+    return max(rope_length(r) / (len(r) - 1) for r in ropes)
 
 
 def _off_stretch(off: np.ndarray, ropes: Sequence[np.ndarray]) -> tuple[float, float, int] | None:
@@ -278,7 +285,7 @@ def _off_stretch(off: np.ndarray, ropes: Sequence[np.ndarray]) -> tuple[float, f
     off = np.asarray(off, dtype=float)
     if len(off) < OFF_COURSE_NODES:
         return None
-    limit = OFF_COURSE_SPACINGS * max(rope_length(r) / (len(r) - 1) for r in ropes)
+    limit = OFF_COURSE_SPACINGS * _spacing(ropes)
     d = float(np.sort(off)[-OFF_COURSE_NODES])
     return (d, limit, int(np.argmax(off))) if d > limit else None
 
@@ -463,12 +470,13 @@ def reacquire(station: Station) -> bool:
         found = tracker.find(cloud)  # as the first frame: find_chain, seen-half corrected
     except ValueError:
         found = None
-    better = found is not None and unexplained(cloud, found) < before
+    fresh = unexplained(cloud, found) if found is not None else math.inf
+    better = fresh < before
     if better and reorders(old, found):
         # the fresh chain's path through the crossings is a guess: the estimate registered again,
         # on its own path, is kept instead where it explains the cloud as well
         refit = tracker.refit(cloud)
-        if unexplained(cloud, refit) <= unexplained(cloud, found) and not reorders(old, refit):
+        if unexplained(cloud, refit) <= fresh and not reorders(old, refit):
             tracker.reset(refit, rest, keep_crossings=True)
             return True
         better = before > REORDER_UNEXPLAINED

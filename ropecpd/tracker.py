@@ -1134,11 +1134,18 @@ class Tracker:
             length = spacing * (N - 1)
             nodes = resample_span(fit.nodes, N, cfg.end_inset * spacing, length)
             fit = replace(fit, nodes=nodes, length=length, spacing=spacing)
-        r = self.radius
-        if self._camera is not None and r is not None and cfg.view_offset > 0:
-            nodes = fit.nodes - _view_shift(fit.nodes, self._camera, cfg.view_offset * r)
-            fit = replace(fit, nodes=nodes)
+        bias = self._seen_bias()
+        if bias is not None:
+            fit = replace(fit, nodes=fit.nodes - _view_shift(fit.nodes, self._camera, bias))
         return fit
+
+    def _seen_bias(self) -> float | None:
+        """How far the rope's seen surface lies towards the camera from its axis (``view_offset``
+        radii), metres; None where the camera or the radius is not known (or ``view_offset`` is 0)."""
+        r = self.radius
+        if self._camera is None or r is None or self.config.view_offset <= 0:
+            return None
+        return self.config.view_offset * r
 
     def mend(self, cloud: np.ndarray, far: float | None = None) -> tuple[np.ndarray, int]:
         """The estimate with an end that went astray laid again along the rope the cloud shows
@@ -1155,15 +1162,13 @@ class Tracker:
         spacing = float(self._state.rest.sum()) / (cfg.n_nodes - 1)
         r = self.radius
         far = (2.0 * r if r is not None else spacing) if far is None else far
-        shift = None
-        if self._camera is not None and r is not None and cfg.view_offset > 0:
-            shift = _view_shift(X, self._camera, cfg.view_offset * r)
-        S = X if shift is None else X + shift
+        bias = self._seen_bias()
+        S = X if bias is None else X + _view_shift(X, self._camera, bias)
         Z, left = mend_ends(S, cloud, spacing, far)
-        if shift is not None:  # the nodes laid again, back from the seen surface to the axis
+        if bias is not None:  # the nodes laid again, back from the seen surface to the axis
             moved = np.any(Z != S, axis=1)
             out = X.copy()
-            out[moved] = (Z - _view_shift(Z, self._camera, cfg.view_offset * r))[moved]
+            out[moved] = (Z - _view_shift(Z, self._camera, bias))[moved]
             Z = out
         return Z, left
 
@@ -1188,17 +1193,15 @@ class Tracker:
         if len(Y) < max(cfg.min_points, 2):
             raise ValueError(f"too few finite points to refit ({len(Y)} < {max(cfg.min_points, 2)})")
         X, _ = self.mend(Y)
+        length = float(self._state.rest.sum())
         voxel = self._state.voxel  # the frames' own voxel size, as it was
-        Y = self._downsample(Y, float(self._state.rest.sum()) / (cfg.n_nodes - 1))
+        Y = self._downsample(Y, length / (cfg.n_nodes - 1))
         self._state.voxel = voxel
-        r = self.radius
-        view = self._camera is not None and r is not None and cfg.view_offset > 0
-        S = X + _view_shift(X, self._camera, cfg.view_offset * r) if view else X
+        bias = self._seen_bias()
+        S = X if bias is None else X + _view_shift(X, self._camera, bias)
         fit = register(S, Y, beta=REFIT_BETA, lam=3.0, mu=cfg.mu).points
-        Z = resample_to_length(fit, cfg.n_nodes, float(self._state.rest.sum()))
-        if view:
-            Z = Z - _view_shift(Z, self._camera, cfg.view_offset * r)
-        return Z
+        Z = resample_to_length(fit, cfg.n_nodes, length)
+        return Z if bias is None else Z - _view_shift(Z, self._camera, bias)
 
     # ---- per frame
 
@@ -1339,8 +1342,9 @@ class Tracker:
         shift = None
         tangent = _tangents(Xc)
         radius = self.radius
-        if self._camera is not None and radius is not None and cfg.view_offset > 0:
-            shift = _view_shift(Xc, self._camera, cfg.view_offset * radius, tangent)
+        bias = self._seen_bias()
+        if bias is not None:
+            shift = _view_shift(Xc, self._camera, bias, tangent)
             Xc = Xc + shift
 
         # working coordinates: centred on the prediction, in rope lengths
