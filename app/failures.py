@@ -34,7 +34,11 @@ teaching path: up to ``RECOVERY_MOVES`` grasp-and-place moves towards the state 
 should have reached (slip, miss) or the start of the step about to run (knock); each grasps the node
 farthest from where that state, placed rigidly on the rope, has it, and lays it there, until the
 rope is ``RECOVERED`` similar to that state (acting again as soon as the planner would, at 80 %,
-leaves the fold-right of a slipped rope 0.35-0.41 from the goal; the finer moves matter). Each
+leaves the fold-right of a slipped rope 0.35-0.41 from the goal; the finer moves matter). For a
+failure that struck while a move ran (slip, miss), the first move makes that move again
+(``redo``), lifting the rope ``REDO_LIFT``; where the state it restores lies across itself (a
+knot's) and that move brought the rope to the planner's threshold, the operator stops there: the
+finer moves grasp one strand of a knot after another and undo the crossing the redo made. Each
 move is taught as a recovery scenario of its own (``TeachSession.start_recovery``: X_s is the
 failure's tracked state for the first move, the rope as tracked just before it for each later
 one) and joins the planner at once; a move that left the rope less like that state than it found
@@ -92,6 +96,15 @@ KNOCK_TIME = 0.4
 """How long a knock lasts, seconds."""
 RECOVERY_LIFT = 0.05
 """The scripted recovery lifts the rope this far while carrying it, metres."""
+REDO_LIFT = 0.10
+"""The failed move made again (``recovery_move``'s ``redo``) lifts the rope this far while
+carrying it, metres (``RECOVERY_LIFT`` for the other moves): a missed ``over-tail`` is made again
+by laying a strand over another from farther away than the taught move starts, and the rope
+hanging from the gripper must clear that strand rather than sweep it along the table. Followed
+against the simulator's rope (75703 and 75704, the miss's recovery repeated): at 5 cm neither
+repeat laid the strand over the tail, at 10 cm both did. With the rule that a redo is the whole
+recovery of a knot (``teach_recovery``), knot 77700-77711 with failures tied 9/12 against 7/12 at
+5 cm without it (misses 2/3 against 0/3), 77500-77511 7/12 either way."""
 RECOVERY_MOVES = 4
 """Most grasp-and-place moves in a scripted recovery."""
 RECOVERED = 0.97
@@ -348,7 +361,7 @@ def recovery_move(
     g = failure[k] + [0.0, 0.0, tasks.GRASP_DZ]
     R = tool_down(arm)
     up = np.array([0.0, 0.0, tasks.APPROACH])
-    lift = np.array([0.0, 0.0, RECOVERY_LIFT])
+    lift = np.array([0.0, 0.0, RECOVERY_LIFT if redo is None else REDO_LIFT])
     dest = np.array([place[0], place[1], g[2]])
     wps = [
         (g + up, R, "open"),
@@ -380,8 +393,10 @@ def teach_recovery(
     where it left it; the next move starts from there); when the first move does not help, the
     operator stops. redo: the move that failed (a slip, a miss), made again first, as an operator
     would: the node it held, where the rope lies now, laid where that move was to lay it (moved
-    only when it lies over a node spacing from there). Returns the names of the moves saved, in
-    the order they were taught."""
+    only when it lies over a node spacing from there), lifting the rope ``REDO_LIFT``; when it
+    brings the rope to ``ropecpd.planner.THRESHOLD`` like a ``target`` that lies across itself,
+    it is the whole recovery. Returns the names of the moves saved, in the order they were
+    taught."""
     cell = station.cell
     kin = cell.kinematics if isinstance(cell, KinematicCell) else None
     saved: list[str] = []
@@ -410,8 +425,15 @@ def teach_recovery(
             except ValueError:  # it did not raise the rope's likeness to a taught step enough
                 teach.cancel()
                 break
+            if again is not None and after >= ropecpd.planner.THRESHOLD and _crosses(target):
+                break  # the failed move, made again, laid the strand over the other: go on from there
         before = after
     return saved
+
+
+def _crosses(state: np.ndarray) -> bool:
+    """Whether the rope ``state`` (N, 3) lies across itself (``ropecpd.planner.sure_crossings``)."""
+    return bool(ropecpd.planner.sure_crossings(state, ropecpd.planner.CROSSING_HEIGHT))
 
 
 def _off_place(state: np.ndarray, aim: Aim) -> bool:

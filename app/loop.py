@@ -86,9 +86,10 @@ tracker placed poorly."""
 PLACE_SPACINGS = 2.0
 """A move has also gone astray when, once the view has cleared after it, the tracked rope passes
 farther than this many node spacings (of the same longest chain as ``OFF_COURSE_SPACINGS``) from
-a point where its warped trajectory opens a gripper that held the rope (``released``): a gripper
-lays the rope where it opens, so the rope lies there to within the tracker's error and the
-gripper's width, wherever the rest of it went. Where the rest of the rope should lie is known only
+a point where its warped trajectory opens a gripper that held the rope (``released``; the
+stretch of rope that gripper held, ``place_off``): a gripper lays the rope where it opens, so the
+rope lies there to within the tracker's error and the gripper's width, wherever the rest of it
+went. Where the rest of the rope should lie is known only
 as well as the warp predicts it (``OFF_COURSE_SPACINGS``); where the gripper let go, far better.
 It sees a strand laid beside its place that lies along another strand of where the step should
 have left the rope, which ``off_course`` takes for on course. Measured on the knot, every release
@@ -97,7 +98,14 @@ of 40 trials with nothing injected (75000-75019, 75200-75219, never used before)
 middle; the one release farther off (4.5 cm) was a ``tuck`` run again in a trial already lost.
 In a failure run a ``tuck`` that worked read 4.5 cm (75703: found astray, and the knot tied).
 An ``over-tail`` missed by 8 cm (``app.failures.miss``, 75100-75111 and 75300-75311): 3.4-6.0 cm,
-5 of 8 beyond the limit."""
+5 of 8 beyond the limit, measured to the whole rope. Measured to the stretch the gripper held
+(``place_off`` now): the steps that hold the middle, in 20 plain trials that tied (75000-75019),
+at most 2.9 cm (``round``), ``over-tail`` 1.3 cm; the misses of 75700-75711 and 77500-77511
+4.8-8.0 cm, 75711's among them (3.0 cm to the whole rope, where the tail lies under the place)."""
+HELD_NODES = 3
+"""``place_off`` measures from a release to the nodes within this many of the one a gripper closed
+on (a stretch six spacings long): the tracker keeps its numbering, but it can slide a node or two
+along the rope while an arm hides it."""
 
 MAX_RUNS_IN_A_ROW = 3
 """Most times one run of a task runs the same taught step in a row. A step that leaves the rope as
@@ -172,8 +180,9 @@ class StepReport:
     """(2,) for a taught step that ran: how far the rope's ends lie from where it should have
     left them, metres (``ropecpd.planner.ends_off``)."""
     place_off: dict[str, np.ndarray] | None = None
-    """{arm: (K,)} for a taught step that ran: how far the rope tracked after it lies from each
-    point where that arm's gripper laid it down, metres (``place_off``, ``misplaced``)."""
+    """{arm: (K,)} for a taught step that ran: how far the stretch of rope that arm's gripper held,
+    tracked after it, lies from each point where the gripper laid it down, metres (``place_off``,
+    ``misplaced``)."""
     disturbed: Disturbed | None = None
     """The rope had moved, with no arm holding it, since the decision before this one left it
     (``disturbed``): this decision chose only among the steps already run and the recoveries,
@@ -238,31 +247,63 @@ def released(trajectories: Mapping[str, Trajectory]) -> dict[str, np.ndarray]:
     """{arm: (K, 3)} the points where each trajectory opens a gripper that was closed (the
     waypoint that opens it: where the move lays the rope down), in order; arms that never let
     go of anything are left out."""
+    return {arm: places for arm, (_, places) in _holds(trajectories).items()}
+
+
+def _holds(trajectories: Mapping[str, Trajectory]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{arm: ((K, 3), (K, 3))} for each time a trajectory's gripper closes and then opens again:
+    where it closed (the first closed waypoint; the first waypoint when it starts closed) and
+    where it opened (``released``); arms that never let go of anything are left out."""
     out = {}
     for arm, tr in trajectories.items():
         wps = tr.waypoints
-        at = [
-            w.position
-            for a, w in zip(wps[:-1], wps[1:], strict=True)
-            if (a.gripper, w.gripper) == ("closed", "open")
-        ]
-        if at:
-            out[arm] = np.array(at, dtype=float)
+        grips, places = [], []
+        closed_at = wps[0].position if wps and wps[0].gripper == "closed" else None
+        for a, w in zip(wps[:-1], wps[1:], strict=True):
+            if (a.gripper, w.gripper) == ("open", "closed"):
+                closed_at = w.position
+            elif (a.gripper, w.gripper) == ("closed", "open"):
+                grips.append(a.position if closed_at is None else closed_at)
+                places.append(w.position)
+                closed_at = None
+        if places:
+            out[arm] = (np.array(grips, dtype=float), np.array(places, dtype=float))
     return out
 
 
-def place_off(places: Mapping[str, np.ndarray], nodes: np.ndarray) -> dict[str, np.ndarray]:
-    """{arm: (K,)} how far, in plan, the rope ``nodes`` (N, 3) passes from each of ``places``
-    (``released``), metres."""
+def place_off(
+    trajectories: Mapping[str, Trajectory], planned: np.ndarray, nodes: np.ndarray
+) -> dict[str, np.ndarray]:
+    """{arm: (K,)} how far, in plan, the stretch of the rope ``nodes`` (N, 3) that a gripper held
+    passes from each point where it opened (``released``), metres: the nodes within
+    ``HELD_NODES`` of the node of ``planned`` (N, 3, the rope the move was planned on, numbered
+    as ``nodes``: the tracker keeps its numbering) nearest where that gripper closed. Only the
+    stretch it held: a strand laid beside its place can still pass near another strand lying
+    there (the knot's ``over-tail`` lays the loop over the tail). A gripper that closed within
+    ``HELD_NODES`` of an end is measured to the whole rope instead: the end is the part of the
+    chain a tracker follows least well while an arm hides it (after the knot's ``tuck``, which
+    draws the end out through the loop, the tracked end node lay 12-27 cm from where the gripper
+    let go in 4 of 4 trials that tied, the rope itself within 1.4 cm of there)."""
+    P = np.asarray(planned, dtype=float)[:, :2]
     X = np.asarray(nodes, dtype=float)[:, :2]
-    return {arm: polyline_distance(np.asarray(P, dtype=float)[:, :2], X) for arm, P in places.items()}
+    out = {}
+    for arm, (grips, places) in _holds(trajectories).items():
+        d = np.empty(len(places))
+        for k, (g, p) in enumerate(zip(grips, places, strict=True)):
+            i = int(np.argmin(np.linalg.norm(P - g[:2], axis=1)))
+            lo, hi = i - HELD_NODES, i + HELD_NODES + 1
+            if lo < 0 or hi > len(X) or len(P) != len(X):
+                lo, hi = 0, len(X)  # an end (see the docstring), or chains numbered apart: the whole rope
+            d[k] = polyline_distance(p[None, :2], X[lo:hi])[0]
+        out[arm] = d
+    return out
 
 
 def misplaced(step: str, off: Mapping[str, np.ndarray], *ropes: np.ndarray) -> Astray | None:
-    """Whether a move left no rope where a gripper laid it down: the rope tracked after it
-    farther than ``PLACE_SPACINGS`` node spacings (of the longest of ``ropes``, as ``astray``)
-    from a point where a gripper opened (``off``: ``place_off``) (None: rope lies at every one).
-    A strand laid beside its place, an end that slipped out on the way."""
+    """Whether a move left no rope where a gripper laid it down: the stretch of rope it held,
+    tracked after it, farther than ``PLACE_SPACINGS`` node spacings (of the longest of ``ropes``,
+    as ``astray``) from a point where a gripper opened (``off``: ``place_off``) (None: rope lies
+    at every one). A strand laid beside its place, an end that slipped out on the way."""
     if not off or not ropes:
         return None
     limit = PLACE_SPACINGS * _spacing(ropes)
@@ -965,7 +1006,7 @@ class Repeater:
                     off = off_course(rp.plan.expected, seen.nodes)
                     ends = ends_off(rp.plan.expected, seen.nodes)
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
-                    placed = place_off(released(rp.plan.trajectories), seen.nodes)
+                    placed = place_off(rp.plan.trajectories, rp.observation.nodes, seen.nodes)
                     self.astray = astray(rp.plan.step, off, *ropes) or misplaced(rp.plan.step, placed, *ropes)
                     self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
                     if rp.plan.kind == "step":

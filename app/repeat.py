@@ -89,8 +89,9 @@ class StepRecord:
     """A taught step that ran: how far the rope's ends lie from where it should have left them,
     metres (``app.loop.StepReport.ends_off``)."""
     place_off: dict[str, list[float]] | None = None
-    """A taught step that ran: {arm: how far the rope tracked after it lies from each point where
-    that arm's gripper laid it down, metres} (``app.loop.StepReport.place_off``)."""
+    """A taught step that ran: {arm: how far the stretch of rope that arm's gripper held, tracked
+    after it, lies from each point where the gripper laid it down, metres}
+    (``app.loop.StepReport.place_off``)."""
     disturbed: str = ""
     """Why the rope counts as moved since the decision before left it, with no arm holding it
     (``app.loop.disturbed``; "" when it had not)."""

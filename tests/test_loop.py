@@ -330,31 +330,48 @@ def test_a_step_counts_as_astray_only_where_a_stretch_of_rope_is_off_course() ->
 
 
 def test_a_move_that_left_no_rope_where_its_gripper_let_go_is_astray() -> None:
-    """``released`` finds where each held gripper opens; ``misplaced``: the rope tracked after
-    the move farther than 2 node spacings from such a point (in plan, wherever the rest of the
-    rope lies) counts as astray; a gripper that never held anything is not checked."""
+    """``released`` finds where each held gripper opens; ``misplaced``: the stretch of rope the
+    gripper held (the nodes near the one nearest where it closed, on the rope it was planned
+    on), tracked after the move, farther than 2 node spacings from such a point (in plan) counts
+    as astray, even when another strand of the rope lies there; a gripper that never held
+    anything is not checked."""
     from app.loop import misplaced, place_off, released
     from ropecpd import Trajectory
 
     down = tool_down("right")
-    path = [((0.3, 0.1, 0.1), "open"), ((0.3, 0.1, 0.01), "closed"), ((0.2, 0.2, 0.05), "closed")]
+    path = [((0.3, 0.1, 0.1), "open"), ((0.3, 0.2, 0.01), "closed"), ((0.2, 0.2, 0.05), "closed")]
     path += [((0.1, 0.2, 0.012), "open"), ((0.1, 0.2, 0.1), "open")]
     move = Trajectory([Waypoint("right", p, down, g) for p, g in path])
     idle = Trajectory([Waypoint("left", (0.0, -0.3, 0.1), tool_down("left"), "open")])
-    places = released({"right": move, "left": idle})
+    moves = {"right": move, "left": idle}
+    places = released(moves)
     assert list(places) == ["right"]
     np.testing.assert_allclose(places["right"], [[0.1, 0.2, 0.012]])
     s = np.linspace(0.0, 1.0, 50)
-    rope = np.c_[s - 0.5, np.full_like(s, 0.2), np.full_like(s, 0.008)]  # through the place point
-    off = place_off(places, rope)
+    planned = np.c_[s - 0.2, np.full_like(s, 0.2), np.full_like(s, 0.008)]  # node 25 under the grasp
+    rope = planned + [-0.2, 0.0, 0.0]  # carried 20 cm: node 25 lies at the place
+    off = place_off(moves, planned, rope)
+    assert list(off) == ["right"]
     assert off["right"][0] == pytest.approx(0.0, abs=1e-9) and misplaced("lay", off, rope) is None
     beside = rope + [0.0, 0.05, 0.0]  # laid 5 cm to the side: beyond 2 spacings (4.1 cm)
-    a = misplaced("lay", place_off(places, beside), beside)
+    a = misplaced("lay", place_off(moves, planned, beside), beside)
     assert a is not None and a.arm == "right" and a.distance == pytest.approx(0.05)
     assert a.limit == pytest.approx(2.0 / 49)
     assert "lay left no rope where the right gripper laid it down: the rope lies 5.0 cm" in a.text
     near = rope + [0.0, 0.03, 0.0]  # 3 cm: the gripper's width and the tracker's error
-    assert misplaced("lay", place_off(places, near), near) is None
+    assert misplaced("lay", place_off(moves, planned, near), near) is None
+    # another strand lies across the place (nodes 40-49 bent back over it), the held one 5 cm beside
+    across = beside.copy()
+    across[40:, :2] = np.c_[np.full(10, 0.1), np.linspace(0.15, 0.25, 10)]
+    a = misplaced("lay", place_off(moves, planned, across), across)
+    assert a is not None and a.distance == pytest.approx(0.05)
+    # a gripper that closed on an end: any of the rope at the place will do (the tracked end can lag)
+    end = planned.copy()
+    end[:, 0] += 0.3 - end[1, 0]  # node 1 under the grasp
+    lagging = across.copy()
+    lagging[:4] += [0.0, -0.2, 0.0]
+    off = place_off(moves, end, lagging)
+    assert off["right"][0] == pytest.approx(0.0, abs=1e-9) and misplaced("lay", off, lagging) is None
 
 
 def test_a_step_the_rope_slips_out_of_is_astray_and_never_followed_by_the_next(trial: repeat.Trial) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -247,6 +248,35 @@ def _bumped(offsets: list[float]) -> tuple[np.ndarray, list[np.ndarray]]:
     return target, ropes
 
 
+class _Seen:
+    """The rope as the camera sees it: ``ropes[made]``, changing only when a move is made (a
+    station whose cell has no kinematics and no rest poses: every move is tried, the arms stay
+    put)."""
+
+    def __init__(self, ropes: list[np.ndarray]) -> None:
+        import threading
+        from types import SimpleNamespace
+
+        self.ropes, self.made = ropes, 0
+        self.cell = SimpleNamespace()
+        self.lock = threading.RLock()
+        self.latest = None
+
+    def observe(self) -> Any:
+        from app.cell import Cloud
+        from app.teaching import Observation
+
+        rope = self.ropes[self.made]
+        self.latest = Observation(cloud=Cloud(points=rope), nodes=rope, time=0.0)
+        return self.latest
+
+    def state(self) -> np.ndarray:
+        return self.observe().nodes
+
+    def step(self, seconds: float) -> None:
+        pass
+
+
 @pytest.mark.parametrize(
     ("offsets", "made", "kept"),
     [
@@ -264,12 +294,9 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     """Each move the scripted operator keeps is a recovery scenario of its own in the library,
     its X_s the rope as it lay just before that move; a move that made the rope less like the
     target is taken back, and the next one starts from where it left the rope."""
-    import threading
-    from types import SimpleNamespace
 
     import ropecpd
-    from app.cell import Cloud
-    from app.teaching import Observation, TeachSession
+    from app.teaching import TeachSession
     from server.library import Library
 
     target, ropes = _bumped(offsets)
@@ -279,27 +306,7 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     plan = library.plan("t", ropes[0])
     assert plan.needs_recovery and plan.failure is not None
 
-    class Rope:
-        """The rope as the camera sees it: it changes only when a move is made (a station whose
-        cell has no kinematics and no rest poses: every move is tried, the arms stay put)."""
-
-        cell = SimpleNamespace()
-        lock = threading.RLock()
-        latest: Observation | None = None
-        made = 0
-
-        def observe(self) -> Observation:
-            rope = ropes[self.made]
-            self.latest = Observation(cloud=Cloud(points=rope), nodes=rope, time=0.0)
-            return self.latest
-
-        def state(self) -> np.ndarray:
-            return self.observe().nodes
-
-        def step(self, seconds: float) -> None:
-            pass
-
-    station = Rope()
+    station = _Seen(ropes)
     starts: list[np.ndarray] = []
 
     def demonstrate(teach: TeachSession, arm: str, moves: list) -> bool:
@@ -323,6 +330,50 @@ def test_scripted_recovery_teaches_each_move_that_helps_from_the_rope_before_it(
     again = Library(tmp_path).load()
     assert again.failure("t", plan.failure).recoveries == names
     assert [r.failure for r in again.task("t").recoveries] == [plan.failure] * len(names)
+
+
+@pytest.mark.parametrize(("crosses", "made", "kept"), [(True, 1, [0]), (False, 4, [0, 1])])
+def test_the_failed_move_made_again_ends_the_recovery_where_the_target_crosses_itself(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, crosses: bool, made: int, kept: list[int]
+) -> None:
+    """The failed move made again (``redo``) brings the rope to 91 % like the target: where the
+    target lies across itself (a strand laid over another, as the knot's ``over-tail`` lays it),
+    the operator stops there, as the planner would go on (80 %), rather than grasping strands of
+    a knot one by one towards 97 %; where it does not, the finer moves follow as before (the
+    second helps, 96 %; the third and fourth do not and are taken back)."""
+
+    import ropecpd
+    from app.teaching import TeachSession
+    from server.library import Library
+
+    target, ropes = _bumped([0.2, 0.06, 0.04, 0.1, 0.15])
+    library = Library(tmp_path)
+    wps = {"left": ropecpd.Trajectory.from_poses("left", np.zeros((1, 3)), np.eye(3)[None], ["open"])}
+    library.teach_step("t", "s", target, wps, None)
+    plan = library.plan("t", ropes[0])
+    assert plan.failure is not None
+
+    station = _Seen(ropes)
+    moves: list[list] = []
+
+    def demonstrate(teach: TeachSession, arm: str, wps: list) -> bool:
+        moves.append(wps)
+        for p, R, g in wps:
+            teach.draft.insert(len(teach.draft.waypoints), ropecpd.Waypoint(arm, p, R, g))
+        station.made += 1
+        return True
+
+    monkeypatch.setattr(failures, "_demonstrate_or_undo", demonstrate)
+    monkeypatch.setattr(failures, "_crosses", lambda state: crosses)
+    aim = failures.Aim("right", 25, target[25].copy())  # node 25 lies 20 cm from there
+    names = failures.teach_recovery(station, library, "t", plan.failure, target, "recover", redo=aim)  # type: ignore[arg-type]
+    assert len(moves) == made and len(names) == len(kept)
+    for name, k in zip(names, kept, strict=True):
+        np.testing.assert_allclose(library.recovery("t", name).state, ropes[k])
+    # the first move is the failed one made again: node 25 laid where it was to lie, lifted REDO_LIFT
+    np.testing.assert_allclose(moves[0][1][0][:2], ropes[0][25, :2])
+    np.testing.assert_allclose(moves[0][4][0][:2], aim.place[:2])
+    assert moves[0][2][0][2] - moves[0][1][0][2] == pytest.approx(failures.REDO_LIFT)
 
 
 def test_a_trial_stopped_at_the_cap_on_recovery_moves_is_counted_as_not_recovered() -> None:
