@@ -102,6 +102,12 @@ An ``over-tail`` missed by 8 cm (``app.failures.miss``, 75100-75111 and 75300-75
 (``place_off`` now): the steps that hold the middle, in 20 plain trials that tied (75000-75019),
 at most 2.9 cm (``round``), ``over-tail`` 1.3 cm; the misses of 75700-75711 and 77500-77511
 4.8-8.0 cm, 75711's among them (3.0 cm to the whole rope, where the tail lies under the place)."""
+PLACE_NEAR_SPACINGS = 1.0
+"""Rope lying within this many node spacings of where a gripper opened counts as the rope it laid
+there, whatever the tracker numbers it (``place_off``'s ``near``). Knot 78017 (never used
+before): ``over-tail`` left the rope 0.8 cm from where the gripper opened and the stretch the
+tracker numbered as held 8.1 cm away; found astray on that, the step ran twice more and the knot
+was lost, where taking the rope lying there for it, the knot tied."""
 HELD_NODES = 3
 """``place_off`` measures from a release to the nodes within this many of the one a gripper closed
 on (a stretch six spacings long): the tracker keeps its numbering, but it can slide a node or two
@@ -272,29 +278,31 @@ def _holds(trajectories: Mapping[str, Trajectory]) -> dict[str, tuple[np.ndarray
 
 
 def place_off(
-    trajectories: Mapping[str, Trajectory], planned: np.ndarray, nodes: np.ndarray
+    trajectories: Mapping[str, Trajectory], planned: np.ndarray, nodes: np.ndarray, near: float = 0.0
 ) -> dict[str, np.ndarray]:
-    """{arm: (K,)} how far, in plan, the stretch of the rope ``nodes`` (N, 3) that a gripper held
-    passes from each point where it opened (``released``), metres: the nodes within
-    ``HELD_NODES`` of the node of ``planned`` (N, 3, the rope the move was planned on, numbered
-    as ``nodes``: the tracker keeps its numbering) nearest where that gripper closed. Only the
-    stretch it held: a strand laid beside its place can still pass near another strand lying
-    there (the knot's ``over-tail`` lays the loop over the tail). A gripper that closed within
-    ``HELD_NODES`` of an end is measured to the whole rope instead: the end is the part of the
-    chain a tracker follows least well while an arm hides it (after the knot's ``tuck``, which
-    draws the end out through the loop, the tracked end node lay 12-27 cm from where the gripper
-    let go in 4 of 4 trials that tied, the rope itself within 1.4 cm of there)."""
+    """{arm: (K,)} how far, in plan, the rope ``nodes`` (N, 3) lies from each point where that
+    arm's gripper opened (``released``), metres: from the stretch of rope the gripper held (the
+    nodes within ``HELD_NODES`` of the node of ``planned``, N x 3, the rope the move was planned
+    on and numbered as ``nodes``, nearest where it closed: the tracker keeps its numbering),
+    unless some of the rope lies within ``near`` of that point (then that distance: a gripper
+    lays the rope where it opens, so rope lying right there is most likely what it laid, the
+    tracker's numbering slid along it). A strand laid beside its place can pass a few
+    centimetres from other rope lying there (the knot's ``over-tail`` lays the loop over the
+    tail: a miss read 3.0 cm to the whole rope, 5.3 cm to the stretch it held). A gripper that
+    closed within ``HELD_NODES`` of an end is measured to the whole rope: the end is the part of
+    the chain a tracker follows least well while an arm hides it (after the knot's ``tuck``,
+    which draws the end out through the loop, the tracked end node lay 12-27 cm from where the
+    gripper let go in 4 of 4 trials that tied, the rope within 1.4 cm of there)."""
     P = np.asarray(planned, dtype=float)[:, :2]
     X = np.asarray(nodes, dtype=float)[:, :2]
     out = {}
     for arm, (grips, places) in _holds(trajectories).items():
-        d = np.empty(len(places))
+        d = polyline_distance(places[:, :2], X)
         for k, (g, p) in enumerate(zip(grips, places, strict=True)):
             i = int(np.argmin(np.linalg.norm(P - g[:2], axis=1)))
             lo, hi = i - HELD_NODES, i + HELD_NODES + 1
-            if lo < 0 or hi > len(X) or len(P) != len(X):
-                lo, hi = 0, len(X)  # an end (see the docstring), or chains numbered apart: the whole rope
-            d[k] = polyline_distance(p[None, :2], X[lo:hi])[0]
+            if d[k] > near and lo >= 0 and hi <= len(X) and len(P) == len(X):
+                d[k] = polyline_distance(p[None, :2], X[lo:hi])[0]
         out[arm] = d
     return out
 
@@ -1006,7 +1014,8 @@ class Repeater:
                     off = off_course(rp.plan.expected, seen.nodes)
                     ends = ends_off(rp.plan.expected, seen.nodes)
                     ropes = (seen.nodes, rp.plan.scenario.state, rp.plan.expected)
-                    placed = place_off(rp.plan.trajectories, rp.observation.nodes, seen.nodes)
+                    near = PLACE_NEAR_SPACINGS * _spacing(ropes)
+                    placed = place_off(rp.plan.trajectories, rp.observation.nodes, seen.nodes, near)
                     self.astray = astray(rp.plan.step, off, *ropes) or misplaced(rp.plan.step, placed, *ropes)
                     self.on_course = rp.plan.step if self.astray is None and rp.plan.kind == "step" else None
                     if rp.plan.kind == "step":

@@ -333,8 +333,8 @@ def test_a_move_that_left_no_rope_where_its_gripper_let_go_is_astray() -> None:
     """``released`` finds where each held gripper opens; ``misplaced``: the stretch of rope the
     gripper held (the nodes near the one nearest where it closed, on the rope it was planned
     on), tracked after the move, farther than 2 node spacings from such a point (in plan) counts
-    as astray, even when another strand of the rope lies there; a gripper that never held
-    anything is not checked."""
+    as astray, even when another strand passes a few centimetres from there, unless rope lies
+    within ``near`` of it; a gripper that never held anything is not checked."""
     from app.loop import misplaced, place_off, released
     from ropecpd import Trajectory
 
@@ -360,18 +360,24 @@ def test_a_move_that_left_no_rope_where_its_gripper_let_go_is_astray() -> None:
     assert "lay left no rope where the right gripper laid it down: the rope lies 5.0 cm" in a.text
     near = rope + [0.0, 0.03, 0.0]  # 3 cm: the gripper's width and the tracker's error
     assert misplaced("lay", place_off(moves, planned, near), near) is None
-    # another strand lies across the place (nodes 40-49 bent back over it), the held one 5 cm beside
+    # another strand passes 3 cm from the place (nodes 40-49 bent back), the held one 5 cm beside
+    spacing = 1.0 / 49
     across = beside.copy()
-    across[40:, :2] = np.c_[np.full(10, 0.1), np.linspace(0.15, 0.25, 10)]
-    a = misplaced("lay", place_off(moves, planned, across), across)
+    across[40:, :2] = np.c_[np.full(10, 0.13), np.linspace(0.15, 0.25, 10)]
+    a = misplaced("lay", place_off(moves, planned, across, spacing), across)
     assert a is not None and a.distance == pytest.approx(0.05)
+    assert misplaced("lay", place_off(moves, planned, across), across) is not None
+    # rope lying right at the place (within a spacing) is taken for the rope the gripper laid
+    across[40:, 0] = 0.11
+    off = place_off(moves, planned, across, spacing)
+    assert off["right"][0] == pytest.approx(0.01) and misplaced("lay", off, across) is None
     # a gripper that closed on an end: any of the rope at the place will do (the tracked end can lag)
     end = planned.copy()
     end[:, 0] += 0.3 - end[1, 0]  # node 1 under the grasp
-    lagging = across.copy()
-    lagging[:4] += [0.0, -0.2, 0.0]
+    lagging = rope + [0.0, 0.01, 0.0]
+    lagging[:5] += [0.0, -0.2, 0.0]
     off = place_off(moves, end, lagging)
-    assert off["right"][0] == pytest.approx(0.0, abs=1e-9) and misplaced("lay", off, lagging) is None
+    assert off["right"][0] == pytest.approx(0.01) and misplaced("lay", off, lagging) is None
 
 
 def test_a_step_the_rope_slips_out_of_is_astray_and_never_followed_by_the_next(trial: repeat.Trial) -> None:
