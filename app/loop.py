@@ -43,7 +43,7 @@ from app.cell import (
     TableCell,
     Waypoint,
 )
-from app.reach import fit_reach, fit_table
+from app.reach import by_the_other_arm, fit_reach, fit_table
 from app.station import Observation, Station
 from ropecpd.checks import positive
 from ropecpd.initialize import polyline_distance
@@ -135,7 +135,9 @@ class RepeatPlan:
     waypoints, as taught and warped onto the current state. trajectories: the warped trajectory
     per arm sampled as the cell runs it (the tool tilted where the arm could not otherwise reach,
     ``tilts`` says how far, radians; raised where a gripper would come too near the table,
-    ``lifts`` says how far, metres). syncs: the scenario's syncs on those samples.
+    ``lifts`` says how far, metres; a one-arm move the cell refuses by its taught arm is made by
+    the other, ``app.reach.by_the_other_arm``, and keyed by that arm). syncs: the scenario's syncs
+    on those samples.
     observation: the frame the decision was made on.
     """
 
@@ -737,9 +739,15 @@ class Repeater:
         syncs = sample_syncs(plan.syncs, at)
         if self.reach:
             with self.station.lock:
+                cell = self.station.cell
+                warped_samples = dict(trajectories)
                 for arm in list(trajectories):
-                    trajectories[arm], tilts[arm] = fit_reach(self.station.cell, arm, trajectories[arm])
-                trajectories, lifts = fit_table(self.station.cell, trajectories, syncs)
+                    trajectories[arm], tilts[arm] = fit_reach(cell, arm, trajectories[arm])
+                trajectories, lifts = fit_table(cell, trajectories, syncs)
+                refused = isinstance(cell, LimitedCell) and cell.check_motion(trajectories) is not None
+                other = by_the_other_arm(cell, warped_samples) if refused and not syncs else None
+                if other is not None:  # a one-arm move refused: made by the other arm instead
+                    trajectories, tilts, lifts = other
         rp = RepeatPlan(
             plan=plan,
             taught=taught,

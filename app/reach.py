@@ -122,6 +122,14 @@ heights over from the tracked rope, which is seen to a few millimetres in z, and
 of a step lie away from the rope, where the warp extrapolates: the fingertips of warped
 ``swing-tail`` steps (the ``loop`` task) were seen reaching 0.4-3.9 mm into the table. A breach
 beyond this is not a matter of height noise and is refused."""
+MAX_RELEASE_LIFT = 0.03
+"""The most the waypoint where a gripper lets go of the rope (and the one before it, on the way
+down) is raised, metres: the rope is let go a little higher and falls the rest of the way, where
+``MAX_LIFT`` guards a grasp, which a raised gripper misses. A tool tilted to reach far across the
+table (``fit_reach``) brings its fingertips lower than the tool's centre: a knock's recovery,
+warped onto knot 78504's rope 13 cm farther across than it was taught, tilted 30 degrees and its
+fingertips reached 18.9 mm into the table where it let go, and each repeat of that recovery was
+refused (78504, 78507, 78510)."""
 
 
 def fit_table(
@@ -129,10 +137,11 @@ def fit_table(
 ) -> tuple[dict[str, list[Waypoint]], dict[str, float]]:
     """The trajectories with each waypoint the cell finds a gripper too near the table on the
     way to (``app.cell.LimitedCell``) raised by that breach plus 1 mm, with the one before it, until
-    the motion keeps off the table, at most ``MAX_LIFT`` in all for any waypoint and ``rounds``
-    tries. Returns the trajectories and the largest lift per arm (metres; 0: unchanged). A cell that
-    cannot check, or a motion refused for anything else, is left as it is (``check_motion`` then
-    says why when the loop checks it)."""
+    the motion keeps off the table, at most ``MAX_LIFT`` in all for any waypoint
+    (``MAX_RELEASE_LIFT`` for a waypoint where the gripper lets go, and the one before it) and
+    ``rounds`` tries. Returns the trajectories and the largest lift per arm (metres; 0:
+    unchanged). A cell that cannot check, or a motion refused for anything else, is left as it
+    is (``check_motion`` then says why when the loop checks it)."""
     if not isinstance(cell, LimitedCell):
         return trajectories, {}
     out = {arm: list(wps) for arm, wps in trajectories.items()}
@@ -143,11 +152,45 @@ def fit_table(
             break
         arm, k = refusal.arm, refusal.waypoint
         up = refusal.by + 0.001
-        ks = [j for j in (k - 1, k) if 0 <= j < len(out[arm])]
-        if any(lifted[arm][j] + up > MAX_LIFT for j in ks):
+        wps = out[arm]
+        ks = [j for j in (k - 1, k) if 0 <= j < len(wps)]
+        lets_go = 0 < k < len(wps) and (wps[k - 1].gripper, wps[k].gripper) == ("closed", "open")
+        if any(lifted[arm][j] + up > (MAX_RELEASE_LIFT if lets_go else MAX_LIFT) for j in ks):
             break
         for j in ks:
             w = out[arm][j]
             out[arm][j] = Waypoint(arm, w.position + [0.0, 0.0, up], w.rotation, w.gripper)
             lifted[arm][j] += up
     return out, {arm: float(v.max(initial=0.0)) for arm, v in lifted.items()}
+
+
+HALF_TURN = Rotation.from_euler("z", np.pi).as_matrix()
+"""A tool turned half a turn about the vertical grasps as before (two fingers, closing alike)."""
+
+
+def by_the_other_arm(
+    cell: Cell, trajectories: dict[str, list[Waypoint]]
+) -> tuple[dict[str, list[Waypoint]], dict[str, float], dict[str, float]] | None:
+    """A one-arm motion (``trajectories``: {arm: waypoints} as warped, before ``fit_reach``) made
+    by the other arm instead, when the cell refuses it by the arm it was taught with: the same
+    path, each tool rotation turned half a turn about the vertical so that the tool points the
+    way the other arm points it, fitted to that arm's reach (``fit_reach``) and kept off the
+    table (``fit_table``). A move warped far across the table, onto the other arm's side, is
+    made by that arm as an operator would, rather than by a tool tilted until its fingertips
+    reach into the table. Returns (trajectories, tilts, lifts) as ``app.loop.Repeater.plan``
+    keeps them, or None: not one arm moving, the other arm holding the rope, a cell that cannot
+    check, or the other arm refused too."""
+    if len(trajectories) != 1 or not isinstance(cell, LimitedCell):
+        return None
+    ((arm, wps),) = trajectories.items()
+    others = [a for a in getattr(cell, "arms", ()) if a != arm]
+    holding = getattr(cell, "holding", None)
+    if len(others) != 1 or (holding is not None and holding(others[0])):
+        return None
+    other = others[0]
+    moved = [Waypoint(other, w.position, HALF_TURN @ w.rotation, w.gripper) for w in wps]
+    fitted, tilt = fit_reach(cell, other, moved)
+    out, lifts = fit_table(cell, {other: fitted})
+    if cell.check_motion(out) is not None:
+        return None
+    return out, {other: tilt}, lifts

@@ -106,3 +106,80 @@ def test_a_planned_motion_shows_where_the_arms_are_and_where_grippers_act_before
     tool, _ = cell.kinematics("left").fk(left.joints[int(round(event.time / motion.dt))])
     assert np.linalg.norm(tool - event.position) < 0.005  # the ghost arm is at the grasp then
     assert np.array_equal(cell.joints("left").positions, q)  # nothing moved
+
+
+class _Floor:
+    """A cell whose table check refuses the first waypoint below its floor (m, per waypoint)."""
+
+    def __init__(self, floor: list[float]) -> None:
+        self.floor = floor
+
+    def plan_motion(self, trajectories: object, syncs: object = (), check: bool = False) -> object:
+        raise NotImplementedError
+
+    def check_motion(self, trajectories: dict[str, list[Waypoint]], syncs: object = ()) -> object:
+        from app.cell import Refusal
+
+        for arm, wps in trajectories.items():
+            for k, w in enumerate(wps):
+                if w.position[2] < self.floor[k] - 1e-12:
+                    by = self.floor[k] - w.position[2]
+                    return Refusal("table", by, arm, k, 0.0, f"waypoint {k} {by * 1000:.1f} mm under")
+        return None
+
+
+@pytest.mark.parametrize(
+    ("at", "by", "raised"),
+    [
+        (4, 0.019, True),  # where the gripper lets go: raised by up to MAX_RELEASE_LIFT
+        (1, 0.019, False),  # where it closes on the rope: a grasp raised 2 cm would miss it
+        (1, 0.005, True),  # within MAX_LIFT: height noise of the warp
+    ],
+)
+def test_fit_table_raises_where_a_gripper_lets_go_further_than_where_it_grasps(
+    at: int, by: float, raised: bool
+) -> None:
+    from app.reach import MAX_LIFT, MAX_RELEASE_LIFT, fit_table
+
+    R = tool_down("right")
+    path = [
+        (0.09, "open"),
+        (0.012, "closed"),
+        (0.06, "closed"),
+        (0.06, "closed"),
+        (0.014, "open"),
+        (0.09, "open"),
+    ]
+    wps = [Waypoint("right", (0.3, 0.1 * k, z), R, g) for k, (z, g) in enumerate(path)]
+    floor = [0.0] * len(wps)
+    floor[at] = path[at][0] + by
+    fitted, lifts = fit_table(_Floor(floor), {"right": wps})  # type: ignore[arg-type]
+    assert MAX_LIFT < by < MAX_RELEASE_LIFT or by < MAX_LIFT
+    if raised:
+        assert fitted["right"][at].position[2] >= floor[at] and lifts["right"] == pytest.approx(by + 0.001)
+        assert fitted["right"][at - 1].position[2] == pytest.approx(path[at - 1][0] + by + 0.001)
+        assert [w.gripper for w in fitted["right"]] == [g for _, g in path]
+    else:
+        assert fitted["right"][at].position[2] == path[at][0] and lifts["right"] == 0.0
+
+
+def test_a_one_arm_move_out_of_its_arms_reach_is_made_by_the_other_arm(cell: SimCell) -> None:
+    """A right-arm move warped onto the left arm's side of the table (no IK solution for the
+    right arm) is made by the left arm: the same positions and grippers, the tool turned half a
+    turn about the vertical, within the cell's limits; a move by both arms is left alone."""
+    from app.reach import by_the_other_arm
+
+    R = tool_down("right")
+    g, p = np.array([0.35, 0.3, 0.012]), np.array([0.35, 0.4, 0.014])
+    path = [(g + [0, 0, 0.08], "open"), (g, "closed"), (g + [0, 0, 0.05], "closed")]
+    path += [(p + [0, 0, 0.05], "closed"), (p, "open"), (p + [0, 0, 0.08], "open")]
+    wps = [Waypoint("right", q, R, s) for q, s in path]
+    assert cell.check_motion({"right": wps}) is not None
+    swapped = by_the_other_arm(cell, {"right": wps})
+    assert swapped is not None
+    out, tilts, lifts = swapped
+    assert list(out) == ["left"] and cell.check_motion(out) is None
+    np.testing.assert_allclose([w.position for w in out["left"]], [q for q, _ in path], atol=0.011)
+    assert [w.gripper for w in out["left"]] == [s for _, s in path]
+    np.testing.assert_allclose(out["left"][0].rotation, tool_down("left"), atol=1e-9)
+    assert by_the_other_arm(cell, {"right": wps, "left": out["left"]}) is None
