@@ -9,8 +9,8 @@ trial: frames, mean node error, the worst frame's mean and its worst node, the s
 with any node more than 5 cm off, and how the trial ended. With ``--decisions``, also the rope
 each decision was made on, as the planner got it: the mean node error; how far the chain lies
 from the simulator's rope at worst (its shape) and how far it has slid along it (the median,
-over nodes, of the arclength along the simulator's rope where node i lies less capsule i's: a
-chain on the rope but numbered a node or two off grasps the wrong place); and whether its
+over nodes, of how far along the simulator's rope node i lies from capsule i: a chain on the rope
+but numbered a node or two off grasps the wrong place); and whether its
 crossings read as the simulator's, as the planner counts them (``ropecpd.topology.crossing_code``
 over ``ropecpd.planner.sure_crossings``' height and angle: the same strands on top, in the same
 order). The robots never see the simulator's rope; this bench does, to score what
@@ -48,10 +48,11 @@ def node_errors(nodes: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def slide(nodes: np.ndarray, truth: np.ndarray) -> float:
-    """Median over nodes of how far node i lies along the simulator's rope ``truth`` (N, 3) from
-    capsule i, metres (the arclength of its nearest point on the capsules' polyline less capsule
-    i's; the chain read from whichever end fits better): a chain lying on the rope but numbered
-    off by k nodes reads about k spacings."""
+    """How far node i lies along the simulator's rope ``truth`` (N, 3) from capsule i, metres:
+    the median over nodes of the distance, along the capsules' polyline, between node i's nearest
+    point on it and capsule i (the chain read from whichever end fits better). A chain lying on
+    the rope but numbered off by k nodes reads about k spacings; so does one whose two halves
+    slid k spacings apart, either way."""
     a = np.linalg.norm(nodes - truth, axis=1).mean()
     b = np.linalg.norm(nodes[::-1] - truth, axis=1).mean()
     X = nodes if a <= b else nodes[::-1]
@@ -63,7 +64,7 @@ def slide(nodes: np.ndarray, truth: np.ndarray) -> float:
     foot = truth[None, :-1] + t[..., None] * seg[None]
     j = np.linalg.norm(foot - X[:, None, :], axis=2).argmin(axis=1)
     along = at[j] + t[np.arange(len(X)), j] * length[j]
-    return float(np.median(along - at))
+    return float(np.median(np.abs(along - at)))
 
 
 def _code(X: np.ndarray) -> tuple[tuple[int, int], ...]:
@@ -168,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         for d in row["decisions"]:
             print(
                 f"         decision {d['decision']}: node error {d['mean_cm']:.1f} cm, off the rope "
-                f"{d['off_rope_cm']:.1f} cm at worst, slid {d['slide_cm']:+.1f} cm along it, crossings "
+                f"{d['off_rope_cm']:.1f} cm at worst, slid {d['slide_cm']:.1f} cm along it, crossings "
                 f"{'as' if d['crossings_agree'] else 'NOT as'} the simulator's -> {d['step']}"
             )
     rows = s["tracking"]

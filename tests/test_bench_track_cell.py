@@ -23,15 +23,17 @@ def _curve(n: int = 50) -> np.ndarray:
 
 def test_a_chain_numbered_off_along_the_rope_reads_its_slide_from_either_end() -> None:
     """A chain lying on the rope but numbered two nodes on reads two spacings of slide (the
-    same read from the other end, sign and all: the chain's order is found first); the rope
-    itself reads none; a chain moved off the rope sideways reads no slide but its distance
-    off the rope."""
+    same read from the other end: the chain's order is found first), and so does one whose two
+    halves slid two nodes apart; the rope itself reads none; a chain moved off the rope sideways
+    reads no slide but its distance off the rope."""
     truth = _curve()
     spacing = float(np.linalg.norm(truth[1] - truth[0]))
     assert track_cell.slide(truth, truth) == pytest.approx(0.0, abs=1e-9)
     on = np.vstack([truth[2:], truth[-1] + (truth[-1] - truth[-2]) * np.arange(1, 3)[:, None]])
     assert track_cell.slide(on, truth) == pytest.approx(2 * spacing, rel=0.05)
     assert track_cell.slide(on[::-1], truth) == pytest.approx(2 * spacing, rel=0.05)
+    apart = np.vstack([on[:25], truth[23:48]])  # the first half numbered on, the second back
+    assert track_cell.slide(apart, truth) == pytest.approx(2 * spacing, rel=0.05)
     aside = truth + [0.0, 0.0, 0.03]
     assert abs(track_cell.slide(aside, truth)) < 1e-6
     assert track_cell.node_errors(aside, truth) == pytest.approx(np.full(50, 0.03))
