@@ -297,13 +297,16 @@ def place_off(
     gripper let go in 4 of 4 trials that tied, the rope within 1.4 cm of there)."""
     P = np.asarray(planned, dtype=float)[:, :2]
     X = np.asarray(nodes, dtype=float)[:, :2]
+    numbered = len(P) == len(X)  # the planned rope numbered as the tracked one
     out = {}
     for arm, (grips, places) in _holds(trajectories).items():
         d = polyline_distance(places[:, :2], X)
         for k, (g, p) in enumerate(zip(grips, places, strict=True)):
+            if not numbered or d[k] <= near:
+                continue
             i = int(np.argmin(np.linalg.norm(P - g[:2], axis=1)))
             lo, hi = i - HELD_NODES, i + HELD_NODES + 1
-            if d[k] > near and lo >= 0 and hi <= len(X) and len(P) == len(X):
+            if lo >= 0 and hi <= len(X):
                 d[k] = polyline_distance(p[None, :2], X[lo:hi])[0]
         out[arm] = d
     return out

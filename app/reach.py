@@ -183,9 +183,8 @@ def by_the_other_arm(
     if len(trajectories) != 1 or not isinstance(cell, LimitedCell):
         return None
     ((arm, wps),) = trajectories.items()
-    others = [a for a in getattr(cell, "arms", ()) if a != arm]
-    holding = getattr(cell, "holding", None)
-    if len(others) != 1 or (holding is not None and holding(others[0])):
+    others = [a for a in cell.arms if a != arm]
+    if len(others) != 1 or cell.holding(others[0]):
         return None
     other = others[0]
     moved = [Waypoint(other, w.position, HALF_TURN @ w.rotation, w.gripper) for w in wps]
