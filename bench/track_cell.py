@@ -40,11 +40,16 @@ LOST = 0.05
 """A frame with a node this far from its capsule (m) counts as lost."""
 
 
+def _oriented(nodes: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``nodes`` read from whichever end puts node i nearer capsule i, on average."""
+    a = np.linalg.norm(nodes - truth, axis=1).mean()
+    b = np.linalg.norm(nodes[::-1] - truth, axis=1).mean()
+    return nodes if a <= b else nodes[::-1]
+
+
 def node_errors(nodes: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """(N,) distance of node i to capsule i, the chain read from whichever end fits better."""
-    a = np.linalg.norm(nodes - truth, axis=1)
-    b = np.linalg.norm(nodes[::-1] - truth, axis=1)
-    return a if a.mean() <= b.mean() else b
+    return np.linalg.norm(_oriented(nodes, truth) - truth, axis=1)
 
 
 def slide(nodes: np.ndarray, truth: np.ndarray) -> float:
@@ -53,9 +58,7 @@ def slide(nodes: np.ndarray, truth: np.ndarray) -> float:
     point on it and capsule i (the chain read from whichever end fits better). A chain lying on
     the rope but numbered off by k nodes reads about k spacings; so does one whose two halves
     slid k spacings apart, either way."""
-    a = np.linalg.norm(nodes - truth, axis=1).mean()
-    b = np.linalg.norm(nodes[::-1] - truth, axis=1).mean()
-    X = nodes if a <= b else nodes[::-1]
+    X = _oriented(nodes, truth)
     seg = np.diff(truth, axis=0)
     length = np.linalg.norm(seg, axis=1)
     at = np.r_[0.0, np.cumsum(length)]
